@@ -1,0 +1,157 @@
+"""Model configuration: the StreamVGGT architecture as a frozen, hashable dataclass.
+
+A `ModelConfig` is static under `jax.jit` (it is hashable), so every shape in the
+network is a Python int derived from it. Two sources: the full-size preset
+`ModelConfig.streamvggt()` and the JSON format of the reference fixtures
+(`tiny_config.json`, see `from_json`).
+"""
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+# Fixed architectural facts of StreamVGGT that no checkpoint changes.
+MLP_RATIO = 4
+POSE_DIM = 9  # absT (3) + quaternion xyzw (4) + FoV h, w (2)
+CAMERA_ITERATIONS = 4  # refinement iterations of the camera head
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture hyper-parameters.
+
+    Attributes:
+      embed_dim: aggregator token width C (equal to the DINOv2 width).
+      depth: number of frame blocks (= number of global blocks).
+      num_heads: aggregator attention heads.
+      vit_dim, vit_depth, vit_heads: DINOv2 patch-embed ViT width, blocks, heads.
+      cam_trunk_depth, cam_heads: camera-head trunk blocks (width 2C) and heads.
+      dpt_features: DPT fusion width F.
+      dpt_out_channels: the 4 projection widths of the DPT heads.
+      dpt_layers: the 4 aggregator layers the DPT heads read.
+      img_size: DINOv2 pretraining image size (its pos_embed grid is img_size/patch).
+      patch_size: patch side in pixels.
+      num_register_tokens: register tokens (DINOv2 and aggregator alike).
+    """
+
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    vit_dim: int = 1024
+    vit_depth: int = 24
+    vit_heads: int = 16
+    cam_trunk_depth: int = 4
+    cam_heads: int = 16
+    dpt_features: int = 256
+    dpt_out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
+    dpt_layers: tuple[int, int, int, int] = (4, 11, 17, 23)
+    img_size: int = 518
+    patch_size: int = 14
+    num_register_tokens: int = 4
+
+    def __post_init__(self):
+        problems = []
+        if self.vit_dim != self.embed_dim:
+            problems.append(f"vit_dim {self.vit_dim} != embed_dim {self.embed_dim}")
+        for name, dim, heads in (
+            ("embed_dim/num_heads", self.embed_dim, self.num_heads),
+            ("vit_dim/vit_heads", self.vit_dim, self.vit_heads),
+            ("2*embed_dim/cam_heads", 2 * self.embed_dim, self.cam_heads),
+        ):
+            if heads <= 0 or dim % heads:
+                problems.append(f"{name} = {dim}/{heads} is not an integer")
+        if (self.embed_dim // max(self.num_heads, 1)) % 4:
+            problems.append("aggregator head_dim must be a multiple of 4 (2D RoPE)")
+        if len(self.dpt_out_channels) != 4 or len(self.dpt_layers) != 4:
+            problems.append("dpt_out_channels and dpt_layers need 4 entries each")
+        if any(not 0 <= l < self.depth for l in self.dpt_layers):
+            problems.append(f"dpt_layers {self.dpt_layers} outside [0, {self.depth})")
+        if self.img_size % self.patch_size:
+            problems.append("img_size must be a multiple of patch_size")
+        if problems:
+            raise ValueError("invalid ModelConfig: " + "; ".join(problems))
+
+    # ---- derived sizes -------------------------------------------------
+    @property
+    def head_dim(self) -> int:
+        return self.embed_dim // self.num_heads
+
+    @property
+    def cam_dim(self) -> int:
+        """Camera-head width: frame and global tokens concatenated."""
+        return 2 * self.embed_dim
+
+    @property
+    def cam_head_dim(self) -> int:
+        return self.cam_dim // self.cam_heads
+
+    @property
+    def num_special_tokens(self) -> int:
+        """Camera token + register tokens in front of the patch tokens."""
+        return 1 + self.num_register_tokens
+
+    @property
+    def pos_embed_grid(self) -> int:
+        return self.img_size // self.patch_size
+
+    def tokens_per_frame(self, height: int, width: int) -> int:
+        """P = special tokens + patches for an H x W image."""
+        return self.num_special_tokens + (height // self.patch_size) * (width // self.patch_size)
+
+    def check_image_size(self, height: int, width: int) -> None:
+        if height <= 0 or width <= 0 or height % self.patch_size or width % self.patch_size:
+            raise ValueError(
+                f"image size {height}x{width} must be positive multiples of {self.patch_size}"
+            )
+
+    # ---- presets and serialisation ---------------------------------------
+    @classmethod
+    def streamvggt(cls) -> "ModelConfig":
+        """The published StreamVGGT (and VGGT-1B) architecture."""
+        return cls()
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        """Builds a config from the fixture JSON keys (unknown keys are an error)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown config keys: {unknown}")
+        kw = dict(d)
+        for key in ("dpt_out_channels", "dpt_layers"):
+            if key in kw:
+                kw[key] = tuple(int(v) for v in kw[key])
+        return cls(**kw)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "ModelConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["dpt_out_channels"] = list(self.dpt_out_channels)
+        d["dpt_layers"] = list(self.dpt_layers)
+        return d
+
+
+DTYPES = ("float32", "bfloat16")
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamOptions:
+    """How a stream is computed (static under jit).
+
+    Attributes:
+      dtype: "float32" (default, exact parity) or "bfloat16": aggregator matmuls and
+        the stored K/V in bf16; LayerNorm statistics, softmax, the residual stream and
+        the heads stay float32 (as the official bf16 autocast runs).
+    """
+
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")

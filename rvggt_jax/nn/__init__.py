@@ -1,0 +1,1 @@
+"""Pure functions of the StreamVGGT network: (params subtree, arrays) -> arrays."""

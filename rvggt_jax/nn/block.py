@@ -1,0 +1,80 @@
+"""The pre-norm transformer block used by DINOv2, the aggregator and the camera trunk.
+
+x <- x + ls1 * proj(Attn(LN1(x)));  x <- x + ls2 * fc2(GELU(fc1(LN2(x)))).
+Aggregator blocks add per-head q/k LayerNorm (eps 1e-5) and 2D RoPE after it.
+
+The block is split in two phases so that a caller can look at the projections (the
+retrieval descriptors) before deciding which history the attention sees.
+"""
+
+import jax.numpy as jnp
+
+from rvggt_jax.nn import layers
+from rvggt_jax.nn.rope import apply_rope
+
+QK_NORM_EPS = 1e-5
+
+
+def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None):
+    """Phase 1: LN1 and the q/k/v projections of the current tokens.
+
+    Args:
+      x: [T, D] current tokens (float32 residual stream).
+      p: block params {norm1, attn: {qkv, proj, q_norm?, k_norm?}, ls1, norm2, mlp, ls2}.
+      num_heads: attention heads.
+      ln_eps: eps of norm1/norm2 (1e-6 in DINOv2, 1e-5 elsewhere).
+      dtype: matmul dtype.
+      rope: optional (cos, sin) tables [T, Dh] applied to q and k after q/k-norm.
+    Returns:
+      dict of [T, H, Dh] arrays: "q" and "k" (final: normed and rotated), "v",
+      "q_normed" (after q-norm, before RoPE) and "k_raw" (qkv output, before k-norm
+      and RoPE: what the official code caches and describes frames by).
+    """
+    h = layers.layer_norm(x, p["norm1"], ln_eps)
+    q, k_raw, v = layers.qkv_heads(h, p["attn"], num_heads, dtype)
+    if "q_norm" in p["attn"]:
+        q = layers.layer_norm(q, p["attn"]["q_norm"], QK_NORM_EPS)
+        k = layers.layer_norm(k_raw, p["attn"]["k_norm"], QK_NORM_EPS)
+    else:
+        k = k_raw
+    q_normed = q
+    if rope is not None:
+        q = apply_rope(q, *rope)
+        k = apply_rope(k, *rope)
+    return {"q": q, "k": k, "v": v, "q_normed": q_normed, "k_raw": k_raw}
+
+
+def attention_output(x, p, qkv, *, ln_eps, dtype=jnp.float32, history=None):
+    """Phase 2: attention over (history ++ own tokens), projection, residuals and MLP.
+
+    Args:
+      x: [T, D] the block input.
+      p: block params.
+      qkv: the dict from `attention_inputs`.
+      ln_eps: eps of norm2.
+      dtype: matmul dtype.
+      history: optional (k_hist [Th, H, Dh], v_hist [Th, H, Dh], mask [Th] bool) of
+        final-form keys/values the current tokens attend to besides themselves; a
+        masked entry contributes nothing.
+    Returns:
+      [T, D] block output.
+    """
+    q, k, v = qkv["q"], qkv["k"], qkv["v"]
+    if history is None:
+        keys, values, mask = k, v, None
+    else:
+        k_hist, v_hist, hist_mask = history
+        keys = jnp.concatenate([k_hist.astype(k.dtype), k], axis=0)
+        values = jnp.concatenate([v_hist.astype(v.dtype), v], axis=0)
+        mask = jnp.concatenate([hist_mask, jnp.ones((k.shape[0],), bool)], axis=0)
+    a = layers.attention(q, keys, values, mask, dtype)  # [T, H, Dh]
+    a = layers.linear(a.reshape(x.shape[0], -1), p["attn"]["proj"], dtype)
+    x = x + p["ls1"].astype(jnp.float32) * a
+    h = layers.layer_norm(x, p["norm2"], ln_eps)
+    return x + p["ls2"].astype(jnp.float32) * layers.mlp(h, p["mlp"], dtype)
+
+
+def block(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None, history=None):
+    """Both phases. Returns (x_out [T, D], the `attention_inputs` dict)."""
+    qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype, rope=rope)
+    return attention_output(x, p, qkv, ln_eps=ln_eps, dtype=dtype, history=history), qkv

@@ -1,0 +1,67 @@
+"""Camera head (official `heads/camera_head.py`) in its streaming form.
+
+Four refinement iterations; in each, the camera token is modulated by the embedding of
+the current raw (pre-activation) pose estimate and passed through the trunk. In
+streaming mode every trunk block appends the current token's k/v to its cache in
+*every* iteration, so iteration r of frame t attends to the 4 iteration entries of
+every cached frame plus iterations 0..r of frame t itself (porting brief 2.8). This
+differs from the batch-causal path and is reproduced here on purpose.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
+from rvggt_jax.nn import layers
+from rvggt_jax.nn.block import block
+
+F32 = jnp.float32
+TRUNK_LN_EPS = 1e-5
+ADALN_EPS = 1e-6
+
+
+def activate_pose(raw):
+    """[..., 9] raw encoding -> activated: T and quaternion linear, FoV ReLU."""
+    return jnp.concatenate([raw[..., :7], jax.nn.relu(raw[..., 7:])], axis=-1)
+
+
+def camera_head(p, cfg: ModelConfig, camera_token, hist_k, hist_v, hist_mask):
+    """Pose of the current frame.
+
+    Args:
+      p: params["camera_head"].
+      cfg: model config.
+      camera_token: [2C] last aggregator layer's camera token (frame ++ global half).
+      hist_k, hist_v: [Lc, N, Hc, Dc] cached trunk keys/values of earlier frames
+        (N = frames x 4 iterations).
+      hist_mask: [N] bool, True where the cache entry is live.
+    Returns:
+      pose_enc [9] (activated, last iteration), new_k [Lc, 4, Hc, Dc], new_v [Lc, 4, Hc, Dc]:
+      this frame's cache entries, one per (block, iteration).
+    """
+    heads = cfg.cam_heads
+    depth = cfg.cam_trunk_depth
+    t = layers.layer_norm(camera_token[None], p["token_norm"], 1e-5)  # [1, 2C]
+    own_k = jnp.zeros((depth, CAMERA_ITERATIONS, heads, cfg.cam_head_dim), F32)
+    own_v = jnp.zeros_like(own_k)
+    iteration_ids = jnp.arange(CAMERA_ITERATIONS)
+    raw = None
+    for it in range(CAMERA_ITERATIONS):
+        pose_in = p["empty_pose_tokens"][None] if raw is None else raw
+        e = layers.linear(pose_in, p["embed_pose"])  # [1, 2C]
+        mod = layers.linear(jax.nn.silu(e), p["pose_ln_modulation"])  # [1, 6C]
+        shift, scale, gate = jnp.split(mod, 3, axis=-1)
+        y = gate * (layers.layer_norm(t, None, ADALN_EPS) * (1 + scale) + shift) + t
+        for b in range(depth):
+            bp = jax.tree.map(lambda a: a[b], p["trunk"])
+            # History = cached frames + this frame's earlier iterations; the block
+            # appends the current iteration's own token itself.
+            hk = jnp.concatenate([hist_k[b], own_k[b]], axis=0)
+            hv = jnp.concatenate([hist_v[b], own_v[b]], axis=0)
+            hm = jnp.concatenate([hist_mask, iteration_ids < it], axis=0)
+            y, aux = block(y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, history=(hk, hv, hm))
+            own_k = own_k.at[b, it].set(aux["k"][0])
+            own_v = own_v.at[b, it].set(aux["v"][0])
+        delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])
+        raw = delta if raw is None else raw + delta
+    return activate_pose(raw[0]), own_k, own_v

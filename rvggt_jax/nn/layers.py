@@ -1,0 +1,152 @@
+"""Building blocks shared by every part of the network.
+
+All functions are pure and unbatched over frames: a token array is [T, D]. Parameters
+are plain dicts (see `rvggt_jax.params` for the naming scheme). `dtype` is the compute
+dtype of matmuls (float32 or bfloat16); LayerNorm statistics and softmax are always
+float32, and every function returns float32 so the residual stream stays float32, as
+under the official bf16 autocast.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+F32 = jnp.float32
+_HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _precision(dtype):
+    # float32 must really be float32 on accelerators (no TF32) for parity.
+    return _HIGHEST if jnp.dtype(dtype) == jnp.float32 else None
+
+
+def layer_norm(x, p, eps):
+    """LayerNorm over the last axis. x: [..., D]; p: {"scale": [D], "bias": [D]} or None."""
+    x = x.astype(F32)
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    y = (x - mean) * jax.lax.rsqrt(var + eps)
+    if p is not None:
+        y = y * p["scale"].astype(F32) + p["bias"].astype(F32)
+    return y
+
+
+def linear(x, p, dtype=F32):
+    """x: [..., in]; p: {"kernel": [in, out], "bias": [out] (optional)} -> [..., out] f32."""
+    y = jnp.matmul(
+        x.astype(dtype),
+        p["kernel"].astype(dtype),
+        precision=_precision(dtype),
+        preferred_element_type=F32,
+    )
+    if "bias" in p:
+        y = y + p["bias"].astype(F32)
+    return y
+
+
+def gelu(x):
+    """Exact (erf) GELU, as torch nn.GELU(); the tanh approximation breaks parity."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def mlp(x, p, dtype=F32):
+    """fc1 -> GELU -> fc2. x: [..., D] -> [..., out]."""
+    return linear(gelu(linear(x, p["fc1"], dtype)), p["fc2"], dtype)
+
+
+def attention(q, k, v, key_mask=None, dtype=F32):
+    """Softmax attention with a named layout.
+
+    Args:
+      q: [Tq, H, Dh] queries.
+      k: [Tk, H, Dh] keys.
+      v: [Tk, H, Dh] values.
+      key_mask: [Tk] bool, False = this key contributes nothing (None = all valid).
+      dtype: matmul dtype.
+    Returns:
+      [Tq, H, Dh] float32.
+    """
+    scale = 1.0 / np.sqrt(q.shape[-1])
+    prec = _precision(dtype)
+    # [H, Tq, Tk]
+    logits = jnp.einsum(
+        "qhd,khd->hqk", q.astype(dtype), k.astype(dtype),
+        precision=prec, preferred_element_type=F32,
+    ) * scale
+    if key_mask is not None:
+        logits = jnp.where(key_mask[None, None, :], logits, -jnp.inf)
+    weights = jax.nn.softmax(logits, axis=-1)
+    # [Tq, H, Dh]
+    return jnp.einsum(
+        "hqk,khd->qhd", weights.astype(dtype), v.astype(dtype),
+        precision=prec, preferred_element_type=F32,
+    )
+
+
+def split_heads(x, num_heads):
+    """[T, H*Dh] -> [T, H, Dh]."""
+    return x.reshape(x.shape[:-1] + (num_heads, x.shape[-1] // num_heads))
+
+
+def qkv_heads(x, p, num_heads, dtype=F32):
+    """The qkv projection of a block, split into heads. x: [T, D] -> 3 x [T, H, Dh]."""
+    qkv = linear(x, p["qkv"], dtype)  # [T, 3D], torch order (3, H, Dh)
+    q, k, v = jnp.split(qkv, 3, axis=-1)
+    return split_heads(q, num_heads), split_heads(k, num_heads), split_heads(v, num_heads)
+
+
+def conv2d(x, p, stride=1, padding=0, dtype=F32):
+    """x: [H, W, Cin]; p: {"kernel": [kh, kw, Cin, Cout], "bias"?: [Cout]} -> [H', W', Cout]."""
+    y = jax.lax.conv_general_dilated(
+        x[None].astype(dtype),
+        p["kernel"].astype(dtype),
+        window_strides=(stride, stride),
+        padding=((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=_precision(dtype),
+        preferred_element_type=F32,
+    )[0]
+    if "bias" in p:
+        y = y + p["bias"].astype(F32)
+    return y
+
+
+def conv_transpose_nonoverlap(x, p, dtype=F32):
+    """ConvTranspose2d with kernel == stride and no padding (the DPT upsamplers).
+
+    Each input pixel writes its own s x s output block, so the op is one einsum:
+    out[s*i+a, s*j+b, o] = sum_c x[i, j, c] * W[c, a, b, o] + bias[o].
+
+    x: [h, w, Cin]; p: {"kernel": [Cin, s, s, Cout], "bias": [Cout]} -> [s*h, s*w, Cout].
+    """
+    kernel = p["kernel"]
+    s = kernel.shape[1]
+    h, w, _ = x.shape
+    y = jnp.einsum(
+        "ijc,cabo->iajbo", x.astype(dtype), kernel.astype(dtype),
+        precision=_precision(dtype), preferred_element_type=F32,
+    )
+    return y.reshape(h * s, w * s, kernel.shape[-1]) + p["bias"].astype(F32)
+
+
+def _align_corners_matrix(n_in, n_out):
+    """[n_out, n_in] float32 weights of torch's bilinear resize with align_corners=True."""
+    m = np.zeros((n_out, n_in), np.float32)
+    scale = np.float32((n_in - 1) / (n_out - 1)) if n_out > 1 else np.float32(0)
+    for i in range(n_out):
+        src = np.float32(scale * np.float32(i))
+        i0 = int(src)
+        lam = np.float32(src - np.float32(i0))
+        i1 = i0 + (1 if i0 < n_in - 1 else 0)
+        m[i, i0] += np.float32(1) - lam
+        m[i, i1] += lam
+    return m
+
+
+def resize_bilinear_align_corners(x, out_hw):
+    """x: [h, w, C] -> [H, W, C], torch F.interpolate(bilinear, align_corners=True)."""
+    h, w, _ = x.shape
+    my = jnp.asarray(_align_corners_matrix(h, out_hw[0]))
+    mx = jnp.asarray(_align_corners_matrix(w, out_hw[1]))
+    y = jnp.einsum("Yy,yxc->Yxc", my, x.astype(F32), precision=_HIGHEST)
+    return jnp.einsum("Xx,Yxc->YXc", mx, y, precision=_HIGHEST)

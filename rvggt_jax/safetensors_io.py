@@ -1,0 +1,131 @@
+"""Minimal safetensors reading and streaming writing (the format is 8 bytes of header
+length, a JSON header, then raw little-endian tensor bytes).
+
+Written here rather than depending on the `safetensors` package because the writer
+must stream: the header is known from the target shapes before any tensor exists, so
+a 4.7 GB conversion never holds more than one tensor in memory.
+"""
+
+import json
+import os
+import struct
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+_DTYPES = {
+    "F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np.dtype("<f2"),
+    "I64": np.dtype("<i8"), "I32": np.dtype("<i4"), "I16": np.dtype("<i2"), "I8": np.dtype("i1"),
+    "U8": np.dtype("u1"), "BOOL": np.dtype("?"),
+}
+_BF16 = "BF16"
+_NAMES = {v: k for k, v in _DTYPES.items()}
+MAX_HEADER = 100 * 1024 * 1024
+
+
+class SafetensorsError(ValueError):
+    pass
+
+
+def _bf16_to_f32(raw: np.ndarray) -> np.ndarray:
+    return (raw.astype(np.uint32) << 16).view(np.float32)
+
+
+class SafetensorsFile:
+    """Lazy reader: tensors are memory-mapped on access, one at a time."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            head = f.read(8)
+            if len(head) != 8:
+                raise SafetensorsError(f"{path}: too short to be a safetensors file")
+            (n,) = struct.unpack("<Q", head)
+            if n > MAX_HEADER or 8 + n > size:
+                raise SafetensorsError(f"{path}: not a safetensors file (bad header length)")
+            try:
+                header = json.loads(f.read(n))
+            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                raise SafetensorsError(f"{path}: not a safetensors file ({e})") from None
+        if not isinstance(header, dict):
+            raise SafetensorsError(f"{path}: not a safetensors file (header is not a dict)")
+        self.metadata = header.pop("__metadata__", None) or {}
+        self._entries = header
+        self._data_start = 8 + n
+        self._size = size
+        for name, e in header.items():
+            ok = isinstance(e, dict) and {"dtype", "shape", "data_offsets"} <= set(e)
+            if ok:
+                a, b = e["data_offsets"]
+                ok = 0 <= a <= b and self._data_start + b <= size
+            if not ok:
+                raise SafetensorsError(f"{path}: corrupt entry for {name!r}")
+
+    def keys(self):
+        return list(self._entries)
+
+    def shape(self, name) -> tuple:
+        return tuple(self._entries[name]["shape"])
+
+    def dtype_name(self, name) -> str:
+        return self._entries[name]["dtype"]
+
+    def get(self, name) -> np.ndarray:
+        e = self._entries[name]
+        a, b = e["data_offsets"]
+        shape = tuple(e["shape"])
+        kind = e["dtype"]
+        dt = np.dtype("<u2") if kind == _BF16 else _DTYPES.get(kind)
+        if dt is None:
+            raise SafetensorsError(f"{self.path}: unsupported dtype {kind} for {name!r}")
+        count = int(np.prod(shape)) if shape else 1
+        if (b - a) != count * dt.itemsize:
+            raise SafetensorsError(f"{self.path}: size mismatch for {name!r}")
+        arr = np.memmap(self.path, dtype=dt, mode="r", offset=self._data_start + a, shape=(count,)) \
+            if count else np.zeros((0,), dt)
+        arr = np.asarray(arr).reshape(shape)
+        return _bf16_to_f32(arr) if kind == _BF16 else arr
+
+
+def write_streaming(path: str | Path, entries: Iterable[tuple[str, tuple, np.dtype, Callable[[], np.ndarray]]],
+                    metadata: dict[str, str] | None = None, progress: Callable[[str], None] | None = None):
+    """Writes tensors produced one at a time, atomically (temp file + rename).
+
+    Args:
+      path: output file.
+      entries: (name, shape, dtype, make) with make() -> np.ndarray of that shape/dtype,
+        called once, in order, after the header is written.
+      metadata: string -> string metadata stored in the header.
+      progress: optional callback called with each name after it is written.
+    """
+    entries = list(entries)
+    header, offset = {}, 0
+    for name, shape, dtype, _ in entries:
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize if shape else np.dtype(dtype).itemsize
+        header[name] = {"dtype": _NAMES[np.dtype(dtype).newbyteorder("<")], "shape": list(shape),
+                        "data_offsets": [offset, offset + nbytes]}
+        offset += nbytes
+    if metadata:
+        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    blob = json.dumps(header, separators=(",", ":")).encode()
+    blob += b" " * (-len(blob) % 8)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(struct.pack("<Q", len(blob)))
+            f.write(blob)
+            for name, shape, dtype, make in entries:
+                arr = np.ascontiguousarray(make(), dtype=np.dtype(dtype).newbyteorder("<"))
+                if arr.shape != tuple(shape):
+                    raise SafetensorsError(f"{name}: produced shape {arr.shape}, header says {tuple(shape)}")
+                arr.tofile(f)
+                del arr
+                if progress:
+                    progress(name)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()

@@ -1,0 +1,73 @@
+"""The stream state: a pytree of fixed-shape arrays carried from frame to frame.
+
+Its shapes depend only on the model config, the image size and the slot capacity C
+chosen when it is made, never on how many frames have been streamed.
+"""
+
+import flax.struct
+import jax.numpy as jnp
+
+from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
+
+FREE = -1  # frame number of an empty slot
+
+
+@flax.struct.dataclass
+class StreamState:
+    """Per-slot memory of the streamed history.
+
+    Attributes:
+      k: [L, C, P, H, Dh] per global layer, the cached keys of each slot in final form
+        (k-norm and RoPE applied), kv dtype.
+      v: [L, C, P, H, Dh] cached values, kv dtype.
+      frame_ids: int32 [C] frame number held by each slot, FREE (-1) if empty.
+      key_desc: float32 [C, H, Dh] layer-0 key descriptor of each slot (patch mean of the
+        raw key, before k-norm and RoPE).
+      cam_k: float32 [Lc, C, 4, Hc, Dc] camera-trunk keys: per block, slot and refinement
+        iteration (the official streaming camera cache, bounded by the slots).
+      cam_v: float32 [Lc, C, 4, Hc, Dc] camera-trunk values.
+      num_frames: int32 [] frames streamed so far (the next frame's number).
+      overflowed: bool [] True once a frame found no free slot (its K/V were not cached).
+    """
+
+    k: jnp.ndarray
+    v: jnp.ndarray
+    frame_ids: jnp.ndarray
+    key_desc: jnp.ndarray
+    cam_k: jnp.ndarray
+    cam_v: jnp.ndarray
+    num_frames: jnp.ndarray
+    overflowed: jnp.ndarray
+
+    @property
+    def capacity(self) -> int:
+        return self.frame_ids.shape[0]
+
+    @property
+    def live(self):
+        """bool [C] slots that hold a frame."""
+        return self.frame_ids != FREE
+
+    @property
+    def image_tokens(self) -> int:
+        return self.k.shape[2]
+
+
+def init_state(cfg: ModelConfig, image_hw, capacity: int, kv_dtype=jnp.float32) -> StreamState:
+    """An empty state for images of size image_hw = (H, W) with `capacity` history slots."""
+    if capacity < 1:
+        raise ValueError(f"capacity must be >= 1, got {capacity}")
+    cfg.check_image_size(*image_hw)
+    p = cfg.tokens_per_frame(*image_hw)
+    kv_shape = (cfg.depth, capacity, p, cfg.num_heads, cfg.head_dim)
+    cam_shape = (cfg.cam_trunk_depth, capacity, CAMERA_ITERATIONS, cfg.cam_heads, cfg.cam_head_dim)
+    return StreamState(
+        k=jnp.zeros(kv_shape, kv_dtype),
+        v=jnp.zeros(kv_shape, kv_dtype),
+        frame_ids=jnp.full((capacity,), FREE, jnp.int32),
+        key_desc=jnp.zeros((capacity, cfg.num_heads, cfg.head_dim), jnp.float32),
+        cam_k=jnp.zeros(cam_shape, jnp.float32),
+        cam_v=jnp.zeros(cam_shape, jnp.float32),
+        num_frames=jnp.zeros((), jnp.int32),
+        overflowed=jnp.zeros((), bool),
+    )

@@ -1,0 +1,123 @@
+"""Streaming inference: a pure per-frame step and a whole-video `lax.scan`.
+
+`step(params, state, image) -> (state, outputs)` is the network for one frame with
+full-cache StreamVGGT semantics: the frame attends to every cached earlier frame and
+is then written into the next free slot. `stream` runs a [T, H, W, 3] video as one
+jitted scan whose carry is the state.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from rvggt_jax.config import ModelConfig, StreamOptions
+from rvggt_jax.nn.aggregator import aggregate
+from rvggt_jax.nn.camera_head import camera_head
+from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
+from rvggt_jax.state import FREE, StreamState, init_state
+
+OUTPUT_NAMES = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+class CapacityError(ValueError):
+    """The state has fewer free slots than frames to stream."""
+
+
+def _free_slot(state: StreamState):
+    """int32[] first empty slot, or C (an out-of-range index that writes nothing)."""
+    free = state.frame_ids == FREE
+    return jnp.where(free.any(), jnp.argmax(free), state.capacity).astype(jnp.int32)
+
+
+def step(params, state: StreamState, image, *, cfg: ModelConfig, options: StreamOptions = StreamOptions()):
+    """One frame.
+
+    Args:
+      params: model parameters (see `rvggt_jax.params`).
+      state: the stream state (see `rvggt_jax.state`).
+      image: [H, W, 3] float in [0, 1], the size the state was made for.
+      cfg, options: static configuration.
+    Returns:
+      (new_state, outputs) with outputs pose_enc [9], depth [H, W, 1], depth_conf [H, W],
+      world_points [H, W, 3], world_points_conf [H, W].
+    """
+    dtype = jnp.dtype(options.dtype)
+    H, W, _ = image.shape
+    if cfg.tokens_per_frame(H, W) != state.image_tokens:
+        raise ValueError(f"image {H}x{W} does not match the state's token count {state.image_tokens}")
+    slot = _free_slot(state)
+    live = state.live
+
+    def select_history(query_desc):
+        del query_desc  # full cache: every live slot
+        return jnp.arange(state.capacity, dtype=jnp.int32), live, ()
+
+    agg = aggregate(
+        params["aggregator"], cfg, image, state.k, state.v,
+        is_first=state.num_frames == 0, write_slot=slot,
+        select_history=select_history, dtype=dtype,
+    )
+    cam_hist_k = state.cam_k.reshape(cfg.cam_trunk_depth, -1, cfg.cam_heads, cfg.cam_head_dim)
+    cam_hist_v = state.cam_v.reshape(cam_hist_k.shape)
+    cam_mask = jnp.repeat(live, state.cam_k.shape[2])
+    pose_enc, cam_k_new, cam_v_new = camera_head(
+        params["camera_head"], cfg, agg["last_tokens"][0], cam_hist_k, cam_hist_v, cam_mask)
+    depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg["dpt_tokens"], (H, W)))
+    points, points_conf = point_outputs(dpt_head(params["point_head"], cfg, agg["dpt_tokens"], (H, W)))
+
+    new_state = state.replace(
+        k=agg["kv_k"],
+        v=agg["kv_v"],
+        frame_ids=state.frame_ids.at[slot].set(state.num_frames, mode="drop"),
+        key_desc=state.key_desc.at[slot].set(agg["key_desc"], mode="drop"),
+        cam_k=state.cam_k.at[:, slot].set(cam_k_new, mode="drop"),
+        cam_v=state.cam_v.at[:, slot].set(cam_v_new, mode="drop"),
+        num_frames=state.num_frames + 1,
+        overflowed=state.overflowed | (slot >= state.capacity),
+    )
+    outputs = {
+        "pose_enc": pose_enc,
+        "depth": depth,
+        "depth_conf": depth_conf,
+        "world_points": points,
+        "world_points_conf": points_conf,
+    }
+    return new_state, outputs
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "options"))
+def _scan(params, state, frames, cfg, options):
+    def body(state, image):
+        return step(params, state, image, cfg=cfg, options=options)
+
+    return jax.lax.scan(body, state, frames)
+
+
+def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
+           state: StreamState | None = None, capacity: int | None = None):
+    """Streams a whole video through one jitted `lax.scan`.
+
+    Args:
+      params: model parameters.
+      frames: [T, H, W, 3] float in [0, 1].
+      cfg, options: static configuration.
+      state: a state to continue from (None = start a new stream).
+      capacity: slots of a new state (default T). Ignored when `state` is given.
+    Returns:
+      (state, outputs) with every output stacked along a leading frame axis [T, ...].
+    Raises:
+      CapacityError: if the state cannot hold all T frames (full-cache semantics never
+        drop history silently).
+    """
+    frames = jnp.asarray(frames, jnp.float32)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must be [T, H, W, 3], got {tuple(frames.shape)}")
+    t, h, w, _ = frames.shape
+    if state is None:
+        kv_dtype = jnp.dtype(options.dtype)
+        state = init_state(cfg, (h, w), capacity if capacity is not None else t, kv_dtype)
+    free = int(jnp.sum(state.frame_ids == FREE))  # one host read, before the scan
+    if t > free:
+        raise CapacityError(f"{t} frames do not fit: the state has {free} free of {state.capacity} slots")
+    return _scan(params, state, frames, cfg, options)

@@ -1,0 +1,225 @@
+"""Checkpoint conversion: read, infer the architecture, map strictly, write.
+
+The source is read one tensor at a time (zip member or memory map) and every target
+leaf is produced on its own, so converting the 4.7 GB official file never holds two
+full copies of it; the peak is about one stacked leaf.
+"""
+
+import json
+import math
+import re
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from rvggt_jax.config import ModelConfig
+from rvggt_jax.params import flatten, param_shapes, unflatten
+from rvggt_jax.safetensors_io import SafetensorsError, SafetensorsFile, write_streaming
+from weights_convert.mapping import BLOCK_STACKS, skip_reason, target_of
+from weights_convert.torch_pickle import TorchCheckpoint
+
+FORMAT = "rvggt_jax"
+FORMAT_VERSION = "1"
+TARGET_DTYPE = np.dtype(np.float32)
+_FLOAT_DTYPES = {"F32", "F16", "BF16", "F64", "float", "half", "bfloat16", "double"}
+
+
+class ConversionError(ValueError):
+    """The checkpoint does not match the model; the message lists both sides."""
+
+
+def read_checkpoint(path):
+    """Opens an official `.pth` / `.safetensors` (or our converted) file for lazy reading."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic[:2] == b"PK":
+        return TorchCheckpoint(path)
+    try:
+        return SafetensorsFile(path)
+    except SafetensorsError:
+        raise ConversionError(
+            f"{path}: neither a torch zip checkpoint nor a safetensors file") from None
+
+
+def is_converted(source) -> bool:
+    return isinstance(source, SafetensorsFile) and source.metadata.get("format") == FORMAT
+
+
+def _count(keys, prefix):
+    pat = re.compile(rf"^{re.escape(prefix)}\.(\d+)\.")
+    return len({int(m[1]) for k in keys if (m := pat.match(k))})
+
+
+def infer_config(source, config: ModelConfig | None = None) -> ModelConfig:
+    """The architecture implied by the tensor shapes.
+
+    Head counts and the DPT layer indices are not visible in any shape. They take the
+    official values when the shapes are those of the official model; otherwise a
+    config must be given. A given config is checked against every shape-derived field.
+    """
+    keys = set(source.keys())
+    need = ["aggregator.camera_token", "aggregator.register_token", "aggregator.patch_embed.pos_embed",
+            "aggregator.patch_embed.patch_embed.proj.weight", "aggregator.frame_blocks.0.attn.q_norm.weight",
+            "depth_head.scratch.layer1_rn.weight"] + [f"depth_head.projects.{i}.weight" for i in range(4)]
+    missing = [k for k in need if k not in keys]
+    if missing:
+        raise ConversionError(
+            "not a StreamVGGT/VGGT checkpoint: missing " + ", ".join(missing[:6])
+            + (f" (+{len(missing) - 6} more)" if len(missing) > 6 else ""))
+    shape = source.shape
+    embed = shape("aggregator.camera_token")[-1]
+    patch = shape("aggregator.patch_embed.patch_embed.proj.weight")[-1]
+    grid = math.isqrt(shape("aggregator.patch_embed.pos_embed")[1] - 1)
+    found = {
+        "embed_dim": embed,
+        "depth": _count(keys, "aggregator.frame_blocks"),
+        "num_heads": embed // shape("aggregator.frame_blocks.0.attn.q_norm.weight")[0],
+        "vit_dim": shape("aggregator.patch_embed.patch_embed.proj.weight")[0],
+        "vit_depth": _count(keys, "aggregator.patch_embed.blocks"),
+        "cam_trunk_depth": _count(keys, "camera_head.trunk"),
+        "dpt_features": shape("depth_head.scratch.layer1_rn.weight")[0],
+        "dpt_out_channels": tuple(shape(f"depth_head.projects.{i}.weight")[0] for i in range(4)),
+        "img_size": grid * patch,
+        "patch_size": patch,
+        "num_register_tokens": shape("aggregator.register_token")[2],
+    }
+    if config is not None:
+        wrong = [f"{k}: config {getattr(config, k)} vs checkpoint {v}" for k, v in found.items()
+                 if getattr(config, k) != v]
+        if wrong:
+            raise ConversionError("the config does not match the checkpoint: " + "; ".join(wrong))
+        return config
+    official = ModelConfig.streamvggt()
+    if all(getattr(official, k) == v for k, v in found.items()):
+        return official
+    raise ConversionError(
+        "the checkpoint is not the full-size StreamVGGT (found "
+        + ", ".join(f"{k}={v}" for k, v in found.items())
+        + "); head counts and DPT layers are not visible in shapes: pass a config JSON")
+
+
+def plan(source, cfg: ModelConfig):
+    """Maps every checkpoint key onto the model, checking both sides strictly.
+
+    Returns:
+      {target leaf name: [(checkpoint key, layer index or None, transform), ...]}
+    Raises:
+      ConversionError listing model leaves left unfilled ("-") and checkpoint keys
+      left unused ("+"), shape and dtype mismatches.
+    """
+    targets = flatten(param_shapes(cfg))
+    sources = defaultdict(list)
+    unused, problems = [], []
+    for key in source.keys():
+        t = target_of(key)
+        if t is None or t.name not in targets:
+            if skip_reason(key) is None:
+                unused.append(key)
+            continue
+        want = targets[t.name] if t.index is None else targets[t.name][1:]
+        got = t.transform.shape(source.shape(key))
+        if got != tuple(want):
+            problems.append(f"shape {key}: {source.shape(key)} -> {got}, model {t.name} wants {tuple(want)}")
+        if t.index is not None and not 0 <= t.index < targets[t.name][0]:
+            unused.append(key)
+            continue
+        if source.dtype_name(key) not in _FLOAT_DTYPES:
+            problems.append(f"dtype {key}: {source.dtype_name(key)} is not a float type")
+        sources[t.name].append((key, t.index, t.transform))
+    missing = []
+    for name, shp in targets.items():
+        got = sources.get(name, [])
+        if any(name.startswith(s + "/") for s in BLOCK_STACKS.values()):
+            idx = sorted(i for _, i, _ in got)
+            if idx != list(range(shp[0])):
+                lost = sorted(set(range(shp[0])) - set(idx))
+                missing.append(f"{name} (layers {lost})" if lost else f"{name} (duplicated layers)")
+        elif len(got) != 1:
+            missing.append(name if not got else f"{name} (filled {len(got)} times)")
+    if missing or unused or problems:
+        lines = [f"- {m}" for m in missing] + [f"+ {u}" for u in unused] + [f"! {p}" for p in problems]
+        raise ConversionError(
+            f"checkpoint does not match the model ({len(missing)} model leaves unfilled, "
+            f"{len(unused)} checkpoint keys unused, {len(problems)} mismatches):\n  " + "\n  ".join(lines))
+    return dict(sources), targets
+
+
+def _materialize(source, entries, shape):
+    if len(entries) == 1 and entries[0][1] is None:
+        key, _, tr = entries[0]
+        return np.ascontiguousarray(tr.apply(source.get(key)), dtype=TARGET_DTYPE)
+    out = np.empty(shape, TARGET_DTYPE)  # filled layer by layer, no second copy
+    for key, index, tr in entries:
+        out[index] = tr.apply(source.get(key))
+    return out
+
+
+def load_official(path, config: ModelConfig | None = None):
+    """Reads an official checkpoint into (config, params as nested NumPy dict)."""
+    source = read_checkpoint(path)
+    if is_converted(source):
+        return load_converted(source)
+    cfg = infer_config(source, config)
+    sources, targets = plan(source, cfg)
+    flat = {name: _materialize(source, sources[name], shp) for name, shp in targets.items()}
+    return cfg, unflatten(flat)
+
+
+def load_converted(source: SafetensorsFile):
+    """Reads one of our own files: config from metadata, leaves checked against it."""
+    if source.metadata.get("version") != FORMAT_VERSION:
+        raise ConversionError(f"{source.path}: unsupported {FORMAT} version {source.metadata.get('version')}")
+    cfg = ModelConfig.from_dict(json.loads(source.metadata["config"]))
+    targets = flatten(param_shapes(cfg))
+    have = set(source.keys())
+    missing, extra = sorted(set(targets) - have), sorted(have - set(targets))
+    bad = [n for n in targets if n in have and source.shape(n) != tuple(targets[n])]
+    if missing or extra or bad:
+        lines = [f"- {m}" for m in missing] + [f"+ {e}" for e in extra] + [f"! shape {b}" for b in bad]
+        raise ConversionError(f"{source.path}: file does not match its own config:\n  " + "\n  ".join(lines))
+    return cfg, unflatten({n: np.asarray(source.get(n), TARGET_DTYPE) for n in targets})
+
+
+class _Progress:
+    def __init__(self, total_bytes, stream=sys.stderr):
+        self.total, self.done, self.stream = total_bytes, 0, stream
+
+    def __call__(self, nbytes):
+        self.done += nbytes
+        frac = self.done / max(self.total, 1)
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r[{bar:<30}] {100 * frac:5.1f}%  {self.done / 2**20:8.1f} MiB")
+        self.stream.flush()
+        if self.done >= self.total:
+            self.stream.write("\n")
+
+
+def convert_file(src, dst, config: ModelConfig | None = None, show_progress=True):
+    """Converts an official checkpoint to our `.safetensors` (written atomically).
+
+    Returns the config.
+    """
+    source = read_checkpoint(src)
+    if is_converted(source):
+        raise ConversionError(f"{src} is already a converted {FORMAT} file")
+    cfg = infer_config(source, config)
+    sources, targets = plan(source, cfg)
+    names = sorted(targets)
+    sizes = {n: int(np.prod(targets[n])) * TARGET_DTYPE.itemsize for n in names}
+    progress = _Progress(sum(sizes.values())) if show_progress else None
+
+    def entry(name):
+        return (name, tuple(targets[name]), TARGET_DTYPE,
+                lambda: _materialize(source, sources[name], targets[name]))
+
+    skipped = [k for k in source.keys() if target_of(k) is None and skip_reason(k)]
+    metadata = {"format": FORMAT, "version": FORMAT_VERSION, "config": json.dumps(cfg.to_dict()),
+                "source": Path(src).name, "skipped_keys": str(len(skipped))}
+    write_streaming(dst, [entry(n) for n in names], metadata,
+                    progress=(lambda n: progress(sizes[n])) if progress else None)
+    return cfg
