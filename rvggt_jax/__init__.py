@@ -1,6 +1,8 @@
 """rvggt_jax: streaming 3D reconstruction (StreamVGGT / RetrieveVGGT) in pure-functional JAX."""
 
+from rvggt_jax.checkpoint import load
 from rvggt_jax.config import ModelConfig, StreamOptions
+from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
 from rvggt_jax.params import init_params
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import CapacityError, step, stream
@@ -8,6 +10,6 @@ from rvggt_jax.stream import CapacityError, step, stream
 __version__ = "0.1.0"
 
 __all__ = [
-    "CapacityError", "ModelConfig", "StreamOptions", "StreamState",
+    "CapacityError", "ModelConfig", "camera_to_world", "extrinsics", "intrinsics", "load", "StreamOptions", "StreamState",
     "init_params", "init_state", "step", "stream",
 ]

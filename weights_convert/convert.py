@@ -186,17 +186,26 @@ def load_converted(source: SafetensorsFile):
 
 
 class _Progress:
+    """Byte-weighted progress on stderr: a redrawn bar on a terminal, 10% lines otherwise."""
+
     def __init__(self, total_bytes, stream=sys.stderr):
-        self.total, self.done, self.stream = total_bytes, 0, stream
+        self.total, self.done, self.stream, self.shown = total_bytes, 0, stream, -1
+        self.tty = stream.isatty()
 
     def __call__(self, nbytes):
         self.done += nbytes
-        frac = self.done / max(self.total, 1)
-        bar = "#" * int(30 * frac)
-        self.stream.write(f"\r[{bar:<30}] {100 * frac:5.1f}%  {self.done / 2**20:8.1f} MiB")
+        pct = int(100 * self.done / max(self.total, 1))
+        step = pct if self.tty else pct // 10 * 10
+        if step == self.shown:
+            return
+        self.shown = step
+        mib = f"{self.done / 2**20:.1f}/{self.total / 2**20:.1f} MiB"
+        if self.tty:
+            bar = "#" * (30 * pct // 100)
+            self.stream.write(f"\r[{bar:<30}] {pct:3d}%  {mib}" + ("\n" if pct >= 100 else ""))
+        else:
+            self.stream.write(f"converted {step}% ({mib})\n")
         self.stream.flush()
-        if self.done >= self.total:
-            self.stream.write("\n")
 
 
 def convert_file(src, dst, config: ModelConfig | None = None, show_progress=True):

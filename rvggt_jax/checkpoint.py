@@ -1,0 +1,26 @@
+"""Loading parameters: `load(path) -> (config, params)`.
+
+Accepts our converted `.safetensors` (config in its metadata) and, by converting in
+memory, the official `.pth` or `.safetensors` checkpoint.
+"""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from rvggt_jax.config import ModelConfig
+
+
+def load(path: str | Path, config: ModelConfig | None = None):
+    """Returns (ModelConfig, params pytree of jax arrays).
+
+    Args:
+      path: converted file, or an official `.pth` / `.safetensors` checkpoint.
+      config: only needed for official checkpoints of a non-standard size (head counts
+        and DPT layers are not visible in tensor shapes).
+    """
+    from weights_convert.convert import load_official  # the converter owns foreign formats
+
+    cfg, params = load_official(path, config)
+    return cfg, jax.tree.map(jnp.asarray, params)

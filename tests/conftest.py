@@ -1,0 +1,47 @@
+"""Shared fixtures. Reference files are read from ../shared/fixtures/reference; where
+that folder is missing the tests that need it skip, except under CI=true, where they
+fail (CI always has it)."""
+
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_platforms", "cpu")
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    if not (REFERENCE / "tiny_config.json").is_file():
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"reference fixtures missing at {REFERENCE} (required under CI=true)")
+        pytest.skip(f"reference fixtures not found at {REFERENCE}")
+    return REFERENCE
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg(reference_dir):
+    from rvggt_jax.config import ModelConfig
+
+    return ModelConfig.from_json(reference_dir / "tiny_config.json")
+
+
+@pytest.fixture(scope="session")
+def tiny_params(reference_dir, tiny_cfg):
+    import rvggt_jax
+
+    cfg, params = rvggt_jax.load(reference_dir / "tiny_checkpoint.safetensors", tiny_cfg)
+    return params
+
+
+@pytest.fixture(scope="session")
+def small_model():
+    """A random tiny model that needs no fixture: (cfg, params)."""
+    from rvggt_jax.testing import small_model
+
+    return small_model()

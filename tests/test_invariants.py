@@ -1,0 +1,110 @@
+"""Properties that need no reference: jit == eager, attention mixes tokens, causality,
+fixed state shapes, capacity errors, full-size shapes without allocation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rvggt_jax
+from rvggt_jax.config import ModelConfig
+from rvggt_jax.state import init_state
+from rvggt_jax.testing import random_frames
+
+
+def test_jit_equals_eager(small_model):
+    cfg, params = small_model
+    frames = random_frames(3, 28, 42)
+    _, jitted = rvggt_jax.stream(params, frames, cfg=cfg)
+    state = init_state(cfg, (28, 42), 3)
+    with jax.disable_jit():
+        for t in range(3):
+            state, out = rvggt_jax.step(params, state, jnp.asarray(frames[t]), cfg=cfg)
+            for k, v in out.items():
+                np.testing.assert_allclose(np.asarray(v), np.asarray(jitted[k][t]), rtol=1e-5, atol=1e-5)
+
+
+def test_changing_one_patch_changes_other_tokens(small_model):
+    cfg, params = small_model
+    frames = random_frames(1, 42, 42)
+    _, a = rvggt_jax.stream(params, frames, cfg=cfg)
+    frames2 = frames.copy()
+    frames2[0, :14, :14] = 1.0 - frames2[0, :14, :14]  # patch (0, 0) only
+    _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
+    # Pixels of the far patch (2, 2) change: information crossed tokens.
+    far = np.abs(np.asarray(a["depth"][0, 28:, 28:]) - np.asarray(b["depth"][0, 28:, 28:])).max()
+    assert far > 1e-4
+    assert not np.allclose(a["pose_enc"], b["pose_enc"])
+
+
+def test_frame_outputs_do_not_depend_on_later_frames(small_model):
+    cfg, params = small_model
+    frames = random_frames(4, 28, 28)
+    _, a = rvggt_jax.stream(params, frames, cfg=cfg)
+    frames2 = frames.copy()
+    frames2[3] = random_frames(1, 28, 28, seed=9)[0]
+    frames2[2] = frames2[2][::-1]
+    _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k][:2]), np.asarray(b[k][:2]))
+        assert not np.allclose(a[k][2:], b[k][2:])
+    # ...and earlier frames do matter to later ones (history is attended).
+    frames3 = frames.copy()
+    frames3[0] = frames3[0][:, ::-1]
+    _, c = rvggt_jax.stream(params, frames3, cfg=cfg)
+    assert not np.allclose(a["depth"][3], c["depth"][3])
+
+
+def test_capacity_is_fixed_and_overflow_is_an_error(small_model):
+    cfg, params = small_model
+    frames = random_frames(3, 28, 28)
+    state0 = init_state(cfg, (28, 28), 4)
+    state, _ = rvggt_jax.stream(params, frames, cfg=cfg, state=state0)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), state) == jax.tree.map(lambda a: (a.shape, a.dtype), state0)
+    assert int(state.num_frames) == 3
+    np.testing.assert_array_equal(np.asarray(state.frame_ids), [0, 1, 2, -1])
+    with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
+        rvggt_jax.stream(params, frames, cfg=cfg, state=state)
+
+
+def test_streaming_in_two_calls_equals_one(small_model):
+    cfg, params = small_model
+    frames = random_frames(4, 28, 28)
+    _, whole = rvggt_jax.stream(params, frames, cfg=cfg)
+    state = init_state(cfg, (28, 28), 4)
+    state, a = rvggt_jax.stream(params, frames[:2], cfg=cfg, state=state)
+    state, b = rvggt_jax.stream(params, frames[2:], cfg=cfg, state=state)
+    for k in whole:
+        np.testing.assert_allclose(np.concatenate([a[k], b[k]]), whole[k], rtol=1e-6, atol=1e-6)
+
+
+def test_full_size_model_and_state_shapes_without_allocation():
+    cfg = ModelConfig.streamvggt()
+    params = jax.eval_shape(lambda k: rvggt_jax.init_params(cfg, k), jax.random.PRNGKey(0))
+    n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
+    assert n == 1_190_595_096
+    state = jax.eval_shape(lambda: init_state(cfg, (392, 518), 49, jnp.bfloat16))
+    assert state.k.shape == (24, 49, 1041, 16, 64)
+    out = jax.eval_shape(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg)[1], params, state,
+                         jax.ShapeDtypeStruct((392, 518, 3), jnp.float32))
+    assert out["world_points"].shape == (392, 518, 3) and out["pose_enc"].shape == (9,)
+
+
+def test_bfloat16_option_runs_close_to_float32(small_model):
+    cfg, params = small_model
+    frames = random_frames(3, 28, 28)
+    _, f32 = rvggt_jax.stream(params, frames, cfg=cfg)
+    state, bf16 = rvggt_jax.stream(params, frames, cfg=cfg, options=rvggt_jax.StreamOptions(dtype="bfloat16"))
+    assert state.k.dtype == jnp.bfloat16
+    for k in f32:
+        err = np.abs(np.asarray(bf16[k]) - np.asarray(f32[k])).max() / np.abs(np.asarray(f32[k])).max()
+        assert 0 < err < 5e-2, (k, err)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="vit_dim"):
+        ModelConfig(vit_dim=768)
+    with pytest.raises(ValueError, match="unknown config keys"):
+        ModelConfig.from_dict({"embed_dim": 64, "bogus": 1})
+    with pytest.raises(ValueError, match="multiples of 14"):
+        init_state(ModelConfig.streamvggt(), (100, 518), 4)
