@@ -11,6 +11,8 @@ import json
 from pathlib import Path
 from typing import Any, Mapping
 
+from rvggt_jax.retrieval import RetrievalConfig
+
 # Fixed architectural facts of StreamVGGT that no checkpoint changes.
 MLP_RATIO = 4
 POSE_DIM = 9  # absT (3) + quaternion xyzw (4) + FoV h, w (2)
@@ -148,9 +150,13 @@ class StreamOptions:
       dtype: "float32" (default, exact parity) or "bfloat16": aggregator matmuls and
         the stored K/V in bf16; LayerNorm statistics, softmax, the residual stream and
         the heads stay float32 (as the official bf16 autocast runs).
+      retrieval: which history frames each frame attends to (default: the paper's
+        reconstruction setting, Segment Sampling with budget 48 = anchor 1 + top_k 47
+        and threshold mean+0.3std; `RetrievalConfig(policy="full")` is StreamVGGT).
     """
 
     dtype: str = "float32"
+    retrieval: RetrievalConfig = RetrievalConfig()
 
     def __post_init__(self):
         if self.dtype not in DTYPES:

@@ -1,9 +1,11 @@
 """Streaming inference: a pure per-frame step and a whole-video `lax.scan`.
 
-`step(params, state, image) -> (state, outputs)` is the network for one frame with
-full-cache StreamVGGT semantics: the frame attends to every cached earlier frame and
-is then written into the next free slot. `stream` runs a [T, H, W, 3] video as one
-jitted scan whose carry is the state.
+`step(params, state, image) -> (state, outputs)` is the network for one frame: at
+global layer 0 the frame's query descriptor scores every cached slot, the retrieval
+policy picks a fixed-size set of history slots (all live slots for policy "full", i.e.
+StreamVGGT), every global layer attends to exactly those plus the frame itself, and the
+frame is then written into the next free slot. `stream` runs a [T, H, W, 3] video as
+one jitted scan whose carry is the state; nothing leaves the device inside it.
 """
 
 import functools
@@ -15,6 +17,7 @@ from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.nn.aggregator import aggregate
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
+from rvggt_jax.retrieval import relevance, select_mask, select_slots
 from rvggt_jax.state import FREE, StreamState, init_state
 
 OUTPUT_NAMES = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -40,7 +43,10 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
       cfg, options: static configuration.
     Returns:
       (new_state, outputs) with outputs pose_enc [9], depth [H, W, 1], depth_conf [H, W],
-      world_points [H, W, 3], world_points_conf [H, W].
+      world_points [H, W, 3], world_points_conf [H, W], and the retrieval record
+      selected int32 [N] (history frame numbers attended, ascending, -1 padded; N =
+      budget, or the capacity for policy "full") and selected_scores float32 [N]
+      (their relevance, NaN where padded).
     """
     dtype = jnp.dtype(options.dtype)
     H, W, _ = image.shape
@@ -49,9 +55,17 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
     slot = _free_slot(state)
     live = state.live
 
+    retrieval = options.retrieval
+
     def select_history(query_desc):
-        del query_desc  # full cache: every live slot
-        return jnp.arange(state.capacity, dtype=jnp.int32), live, ()
+        scores = relevance(query_desc, state.key_desc)  # [C]
+        if retrieval.policy == "full":
+            slots, valid = select_slots(live, state.frame_ids, state.capacity)
+        else:
+            mask = select_mask(retrieval, scores, live, state.frame_ids, state.num_frames)
+            slots, valid = select_slots(mask, state.frame_ids, min(retrieval.budget, state.capacity))
+        record = (jnp.where(valid, state.frame_ids[slots], FREE), jnp.where(valid, scores[slots], jnp.nan))
+        return slots, valid, record
 
     agg = aggregate(
         params["aggregator"], cfg, image, state.k, state.v,
@@ -82,6 +96,8 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
         "depth_conf": depth_conf,
         "world_points": points,
         "world_points_conf": points_conf,
+        "selected": agg["selection"][0],
+        "selected_scores": agg["selection"][1],
     }
     return new_state, outputs
 
