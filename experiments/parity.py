@@ -1,12 +1,21 @@
 """Parity commands against the official PyTorch outputs (stable interface).
 
   python -m experiments.parity stream --checkpoint CKPT --config CONFIG.json \
-      --frames IN.npz --out OUT.npz [--dtype float32|bfloat16]
+      --frames IN.npz --out OUT.npz [--dtype float32|bfloat16] \
+      [--policy full|segment|segment-paper|topk|window|uniform|random] [--top-k K] \
+      [--anchor A] [--threshold mean|mean+0.3std|mean+0.6std] [--capacity C]
 
 reads `frames` ([T, 3, H, W] float32 in [0, 1]) from IN.npz, streams them, writes the
-five outputs (frame axis first) to OUT.npz and, when IN.npz also holds them, prints
-the max relative error of each (max |ours - ref| / max |ref|) and exits 1 if any
-exceeds 1e-4. Errors in the input give one line and exit 2.
+five outputs (frame axis first) and `selected` (int32 [T, A+K]: the history frame
+numbers each frame attended to, ascending, -1 padded; [T, C] for policy full) to
+OUT.npz and, when IN.npz also holds the outputs, prints the max relative error of
+each (max |ours - ref| / max |ref|) and exits 1 if any exceeds 1e-4. Without
+--policy the stream is full-cache StreamVGGT.
+
+  python -m experiments.parity selection --cases FILE.jsonl
+
+runs every case of the official selection record through the jitted policy and
+prints `N passed, M failed` (exit 1 on any failure). Input errors: one line, exit 2.
 """
 
 import argparse
@@ -36,6 +45,7 @@ def cmd_stream(args) -> int:
     import jax.numpy as jnp
 
     import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
     from rvggt_jax.stream import OUTPUT_NAMES
 
     cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
@@ -47,9 +57,12 @@ def cmd_stream(args) -> int:
     if frames.ndim != 4 or frames.shape[1] != 3:
         raise ValueError(f"frames must be [T, 3, H, W], got {frames.shape}")
     cfg.check_image_size(*frames.shape[2:])
-    options = rvggt_jax.StreamOptions(dtype=args.dtype)
-    _, out = rvggt_jax.stream(params, jnp.asarray(frames.transpose(0, 2, 3, 1)), cfg=cfg, options=options)
+    retrieval = RetrievalConfig(policy=args.policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
+    options = rvggt_jax.StreamOptions(dtype=args.dtype, retrieval=retrieval)
+    _, out = rvggt_jax.stream(params, jnp.asarray(frames.transpose(0, 2, 3, 1)), cfg=cfg, options=options,
+                              capacity=args.capacity)
     arrays = {k: np.asarray(out[k]) for k in OUTPUT_NAMES}
+    arrays["selected"] = np.asarray(out["selected"], np.int32)
     _save_npz_atomic(Path(args.out), arrays)
     print(f"wrote {args.out}: " + ", ".join(f"{k} {v.shape}" for k, v in arrays.items()))
     failed = 0
@@ -62,6 +75,61 @@ def cmd_stream(args) -> int:
     return 1 if failed else 0
 
 
+def run_selection_cases(cases):
+    """[(case, selected list)] for official selection cases, one compile per setting.
+
+    Cases with the same settings are padded to one length and run as one vmapped
+    call of the jitted policy.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.retrieval import RetrievalConfig, select_mask
+
+    groups = {}
+    for i, c in enumerate(cases):
+        cfg = RetrievalConfig(policy="segment" if c["segment_sampling"] else "topk", top_k=int(c["top_k"]),
+                              anchor=int(c["anchor"]), threshold=c["threshold_mode"])
+        groups.setdefault(cfg, []).append(i)
+    width = max(8, 1 << (max(len(c["scores"]) for c in cases) - 1).bit_length())
+    results = [None] * len(cases)
+    for cfg, idx in groups.items():
+        scores = np.zeros((len(idx), width), np.float32)
+        frame_ids = np.full((len(idx), width), -1, np.int32)
+        live = np.zeros((len(idx), width), bool)
+        n_hist = np.zeros((len(idx),), np.int32)
+        for row, i in enumerate(idx):
+            n = len(cases[i]["scores"])
+            scores[row, :n] = cases[i]["scores"]
+            frame_ids[row, :n] = np.arange(n)
+            live[row, :n] = True
+            live[row, [d for d in cases[i]["deleted"] if 0 <= d < n]] = False
+            n_hist[row] = n
+        fn = jax.jit(jax.vmap(lambda s, l, f, n, cfg=cfg: select_mask(cfg, s, l, f, n)))
+        masks = np.asarray(fn(jnp.asarray(scores), jnp.asarray(live), jnp.asarray(frame_ids), jnp.asarray(n_hist)))
+        for row, i in enumerate(idx):
+            results[i] = np.nonzero(masks[row])[0].tolist()
+    return results
+
+
+def cmd_selection(args) -> int:
+    import json
+
+    lines = Path(args.cases).read_text().splitlines()
+    try:
+        cases = [json.loads(line) for line in lines if line.strip()]
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{args.cases}: not JSON lines ({e})") from None
+    if not cases:
+        raise ValueError(f"{args.cases}: no cases")
+    got = run_selection_cases(cases)
+    failed = [i for i, (c, g) in enumerate(zip(cases, got)) if g != sorted(c["selected"])]
+    for i in failed[:10]:
+        print(f"case {i} ({cases[i].get('kind')}, top_k {cases[i]['top_k']}): got {got[i]} want {cases[i]['selected']}")
+    print(f"{len(cases) - len(failed)} passed, {len(failed)} failed")
+    return 1 if failed else 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.parity")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -71,7 +139,15 @@ def main(argv=None) -> int:
     s.add_argument("--frames", required=True, help="npz with 'frames' [T, 3, H, W]")
     s.add_argument("--out", required=True, help="output npz")
     s.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    s.add_argument("--policy", default="full", help="history selection policy (default full = StreamVGGT)")
+    s.add_argument("--top-k", type=int, default=47)
+    s.add_argument("--anchor", type=int, default=1)
+    s.add_argument("--threshold", default="mean+0.3std")
+    s.add_argument("--capacity", type=int, default=None, help="history slots (default: number of frames)")
     s.set_defaults(run=cmd_stream)
+    c = sub.add_parser("selection", help="check the selection policies against official cases")
+    c.add_argument("--cases", required=True, help="selection_cases.jsonl")
+    c.set_defaults(run=cmd_selection)
     args = ap.parse_args(argv)
     try:
         return args.run(args)

@@ -1,0 +1,175 @@
+"""RetrieveVGGT selection: official cases, retrieval stream parity, on-device scan."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rvggt_jax
+from experiments.parity import max_relative_error, run_selection_cases
+from rvggt_jax.retrieval import RetrievalConfig, select_mask
+from rvggt_jax.state import init_state
+from rvggt_jax.stream import OUTPUT_NAMES, _scan
+from rvggt_jax.testing import random_frames
+
+RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1, threshold="mean+0.3std")
+
+
+def test_official_selection_cases_exact(reference_dir):
+    lines = (reference_dir / "selection_cases.jsonl").read_text().splitlines()
+    cases = [json.loads(line) for line in lines]
+    assert len(cases) == 586
+    got = run_selection_cases(cases)
+    wrong = [i for i, (c, g) in enumerate(zip(cases, got)) if g != c["selected"]]
+    assert not wrong, f"{len(wrong)} cases differ, first {wrong[:5]}"
+
+
+def test_selection_command(reference_dir, capsys):
+    from experiments.parity import main
+
+    assert main(["selection", "--cases", str(reference_dir / "selection_cases.jsonl")]) == 0
+    assert "586 passed, 0 failed" in capsys.readouterr().out
+
+
+def test_selection_command_fails_on_wrong_answer(reference_dir, tmp_path, capsys):
+    from experiments.parity import main
+
+    case = json.loads((reference_dir / "selection_cases.jsonl").read_text().splitlines()[0])
+    case["selected"] = case["selected"][:-1]
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(json.dumps(case) + "\n")
+    assert main(["selection", "--cases", str(bad)]) == 1
+    assert "0 passed, 1 failed" in capsys.readouterr().out
+
+
+def test_retrieval_stream_matches_official(reference_dir, tiny_cfg, tiny_params):
+    ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
+    record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
+    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE)
+    state, out = rvggt_jax.stream(tiny_params, ref["frames"].transpose(0, 2, 3, 1), cfg=tiny_cfg, options=options)
+    for name in OUTPUT_NAMES:
+        assert max_relative_error(out[name], ref[name]) < 1e-4, name
+    assert max_relative_error(state.key_desc, ref["key_descriptors"]) < 1e-4
+    selected = np.asarray(out["selected"])
+    assert selected.shape == (24, 5) and (selected[0] == -1).all()
+    rows = [[int(f) for f in row if f >= 0] for row in selected[1:]]
+    assert rows == record["selected_history_indices_per_frame_from_frame_1"]
+    assert np.isfinite(np.asarray(out["selected_scores"])[6]).all()
+
+
+def test_parity_stream_command_writes_selected(reference_dir, tmp_path):
+    from experiments.parity import main
+
+    out = tmp_path / "o.npz"
+    rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.pth"),
+               "--config", str(reference_dir / "tiny_config.json"),
+               "--frames", str(reference_dir / "tiny_stream_retrieve.npz"), "--out", str(out),
+               "--policy", "segment", "--top-k", "4", "--anchor", "1", "--threshold", "mean+0.3std",
+               "--capacity", "24"])
+    assert rc == 0
+    sel = np.load(out)["selected"]
+    assert sel.dtype == np.int32 and sel.shape == (24, 5)
+    assert (np.diff(np.where(sel[10] < 0, 10**6, sel[10])) > 0).all()  # ascending
+
+
+def _primitives(jaxpr, seen):
+    for eqn in jaxpr.eqns:
+        seen.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, (list, tuple)) else [v]):
+                if hasattr(sub, "jaxpr"):
+                    _primitives(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr, seen)
+                elif hasattr(sub, "eqns"):
+                    _primitives(sub, seen)
+    return seen
+
+
+def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
+    cfg, params = small_model
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1))
+    frames = jnp.asarray(random_frames(6, 28, 28))
+    state = init_state(cfg, (28, 28), 6)
+    closed = jax.make_jaxpr(lambda p, s, f: _scan(p, s, f, cfg, options))(params, state, frames)
+    prims = _primitives(closed.jaxpr, set())
+    assert "scan" in prims
+    assert not [p for p in prims if "callback" in p or "feed" in p], prims
+    # And at run time: no device-to-host transfer once inputs are on the device.
+    _scan(params, state, frames, cfg, options)  # compile outside the guard
+    with jax.transfer_guard("disallow"):
+        new_state, out = _scan(params, state, frames, cfg, options)
+        jax.block_until_ready(out)
+    assert np.asarray(out["selected"]).shape == (6, 3)
+
+
+def test_masked_slots_contribute_nothing(small_model):
+    cfg, params = small_model
+    frames = random_frames(3, 28, 28)
+    state = init_state(cfg, (28, 28), 5)
+    _, clean = rvggt_jax.stream(params, frames, cfg=cfg, state=state)
+    noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
+    _, out = rvggt_jax.stream(params, frames, cfg=cfg, state=noisy)
+    for k in OUTPUT_NAMES:
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(clean[k]))
+
+
+def test_budget_reached_only_after_history_exceeds_it(small_model):
+    cfg, params = small_model
+    frames = random_frames(9, 28, 28)
+    full_opts = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="full"))
+    seg_opts = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="segment", top_k=3, anchor=1))
+    _, full = rvggt_jax.stream(params, frames, cfg=cfg, options=full_opts)
+    _, seg = rvggt_jax.stream(params, frames, cfg=cfg, options=seg_opts)
+    # Frames 0..4 have at most anchor + top_k = 4 history frames: the same as full (up
+    # to summation order: the gather widths differ).
+    for k in OUTPUT_NAMES:
+        assert max_relative_error(seg[k][:5], full[k][:5]) < 1e-5, k
+        assert not np.allclose(np.asarray(seg[k][5:]), np.asarray(full[k][5:]))
+    sel = np.asarray(seg["selected"])
+    assert sel.shape == (9, 4)
+    assert ((sel[5:] >= 0).sum(axis=1) == 4).all() and (sel[5:, 0] == 0).all()  # anchor kept
+
+
+def _mask(cfg, scores, n_hist=None, deleted=()):
+    n = len(scores)
+    live = np.ones(n, bool)
+    live[list(deleted)] = False
+    return np.nonzero(np.asarray(select_mask(cfg, jnp.asarray(scores, jnp.float32), jnp.asarray(live),
+                                             jnp.arange(n, dtype=jnp.int32),
+                                             jnp.int32(n if n_hist is None else n_hist))))[0].tolist()
+
+
+def test_baseline_policies():
+    scores = np.sin(np.arange(20) / 2.0)
+    assert _mask(RetrievalConfig(policy="window", top_k=4, anchor=1), scores) == [0, 16, 17, 18, 19]
+    assert _mask(RetrievalConfig(policy="uniform", top_k=4, anchor=1), scores) == [0, 1, 7, 13, 19]
+    assert _mask(RetrievalConfig(policy="topk", top_k=3, anchor=1), scores) == [0] + sorted(
+        (np.argsort(-scores[1:])[:3] + 1).tolist())
+    assert _mask(RetrievalConfig(policy="full"), scores) == list(range(20))
+    r1 = _mask(RetrievalConfig(policy="random", top_k=5, seed=1), scores)
+    assert r1 == _mask(RetrievalConfig(policy="random", top_k=5, seed=1), scores) and len(r1) == 6
+    assert r1 != _mask(RetrievalConfig(policy="random", top_k=5, seed=2), scores)
+    # Tombstoned frames are never selected and the anchor stays.
+    got = _mask(RetrievalConfig(policy="window", top_k=4, anchor=1), scores, deleted=(18, 19))
+    assert got == [0, 14, 15, 16, 17]
+
+
+def test_segment_paper_variant():
+    # Two bumps: the paper's variant takes each bump's peak and fills by score.
+    scores = np.full(30, -1.0)
+    scores[5:9] = [1, 3, 2, 1]
+    scores[20:23] = [2, 5, 2]
+    cfg = RetrievalConfig(policy="segment-paper", top_k=4, anchor=1, threshold="mean")
+    got = _mask(cfg, scores)
+    assert 0 in got and 6 in got and 21 in got and len(got) == 5
+    assert set(got) - {0} <= set(range(5, 9)) | set(range(20, 23))
+
+
+def test_defaults_follow_the_paper():
+    r = rvggt_jax.StreamOptions().retrieval
+    assert (r.policy, r.anchor, r.top_k, r.budget, r.threshold) == ("segment", 1, 47, 48, "mean+0.3std")
+    with pytest.raises(ValueError, match="policy"):
+        RetrievalConfig(policy="nearest")
+    with pytest.raises(ValueError, match="top_k"):
+        RetrievalConfig(top_k=0)
