@@ -15,7 +15,13 @@ each (max |ours - ref| / max |ref|) and exits 1 if any exceeds 1e-4. Without
   python -m experiments.parity selection --cases FILE.jsonl
 
 runs every case of the official selection record through the jitted policy and
-prints `N passed, M failed` (exit 1 on any failure). Input errors: one line, exit 2.
+prints `N passed, M failed` (exit 1 on any failure).
+
+  python -m experiments.parity spatial --trace FILE.json
+
+feeds the trace's poses through our spatial memory (pose_reading "reference") and
+checks every snapshot: every frame's cell, the tombstoned set, the grid origin and
+size; prints `N passed, M failed` over the snapshots. Input errors: one line, exit 2.
 """
 
 import argparse
@@ -130,6 +136,59 @@ def cmd_selection(args) -> int:
     return 1 if failed else 0
 
 
+def check_spatial_trace(trace: dict):
+    """[(snapshot frame count, list of problems)] for the official spatial-memory trace."""
+    import jax
+
+    from rvggt_jax.spatial import SpatialConfig, replay_poses
+
+    p = trace["params"]
+    if not p.get("auto_grid", True):
+        raise ValueError("only the automatic bounding-box grid is supported")
+    cfg = SpatialConfig(pose_aware=True, grid_k=p["grid_k"], dir_bins=p["n_dir_bins"], warmup=p["warmup"],
+                        grid_update=p["grid_update_interval"], compression_interval=p["compression_interval"],
+                        protect_recent=p["protect_recent"], cap_ratio=p["region_cap_ratio"],
+                        delete_ratio=p["delete_ratio"], min_kv_ratio=p["min_kv_ratio"])
+    poses = np.asarray(trace["poses_T_quat_fov"], np.float32)
+    out = jax.jit(lambda x: replay_poses(cfg, x, int(p["anchor_frames"])))(poses)
+    out = {k: np.asarray(v) for k, v in out.items()}
+    results = []
+    for snap in trace["trace"]:
+        n = int(snap["after_frames"])
+        i = n - 1
+        problems = []
+        cells = out["cell"][i][:n].tolist()
+        wrong = [f for f, (a, b) in enumerate(zip(cells, snap["cell_per_frame"])) if a != b]
+        if wrong or len(snap["cell_per_frame"]) != n:
+            problems.append(f"cells differ for frames {wrong[:8]}")
+        deleted = np.nonzero(out["tombstoned"][i])[0].tolist()
+        if deleted != sorted(snap["deleted"]):
+            problems.append(f"tombstones: got {len(deleted)}, want {len(snap['deleted'])}")
+        if snap["grid_size"] is None:
+            if out["grid_size"][i] != 0:
+                problems.append("grid set too early")
+        elif (abs(out["grid_size"][i] - snap["grid_size"]) > 1e-5 * snap["grid_size"]
+              or np.abs(out["grid_origin"][i] - np.asarray(snap["grid_origin"])).max() > 1e-5):
+            problems.append("grid origin/size differ")
+        results.append((n, problems))
+    return results
+
+
+def cmd_spatial(args) -> int:
+    import json
+
+    try:
+        trace = json.loads(Path(args.trace).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{args.trace}: not JSON ({e})") from None
+    results = check_spatial_trace(trace)
+    failed = [(n, p) for n, p in results if p]
+    for n, problems in failed:
+        print(f"after {n} frames: " + "; ".join(problems))
+    print(f"{len(results) - len(failed)} passed, {len(failed)} failed")
+    return 1 if failed else 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.parity")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -148,6 +207,9 @@ def main(argv=None) -> int:
     c = sub.add_parser("selection", help="check the selection policies against official cases")
     c.add_argument("--cases", required=True, help="selection_cases.jsonl")
     c.set_defaults(run=cmd_selection)
+    m = sub.add_parser("spatial", help="check the spatial memory against an official trace")
+    m.add_argument("--trace", required=True, help="spatial_memory_trace.json")
+    m.set_defaults(run=cmd_spatial)
     args = ap.parse_args(argv)
     try:
         return args.run(args)
