@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from rvggt_jax.retrieval import RetrievalConfig
+from rvggt_jax.spatial import SpatialConfig
 
 # Fixed architectural facts of StreamVGGT that no checkpoint changes.
 MLP_RATIO = 4
@@ -153,10 +154,17 @@ class StreamOptions:
       retrieval: which history frames each frame attends to (default: the paper's
         reconstruction setting, Segment Sampling with budget 48 = anchor 1 + top_k 47
         and threshold mean+0.3std; `RetrievalConfig(policy="full")` is StreamVGGT).
+      spatial: the pose-aware memory (grouping always runs; the periodic compression
+        only with `pose_aware=True`, as in the official code).
+      bounded: when every slot is live, make room (region thinning, else the oldest
+        non-anchor frame of the most populated region) instead of failing: streams of
+        any length in constant memory.
     """
 
     dtype: str = "float32"
     retrieval: RetrievalConfig = RetrievalConfig()
+    spatial: SpatialConfig = SpatialConfig()
+    bounded: bool = False
 
     def __post_init__(self):
         if self.dtype not in DTYPES:

@@ -8,6 +8,7 @@ import flax.struct
 import jax.numpy as jnp
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
+from rvggt_jax.spatial import SpatialMemory, init_memory
 
 FREE = -1  # frame number of an empty slot
 
@@ -21,6 +22,8 @@ class StreamState:
         (k-norm and RoPE applied), kv dtype.
       v: [L, C, P, H, Dh] cached values, kv dtype.
       frame_ids: int32 [C] frame number held by each slot, FREE (-1) if empty.
+      tombstoned: bool [C] slot's frame was dropped by the memory bound or compression:
+        never attended again, its metadata kept until the slot is reused.
       key_desc: float32 [C, H, Dh] layer-0 key descriptor of each slot (patch mean of the
         raw key, before k-norm and RoPE).
       cam_k: float32 [Lc, C, 4, Hc, Dc] camera-trunk keys: per block, slot and refinement
@@ -28,6 +31,7 @@ class StreamState:
       cam_v: float32 [Lc, C, 4, Hc, Dc] camera-trunk values.
       num_frames: int32 [] frames streamed so far (the next frame's number).
       overflowed: bool [] True once a frame found no free slot (its K/V were not cached).
+      memory: the pose-aware spatial memory of the slots (see `rvggt_jax.spatial`).
     """
 
     k: jnp.ndarray
@@ -38,15 +42,27 @@ class StreamState:
     cam_v: jnp.ndarray
     num_frames: jnp.ndarray
     overflowed: jnp.ndarray
+    tombstoned: jnp.ndarray
+    memory: SpatialMemory
 
     @property
     def capacity(self) -> int:
         return self.frame_ids.shape[0]
 
     @property
-    def live(self):
-        """bool [C] slots that hold a frame."""
+    def stored(self):
+        """bool [C] slots that hold a frame's record (tombstoned included)."""
         return self.frame_ids != FREE
+
+    @property
+    def live(self):
+        """bool [C] slots whose frame can be attended."""
+        return self.stored & ~self.tombstoned
+
+    @property
+    def free(self):
+        """bool [C] slots a new frame may take (empty or tombstoned)."""
+        return ~self.live
 
     @property
     def image_tokens(self) -> int:
@@ -70,4 +86,6 @@ def init_state(cfg: ModelConfig, image_hw, capacity: int, kv_dtype=jnp.float32) 
         cam_v=jnp.zeros(cam_shape, jnp.float32),
         num_frames=jnp.zeros((), jnp.int32),
         overflowed=jnp.zeros((), bool),
+        tombstoned=jnp.zeros((capacity,), bool),
+        memory=init_memory(capacity),
     )

@@ -18,6 +18,7 @@ from rvggt_jax.nn.aggregator import aggregate
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.retrieval import relevance, select_mask, select_slots
+from rvggt_jax.spatial import evict_for_space, record_pose, scheduled_compression
 from rvggt_jax.state import FREE, StreamState, init_state
 
 OUTPUT_NAMES = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -28,9 +29,12 @@ class CapacityError(ValueError):
 
 
 def _free_slot(state: StreamState):
-    """int32[] first empty slot, or C (an out-of-range index that writes nothing)."""
-    free = state.frame_ids == FREE
-    return jnp.where(free.any(), jnp.argmax(free), state.capacity).astype(jnp.int32)
+    """int32[]: the first empty slot, else the tombstoned slot of the oldest frame,
+    else C (an out-of-range index that writes nothing)."""
+    empty = state.frame_ids == FREE
+    key = jnp.where(empty, -1, jnp.where(state.tombstoned, state.frame_ids, 2**30))
+    best = jnp.argmin(key)
+    return jnp.where(state.free.any(), best, state.capacity).astype(jnp.int32)
 
 
 def step(params, state: StreamState, image, *, cfg: ModelConfig, options: StreamOptions = StreamOptions()):
@@ -52,6 +56,11 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
     H, W, _ = image.shape
     if cfg.tokens_per_frame(H, W) != state.image_tokens:
         raise ValueError(f"image {H}x{W} does not match the state's token count {state.image_tokens}")
+    anchor = options.retrieval.anchor
+    if options.bounded:
+        full = ~state.free.any()
+        room = evict_for_space(options.spatial, state.memory, state.live, state.frame_ids, anchor)
+        state = state.replace(tombstoned=state.tombstoned | (full & room))
     slot = _free_slot(state)
     live = state.live
 
@@ -74,20 +83,30 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
     )
     cam_hist_k = state.cam_k.reshape(cfg.cam_trunk_depth, -1, cfg.cam_heads, cfg.cam_head_dim)
     cam_hist_v = state.cam_v.reshape(cam_hist_k.shape)
-    cam_mask = jnp.repeat(live, state.cam_k.shape[2])
+    # The official camera cache is never pruned: it sees every stored frame, tombstoned
+    # ones included, until their slot is reused.
+    cam_mask = jnp.repeat(state.stored & (jnp.arange(state.capacity) != slot), state.cam_k.shape[2])
     pose_enc, cam_k_new, cam_v_new = camera_head(
         params["camera_head"], cfg, agg["last_tokens"][0], cam_hist_k, cam_hist_v, cam_mask)
     depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg["dpt_tokens"], (H, W)))
     points, points_conf = point_outputs(dpt_head(params["point_head"], cfg, agg["dpt_tokens"], (H, W)))
 
+    frame_ids = state.frame_ids.at[slot].set(state.num_frames, mode="drop")
+    tombstoned = state.tombstoned.at[slot].set(False, mode="drop")
+    memory = record_pose(state.memory, options.spatial, slot, pose_enc, frame_ids != FREE)
+    total = state.num_frames + 1
+    tombstoned |= scheduled_compression(options.spatial, memory, (frame_ids != FREE) & ~tombstoned,
+                                        frame_ids, total, anchor)
     new_state = state.replace(
         k=agg["kv_k"],
         v=agg["kv_v"],
-        frame_ids=state.frame_ids.at[slot].set(state.num_frames, mode="drop"),
+        frame_ids=frame_ids,
+        tombstoned=tombstoned,
+        memory=memory,
         key_desc=state.key_desc.at[slot].set(agg["key_desc"], mode="drop"),
         cam_k=state.cam_k.at[:, slot].set(cam_k_new, mode="drop"),
         cam_v=state.cam_v.at[:, slot].set(cam_v_new, mode="drop"),
-        num_frames=state.num_frames + 1,
+        num_frames=total,
         overflowed=state.overflowed | (slot >= state.capacity),
     )
     outputs = {
@@ -133,7 +152,9 @@ def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamO
     if state is None:
         kv_dtype = jnp.dtype(options.dtype)
         state = init_state(cfg, (h, w), capacity if capacity is not None else t, kv_dtype)
-    free = int(jnp.sum(state.frame_ids == FREE))  # one host read, before the scan
-    if t > free:
-        raise CapacityError(f"{t} frames do not fit: the state has {free} free of {state.capacity} slots")
+    if not options.bounded:
+        free = int(jnp.sum(state.free))  # one host read, before the scan
+        if t > free:
+            raise CapacityError(f"{t} frames do not fit: the state has {free} free of {state.capacity} slots "
+                                "(make a larger state, or stream with StreamOptions(bounded=True))")
     return _scan(params, state, frames, cfg, options)

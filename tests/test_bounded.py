@@ -1,0 +1,45 @@
+"""Capacity-bounded streaming: constant state size for any length, anchor kept."""
+
+import jax
+import numpy as np
+import pytest
+
+import rvggt_jax
+from rvggt_jax.retrieval import RetrievalConfig
+from rvggt_jax.state import init_state
+from rvggt_jax.testing import random_frames
+
+
+def _nbytes(tree):
+    return sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(tree))
+
+
+def test_state_bytes_identical_at_c_and_10c_frames(small_model):
+    cfg, params = small_model
+    c = 4
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
+    frames = random_frames(10 * c, 28, 28)
+    state = init_state(cfg, (28, 28), c)
+    at_c, out_c = rvggt_jax.stream(params, frames[:c], cfg=cfg, options=options, state=state)
+    at_10c, out = rvggt_jax.stream(params, frames[c:], cfg=cfg, options=options, state=at_c)
+    assert _nbytes(at_c) == _nbytes(at_10c) == _nbytes(state)
+    assert jax.tree.map(lambda a: a.shape, at_c) == jax.tree.map(lambda a: a.shape, at_10c)
+    assert int(at_10c.num_frames) == 10 * c
+    ids = np.asarray(at_10c.frame_ids)
+    assert 0 in ids and not np.asarray(at_10c.tombstoned)[list(ids).index(0)]  # the anchor survives
+    assert np.asarray(at_10c.live).sum() == c  # full: one frame made room for each new one
+    assert np.isfinite(np.asarray(out["depth"])).all()
+    # Every frame after the first attends to the anchor and to at most the budget.
+    sel = np.asarray(out["selected"])
+    assert (sel[:, 0] == 0).all() and ((sel >= 0).sum(axis=1) <= 3).all()
+
+
+def test_unbounded_overflow_is_an_error_bounded_is_not(small_model):
+    cfg, params = small_model
+    frames = random_frames(6, 28, 28)
+    state = init_state(cfg, (28, 28), 3)
+    with pytest.raises(rvggt_jax.CapacityError):
+        rvggt_jax.stream(params, frames, cfg=cfg, state=state)
+    options = rvggt_jax.StreamOptions(bounded=True)
+    new, _ = rvggt_jax.stream(params, frames, cfg=cfg, state=state, options=options)
+    assert int(new.num_frames) == 6 and not bool(new.overflowed)
