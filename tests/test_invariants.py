@@ -8,6 +8,7 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.config import ModelConfig
+from rvggt_jax.stream import OUTPUT_NAMES
 from rvggt_jax.state import init_state
 from rvggt_jax.testing import random_frames
 
@@ -45,7 +46,7 @@ def test_frame_outputs_do_not_depend_on_later_frames(small_model):
     frames2[3] = random_frames(1, 28, 28, seed=9)[0]
     frames2[2] = frames2[2][::-1]
     _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
-    for k in a:
+    for k in OUTPUT_NAMES:
         np.testing.assert_array_equal(np.asarray(a[k][:2]), np.asarray(b[k][:2]))
         assert not np.allclose(a[k][2:], b[k][2:])
     # ...and earlier frames do matter to later ones (history is attended).
@@ -96,7 +97,7 @@ def test_bfloat16_option_runs_close_to_float32(small_model):
     _, f32 = rvggt_jax.stream(params, frames, cfg=cfg)
     state, bf16 = rvggt_jax.stream(params, frames, cfg=cfg, options=rvggt_jax.StreamOptions(dtype="bfloat16"))
     assert state.k.dtype == jnp.bfloat16
-    for k in f32:
+    for k in OUTPUT_NAMES:
         err = np.abs(np.asarray(bf16[k]) - np.asarray(f32[k])).max() / np.abs(np.asarray(f32[k])).max()
         assert 0 < err < 5e-2, (k, err)
 

@@ -46,7 +46,7 @@ def test_parity_command(reference_dir, tmp_path):
                "--frames", str(reference_dir / "tiny_stream_full.npz"), "--out", str(out)])
     assert rc == 0
     got = np.load(out)
-    assert set(got.files) == set(OUTPUT_NAMES)
+    assert set(got.files) == set(OUTPUT_NAMES) | {"selected"}
     assert got["depth"].shape == (8, 56, 70, 1)
 
 

@@ -1,0 +1,113 @@
+"""Memory against frames streamed: host RSS, device memory and state bytes.
+
+  python -m experiments.bench_memory --frames 10000 --capacity 32 --out runs/bench_memory
+
+Streams synthetic frames through the small random model (rvggt_jax.testing) in
+fixed-size chunks (one compile per chunk shape) for three settings: `full`
+(StreamVGGT, capacity = all frames up to --full-frames), `segment` with a fixed
+capacity and no bound (it must stop at the capacity), and `segment` bounded (any
+length). Writes results.json and memory.png (drawn with OpenCV).
+"""
+
+import argparse
+import json
+import os
+import resource
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def device_mib() -> float:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("bytes_in_use", float("nan")) / 2**20 if stats else float("nan")
+
+
+def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
+    import rvggt_jax
+    from rvggt_jax.state import init_state
+    from rvggt_jax.testing import random_frames
+
+    state = init_state(cfg, (h, w), capacity)
+    state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(state))
+    rows, done, t0 = [], 0, time.perf_counter()
+    frames = random_frames(chunk, h, w, seed=1)
+    while done < total:
+        state, out = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=state)
+        jax.block_until_ready(out["depth"])
+        done += chunk
+        rows.append({"frames": done, "rss_mib": rss_mib(), "device_mib": device_mib(),
+                     "state_bytes": state_bytes, "seconds": time.perf_counter() - t0})
+    print(f"{name}: {done} frames, state {state_bytes / 2**20:.2f} MiB, RSS {rows[0]['rss_mib']:.0f} -> "
+          f"{rows[-1]['rss_mib']:.0f} MiB, {rows[-1]['seconds']:.1f} s")
+    return rows
+
+
+def plot(results, path):
+    import cv2
+
+    img = np.full((420, 640, 3), 255, np.uint8)
+    colours = [(200, 60, 30), (30, 140, 30), (30, 30, 200)]
+    xmax = max(r["frames"] for rows in results.values() for r in rows)
+    ymax = max(r["rss_mib"] for rows in results.values() for r in rows) * 1.1
+    x0, y0, x1, y1 = 60, 360, 620, 30
+    cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
+    for i, (name, rows) in enumerate(results.items()):
+        pts = np.array([[x0 + (x1 - x0) * r["frames"] / xmax, y0 - (y0 - y1) * r["rss_mib"] / ymax]
+                        for r in rows], np.int32)
+        cv2.polylines(img, [pts], False, colours[i % 3], 2)
+        cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % 3], 1)
+    cv2.putText(img, f"host RSS (MiB, 0..{ymax:.0f}) vs frames (0..{xmax})", (x0, 395),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    tmp = path.with_name(path.stem + ".partial.png")
+    cv2.imwrite(str(tmp), img)
+    os.replace(tmp, path)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=10000)
+    ap.add_argument("--capacity", type=int, default=32)
+    ap.add_argument("--full-frames", type=int, default=500, help="length of the full-cache run")
+    ap.add_argument("--chunk", type=int, default=100)
+    ap.add_argument("--out", default="runs/bench_memory")
+    args = ap.parse_args(argv)
+    import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.testing import small_model
+
+    cfg, params = small_model()
+    h, w = 28, 42
+    seg = RetrievalConfig(policy="segment", top_k=args.capacity - 2, anchor=1)
+    results = {
+        "full (StreamVGGT)": run_setting("full", cfg, params, rvggt_jax.StreamOptions(
+            retrieval=RetrievalConfig(policy="full")), args.full_frames, args.full_frames, args.chunk, h, w),
+        f"segment, capacity {args.capacity}, unbounded": run_setting("segment", cfg, params, rvggt_jax.StreamOptions(
+            retrieval=seg), args.capacity, args.capacity // args.chunk * args.chunk or args.capacity,
+            min(args.chunk, args.capacity), h, w),
+        f"segment, capacity {args.capacity}, bounded": run_setting("segment-bounded", cfg, params,
+                                                                   rvggt_jax.StreamOptions(retrieval=seg, bounded=True),
+                                                                   args.capacity, args.frames, args.chunk, h, w),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"machine": os.uname().machine, "cpus": os.cpu_count(), "jax": jax.__version__,
+            "backend": jax.default_backend(), "image": [h, w], "config": "rvggt_jax.testing.small_config",
+            "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    (out / "results.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+    plot(results, out / "memory.png")
+    print(f"wrote {out / 'results.json'} and {out / 'memory.png'}")
+
+
+if __name__ == "__main__":
+    main()
