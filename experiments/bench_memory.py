@@ -2,7 +2,8 @@
 
   python -m experiments.bench_memory --frames 10000 --capacity 32 --out runs/bench_memory
 
-Streams synthetic frames through the small random model (rvggt_jax.testing) in
+Streams synthetic frames through a random-weight model (--config JSON, default
+rvggt_jax.testing.small_config) in
 fixed-size chunks (one compile per chunk shape) for three settings: `full`
 (StreamVGGT, capacity = all frames up to --full-frames), `segment` with a fixed
 capacity and no bound (it must stop at the capacity), and `segment` bounded (any
@@ -81,13 +82,19 @@ def main(argv=None):
     ap.add_argument("--full-frames", type=int, default=500, help="length of the full-cache run")
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--out", default="runs/bench_memory")
+    ap.add_argument("--config", default=None, help="model config JSON (e.g. the fixtures' tiny_config.json)")
+    ap.add_argument("--size", default="28x42", help="frame HxW, multiples of 14")
     args = ap.parse_args(argv)
     import rvggt_jax
     from rvggt_jax.retrieval import RetrievalConfig
     from rvggt_jax.testing import small_model
 
-    cfg, params = small_model()
-    h, w = 28, 42
+    if args.config:
+        cfg = rvggt_jax.ModelConfig.from_json(args.config)
+        params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
+    else:
+        cfg, params = small_model()
+    h, w = (int(v) for v in args.size.lower().split("x"))
     seg = RetrievalConfig(policy="segment", top_k=args.capacity - 2, anchor=1)
     results = {
         "full (StreamVGGT)": run_setting("full", cfg, params, rvggt_jax.StreamOptions(
@@ -102,7 +109,7 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"machine": os.uname().machine, "cpus": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "image": [h, w], "config": "rvggt_jax.testing.small_config",
+            "backend": jax.default_backend(), "image": [h, w], "config": args.config or "rvggt_jax.testing.small_config",
             "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     (out / "results.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     plot(results, out / "memory.png")

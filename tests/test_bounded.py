@@ -43,3 +43,36 @@ def test_unbounded_overflow_is_an_error_bounded_is_not(small_model):
     options = rvggt_jax.StreamOptions(bounded=True)
     new, _ = rvggt_jax.stream(params, frames, cfg=cfg, state=state, options=options)
     assert int(new.num_frames) == 6 and not bool(new.overflowed)
+
+
+def test_nan_poses_never_corrupt_the_grid_or_crash(small_model):
+    cfg, params = small_model
+    # A NaN bias in the pose branch makes every predicted pose NaN.
+    bad = jax.tree.map(lambda a: a, params)
+    bad["camera_head"]["pose_branch"]["fc2"]["bias"] = params["camera_head"]["pose_branch"]["fc2"]["bias"] * np.nan
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
+    state, out = rvggt_jax.stream(bad, random_frames(12, 28, 28), cfg=cfg, options=options,
+                                  state=init_state(cfg, (28, 28), 4))
+    assert np.isnan(np.asarray(out["pose_enc"])).all()
+    mem = state.memory
+    assert int(mem.num_poses) == 0 and not np.asarray(mem.has_pose).any()
+    assert np.isfinite(np.asarray(mem.bbox_min)).all() and float(mem.grid_size) == 0
+    assert int(state.num_frames) == 12 and 0 in np.asarray(state.frame_ids)
+    assert np.isfinite(np.asarray(out["depth"])).all()  # the dense heads do not depend on the pose
+
+
+def test_pose_aware_compression_runs_inside_the_stream(small_model):
+    from rvggt_jax.spatial import SpatialConfig
+
+    cfg, params = small_model
+    spatial = SpatialConfig(pose_aware=True, warmup=4, grid_update=8, compression_start=16,
+                            compression_interval=16, protect_recent=4, min_compressible=3)
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=6, anchor=1), spatial=spatial)
+    state, out = rvggt_jax.stream(params, random_frames(24, 28, 28), cfg=cfg, options=options, capacity=24)
+    tomb = np.asarray(state.tombstoned)
+    ids = np.asarray(state.frame_ids)
+    assert tomb.any(), "compression at frame 16 tombstoned nothing"
+    dropped = set(ids[tomb].tolist())
+    assert 0 not in dropped and all(f < 16 - 4 for f in dropped)  # anchor and recent frames protected
+    sel = np.asarray(out["selected"])[16:]
+    assert not (set(sel.ravel().tolist()) & dropped), "a tombstoned frame was attended"
