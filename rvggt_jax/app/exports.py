@@ -1,0 +1,177 @@
+"""Output files of `rvggt reconstruct`. Every file is written atomically (a temporary
+name, then a rename), so an interrupted run never leaves a corrupt file."""
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+DEPTH_PNG_SCALE = 1000.0  # depth PNG value = round(depth * 1000), clipped to 65535
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def atomic_write(path: Path, data: bytes | str):
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the usual file mode
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, obj):
+    atomic_write(path, json.dumps(obj, indent=1))
+
+
+def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
+    """[3, 3] rotation -> unit quaternion (w, x, y, z), w >= 0."""
+    m = np.asarray(rot, np.float64)
+    t = np.trace(m)
+    if t > 0:
+        s = np.sqrt(t + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q) / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def ply_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
+    """Binary little-endian PLY of points xyz float32 [N, 3] with colours rgb uint8 [N, 3]."""
+    n = len(xyz)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
+    rec = np.empty(n, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    rec["xyz"], rec["rgb"] = xyz, rgb
+    return header + rec.tobytes()
+
+
+def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float):
+    """One point per occupied voxel (the mean position and colour of its points)."""
+    if voxel <= 0 or len(xyz) == 0:
+        return xyz, rgb
+    keys = np.floor(xyz / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    mean_xyz = np.zeros((len(counts), 3))
+    mean_rgb = np.zeros((len(counts), 3))
+    np.add.at(mean_xyz, inverse, xyz)
+    np.add.at(mean_rgb, inverse, rgb)
+    return (mean_xyz / counts[:, None]).astype(np.float32), np.round(mean_rgb / counts[:, None]).astype(np.uint8)
+
+
+class PointSpool:
+    """Accumulates coloured points on disk chunk by chunk (bounded memory)."""
+
+    def __init__(self, folder: Path):
+        self._file = tempfile.NamedTemporaryFile(dir=folder, prefix=".points.", suffix=".spool", delete=False)
+        self.count = 0
+
+    def add(self, xyz: np.ndarray, rgb: np.ndarray):
+        rec = np.empty(len(xyz), dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+        rec["xyz"], rec["rgb"] = xyz, rgb
+        self._file.write(rec.tobytes())
+        self._file.flush()
+        self.count += len(xyz)
+
+    def read(self):
+        rec = np.fromfile(self._file.name, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+        return rec["xyz"], rec["rgb"]
+
+    def close(self):
+        self._file.close()
+        if os.path.exists(self._file.name):
+            os.unlink(self._file.name)
+
+
+def depth_png_bytes(depth: np.ndarray) -> bytes:
+    import cv2
+
+    value = np.clip(np.round(depth * DEPTH_PNG_SCALE), 0, 65535).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", value)
+    if not ok:
+        raise OSError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    import io
+
+    bio = io.BytesIO()
+    np.save(bio, array)
+    return bio.getvalue()
+
+
+def tum_lines(names, c2w: np.ndarray) -> str:
+    """TUM trajectory: `timestamp tx ty tz qx qy qz qw` of camera-to-world poses."""
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = frame number)"]
+    for i, m in enumerate(c2w):
+        w, x, y, z = rotation_to_quaternion_wxyz(m[:3, :3])
+        t = m[:3, 3]
+        lines.append(f"{i} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {x:.9g} {y:.9g} {z:.9g} {w:.9g}")
+    return "\n".join(lines) + "\n"
+
+
+def write_colmap(folder: Path, names, w2c: np.ndarray, intrinsics: np.ndarray, image_hw, xyz, rgb):
+    """COLMAP text model: one PINHOLE camera per image, images and points (no tracks)."""
+    folder.mkdir(exist_ok=True)
+    h, w = image_hw
+    cams = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[fx, fy, cx, cy]"]
+    imgs = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# (second line per image: no 2D points)"]
+    for i, (name, m, k) in enumerate(zip(names, w2c, intrinsics)):
+        cams.append(f"{i + 1} PINHOLE {w} {h} {k[0, 0]:.9g} {k[1, 1]:.9g} {k[0, 2]:.9g} {k[1, 2]:.9g}")
+        q = rotation_to_quaternion_wxyz(m[:3, :3])
+        t = m[:3, 3]
+        imgs.append(f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} "
+                    f"{i + 1} {name}.png")
+        imgs.append("")
+    pts = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]"]
+    pts += [f"{j + 1} {p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {c[0]} {c[1]} {c[2]} 0" for j, (p, c) in enumerate(zip(xyz, rgb))]
+    atomic_write(folder / "cameras.txt", "\n".join(cams) + "\n")
+    atomic_write(folder / "images.txt", "\n".join(imgs) + "\n")
+    atomic_write(folder / "points3D.txt", "\n".join(pts) + "\n")
+
+
+def frustum_mesh(c2w: np.ndarray, k: np.ndarray, image_hw, scale: float):
+    """A camera pyramid (apex at the centre, base at depth `scale`) as vertices/faces."""
+    h, w = image_hw
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    rays = np.stack([(corners[:, 0] - k[0, 2]) / k[0, 0], (corners[:, 1] - k[1, 2]) / k[1, 1], np.ones(4)], 1)
+    cam_pts = np.concatenate([np.zeros((1, 3)), rays * scale])
+    world = cam_pts @ c2w[:3, :3].T + c2w[:3, 3]
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    return world, faces
+
+
+def glb_bytes(xyz, rgb, c2w, intrinsics, image_hw) -> bytes:
+    import trimesh
+
+    scene = trimesh.Scene()
+    if len(xyz):
+        colours = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
+        scene.add_geometry(trimesh.PointCloud(xyz, colors=colours), node_name="points")
+    extent = float(np.ptp(xyz, axis=0).max()) if len(xyz) else 1.0
+    for i, (m, k) in enumerate(zip(c2w, intrinsics)):
+        if not np.isfinite(m).all() or not np.isfinite(k).all():
+            continue
+        v, f = frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))
+        mesh = trimesh.Trimesh(v, f, process=False)
+        mesh.visual.face_colors = [230, 60, 40, 255]
+        scene.add_geometry(mesh, node_name=f"camera_{i:06d}")
+    return scene.export(file_type="glb")

@@ -1,0 +1,178 @@
+"""Lazy frame sources (video file, image folder, glob) with the official preprocessing.
+
+Official "crop" mode (`utils/load_fn.py`): width 518, height round(h * 518 / w / 14) * 14
+with PIL bicubic, then a centre crop of the height to 518 if taller. Frames are decoded
+one at a time, so the length of the input never costs memory.
+"""
+
+import glob as globlib
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+# FFmpeg inside OpenCV prints its own diagnostics on stderr (e.g. "moov atom not
+# found"); we report unreadable videos ourselves in one line.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+import cv2  # noqa: E402
+import numpy as np
+from PIL import Image  # noqa: E402
+
+from rvggt_jax.app import UserError
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+TARGET_WIDTH = 518
+PATCH = 14
+
+
+def target_size(height: int, width: int, target: int = TARGET_WIDTH) -> tuple[int, int]:
+    """(H, W) after the official crop-mode resize + crop."""
+    new_h = round(height * (target / width) / PATCH) * PATCH
+    return min(new_h, target), target
+
+
+def preprocess(rgb: np.ndarray, target: int = TARGET_WIDTH) -> np.ndarray:
+    """uint8 [h, w, 3] RGB -> float32 [H, W, 3] in [0, 1] (official crop mode)."""
+    h, w = rgb.shape[:2]
+    new_h = round(h * (target / w) / PATCH) * PATCH
+    if new_h < PATCH:
+        raise UserError(f"frame of {w}x{h} is too flat for a {target}-wide model input")
+    img = Image.fromarray(rgb).resize((target, new_h), Image.Resampling.BICUBIC)
+    out = np.asarray(img, np.float32) / 255.0
+    if new_h > target:
+        start = (new_h - target) // 2
+        out = out[start:start + target]
+    return out
+
+
+def _read_image(path: Path) -> np.ndarray:
+    try:
+        with Image.open(path) as img:
+            if img.mode == "RGBA":  # composite on white, as the official loader
+                bg = Image.new("RGBA", img.size, (255, 255, 255, 255))
+                img = Image.alpha_composite(bg, img)
+            return np.asarray(img.convert("RGB"))
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot read image {path}: {e}") from None
+
+
+@dataclass
+class Frame:
+    index: int  # position in the sampled sequence (the frame number the model sees)
+    source_index: int  # frame or file index in the input
+    name: str
+    image: np.ndarray  # float32 [H, W, 3] in [0, 1]
+
+
+class FrameSource:
+    """Iterates preprocessed frames of one input lazily.
+
+    Args:
+      spec: a video file, a folder of images, or a glob pattern.
+      every: keep every k-th input frame.
+      fps: for videos, sample at about this rate (overrides `every`).
+      max_frames: stop after this many sampled frames.
+      target_width: model input width (518 for the official model).
+    """
+
+    def __init__(self, spec: str, every: int = 1, fps: float | None = None, max_frames: int | None = None,
+                 target_width: int = TARGET_WIDTH):
+        if every < 1:
+            raise UserError(f"--every must be >= 1, got {every}")
+        if fps is not None and fps <= 0:
+            raise UserError(f"--fps must be > 0, got {fps}")
+        if max_frames is not None and max_frames < 1:
+            raise UserError(f"--max-frames must be >= 1, got {max_frames}")
+        self.spec, self.every, self.fps, self.max_frames, self.width = spec, every, fps, max_frames, target_width
+        path = Path(spec)
+        self.files: list[Path] | None = None
+        self.video: Path | None = None
+        if any(ch in spec for ch in "*?["):
+            self.files = sorted(Path(p) for p in globlib.glob(spec) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
+            if not self.files:
+                raise UserError(f"no images match {spec!r}")
+        elif path.is_dir():
+            self.files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self.files:
+                raise UserError(f"folder {path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+        elif path.is_file():
+            self.video = path
+            cap = cv2.VideoCapture(str(path))
+            ok = cap.isOpened() and cap.read()[0]
+            self.native_fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+            cap.release()
+            if not ok:
+                raise UserError(f"OpenCV cannot open {path} as a video")
+        else:
+            raise UserError(f"input {spec!r} does not exist")
+        self._size: tuple[int, int] | None = None
+        self._warned = False
+
+    @property
+    def kind(self) -> str:
+        return "video" if self.video else "images"
+
+    def _conform(self, image: np.ndarray, name: str) -> np.ndarray:
+        """Frames must share one size: later frames of another size are resized, with a warning."""
+        if self._size is None:
+            self._size = image.shape[:2]
+        elif image.shape[:2] != self._size:
+            if not self._warned:
+                print(f"warning: {name} is {image.shape[1]}x{image.shape[0]}, not "
+                      f"{self._size[1]}x{self._size[0]}; resizing frames of other sizes", file=sys.stderr)
+                self._warned = True
+            image = cv2.resize(image, (self._size[1], self._size[0]), interpolation=cv2.INTER_AREA)
+        return image
+
+    def _raw(self) -> Iterator[tuple[int, str, np.ndarray]]:
+        if self.files is not None:
+            for i, f in enumerate(self.files):
+                if i % self.every == 0:
+                    yield i, f.name, None  # decoded lazily below
+            return
+        cap = cv2.VideoCapture(str(self.video))
+        step_s = 1.0 / self.fps if self.fps else None
+        next_t, i = 0.0, 0
+        try:
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                take = (i % self.every == 0) if step_s is None else None
+                if step_s is not None:
+                    t = i / self.native_fps if self.native_fps > 0 else cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+                    take = t + 1e-9 >= next_t
+                    if take:
+                        next_t += step_s
+                if take:
+                    yield i, f"{self.video.stem}_{i:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                i += 1
+        finally:
+            cap.release()
+
+    def __iter__(self) -> Iterator[Frame]:
+        n = 0
+        for src_i, name, rgb in self._raw():
+            if self.max_frames is not None and n >= self.max_frames:
+                return
+            if rgb is None:
+                rgb = _read_image(self.files[src_i])
+            image = self._conform(preprocess(rgb, self.width), name)
+            yield Frame(n, src_i, name, image)
+            n += 1
+
+
+class ArraySource:
+    """Frames already in memory (the demo): float32 [T, H, W, 3] in [0, 1]."""
+
+    kind = "array"
+
+    def __init__(self, frames: np.ndarray, name: str = "frame"):
+        self.frames, self.name = frames, name
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i, img in enumerate(self.frames):
+            yield Frame(i, i, f"{self.name}_{i:06d}", img)

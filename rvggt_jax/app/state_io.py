@@ -1,0 +1,64 @@
+"""Saving and restoring a stream state (`--save-state` / `--resume`).
+
+The file is an .npz: one array per state leaf (named by its pytree path; bfloat16
+stored as its uint16 bits) plus `__meta__`, a JSON string with the model config, the
+stream options, the image size and capacity, which a resume must match.
+"""
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rvggt_jax.app import UserError
+from rvggt_jax.state import init_state
+
+FORMAT = "rvggt_jax-state-1"
+
+
+def _names(state):
+    return [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(state)[0]]
+
+
+def save_state(path: Path, state, meta: dict):
+    arrays = {}
+    for name, leaf in zip(_names(state), jax.tree.leaves(state)):
+        a = np.asarray(leaf)
+        arrays[name] = a.view(np.uint16) if a.dtype == jnp.bfloat16 else a
+    arrays["__meta__"] = np.asarray(json.dumps({"format": FORMAT, **meta}))
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_state(path: Path, cfg, expect: dict):
+    """Restores a state saved by `save_state`, checking it belongs to this run.
+
+    `expect` holds the meta fields that must be equal (config, options, image size...).
+    """
+    try:
+        data = np.load(path)
+        meta = json.loads(str(data["__meta__"]))
+    except (OSError, ValueError, KeyError) as e:
+        raise UserError(f"{path} is not a saved rvggt state ({e})") from None
+    if meta.get("format") != FORMAT:
+        raise UserError(f"{path} is not a saved rvggt state")
+    for key, value in expect.items():
+        if meta.get(key) != value:
+            raise UserError(f"{path} was saved with another {key} ({meta.get(key)} vs {value})")
+    template = jax.eval_shape(lambda: init_state(cfg, tuple(meta["image_hw"]), meta["capacity"],
+                                                 jnp.dtype(meta["kv_dtype"])))
+    leaves = []
+    for name, t in zip(_names(template), jax.tree.leaves(template)):
+        if name not in data.files:
+            raise UserError(f"{path}: missing state field {name}")
+        a = data[name]
+        a = a.view(jnp.bfloat16) if t.dtype == jnp.bfloat16 else a.astype(t.dtype)
+        if a.shape != t.shape:
+            raise UserError(f"{path}: field {name} has shape {a.shape}, expected {t.shape}")
+        leaves.append(jnp.asarray(a))
+    return jax.tree.unflatten(jax.tree.structure(template), leaves), meta

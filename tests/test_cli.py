@@ -1,0 +1,151 @@
+"""`rvggt` through the real command: inputs, exports, errors, resume."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from rvggt_jax.cli import main
+
+
+def rvggt(*args):
+    r = subprocess.run([sys.executable, "-m", "rvggt_jax.cli", *map(str, args)], capture_output=True, text=True)
+    return r.returncode, r.stdout, r.stderr
+
+
+def _write_images(folder, n, size=(70, 56), seed=0):
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (size[1], size[0] + 4 * n, 3), dtype=np.uint8)
+    for i in range(n):
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i:4 * i + size[0]])
+    return folder
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    return _write_images(tmp_path_factory.mktemp("imgs"), 8)
+
+
+@pytest.fixture(scope="module")
+def weights(reference_dir):
+    return ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"),
+            "--config", str(reference_dir / "tiny_config.json"), "--width", "70"]
+
+
+def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(images), *weights, "--out", str(out), "--top-k", "3", "--capacity", "6",
+                 "--voxel", "0.05"]) == 0
+    for name in ("points.ply", "scene.glb", "cameras.json", "trajectory.txt", "retrieval.json", "run.json",
+                 "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "depth/000000.png",
+                 "depth/000007_conf.npy"):
+        assert (out / name).is_file(), name
+    cams = json.loads((out / "cameras.json").read_text())["frames"]
+    assert len(cams) == 8 and np.asarray(cams[0]["w2c"]).shape == (3, 4)
+    assert cams[0]["image_size_hw"] == [56, 70]
+    depth = cv2.imread(str(out / "depth/000003.png"), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.uint16 and depth.shape == (56, 70)
+    assert len((out / "trajectory.txt").read_text().strip().splitlines()) == 9
+    ret = json.loads((out / "retrieval.json").read_text())["frames"]
+    assert ret[0]["selected"] == [] and len(ret[7]["selected"]) == 4  # budget anchor 1 + top-k 3
+    header = (out / "points.ply").read_bytes()[:200].decode(errors="ignore")
+    assert "element vertex" in header
+    import trimesh
+    scene = trimesh.load(out / "scene.glb")
+    assert len(scene.geometry) >= 2
+    run = json.loads((out / "run.json").read_text())
+    assert run["frames"] == 8 and run["timings"]["total_s"] > 0
+    assert not list(out.glob("**/*.partial")) and not list(out.glob(".*spool"))
+
+
+def test_reconstruct_video_with_sampling(tmp_path, weights):
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (70, 56))
+    rng = np.random.default_rng(1)
+    for _ in range(12):
+        writer.write(rng.integers(0, 255, (56, 70, 3), dtype=np.uint8))
+    writer.release()
+    out = tmp_path / "v"
+    assert main(["reconstruct", str(video), *weights, "--out", str(out), "--every", "3", "--max-frames", "3",
+                 "--capacity", "48"]) == 0
+    cams = json.loads((out / "cameras.json").read_text())["frames"]
+    assert [c["name"] for c in cams] == ["clip_000000", "clip_000003", "clip_000006"]
+
+
+def test_glob_and_mixed_sizes_warn(tmp_path, weights):
+    folder = _write_images(tmp_path / "mix", 3)
+    cv2.imwrite(str(folder / "img_999.png"), np.zeros((98, 98, 3), np.uint8))  # square: 70x70 after preprocessing
+    code, _, err = rvggt("reconstruct", str(folder / "*.png"), *weights, "--out", tmp_path / "o")
+    assert code == 0, err
+    assert "warning" in err and "resizing" in err
+
+
+def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
+    common = [*weights, "--top-k", "2", "--capacity", "8"]
+    assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "one")]) == 0
+    state = tmp_path / "state.npz"
+    assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "a"), "--max-frames", "5",
+                 "--save-state", str(state)]) == 0
+    assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "b"), "--resume", str(state)]) == 0
+    one = json.loads((tmp_path / "one/cameras.json").read_text())["frames"]
+    b = json.loads((tmp_path / "b/cameras.json").read_text())["frames"]
+    assert [c["frame"] for c in b] == [5, 6, 7]
+    np.testing.assert_allclose([c["pose_enc"] for c in b], [c["pose_enc"] for c in one[5:]], rtol=1e-5, atol=1e-5)
+    d1 = cv2.imread(str(tmp_path / "one/depth/000006.png"), cv2.IMREAD_UNCHANGED).astype(int)
+    d2 = cv2.imread(str(tmp_path / "b/depth/000006.png"), cv2.IMREAD_UNCHANGED).astype(int)
+    assert np.abs(d1 - d2).max() <= 1
+    r1 = json.loads((tmp_path / "one/retrieval.json").read_text())["frames"][7]
+    r2 = json.loads((tmp_path / "b/retrieval.json").read_text())["frames"][2]
+    assert r1["selected"] == r2["selected"]
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "not_video", "bad_weights", "other_arch", "exists",
+                                  "top_k", "capacity", "hostile_resume"])
+def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir):
+    out = tmp_path / "o"
+    args = ["reconstruct", str(images), *weights, "--out", str(out)]
+    expect = None
+    if case == "missing":
+        args[1], expect = str(tmp_path / "nope.mp4"), "does not exist"
+    elif case == "empty":
+        (tmp_path / "empty").mkdir()
+        args[1], expect = str(tmp_path / "empty"), "holds no images"
+    elif case == "not_video":
+        (tmp_path / "x.mp4").write_bytes(b"not a video at all")
+        args[1], expect = str(tmp_path / "x.mp4"), "cannot open"
+    elif case == "bad_weights":
+        (tmp_path / "w.pth").write_text("garbage")
+        args[3], expect = str(tmp_path / "w.pth"), "neither a torch zip checkpoint"
+    elif case == "other_arch":
+        args = ["reconstruct", str(images), "--weights", str(reference_dir / "tiny_checkpoint.pth"), "--out", str(out)]
+        expect = "not the full-size StreamVGGT"
+    elif case == "exists":
+        out.mkdir()
+        (out / "keep.txt").write_text("x")
+        expect = "--overwrite"
+    elif case == "top_k":
+        args += ["--top-k", "0"]
+        expect = "--top-k"
+    elif case == "capacity":
+        args += ["--capacity", "10"]
+        expect = "below the budget"
+    elif case == "hostile_resume":
+        (tmp_path / "s.npz").write_bytes(b"PK not really")
+        args += ["--resume", str(tmp_path / "s.npz")]
+        expect = "not a saved rvggt state"
+    code, stdout, stderr = rvggt(*args)
+    assert code == 2, stderr
+    assert stderr.count("\n") == 1 and stderr.startswith("error:") and expect in stderr, stderr
+    assert "Traceback" not in stderr
+    if case == "exists":
+        assert (out / "keep.txt").read_text() == "x"
+
+
+def test_demo_runs_without_download(tmp_path):
+    code, stdout, _ = rvggt("demo", "--out", tmp_path / "demo", "--frames", "6")
+    assert code == 0 and "RANDOM" in stdout
+    assert (tmp_path / "demo" / "points.ply").is_file()
