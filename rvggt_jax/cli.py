@@ -5,7 +5,7 @@ import shutil
 import sys
 from pathlib import Path
 
-KNOWN_OUTPUTS = ("points.ply", "scene.glb", "cameras.json", "trajectory.txt", "retrieval.json", "run.json")
+KNOWN_OUTPUTS = ("points.ply", "scene.glb", "cameras.json", "trajectory.txt", "retrieval.json", "run.json", "preview.png")
 KNOWN_FOLDERS = ("colmap", "depth")
 
 

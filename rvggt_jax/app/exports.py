@@ -175,3 +175,32 @@ def glb_bytes(xyz, rgb, c2w, intrinsics, image_hw) -> bytes:
         mesh.visual.face_colors = [230, 60, 40, 255]
         scene.add_geometry(mesh, node_name=f"camera_{i:06d}")
     return scene.export(file_type="glb")
+
+
+def preview_png_bytes(xyz, rgb, c2w, k, image_hw, size=(480, 640)) -> bytes:
+    """A quick look at the result: the points seen from behind the first camera,
+    drawn with a z-buffer, with the camera centres as red dots."""
+    import cv2
+
+    h, w = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    ok = np.isfinite(xyz).all(1)
+    xyz, rgb = xyz[ok], rgb[ok]
+    if len(xyz) == 0:
+        return cv2.imencode(".png", img)[1].tobytes()
+    extent = float(np.percentile(np.linalg.norm(xyz - np.median(xyz, 0), axis=1), 90)) or 1.0
+    # World = frame-0 camera; view along +z from 2 extents behind the cloud's median.
+    eye = np.median(xyz, 0) - np.array([0.0, 0.0, 2.0 * extent])
+    cam = xyz - eye
+    z = cam[:, 2]
+    front = z > 1e-6
+    f = 0.9 * w
+    u = (f * cam[front, 0] / z[front] + w / 2).astype(int)
+    v = (f * cam[front, 1] / z[front] + h / 2).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    order = np.argsort(-z[front][inside])  # far first, near overwrite
+    img[v[inside][order], u[inside][order]] = rgb[front][inside][order][:, ::-1]
+    centres = c2w[:, :3, 3] - eye
+    for c in centres[np.isfinite(centres).all(1) & (centres[:, 2] > 1e-6)]:
+        cv2.circle(img, (int(f * c[0] / c[2] + w / 2), int(f * c[1] / c[2] + h / 2)), 3, (40, 40, 220), -1)
+    return cv2.imencode(".png", img)[1].tobytes()

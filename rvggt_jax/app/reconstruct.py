@@ -199,5 +199,6 @@ def _finalize(out_dir, cfg, names, pose_enc, selected, scores, image_hw, spool, 
     exports.atomic_write(out_dir / "points.ply", exports.ply_bytes(xyz, rgb))
     exports.write_colmap(out_dir / "colmap", names, w2c, k, image_hw, xyz, rgb)
     exports.atomic_write(out_dir / "scene.glb", exports.glb_bytes(xyz, rgb, c2w, k, image_hw))
+    exports.atomic_write(out_dir / "preview.png", exports.preview_png_bytes(xyz, rgb, c2w, k, image_hw))
     return {"frames": len(names), "first_frame": first_index, "image_size_hw": list(image_hw), "points": int(len(xyz)),
             "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None}
