@@ -21,7 +21,14 @@ prints `N passed, M failed` (exit 1 on any failure).
 
 feeds the trace's poses through our spatial memory (pose_reading "reference") and
 checks every snapshot: every frame's cell, the tombstoned set, the grid origin and
-size; prints `N passed, M failed` over the snapshots. Input errors: one line, exit 2.
+size; prints `N passed, M failed` over the snapshots.
+
+  python -m experiments.parity metrics --inputs FILE.npz --expected FILE.json
+
+recomputes the official evaluation metrics on the synthetic inputs and compares them
+with the official values (tolerances of the fixtures README: depth and pose metrics
+1e-4 relative, Acc/Comp 1% relative, NC 1e-3 absolute); prints `N passed, M failed`
+over all compared values. Input errors: one line, exit 2.
 """
 
 import argparse
@@ -189,6 +196,71 @@ def cmd_spatial(args) -> int:
     return 1 if failed else 0
 
 
+FLOAT32_EPS = float(np.finfo(np.float32).eps)
+
+
+def check_metrics(inputs, expected):
+    """[(name, got, want, ok, rule)] for every official metric value in `expected`.
+
+    One rule needs saying: a value smaller than float32's machine epsilon (in these
+    fixtures only the Log RMSE of a perfect prediction, 3.9e-8) is the rounding noise
+    of the float32 log implementation (the official code calls torch.log on float32,
+    i.e. MKL's vsLn), which NumPy cannot reproduce bit for bit; it is compared with an
+    absolute tolerance of float32 epsilon instead of a relative one, and reported so.
+    """
+    from rvggt_jax.eval.depth_metrics import METRIC_NAMES, depth_metrics
+    from rvggt_jax.eval.pose_metrics import pose_metrics
+    from rvggt_jax.eval.recon_metrics import reconstruction_metrics
+
+    rows = []
+
+    def compare(name, got, want, rel=None, abs_=None):
+        if rel is not None:
+            ok, rule = abs(got - want) <= rel * abs(want), f"rel <= {rel:g}"
+            if not ok and abs(want) < FLOAT32_EPS:
+                ok, rule = abs(got - want) <= FLOAT32_EPS, "abs <= float32 eps (value below float32 resolution)"
+        else:
+            ok, rule = abs(got - want) <= abs_, f"abs <= {abs_:g}"
+        rows.append((name, float(got), float(want), bool(ok), rule))
+
+    for exp in expected.get("recon", []):
+        i = exp["case"]
+        got = reconstruction_metrics(inputs[f"recon{i}_camera_pose_c2w"], inputs[f"recon{i}_gt_pts3d_world"],
+                                     inputs[f"recon{i}_valid_mask"], inputs[f"recon{i}_pred_pts3d"])
+        for k in ("acc", "acc_med", "comp", "comp_med"):
+            compare(f"recon{i}.{k}", got[k], exp[k], rel=1e-2)
+        for k in ("nc1", "nc2", "nc1_med", "nc2_med", "nc"):
+            compare(f"recon{i}.{k}", got[k], exp[k], abs_=1e-3)
+    for exp in expected.get("depth", []):
+        i = exp["case"]
+        got = depth_metrics(inputs[f"depth{i}_pred"], inputs[f"depth{i}_gt"], max_depth=70, align="scale")
+        for k in (*METRIC_NAMES, "valid_pixels"):
+            compare(f"depth{i}.{k}", got[k], exp[k], rel=1e-4)
+    for exp in expected.get("pose", []):
+        i = exp["case"]
+        got = pose_metrics(inputs[f"pose{i}_pose_enc"], inputs[f"pose{i}_gt_c2w"])
+        for k in ("ate", "rpe_trans", "rpe_rot"):
+            compare(f"pose{i}.{k}", got[k], exp[k], rel=1e-4)
+    return rows
+
+
+def cmd_metrics(args) -> int:
+    import json
+
+    try:
+        inputs = dict(np.load(args.inputs))
+        expected = json.loads(Path(args.expected).read_text())
+    except (json.JSONDecodeError, ValueError) as e:
+        raise ValueError(f"cannot read the metric fixtures: {e}") from None
+    rows = check_metrics(inputs, expected)
+    failed = [r for r in rows if not r[3]]
+    for name, got, want, ok, rule in rows:
+        if not ok or "eps" in rule:
+            print(f"{name:24s} got {got:.9g} want {want:.9g}  {'ok' if ok else 'FAIL'} ({rule})")
+    print(f"{len(rows) - len(failed)} passed, {len(failed)} failed")
+    return 1 if failed else 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.parity")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -210,6 +282,10 @@ def main(argv=None) -> int:
     m = sub.add_parser("spatial", help="check the spatial memory against an official trace")
     m.add_argument("--trace", required=True, help="spatial_memory_trace.json")
     m.set_defaults(run=cmd_spatial)
+    e = sub.add_parser("metrics", help="check the evaluation metrics against official values")
+    e.add_argument("--inputs", required=True, help="metrics_inputs.npz")
+    e.add_argument("--expected", required=True, help="metrics_expected.json")
+    e.set_defaults(run=cmd_metrics)
     args = ap.parse_args(argv)
     try:
         return args.run(args)
