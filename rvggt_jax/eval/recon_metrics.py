@@ -60,10 +60,11 @@ def align_to_first_camera(gt_world, c2w_first, pred, valid):
 
 
 def central_crop(a, half=CROP_HALF):
-    """The central 2*half x 2*half window of [T, H, W, ...] maps (cx = W // 2, cy = H // 2)."""
+    """The central 2*half x 2*half window of [T, H, W, ...] maps (cx = W // 2, cy = H // 2),
+    clipped to the map for inputs smaller than the official 518x392."""
     h, w = a.shape[1:3]
     cx, cy = w // 2, h // 2
-    return a[:, cy - half:cy + half, cx - half:cx + half]
+    return a[:, max(cy - half, 0):cy + half, max(cx - half, 0):cx + half]
 
 
 def masked_clouds(gt, pred, valid):

@@ -1,0 +1,76 @@
+"""Shared command line, model loading and result tables of the eval_* scripts."""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+from rvggt_jax.retrieval import POLICIES
+
+
+def parser(description, datasets, default_frames):
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--dataset", required=True, choices=datasets)
+    ap.add_argument("--root", required=True, help="dataset root (see rvggt_jax/eval/datasets.py for the layout)")
+    ap.add_argument("--weights", required=True, help="converted or official checkpoint")
+    ap.add_argument("--config", default=None, help="model config JSON (non-standard checkpoints only)")
+    ap.add_argument("--frames", type=int, nargs="+", default=default_frames, help="sequence lengths to evaluate")
+    ap.add_argument("--policy", nargs="+", default=["segment"], choices=POLICIES)
+    ap.add_argument("--top-k", type=int, default=47)
+    ap.add_argument("--anchor", type=int, default=1)
+    ap.add_argument("--threshold", default="mean+0.3std")
+    ap.add_argument("--pose-aware", action="store_true", help="periodic pose-aware compression")
+    ap.add_argument("--capacity", type=int, default=None, help="history slots (default: all frames, bounded off)")
+    ap.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
+    ap.add_argument("--chunk", type=int, default=16)
+    ap.add_argument("--max-sequences", type=int, default=None, help="only the first N sequences (smoke runs)")
+    ap.add_argument("--out", required=True, help="output folder for results.json and results.md")
+    return ap
+
+
+def load_model(args):
+    import rvggt_jax
+
+    cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
+    return rvggt_jax.load(args.weights, cfg)
+
+
+def options_for(args, policy):
+    import jax
+
+    import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.spatial import SpatialConfig
+
+    dtype = args.dtype if args.dtype != "auto" else ("float32" if jax.default_backend() == "cpu" else "bfloat16")
+    return rvggt_jax.StreamOptions(
+        dtype=dtype,
+        retrieval=RetrievalConfig(policy=policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold),
+        spatial=SpatialConfig(pose_aware=args.pose_aware),
+        bounded=args.capacity is not None)
+
+
+def write_results(args, results, table_md):
+    import jax
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {"args": {k: v for k, v in vars(args).items()}, "device": str(jax.devices()[0]),
+              "jax": jax.__version__, "python": platform.python_version(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+              "results": results}
+    for name, text in (("results.json", json.dumps(record, indent=1)), ("results.md", table_md)):
+        tmp = out / (name + ".partial")
+        tmp.write_text(text)
+        os.replace(tmp, out / name)
+    print(table_md)
+    print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+
+
+def markdown_table(title, row_names, lengths, columns, cell):
+    """Paper layout: one row per method, a column group per sequence length."""
+    head = "| method | " + " | ".join(f"{n} frames: " + " / ".join(columns) for n in lengths) + " |"
+    sep = "|---|" + "---|" * len(lengths)
+    rows = [f"| {r} | " + " | ".join(cell(r, n) for n in lengths) + " |" for r in row_names]
+    return f"## {title}\n\n" + "\n".join([head, sep, *rows]) + "\n"

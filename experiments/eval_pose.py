@@ -1,0 +1,54 @@
+"""Camera pose on TUM-dynamics / Sintel (ATE, RPE trans, RPE rot) for any policy and budget.
+
+  python -m experiments.eval_pose --dataset tum --root data/long_tum_dynamic_s1 \
+      --weights streamvggt.safetensors --frames 50 200 500 1000 --top-k 46 --out results/pose_tum
+
+By default the predicted world-to-camera extrinsics are read as camera-to-world, as the
+official evaluation does (so the numbers match the published ones); `--reading
+corrected` inverts them first. Sim(3) Umeyama alignment; plain mean over sequences.
+"""
+
+import sys
+
+import numpy as np
+
+from experiments.eval_common import load_model, markdown_table, options_for, parser, write_results
+
+
+def main(argv=None):
+    ap = parser(__doc__.splitlines()[0], ("tum", "sintel-pose"), [90])
+    ap.add_argument("--reading", default="official", choices=("official", "corrected"))
+    ap.add_argument("--width", type=int, default=518, help="model input width (official: 518)")
+    args = ap.parse_args(argv)
+    from rvggt_jax.eval import datasets
+    from rvggt_jax.eval.pose_metrics import pose_metrics
+    from rvggt_jax.eval.runner import stream_sequence
+
+    cfg, params = load_model(args)
+    loader = datasets.DATASETS[args.dataset][1]
+    results = {}
+    for policy in args.policy:
+        options = options_for(args, policy)
+        for n in args.frames:
+            per_seq = {}
+            for seq in loader(args.root, max_frames=n, width=args.width)[:args.max_sequences]:
+                out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=("pose_enc",))
+                try:
+                    m = pose_metrics(out["pose_enc"], np.stack([t["c2w"] for t in truth]), reading=args.reading)
+                except (ValueError, np.linalg.LinAlgError) as e:  # the official run skips these too
+                    print(f"{policy} {n} {seq.name}: skipped ({e})", flush=True)
+                    continue
+                per_seq[seq.name] = {k: m[k] for k in ("ate", "rpe_trans", "rpe_rot")}
+                print(f"{policy} {n} {seq.name}: ATE {m['ate']:.4f} RPE-t {m['rpe_trans']:.4f} "
+                      f"RPE-r {m['rpe_rot']:.3f}", flush=True)
+            mean = {k: float(np.mean([r[k] for r in per_seq.values()])) if per_seq else float("nan")
+                    for k in ("ate", "rpe_trans", "rpe_rot")}
+            results.setdefault(policy, {})[str(n)] = {"mean": mean, "sequences": per_seq}
+    table = markdown_table(f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)", list(results),
+                           args.frames, ["ATE", "RPE-t", "RPE-r"],
+                           lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("ate", "rpe_trans", "rpe_rot")))
+    write_results(args, results, table)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""The evaluation harness end to end on a synthetic scene with exact ground truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rvggt_jax.eval import datasets, synthetic
+from rvggt_jax.eval.recon_metrics import reconstruction_metrics
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    synthetic.write_7scenes(root / "7scenes", n=6)
+    synthetic.write_bonn(root / "bonn", n=4)
+    synthetic.write_tum(root / "tum", n=6)
+    return root
+
+
+def test_loaders_apply_the_official_preprocessing(scene):
+    seq = datasets.seven_scenes(scene / "7scenes", max_frames=3)[0]
+    frame = seq.load(0)
+    assert seq.num_frames == 3 and frame["image"].shape == (392, 518, 3)
+    # The protocol's resulting intrinsics for 640x480 7-Scenes frames (section 1.2).
+    np.testing.assert_allclose(frame["intrinsics"][[0, 0, 1], [0, 2, 2]], [428.75, 258.908, 195.908], atol=1e-3)
+    # Unprojected GT points lie on the synthetic room's walls.
+    p = frame["pts3d"][frame["valid"]]
+    walls = np.min(np.abs(np.concatenate([p - synthetic.ROOM_MIN, p - synthetic.ROOM_MAX], 1)), 1)
+    assert np.mean(walls < 0.02) > 0.99
+    assert datasets.bonn(scene / "bonn", max_frames=4)[0].load(0)["image"].shape == (378, 518, 3)
+    tum = datasets.tum_dynamics(scene / "tum", max_frames=6)[0]
+    assert tum.num_frames == 6 and tum.load(0)["image"].shape == (392, 518, 3)
+    np.testing.assert_allclose(tum.load(3)["c2w"], synthetic.camera_path(6)[3], atol=1e-6)
+
+
+def test_ground_truth_as_prediction_scores_perfectly(scene):
+    """The harness plumbing (alignment, crop, ICP, metrics) on a prediction = the GT."""
+    seq = datasets.seven_scenes(scene / "7scenes", max_frames=3)[0]
+    frames = list(seq)
+    c2w = np.stack([f["c2w"] for f in frames])
+    gt = np.stack([f["pts3d"] for f in frames])
+    # The model predicts in the first camera's frame.
+    w2c0 = np.linalg.inv(c2w[0])
+    pred = gt @ w2c0[:3, :3].T + w2c0[:3, 3]
+    m = reconstruction_metrics(c2w, gt, np.stack([f["valid"] for f in frames]), pred)
+    assert m["acc"] < 1e-4 and m["comp"] < 1e-4 and m["nc"] > 0.99
+
+
+def test_wrong_root_names_the_expected_layout(tmp_path):
+    with pytest.raises(datasets.DatasetError, match="TestSplit.txt"):
+        datasets.seven_scenes(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(datasets.DatasetError, match="rgb_N"):
+        datasets.bonn(tmp_path / "empty")
+    with pytest.raises(datasets.DatasetError, match="groundtruth"):
+        datasets.tum_dynamics(tmp_path / "empty")
+
+
+def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
+    from experiments import eval_depth, eval_pose, eval_recon
+
+    w = ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"),
+         "--config", str(reference_dir / "tiny_config.json")]
+    eval_recon.main(["--dataset", "7scenes", "--root", str(scene / "7scenes"), *w, "--frames", "3",
+                     "--policy", "segment", "window", "--top-k", "1", "--resolution", "70x56",
+                     "--out", str(tmp_path / "recon")])
+    eval_depth.main(["--dataset", "bonn", "--root", str(scene / "bonn"), *w, "--frames", "4", "--top-k", "2",
+                     "--long-side", "70", "--out", str(tmp_path / "depth")])
+    eval_pose.main(["--dataset", "tum", "--root", str(scene / "tum"), *w, "--frames", "6", "--top-k", "2",
+                    "--width", "70", "--out", str(tmp_path / "pose")])
+    recon = json.loads((tmp_path / "recon/results.json").read_text())["results"]
+    assert set(recon) == {"segment", "window"}
+    assert np.isfinite(recon["segment"]["3"]["mean"]["acc"])
+    depth = json.loads((tmp_path / "depth/results.json").read_text())["results"]["segment"]["4"]["mean"]
+    assert 0 <= depth["δ < 1.25"] <= 1 and depth["valid_pixels"] == 4 * 480 * 640
+    pose = json.loads((tmp_path / "pose/results.json").read_text())["results"]["segment"]["6"]["mean"]
+    assert np.isfinite(pose["ate"]) and np.isfinite(pose["rpe_rot"])
+    assert "| segment |" in (tmp_path / "pose/results.md").read_text()
