@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from rvggt_jax.config import ModelConfig, StreamOptions
-from rvggt_jax.nn.aggregator import aggregate
+from rvggt_jax.nn.aggregator import aggregate, write_slot
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.retrieval import relevance, select_mask, select_slots
@@ -78,14 +78,15 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
 
     agg = aggregate(
         params["aggregator"], cfg, image, state.k, state.v,
-        is_first=state.num_frames == 0, write_slot=slot,
+        is_first=state.num_frames == 0, write_slot_index=slot,
         select_history=select_history, dtype=dtype,
     )
-    cam_hist_k = state.cam_k.reshape(cfg.cam_trunk_depth, -1, cfg.cam_heads, cfg.cam_head_dim)
-    cam_hist_v = state.cam_v.reshape(cam_hist_k.shape)
+    lc, hc, dc, c, it = state.cam_k.shape
+    cam_hist_k = state.cam_k.reshape(lc, hc, dc, c * it)  # free reshapes: slot-major entries
+    cam_hist_v = state.cam_v.reshape(lc, hc, c * it, dc)
     # The official camera cache is never pruned: it sees every stored frame, tombstoned
     # ones included, until their slot is reused.
-    cam_mask = jnp.repeat(state.stored & (jnp.arange(state.capacity) != slot), state.cam_k.shape[2])
+    cam_mask = jnp.repeat(state.stored & (jnp.arange(state.capacity) != slot), it)
     pose_enc, cam_k_new, cam_v_new = camera_head(
         params["camera_head"], cfg, agg["last_tokens"][0], cam_hist_k, cam_hist_v, cam_mask)
     depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg["dpt_tokens"], (H, W)))
@@ -104,8 +105,8 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
         tombstoned=tombstoned,
         memory=memory,
         key_desc=state.key_desc.at[slot].set(agg["key_desc"], mode="drop"),
-        cam_k=state.cam_k.at[:, slot].set(cam_k_new, mode="drop"),
-        cam_v=state.cam_v.at[:, slot].set(cam_v_new, mode="drop"),
+        cam_k=write_slot(state.cam_k, slot, jnp.transpose(cam_k_new, (0, 2, 3, 1)), axis=3),  # [Lc, Hc, Dc, 4]
+        cam_v=write_slot(state.cam_v, slot, jnp.transpose(cam_v_new, (0, 2, 1, 3)), axis=2),  # [Lc, Hc, 4, Dc]
         num_frames=total,
         overflowed=state.overflowed | (slot >= state.capacity),
     )

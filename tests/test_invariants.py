@@ -85,7 +85,7 @@ def test_full_size_model_and_state_shapes_without_allocation():
     n = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params))
     assert n == 1_190_595_096
     state = jax.eval_shape(lambda: init_state(cfg, (392, 518), 49, jnp.bfloat16))
-    assert state.k.shape == (24, 49, 1041, 16, 64)
+    assert state.k.shape == (24, 16, 64, 49, 1041) and state.v.shape == (24, 16, 49, 1041, 64)
     out = jax.eval_shape(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg)[1], params, state,
                          jax.ShapeDtypeStruct((392, 518, 3), jnp.float32))
     assert out["world_points"].shape == (392, 518, 3) and out["pose_enc"].shape == (9,)

@@ -3,12 +3,12 @@
 Per frame: DINOv2 patch tokens, camera + register tokens, then `depth` pairs of a frame
 block (attention within the frame) and a global block (attention over the history
 frames' cached K/V plus the frame itself). The layer loop is a `lax.scan` over the
-stacked block parameters; the K/V buffers of the stream state ride in its carry and
-are written in place.
+stacked block parameters.
 
 Which cached frames the global blocks see is decided once, at global layer 0, by a
 caller-supplied `select_history(query_desc)`; every layer reuses that choice, as the
-official retrieval does. Cached keys are stored in final form (k-norm and RoPE applied):
+official retrieval does. The buffers are read-only inside the layer loop and this
+frame's rows are written once after it. Cached keys are stored in final form (k-norm and RoPE applied):
 both are per-token functions, so this equals the official "cache raw k, normalise the
 concatenation" while doing the work once per frame.
 """
@@ -25,7 +25,18 @@ from rvggt_jax.nn.rope import rope_tables, token_positions
 AGG_LN_EPS = 1e-5
 
 
-def aggregate(p, cfg: ModelConfig, image, kv_k, kv_v, *, is_first, write_slot,
+def write_slot(buf, slot, rows, axis):
+    """buf with `rows` written at index `slot` of `axis`, in place; a slot >= the axis
+    size writes nothing. rows has buf's shape without `axis`."""
+    c = buf.shape[axis]
+    ok = slot < c
+    slot = jnp.minimum(slot, c - 1)
+    old = jax.lax.dynamic_slice_in_dim(buf, slot, 1, axis=axis)
+    new = jnp.where(ok, jnp.expand_dims(rows.astype(buf.dtype), axis), old)
+    return jax.lax.dynamic_update_slice_in_dim(buf, new, slot, axis=axis)
+
+
+def aggregate(p, cfg: ModelConfig, image, kv_k, kv_v, *, is_first, write_slot_index,
               select_history, dtype=jnp.float32):
     """Runs the aggregator on one frame.
 
@@ -33,11 +44,13 @@ def aggregate(p, cfg: ModelConfig, image, kv_k, kv_v, *, is_first, write_slot,
       p: params["aggregator"].
       cfg: model config.
       image: [H, W, 3] float in [0, 1].
-      kv_k, kv_v: [L, C, P, H, Dh] per-global-layer cached keys (final form) and values
-        of the C history slots.
+      kv_k: [L, H, Dh, C, P] per-global-layer cached keys of the C slots (final form),
+        head-major with the head dim before the slot axis, so a gather of slots is
+        directly the [H, Dh, N * P] operand of q @ k.
+      kv_v: [L, H, C, P, Dh] cached values (a gather is the [H, N * P, Dh] operand).
       is_first: bool[] True for frame 0 of the sequence (selects special-token copy 0).
-      write_slot: int32[] slot that receives this frame's K/V; an index >= C writes
-        nothing.
+      write_slot_index: int32[] slot that receives this frame's K/V; an index >= C
+        writes nothing.
       select_history: fn(query_desc [H, Dh]) -> (slots [N] int32, mask [N] bool, info
         pytree). Called once, at global layer 0.
       dtype: matmul dtype (K/V are stored in kv_k.dtype).
@@ -73,7 +86,7 @@ def aggregate(p, cfg: ModelConfig, image, kv_k, kv_v, *, is_first, write_slot,
     desc0 = jnp.zeros((cfg.num_heads, cfg.head_dim), jnp.float32)
 
     def layer(carry, xs):
-        x, _, kv_k, kv_v, inter, selection, q_desc, k_desc = carry
+        x, _, inter, selection, q_desc, k_desc = carry
         layer_idx, fp, gp = xs
         x = blk.block(x, fp, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, dtype=dtype, rope=rope)[0]
         frame_out = x
@@ -84,25 +97,30 @@ def aggregate(p, cfg: ModelConfig, image, kv_k, kv_v, *, is_first, write_slot,
             lambda new, old: jnp.where(first_layer, new, old), describe(qkv), (q_desc, k_desc))
         selection = jax.lax.cond(first_layer, lambda: select_history(q_desc), lambda: selection)
         slots, slot_mask = selection[0], selection[1]
-        k_hist = jnp.take(kv_k[layer_idx], slots, axis=0, mode="clip")  # [N, P, H, Dh]
-        v_hist = jnp.take(kv_v[layer_idx], slots, axis=0, mode="clip")
+        # One gather per buffer straight from the flattened rows, so only the N selected
+        # frames of this layer are read (slicing the layer first would copy all C).
         n = slots.shape[0]
-        history = (
-            k_hist.reshape(n * num_tokens, cfg.num_heads, cfg.head_dim),
-            v_hist.reshape(n * num_tokens, cfg.num_heads, cfg.head_dim),
-            jnp.repeat(slot_mask, num_tokens),
-        )
+        L, H, Dh, C, P = kv_k.shape
+        k_rows = (layer_idx * H * Dh + jnp.arange(H * Dh))[:, None] * C + slots[None, :]  # [H*Dh, N]
+        k_hist = jnp.take(kv_k.reshape(-1, P), k_rows, axis=0, mode="clip").reshape(H, Dh, n * P)
+        v_rows = (layer_idx * H + jnp.arange(H))[:, None] * C + slots[None, :]  # [H, N]
+        v_hist = jnp.take(kv_v.reshape(-1, P * Dh), v_rows, axis=0, mode="clip").reshape(H, n * P, Dh)
+        history = [(k_hist, v_hist, jnp.repeat(slot_mask, P))]
         x = blk.attention_output(x, gp, qkv, ln_eps=AGG_LN_EPS, dtype=dtype, history=history)
-
-        kv_k = kv_k.at[layer_idx, write_slot].set(qkv["k"].astype(kv_k.dtype), mode="drop")
-        kv_v = kv_v.at[layer_idx, write_slot].set(qkv["v"].astype(kv_v.dtype), mode="drop")
         inter = inter.at[keep_slot[layer_idx]].set(jnp.concatenate([frame_out, x], -1), mode="drop")
-        return (x, frame_out, kv_k, kv_v, inter, selection, q_desc, k_desc), None
+        new_kv = (jnp.transpose(qkv["k"], (1, 2, 0)).astype(kv_k.dtype),  # [H, Dh, P]
+                  jnp.swapaxes(qkv["v"], 0, 1).astype(kv_v.dtype))  # [H, P, Dh]
+        return (x, frame_out, inter, selection, q_desc, k_desc), new_kv
 
     inter0 = jnp.zeros((4, num_tokens, 2 * cfg.embed_dim), jnp.float32)
-    carry0 = (x, x, kv_k, kv_v, inter0, sel0, desc0, desc0)
+    carry0 = (x, x, inter0, sel0, desc0, desc0)
     xs = (jnp.arange(cfg.depth), p["frame_blocks"], p["global_blocks"])
-    (x, frame_out, kv_k, kv_v, inter, selection, q_desc, k_desc), _ = jax.lax.scan(layer, carry0, xs)
+    # The K/V buffers are only read inside the layer loop (a loop invariant); this frame's
+    # rows of all layers come out of it and are written after it with one in-place update
+    # per buffer. Writing inside the loop made XLA copy both buffers at every layer.
+    (x, frame_out, inter, selection, q_desc, k_desc), (k_new, v_new) = jax.lax.scan(layer, carry0, xs)
+    kv_k = write_slot(kv_k, write_slot_index, k_new, axis=3)  # k_new [L, H, Dh, P]
+    kv_v = write_slot(kv_v, write_slot_index, v_new, axis=2)  # v_new [L, H, P, Dh]
     return {
         "dpt_tokens": inter,
         "last_tokens": jnp.concatenate([frame_out, x], -1),

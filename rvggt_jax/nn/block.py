@@ -44,7 +44,7 @@ def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None):
     return {"q": q, "k": k, "v": v, "q_normed": q_normed, "k_raw": k_raw}
 
 
-def attention_output(x, p, qkv, *, ln_eps, dtype=jnp.float32, history=None):
+def attention_output(x, p, qkv, *, ln_eps, dtype=jnp.float32, history=()):
     """Phase 2: attention over (history ++ own tokens), projection, residuals and MLP.
 
     Args:
@@ -53,28 +53,20 @@ def attention_output(x, p, qkv, *, ln_eps, dtype=jnp.float32, history=None):
       qkv: the dict from `attention_inputs`.
       ln_eps: eps of norm2.
       dtype: matmul dtype.
-      history: optional (k_hist [Th, H, Dh], v_hist [Th, H, Dh], mask [Th] bool) of
-        final-form keys/values the current tokens attend to besides themselves; a
-        masked entry contributes nothing.
+      history: sequence of cached parts (keys [H, Dh, K] in final form, values
+        [H, K, Dh], mask [K] bool) the current tokens attend to besides themselves; a
+        masked entry contributes nothing (see `layers.attention`).
     Returns:
       [T, D] block output.
     """
-    q, k, v = qkv["q"], qkv["k"], qkv["v"]
-    if history is None:
-        keys, values, mask = k, v, None
-    else:
-        k_hist, v_hist, hist_mask = history
-        keys = jnp.concatenate([k_hist.astype(k.dtype), k], axis=0)
-        values = jnp.concatenate([v_hist.astype(v.dtype), v], axis=0)
-        mask = jnp.concatenate([hist_mask, jnp.ones((k.shape[0],), bool)], axis=0)
-    a = layers.attention(q, keys, values, mask, dtype)  # [T, H, Dh]
+    a = layers.attention(qkv["q"], qkv["k"], qkv["v"], None, dtype, extra=history)  # [T, H, Dh]
     a = layers.linear(a.reshape(x.shape[0], -1), p["attn"]["proj"], dtype)
     x = x + p["ls1"].astype(jnp.float32) * a
     h = layers.layer_norm(x, p["norm2"], ln_eps)
     return x + p["ls2"].astype(jnp.float32) * layers.mlp(h, p["mlp"], dtype)
 
 
-def block(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None, history=None):
+def block(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None, history=()):
     """Both phases. Returns (x_out [T, D], the `attention_inputs` dict)."""
     qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype, rope=rope)
     return attention_output(x, p, qkv, ln_eps=ln_eps, dtype=dtype, history=history), qkv

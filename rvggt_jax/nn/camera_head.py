@@ -32,8 +32,9 @@ def camera_head(p, cfg: ModelConfig, camera_token, hist_k, hist_v, hist_mask):
       p: params["camera_head"].
       cfg: model config.
       camera_token: [2C] last aggregator layer's camera token (frame ++ global half).
-      hist_k, hist_v: [Lc, N, Hc, Dc] cached trunk keys/values of earlier frames
-        (N = frames x 4 iterations).
+      hist_k: [Lc, Hc, Dc, N] cached trunk keys of earlier frames (N = slots x 4
+        iterations, head-major as `layers.attention` takes cached parts).
+      hist_v: [Lc, Hc, N, Dc] cached trunk values.
       hist_mask: [N] bool, True where the cache entry is live.
     Returns:
       pose_enc [9] (activated, last iteration), new_k [Lc, 4, Hc, Dc], new_v [Lc, 4, Hc, Dc]:
@@ -56,10 +57,9 @@ def camera_head(p, cfg: ModelConfig, camera_token, hist_k, hist_v, hist_mask):
             bp = jax.tree.map(lambda a: a[b], p["trunk"])
             # History = cached frames + this frame's earlier iterations; the block
             # appends the current iteration's own token itself.
-            hk = jnp.concatenate([hist_k[b], own_k[b]], axis=0)
-            hv = jnp.concatenate([hist_v[b], own_v[b]], axis=0)
-            hm = jnp.concatenate([hist_mask, iteration_ids < it], axis=0)
-            y, aux = block(y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, history=(hk, hv, hm))
+            own = (jnp.transpose(own_k[b], (1, 2, 0)), jnp.swapaxes(own_v[b], 0, 1), iteration_ids < it)
+            y, aux = block(y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS,
+                           history=[(hist_k[b], hist_v[b], hist_mask), own])
             own_k = own_k.at[b, it].set(aux["k"][0])
             own_v = own_v.at[b, it].set(aux["v"][0])
         delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])

@@ -7,6 +7,8 @@ float32, and every function returns float32 so the residual stream stays float32
 under the official bf16 autocast.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,33 +56,45 @@ def mlp(x, p, dtype=F32):
     return linear(gelu(linear(x, p["fc1"], dtype)), p["fc2"], dtype)
 
 
-def attention(q, k, v, key_mask=None, dtype=F32):
-    """Softmax attention with a named layout.
+def attention(q, k, v, key_mask=None, dtype=F32, extra=()):
+    """Softmax attention with a named layout, over the tokens' own keys plus optional
+    cached parts, normalised jointly.
+
+    Cached parts come in head-major layouts that match the cache's memory order, so no
+    transposed copy of a large history is made: keys [H, Dh, K] (contraction dim
+    first, ready for q @ k) and values [H, K, Dh]. The parts are combined with one
+    shared softmax (running max and sum), never concatenated.
 
     Args:
       q: [Tq, H, Dh] queries.
-      k: [Tk, H, Dh] keys.
-      v: [Tk, H, Dh] values.
-      key_mask: [Tk] bool, False = this key contributes nothing (None = all valid).
+      k: [Tk, H, Dh] own keys.
+      v: [Tk, H, Dh] own values.
+      key_mask: [Tk] bool for the own keys (None = all valid).
       dtype: matmul dtype.
+      extra: sequence of (keys [H, Dh, K], values [H, K, Dh], mask [K] bool) parts; a
+        masked key contributes nothing.
     Returns:
-      [Tq, H, Dh] float32.
+      [Tq, H, Dh] float32. At least one key must be valid (the own keys always are).
     """
     scale = 1.0 / np.sqrt(q.shape[-1])
     prec = _precision(dtype)
-    # [H, Tq, Tk]
-    logits = jnp.einsum(
-        "qhd,khd->hqk", q.astype(dtype), k.astype(dtype),
-        precision=prec, preferred_element_type=F32,
-    ) * scale
-    if key_mask is not None:
-        logits = jnp.where(key_mask[None, None, :], logits, -jnp.inf)
-    weights = jax.nn.softmax(logits, axis=-1)
-    # [Tq, H, Dh]
-    return jnp.einsum(
-        "hqk,khd->qhd", weights.astype(dtype), v.astype(dtype),
-        precision=prec, preferred_element_type=F32,
-    )
+    qh = jnp.swapaxes(q, 0, 1).astype(dtype)  # [H, Tq, Dh] (small)
+    parts = [(jnp.einsum("hqd,khd->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=F32),
+              jnp.swapaxes(v, 0, 1), key_mask)]
+    for k_t, v_h, mask in extra:
+        logits = jnp.einsum("hqd,hdk->hqk", qh, k_t.astype(dtype), precision=prec, preferred_element_type=F32)
+        parts.append((logits, v_h, mask))
+    # [H, Tq, K_i] logits; a joint max keeps the exponentials bounded.
+    parts = [(lg * scale if m is None else jnp.where(m[None, None, :], lg * scale, -jnp.inf), vv, m)
+             for lg, vv, m in parts]
+    top = functools.reduce(jnp.maximum, [jnp.max(lg, axis=-1, keepdims=True) for lg, _, _ in parts])
+    total, acc = 0.0, 0.0
+    for lg, vv, _ in parts:
+        w = jnp.exp(lg - top)
+        total = total + jnp.sum(w, axis=-1, keepdims=True)
+        acc = acc + jnp.einsum("hqk,hkd->hqd", w.astype(dtype), vv.astype(dtype), precision=prec,
+                               preferred_element_type=F32)
+    return jnp.swapaxes(acc / total, 0, 1)  # [Tq, H, Dh]
 
 
 def split_heads(x, num_heads):

@@ -1,0 +1,213 @@
+"""Per-frame latency, frames/s and memory against sequence length, ours vs the official code.
+
+  python -m experiments.bench_speed --config tiny --lengths 50 100 200 500 1000 \
+      --official /path/to/RetrieveVGGT --official-python /path/to/python-with-torch \
+      --out runs/bench_speed_tiny
+
+For each policy (`full` = StreamVGGT, `segment` = RetrieveVGGT) one stream of max(lengths)
+frames runs through the jitted scan in chunks; the steady-state per-frame latency at T is
+the median over the chunks that end in (0.9 T, T] (compile time is reported apart). With
+`--official` the official PyTorch code (a checkout the user provides; never vendored)
+streams the same frames with the same weights (built by `experiments/official_runner.py`)
+and the ratio of median per-frame latencies is reported, plus the max relative output
+difference as a sanity check. Writes results.json and latency.png.
+
+Configs: `tiny` (the fixtures' tiny_config.json, 56x70 frames), `mid` (C 256, 8+8
+blocks, 112x154 frames), `full` (StreamVGGT, 392x518), or a JSON path.
+"""
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+MID = dict(embed_dim=256, depth=8, num_heads=8, vit_dim=256, vit_depth=6, vit_heads=8, cam_trunk_depth=2,
+           cam_heads=8, dpt_features=64, dpt_out_channels=[64, 128, 256, 256], dpt_layers=[1, 3, 5, 7],
+           img_size=518, patch_size=14, num_register_tokens=4)
+SIZES = {"tiny": (56, 70), "mid": (112, 154), "full": (392, 518)}
+
+
+def resolve_config(name):
+    from rvggt_jax.config import ModelConfig
+
+    if name == "tiny":
+        return ModelConfig.from_json(REPO.parent / "shared" / "fixtures" / "reference" / "tiny_config.json")
+    if name == "mid":
+        return ModelConfig.from_dict(MID)
+    if name == "full":
+        return ModelConfig.streamvggt()
+    return ModelConfig.from_json(name)
+
+
+def estimate_flops(cfg, h, w, history_frames):
+    """Multiply-add FLOPs (x2) of one streamed frame: matmuls and attention, heads excluded
+    except the camera trunk (the DPT convs are added at the end)."""
+    p = cfg.tokens_per_frame(h, w)
+    n = (h // cfg.patch_size) * (w // cfg.patch_size)
+    c, v = cfg.embed_dim, cfg.vit_dim
+    block = lambda t, d: 2 * t * (3 * d * d + d * d + 8 * d * d)  # noqa: E731  qkv, proj, mlp
+    f = cfg.vit_depth * (block(n + 5, v) + 4 * (n + 5) ** 2 * v)
+    f += cfg.depth * (block(p, c) + 4 * p * p * c)  # frame blocks
+    f += cfg.depth * (block(p, c) + 4 * p * p * (history_frames + 1) * c)  # global blocks
+    f += 4 * cfg.cam_trunk_depth * block(1, 2 * c)
+    fo = cfg.dpt_features
+    f += 2 * 2 * sum(oc * 2 * c * n for oc in cfg.dpt_out_channels)  # projections, both heads
+    f += 2 * 2 * 9 * fo * fo * (n * 16) * 4  # fusion convs at up to 4x resolution, rough
+    return float(f)
+
+
+def rss_mib():
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype):
+    import jax
+
+    import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.state import init_state
+
+    options = rvggt_jax.StreamOptions(dtype=dtype, retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor),
+                                      bounded=capacity < len(frames))
+    state = init_state(cfg, frames.shape[1:3], capacity, np.dtype(dtype))
+    per_chunk, outs = [], []
+    for start in range(0, len(frames) - len(frames) % chunk, chunk):
+        batch = jax.device_put(frames[start:start + chunk])
+        t0 = time.perf_counter()
+        state, out = rvggt_jax.stream(params, batch, cfg=cfg, options=options, state=state)
+        jax.block_until_ready(out["depth"])
+        per_chunk.append((start + chunk, (time.perf_counter() - t0) / chunk))
+        outs.append({k: np.asarray(out[k]) for k in ("pose_enc", "depth", "world_points")})
+    dev = jax.devices()[0].memory_stats() or {}
+    merged = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    return per_chunk, merged, dev.get("peak_bytes_in_use")
+
+
+def latency_at(per_chunk, t):
+    window = [s for end, s in per_chunk[1:] if 0.9 * t < end <= t] or [s for end, s in per_chunk[1:] if end <= t][-1:]
+    return float(np.median(window)) if window else float("nan")
+
+
+def run_official(args, cfg_path, weights, frames, policy, top_k, anchor, workdir):
+    fpath = Path(workdir) / f"frames_{policy}.npz"
+    np.savez(fpath, frames=frames.transpose(0, 3, 1, 2))
+    out = Path(workdir) / f"official_{policy}.npz"
+    cmd = [args.official_python, str(REPO / "experiments" / "official_runner.py"), "run", "--checkout", args.official,
+           "--config", str(cfg_path), "--weights", str(weights), "--frames", str(fpath), "--out", str(out),
+           "--policy", policy, "--top-k", str(top_k), "--anchor", str(anchor)]
+    subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
+    return dict(np.load(out))
+
+
+def plot(results, path):
+    import cv2
+
+    img = np.full((420, 640, 3), 255, np.uint8)
+    series = [(name, r["latency_ms"]) for name, r in results["ours"].items()]
+    series += [(f"official {name}", r["latency_ms"]) for name, r in results.get("official", {}).items()]
+    xs = sorted({int(t) for _, d in series for t in d})
+    ymax = max(v for _, d in series for v in d.values()) * 1.15
+    x0, y0, x1, y1 = 60, 360, 620, 30
+    cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
+    colours = [(200, 60, 30), (30, 140, 30), (30, 30, 200), (160, 40, 160)]
+    for i, (name, d) in enumerate(series):
+        pts = np.array([[x0 + (x1 - x0) * np.log(int(t) / xs[0] + 1e-9) / max(np.log(xs[-1] / xs[0]), 1e-9),
+                         y0 - (y0 - y1) * v / ymax] for t, v in sorted(d.items(), key=lambda kv: int(kv[0]))], np.int32)
+        cv2.polylines(img, [pts], False, colours[i % 4], 2)
+        for p in pts:
+            cv2.circle(img, tuple(int(c) for c in p), 3, colours[i % 4], -1)
+        cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % 4], 1)
+    cv2.putText(img, f"ms per frame (0..{ymax:.1f}) vs frames streamed T (log, {xs[0]}..{xs[-1]})", (x0, 395),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.imwrite(str(path), img)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="tiny")
+    ap.add_argument("--size", default=None, help="HxW (default per config)")
+    ap.add_argument("--lengths", type=int, nargs="+", default=[50, 100, 200, 500, 1000])
+    ap.add_argument("--policies", nargs="+", default=["full", "segment"])
+    ap.add_argument("--top-k", type=int, default=47)
+    ap.add_argument("--anchor", type=int, default=1)
+    ap.add_argument("--chunk", type=int, default=10)
+    ap.add_argument("--capacity", type=int, default=None, help="history slots (default: max length, nothing evicted)")
+    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    ap.add_argument("--official", default=None, help="path of a RetrieveVGGT checkout (optional)")
+    ap.add_argument("--official-python", default=sys.executable, help="a Python with torch for the official code")
+    ap.add_argument("--official-length", type=int, default=200)
+    ap.add_argument("--out", default="runs/bench_speed")
+    args = ap.parse_args(argv)
+    import jax
+
+    import rvggt_jax
+
+    cfg = resolve_config(args.config)
+    h, w = (int(v) for v in args.size.lower().split("x")) if args.size else SIZES.get(args.config, (56, 70))
+    t_max = max(args.lengths)
+    frames = np.random.default_rng(0).uniform(0, 1, (t_max, h, w, 3)).astype(np.float32)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {"meta": {"config": args.config, "image_hw": [h, w], "lengths": args.lengths, "chunk": args.chunk,
+                        "dtype": args.dtype, "device": str(jax.devices()[0]), "cpus": os.cpu_count(),
+                        "jax": jax.__version__, "machine": os.uname().machine}, "ours": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_path = Path(tmp) / "config.json"
+        cfg_path.write_text(json.dumps(cfg.to_dict()))
+        if args.official:
+            weights = Path(tmp) / "weights.safetensors"
+            subprocess.run([args.official_python, str(REPO / "experiments" / "official_runner.py"), "init",
+                            "--checkout", args.official, "--config", str(cfg_path), "--weights", str(weights)],
+                           check=True, stderr=subprocess.DEVNULL)
+            _, params = rvggt_jax.load(weights, cfg)  # the official random weights, converted
+        else:
+            params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
+        for policy in args.policies:
+            per_chunk, outs, peak = run_ours(cfg, params, frames, policy, args.top_k, args.anchor, args.chunk,
+                                             args.capacity or t_max, args.dtype)
+            steady = latency_at(per_chunk, t_max)
+            lat = {str(t): 1e3 * latency_at(per_chunk, t) for t in args.lengths}
+            results["ours"][policy] = {
+                "latency_ms": lat, "fps": {t: 1e3 / v for t, v in lat.items()},
+                "first_chunk_s_incl_compile": per_chunk[0][1] * args.chunk,
+                "compile_s_estimate": per_chunk[0][1] * args.chunk - steady * args.chunk,
+                "device_peak_bytes": peak, "host_rss_mib": rss_mib(),
+                "flops_per_frame_at_max_T": estimate_flops(cfg, h, w, min(t_max - 1, args.top_k + args.anchor)
+                                                           if policy != "full" else t_max - 1),
+            }
+            print(f"ours {policy}: " + ", ".join(f"T={t}: {v:.2f} ms" for t, v in lat.items()), flush=True)
+            if args.official:
+                n = args.official_length
+                off = run_official(args, cfg_path, weights, frames[:n], policy, args.top_k, args.anchor, tmp)
+                secs = off["frame_seconds"]
+                med = float(np.median(secs[5:]))
+                ours_at = latency_at(per_chunk, n)
+                diff = {k: float(np.abs(outs[k][:n] - off[k].reshape(outs[k][:n].shape)).max()
+                                 / np.abs(off[k]).max()) for k in ("pose_enc", "depth", "world_points")}
+                results.setdefault("official", {})[policy] = {
+                    "latency_ms": {str(t): 1e3 * float(np.median(secs[max(5, int(0.9 * t)):t]))
+                                   for t in args.lengths if t <= n},
+                    "median_ms": 1e3 * med, "frames": n, "speedup_ours_vs_official": med / ours_at,
+                    "max_rel_output_diff": diff}
+                print(f"official {policy}: {1e3 * med:.2f} ms/frame at T<={n}; ours {1e3 * ours_at:.2f} ms "
+                      f"-> {med / ours_at:.1f}x; output diff {diff}", flush=True)
+    results["meta"]["max_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    plot(results, out / "latency.png")
+    print(f"wrote {out / 'results.json'} and {out / 'latency.png'}")
+
+
+if __name__ == "__main__":
+    main()
