@@ -12,6 +12,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.nn.aggregator import aggregate, write_slot
@@ -159,3 +160,48 @@ def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamO
             raise CapacityError(f"{t} frames do not fit: the state has {free} free of {state.capacity} slots "
                                 "(make a larger state, or stream with StreamOptions(bounded=True))")
     return _scan(params, state, frames, cfg, options)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "options"))
+def _scan_batch(params, states, frames, cfg, options):
+    return jax.vmap(lambda s, f: _scan.__wrapped__(params, s, f, cfg, options))(states, frames)
+
+
+def stream_batch(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
+                 states: StreamState | None = None, capacity: int | None = None, devices=None):
+    """B independent streams at once, sharded over the devices along the batch axis.
+
+    Each stream is exactly what `stream` computes for it alone (the batch axis is a
+    vmap; nothing mixes streams). The streams are split over a 1-D `jax.sharding.Mesh`
+    named "batch" of the largest number of the given devices that divides B; the
+    parameters are replicated.
+
+    Args:
+      frames: [B, T, H, W, 3] float in [0, 1].
+      states: a batched state (every leaf with a leading B axis), or None for new ones.
+      capacity: slots per new state (default T).
+      devices: devices to use (default all).
+    Returns:
+      (states, outputs) with a leading [B, T] on every output.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    frames = jnp.asarray(frames, jnp.float32)
+    if frames.ndim != 5 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must be [B, T, H, W, 3], got {tuple(frames.shape)}")
+    b, t, h, w, _ = frames.shape
+    if states is None:
+        one = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
+        states = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), one)
+    if not options.bounded:
+        free = int(jnp.min(jnp.sum(states.free, axis=-1)))
+        if t > free:
+            raise CapacityError(f"{t} frames do not fit: a state has only {free} free slots")
+    devices = list(devices if devices is not None else jax.devices())
+    n = max(d for d in range(1, len(devices) + 1) if b % d == 0)
+    mesh = Mesh(np.asarray(devices[:n]), ("batch",))
+    batched, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    frames = jax.device_put(frames, batched)
+    states = jax.device_put(states, batched)
+    params = jax.device_put(params, replicated)
+    return _scan_batch(params, states, frames, cfg, options)
