@@ -5,12 +5,15 @@
       --out runs/bench_speed_tiny
 
 For each policy (`full` = StreamVGGT, `segment` = RetrieveVGGT) one stream of max(lengths)
-frames runs through the jitted scan in chunks; the steady-state per-frame latency at T is
-the median over the chunks that end in (0.9 T, T] (compile time is reported apart). With
-`--official` the official PyTorch code (a checkout the user provides; never vendored)
-streams the same frames with the same weights (built by `experiments/official_runner.py`)
-and the ratio of median per-frame latencies is reported, plus the max relative output
-difference as a sanity check. Writes results.json and latency.png.
+frames runs through the jitted scan in chunks, once keeping every frame (capacity = max
+length) and once in bounded mode (`--bounded-capacity` slots); the steady-state per-frame
+latency at T is the median over the chunks that end in (0.9 T, T] (compile time is
+reported apart). With `--official` the official PyTorch code (a checkout the user
+provides; never vendored) streams the first `--official-length` frames with the same
+weights (built by `experiments/official_runner.py`), and ours streams them keeping every
+frame as it does; the ratio of median per-frame latencies over the last fifth of the
+frames is reported, plus the max relative output difference as a sanity check. Writes
+results.json and latency.png.
 
 Configs: `tiny` (the fixtures' tiny_config.json, 56x70 frames), `mid` (C 256, 8+8
 blocks, 112x154 frames), `full` (StreamVGGT, 392x518), or a JSON path.
@@ -72,7 +75,7 @@ def rss_mib():
     return float("nan")
 
 
-def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype):
+def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype, bounded=False):
     import jax
 
     import rvggt_jax
@@ -80,7 +83,7 @@ def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype)
     from rvggt_jax.state import init_state
 
     options = rvggt_jax.StreamOptions(dtype=dtype, retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor),
-                                      bounded=capacity < len(frames))
+                                      bounded=bounded)
     state = init_state(cfg, frames.shape[1:3], capacity, np.dtype(dtype))
     per_chunk, outs = [], []
     for start in range(0, len(frames) - len(frames) % chunk, chunk):
@@ -121,14 +124,15 @@ def plot(results, path):
     ymax = max(v for _, d in series for v in d.values()) * 1.15
     x0, y0, x1, y1 = 60, 360, 620, 30
     cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
-    colours = [(200, 60, 30), (30, 140, 30), (30, 30, 200), (160, 40, 160)]
+    colours = [(200, 60, 30), (30, 140, 30), (30, 30, 200), (160, 40, 160), (0, 150, 200), (120, 120, 0),
+               (90, 90, 90), (0, 90, 255)]
     for i, (name, d) in enumerate(series):
         pts = np.array([[x0 + (x1 - x0) * np.log(int(t) / xs[0] + 1e-9) / max(np.log(xs[-1] / xs[0]), 1e-9),
                          y0 - (y0 - y1) * v / ymax] for t, v in sorted(d.items(), key=lambda kv: int(kv[0]))], np.int32)
-        cv2.polylines(img, [pts], False, colours[i % 4], 2)
+        cv2.polylines(img, [pts], False, colours[i % len(colours)], 2)
         for p in pts:
-            cv2.circle(img, tuple(int(c) for c in p), 3, colours[i % 4], -1)
-        cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % 4], 1)
+            cv2.circle(img, tuple(int(c) for c in p), 3, colours[i % len(colours)], -1)
+        cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % len(colours)], 1)
     cv2.putText(img, f"ms per frame (0..{ymax:.1f}) vs frames streamed T (log, {xs[0]}..{xs[-1]})", (x0, 395),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     cv2.imwrite(str(path), img)
@@ -144,6 +148,8 @@ def main(argv=None):
     ap.add_argument("--anchor", type=int, default=1)
     ap.add_argument("--chunk", type=int, default=10)
     ap.add_argument("--capacity", type=int, default=None, help="history slots (default: max length, nothing evicted)")
+    ap.add_argument("--bounded-capacity", type=int, default=64,
+                    help="also run with this many slots in bounded mode (0 = skip)")
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--official", default=None, help="path of a RetrieveVGGT checkout (optional)")
     ap.add_argument("--official-python", default=sys.executable, help="a Python with torch for the official code")
@@ -175,34 +181,47 @@ def main(argv=None):
         else:
             params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
         for policy in args.policies:
-            per_chunk, outs, peak = run_ours(cfg, params, frames, policy, args.top_k, args.anchor, args.chunk,
-                                             args.capacity or t_max, args.dtype)
-            steady = latency_at(per_chunk, t_max)
-            lat = {str(t): 1e3 * latency_at(per_chunk, t) for t in args.lengths}
-            results["ours"][policy] = {
-                "latency_ms": lat, "fps": {t: 1e3 / v for t, v in lat.items()},
-                "first_chunk_s_incl_compile": per_chunk[0][1] * args.chunk,
-                "compile_s_estimate": per_chunk[0][1] * args.chunk - steady * args.chunk,
-                "device_peak_bytes": peak, "host_rss_mib": rss_mib(),
-                "flops_per_frame_at_max_T": estimate_flops(cfg, h, w, min(t_max - 1, args.top_k + args.anchor)
-                                                           if policy != "full" else t_max - 1),
-            }
-            print(f"ours {policy}: " + ", ".join(f"T={t}: {v:.2f} ms" for t, v in lat.items()), flush=True)
+            runs = {"kept": (args.capacity or t_max, False)}
+            if args.bounded_capacity:
+                runs["bounded"] = (args.bounded_capacity, True)
+            for mode, (capacity, bounded) in runs.items():
+                if policy == "full" and bounded and capacity < args.top_k + args.anchor:
+                    continue
+                per_chunk, outs, peak = run_ours(cfg, params, frames, policy, args.top_k, args.anchor, args.chunk,
+                                                 capacity, args.dtype, bounded)
+                steady = latency_at(per_chunk, t_max)
+                lat = {str(t): 1e3 * latency_at(per_chunk, t) for t in args.lengths}
+                history = min(capacity, t_max) - 1 if policy == "full" else min(t_max - 1, args.top_k + args.anchor)
+                results["ours"][f"{policy} ({mode}, capacity {capacity})"] = {
+                    "latency_ms": lat, "fps": {t: 1e3 / v for t, v in lat.items()},
+                    "latency_ratio_max_T_vs_100": (lat[str(t_max)] / lat["100"]) if "100" in lat else None,
+                    "first_chunk_s_incl_compile": per_chunk[0][1] * args.chunk,
+                    "compile_s_estimate": per_chunk[0][1] * args.chunk - steady * args.chunk,
+                    "device_peak_bytes": peak, "host_rss_mib": rss_mib(),
+                    "flops_per_frame_at_max_T": estimate_flops(cfg, h, w, history),
+                }
+                print(f"ours {policy} {mode} (capacity {capacity}): "
+                      + ", ".join(f"T={t}: {v:.2f} ms" for t, v in lat.items()), flush=True)
             if args.official:
                 n = args.official_length
+                # Same frames, same weights, and the same memory as the official code: every
+                # frame kept (capacity = n).
+                per_chunk, outs, _ = run_ours(cfg, params, frames[:n], policy, args.top_k, args.anchor, args.chunk,
+                                              n, args.dtype)
+                ours_ms = 1e3 * float(np.median([sec for _, sec in per_chunk[1:]][-max(1, n // (5 * args.chunk)):]))
                 off = run_official(args, cfg_path, weights, frames[:n], policy, args.top_k, args.anchor, tmp)
                 secs = off["frame_seconds"]
-                med = float(np.median(secs[5:]))
-                ours_at = latency_at(per_chunk, n)
-                diff = {k: float(np.abs(outs[k][:n] - off[k].reshape(outs[k][:n].shape)).max()
+                off_ms = 1e3 * float(np.median(secs[-max(5, n // 5):]))
+                diff = {k: float(np.abs(outs[k] - off[k].reshape(outs[k].shape)).max()
                                  / np.abs(off[k]).max()) for k in ("pose_enc", "depth", "world_points")}
                 results.setdefault("official", {})[policy] = {
                     "latency_ms": {str(t): 1e3 * float(np.median(secs[max(5, int(0.9 * t)):t]))
                                    for t in args.lengths if t <= n},
-                    "median_ms": 1e3 * med, "frames": n, "speedup_ours_vs_official": med / ours_at,
-                    "max_rel_output_diff": diff}
-                print(f"official {policy}: {1e3 * med:.2f} ms/frame at T<={n}; ours {1e3 * ours_at:.2f} ms "
-                      f"-> {med / ours_at:.1f}x; output diff {diff}", flush=True)
+                    "frames": n, "official_ms_last_fifth": off_ms, "ours_ms_last_fifth_capacity_n": ours_ms,
+                    "speedup_ours_vs_official": off_ms / ours_ms, "max_rel_output_diff": diff}
+                print(f"side by side, {policy}, last fifth of {n} frames: official {off_ms:.2f} ms/frame, "
+                      f"ours {ours_ms:.2f} ms/frame -> {off_ms / ours_ms:.1f}x; max rel output diff "
+                      + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()), flush=True)
     results["meta"]["max_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     (out / "results.json").write_text(json.dumps(results, indent=1))
     plot(results, out / "latency.png")

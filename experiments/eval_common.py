@@ -14,7 +14,9 @@ def parser(description, datasets, default_frames):
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--dataset", required=True, choices=datasets)
     ap.add_argument("--root", required=True, help="dataset root (see rvggt_jax/eval/datasets.py for the layout)")
-    ap.add_argument("--weights", required=True, help="converted or official checkpoint")
+    ap.add_argument("--weights", required=True,
+                    help="converted or official checkpoint, or 'random' (seeded random weights of --config, "
+                         "default the full-size model: a smoke run, no accuracy meaning)")
     ap.add_argument("--config", default=None, help="model config JSON (non-standard checkpoints only)")
     ap.add_argument("--frames", type=int, nargs="+", default=default_frames, help="sequence lengths to evaluate")
     ap.add_argument("--policy", nargs="+", default=["segment"], choices=POLICIES)
@@ -31,9 +33,15 @@ def parser(description, datasets, default_frames):
 
 
 def load_model(args):
+    import jax
+
     import rvggt_jax
 
     cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
+    if args.weights == "random":
+        cfg = cfg or rvggt_jax.ModelConfig.streamvggt()
+        print("random weights: the numbers below say the harness runs, nothing about accuracy", flush=True)
+        return cfg, rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
     return rvggt_jax.load(args.weights, cfg)
 
 
