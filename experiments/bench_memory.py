@@ -13,25 +13,18 @@ length). Writes results.json and memory.png (drawn with OpenCV).
 import argparse
 import json
 import os
-import resource
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-
-def rss_mib() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+from rvggt_jax.resources import device_memory, host_rss_mib, peak_host_rss_mib
 
 
-def device_mib() -> float:
-    stats = jax.devices()[0].memory_stats() or {}
-    return stats.get("bytes_in_use", float("nan")) / 2**20 if stats else float("nan")
+def _device_mib() -> float:
+    used, _ = device_memory()
+    return used / 2**20 if used is not None else float("nan")
 
 
 def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
@@ -47,7 +40,7 @@ def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
         state, out = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=state)
         jax.block_until_ready(out["depth"])
         done += chunk
-        rows.append({"frames": done, "rss_mib": rss_mib(), "device_mib": device_mib(),
+        rows.append({"frames": done, "rss_mib": host_rss_mib(), "device_mib": _device_mib(),
                      "state_bytes": state_bytes, "seconds": time.perf_counter() - t0})
     print(f"{name}: {done} frames, state {state_bytes / 2**20:.2f} MiB, RSS {rows[0]['rss_mib']:.0f} -> "
           f"{rows[-1]['rss_mib']:.0f} MiB, {rows[-1]['seconds']:.1f} s")
@@ -110,7 +103,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     meta = {"machine": os.uname().machine, "cpus": os.cpu_count(), "jax": jax.__version__,
             "backend": jax.default_backend(), "image": [h, w], "config": args.config or "rvggt_jax.testing.small_config",
-            "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "max_rss_mib": peak_host_rss_mib()}
     (out / "results.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     plot(results, out / "memory.png")
     print(f"wrote {out / 'results.json'} and {out / 'memory.png'}")

@@ -22,7 +22,6 @@ blocks, 112x154 frames), `full` (StreamVGGT, 392x518), or a JSON path.
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from rvggt_jax.resources import host_rss_mib, peak_host_rss_mib
 
 REPO = Path(__file__).resolve().parents[1]
 MID = dict(embed_dim=256, depth=8, num_heads=8, vit_dim=256, vit_depth=6, vit_heads=8, cam_trunk_depth=2,
@@ -65,14 +66,6 @@ def estimate_flops(cfg, h, w, history_frames):
     f += 2 * 2 * sum(oc * 2 * c * n for oc in cfg.dpt_out_channels)  # projections, both heads
     f += 2 * 2 * 9 * fo * fo * (n * 16) * 4  # fusion convs at up to 4x resolution, rough
     return float(f)
-
-
-def rss_mib():
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype, bounded=False):
@@ -197,7 +190,7 @@ def main(argv=None):
                     "latency_ratio_max_T_vs_100": (lat[str(t_max)] / lat["100"]) if "100" in lat else None,
                     "first_chunk_s_incl_compile": per_chunk[0][1] * args.chunk,
                     "compile_s_estimate": per_chunk[0][1] * args.chunk - steady * args.chunk,
-                    "device_peak_bytes": peak, "host_rss_mib": rss_mib(),
+                    "device_peak_bytes": peak, "host_rss_mib": host_rss_mib(),
                     "flops_per_frame_at_max_T": estimate_flops(cfg, h, w, history),
                 }
                 print(f"ours {policy} {mode} (capacity {capacity}): "
@@ -222,7 +215,7 @@ def main(argv=None):
                 print(f"side by side, {policy}, last fifth of {n} frames: official {off_ms:.2f} ms/frame, "
                       f"ours {ours_ms:.2f} ms/frame -> {off_ms / ours_ms:.1f}x; max rel output diff "
                       + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()), flush=True)
-    results["meta"]["max_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    results["meta"]["max_rss_mib"] = peak_host_rss_mib()
     (out / "results.json").write_text(json.dumps(results, indent=1))
     plot(results, out / "latency.png")
     print(f"wrote {out / 'results.json'} and {out / 'latency.png'}")

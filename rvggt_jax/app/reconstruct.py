@@ -8,7 +8,6 @@ grow with the input's length; results leave the device once per chunk.
 import dataclasses
 import json
 import platform
-import resource
 import sys
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 import rvggt_jax
 from rvggt_jax.app import UserError, exports
 from rvggt_jax.app.state_io import load_state, save_state
+from rvggt_jax.resources import device_memory, host_rss_mib, peak_host_rss_mib
 from rvggt_jax.state import init_state
 
 
@@ -38,22 +38,6 @@ class OutputSettings:
     depth_maps: bool = True
 
 
-def _rss_mib():
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def _device_stats():
-    stats = jax.devices()[0].memory_stats() or {}
-    return stats.get("bytes_in_use"), stats.get("peak_bytes_in_use")
-
-
 class Progress:
     """One status line on stderr: frames, frames/s, host and device memory."""
 
@@ -61,10 +45,10 @@ class Progress:
         self.stream, self.t0, self.tty = stream, time.perf_counter(), stream.isatty()
 
     def update(self, frames, steady_fps):
-        used, _ = _device_stats()
+        used, _ = device_memory()
         dev = f" | device {used / 2**20:.0f} MiB" if used is not None else ""
         fps = f"{steady_fps:.2f} frames/s" if steady_fps else "compiling..."
-        line = f"frames {frames} | {fps} | host {_rss_mib():.0f} MiB{dev}"
+        line = f"frames {frames} | {fps} | host {host_rss_mib():.0f} MiB{dev}"
         self.stream.write(("\r" + line + "   ") if self.tty else line + "\n")
         self.stream.flush()
 
@@ -162,7 +146,7 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
     if save_state_to is not None:
         save_state(save_state_to, state, {**expect, "image_hw": list(image_hw), "capacity": capacity,
                                           "kv_dtype": str(kv_dtype), "frames": int(state.num_frames)})
-    _, peak_dev = _device_stats()
+    _, peak_dev = device_memory()
     record.update({
         "interrupted": interrupted,
         "settings": settings_record or {},
@@ -170,7 +154,7 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
         "device": str(jax.devices()[0]),
         "timings": {"total_s": time.perf_counter() - t_start, "first_chunk_s_incl_compile": timings["first_chunk_s"],
                     "steady_frames_per_s": (timings["steady_frames"] / timings["steady_s"]) if timings["steady_s"] else None},
-        "peak_memory": {"host_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_memory": {"host_rss_mib": peak_host_rss_mib(),
                         "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None},
         "state_saved_to": str(save_state_to) if save_state_to else None,
     })
