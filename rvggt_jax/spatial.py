@@ -207,16 +207,21 @@ def thin_regions(cfg: SpatialConfig, cell, eligible, frame_ids, cap_ratio=None):
 
 
 def scheduled_compression(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, total, anchor):
-    """bool [C]: the official periodic compression's tombstones after `total` frames."""
-    due = cfg.pose_aware & (total >= cfg.compression_start) & (total % cfg.compression_interval == 0)
+    """bool [C]: the official periodic compression's tombstones after `total` frames.
+
+    The O(C^2) region grouping runs only on the frames where compression is due (a
+    `lax.cond`), not on every frame. Frames without a region (non-finite pose) are never
+    compressible (the official code cannot produce them).
+    """
+    if not cfg.pose_aware:
+        return jnp.zeros_like(live)
+    due = (total >= cfg.compression_start) & (total % cfg.compression_interval == 0)
     due &= jnp.sum(live) >= jnp.floor(total * cfg.min_kv_ratio).astype(jnp.int32)
     protect_start = jnp.maximum(anchor, total - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
-    # Frames without a region (non-finite pose) are never compressible, but they
-    # count toward the official minimum of 10 compressible frames... they cannot
-    # occur in the official code, so they are simply excluded here.
     enough = jnp.sum(eligible) >= cfg.min_compressible
-    return jnp.where(due & enough, thin_regions(cfg, mem.cell, eligible, frame_ids), False)
+    return jax.lax.cond(due & enough, lambda: thin_regions(cfg, mem.cell, eligible, frame_ids),
+                        lambda: jnp.zeros_like(live))
 
 
 def evict_for_space(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, anchor):
@@ -229,8 +234,8 @@ def evict_for_space(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, anc
     newest = jnp.max(jnp.where(live, frame_ids, -1))
     protect_start = jnp.maximum(anchor, newest + 1 - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
-    thinned = jnp.where(jnp.sum(eligible) >= cfg.min_compressible,
-                        thin_regions(cfg, mem.cell, eligible, frame_ids), False)
+    thinned = jax.lax.cond(jnp.sum(eligible) >= cfg.min_compressible,
+                           lambda: thin_regions(cfg, mem.cell, eligible, frame_ids), lambda: jnp.zeros_like(live))
     candidates = live & (frame_ids >= anchor)
     cell = jnp.where(mem.has_pose[:, None], mem.cell, NO_CELL)  # pose-less frames share one group
     same = jnp.all(cell[:, None, :] == cell[None, :, :], axis=-1) & candidates[:, None] & candidates[None, :]

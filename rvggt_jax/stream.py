@@ -59,9 +59,11 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
         raise ValueError(f"image {H}x{W} does not match the state's token count {state.image_tokens}")
     anchor = options.retrieval.anchor
     if options.bounded:
-        full = ~state.free.any()
-        room = evict_for_space(options.spatial, state.memory, state.live, state.frame_ids, anchor)
-        state = state.replace(tombstoned=state.tombstoned | (full & room))
+        # Make room only when every slot is live (the O(C^2) grouping is skipped otherwise).
+        room = jax.lax.cond(~state.free.any(),
+                            lambda: evict_for_space(options.spatial, state.memory, state.live, state.frame_ids, anchor),
+                            lambda: jnp.zeros_like(state.tombstoned))
+        state = state.replace(tombstoned=state.tombstoned | room)
     slot = _free_slot(state)
     live = state.live
 
