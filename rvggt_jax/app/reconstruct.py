@@ -94,6 +94,10 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
             image_hw = batch.shape[1:3]
         if state is None:
             state = init_state(cfg, image_hw, capacity, kv_dtype)
+            nbytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(state))
+            size = f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+            log(f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {kv_dtype.name}, "
+                f"{size} (set with --capacity)")
         t0 = time.perf_counter()
         state, out = rvggt_jax.stream(params, batch, cfg=cfg, options=options, state=state)
         out = jax.tree.map(np.asarray, out)  # one device-to-host transfer per chunk
