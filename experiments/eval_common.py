@@ -82,3 +82,34 @@ def markdown_table(title, row_names, lengths, columns, cell):
     sep = "|---|" + "---|" * len(lengths)
     rows = [f"| {r} | " + " | ".join(cell(r, n) for n in lengths) + " |" for r in row_names]
     return f"## {title}\n\n" + "\n".join([head, sep, *rows]) + "\n"
+
+
+def run_grid(args, sequences_for, keep, evaluate, summarize):
+    """Every policy x sequence length x sequence: stream, score, average.
+
+    Args:
+      sequences_for: n -> list of dataset sequences of at most n frames.
+      keep: model outputs the metric needs.
+      evaluate: (outputs, truth) -> (metrics dict, one-line summary), or None to skip.
+      summarize: list of per-sequence metric dicts -> the mean dict.
+    Returns:
+      {policy: {str(n): {"mean": ..., "sequences": {name: metrics}}}}
+    """
+    from rvggt_jax.eval.runner import stream_sequence
+
+    cfg, params = load_model(args)
+    results = {}
+    for policy in args.policy:
+        options = options_for(args, policy)
+        for n in args.frames:
+            per_seq = {}
+            for seq in sequences_for(n)[:args.max_sequences]:
+                out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=keep)
+                scored = evaluate(out, truth)
+                if scored is None:
+                    print(f"{policy} {n} {seq.name}: skipped", flush=True)
+                    continue
+                per_seq[seq.name], line = scored
+                print(f"{policy} {n} {seq.name}: {line}", flush=True)
+            results.setdefault(policy, {})[str(n)] = {"mean": summarize(list(per_seq.values())), "sequences": per_seq}
+    return results

@@ -13,7 +13,7 @@ import sys
 import cv2
 import numpy as np
 
-from experiments.eval_common import load_model, markdown_table, options_for, parser, write_results
+from experiments.eval_common import markdown_table, parser, run_grid, write_results
 
 MAX_DEPTH = {"bonn": 70.0, "sintel-depth": 70.0, "kitti": 80.0}
 
@@ -25,25 +25,19 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from rvggt_jax.eval import datasets
     from rvggt_jax.eval.depth_metrics import depth_metrics, pooled
-    from rvggt_jax.eval.runner import stream_sequence
 
-    cfg, params = load_model(args)
     loader = datasets.DATASETS[args.dataset][1]
     clip = 70.0 if args.dataset == "sintel-depth" else None
-    results = {}
-    for policy in args.policy:
-        options = options_for(args, policy)
-        for n in args.frames:
-            per_seq = {}
-            for seq in loader(args.root, max_frames=n, long_side=args.long_side)[:args.max_sequences]:
-                out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=("depth",))
-                gt = np.stack([t["depth"] for t in truth])
-                pred = np.stack([cv2.resize(d[..., 0], (gt.shape[2], gt.shape[1]), interpolation=cv2.INTER_CUBIC)
-                                 for d in out["depth"]])
-                per_seq[seq.name] = depth_metrics(pred, gt, MAX_DEPTH[args.dataset], args.align, clip)
-                print(f"{policy} {n} {seq.name}: AbsRel {per_seq[seq.name]['Abs Rel']:.4f} "
-                      f"d<1.25 {per_seq[seq.name]['δ < 1.25']:.4f}", flush=True)
-            results.setdefault(policy, {})[str(n)] = {"mean": pooled(list(per_seq.values())), "sequences": per_seq}
+
+    def evaluate(out, truth):
+        gt = np.stack([t["depth"] for t in truth])
+        pred = np.stack([cv2.resize(d[..., 0], (gt.shape[2], gt.shape[1]), interpolation=cv2.INTER_CUBIC)
+                         for d in out["depth"]])
+        m = depth_metrics(pred, gt, MAX_DEPTH[args.dataset], args.align, clip)
+        return m, f"AbsRel {m['Abs Rel']:.4f} d<1.25 {m['δ < 1.25']:.4f}"
+
+    results = run_grid(args, lambda n: loader(args.root, max_frames=n, long_side=args.long_side), ("depth",),
+                       evaluate, pooled)
     table = markdown_table(f"Video depth, {args.dataset}, {args.align} alignment (Abs Rel / δ<1.25)", list(results),
                            args.frames, ["Abs Rel", "δ<1.25"],
                            lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("Abs Rel", "δ < 1.25")))

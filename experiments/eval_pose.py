@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from experiments.eval_common import load_model, markdown_table, options_for, parser, write_results
+from experiments.eval_common import markdown_table, parser, run_grid, write_results
 
 
 def main(argv=None):
@@ -22,28 +22,19 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from rvggt_jax.eval import datasets
     from rvggt_jax.eval.pose_metrics import pose_metrics
-    from rvggt_jax.eval.runner import stream_sequence
 
-    cfg, params = load_model(args)
     loader = datasets.DATASETS[args.dataset][1]
-    results = {}
-    for policy in args.policy:
-        options = options_for(args, policy)
-        for n in args.frames:
-            per_seq = {}
-            for seq in loader(args.root, max_frames=n, width=args.width)[:args.max_sequences]:
-                out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=("pose_enc",))
-                try:
-                    m = pose_metrics(out["pose_enc"], np.stack([t["c2w"] for t in truth]), reading=args.reading)
-                except (ValueError, np.linalg.LinAlgError) as e:  # the official run skips these too
-                    print(f"{policy} {n} {seq.name}: skipped ({e})", flush=True)
-                    continue
-                per_seq[seq.name] = {k: m[k] for k in ("ate", "rpe_trans", "rpe_rot")}
-                print(f"{policy} {n} {seq.name}: ATE {m['ate']:.4f} RPE-t {m['rpe_trans']:.4f} "
-                      f"RPE-r {m['rpe_rot']:.3f}", flush=True)
-            mean = {k: float(np.mean([r[k] for r in per_seq.values()])) if per_seq else float("nan")
-                    for k in ("ate", "rpe_trans", "rpe_rot")}
-            results.setdefault(policy, {})[str(n)] = {"mean": mean, "sequences": per_seq}
+    keys = ("ate", "rpe_trans", "rpe_rot")
+
+    def evaluate(out, truth):
+        try:
+            m = pose_metrics(out["pose_enc"], np.stack([t["c2w"] for t in truth]), reading=args.reading)
+        except (ValueError, np.linalg.LinAlgError):  # degenerate trajectories: the official run skips them too
+            return None
+        return {k: m[k] for k in keys}, f"ATE {m['ate']:.4f} RPE-t {m['rpe_trans']:.4f} RPE-r {m['rpe_rot']:.3f}"
+
+    results = run_grid(args, lambda n: loader(args.root, max_frames=n, width=args.width), ("pose_enc",), evaluate,
+                       lambda rows: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys})
     table = markdown_table(f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)", list(results),
                            args.frames, ["ATE", "RPE-t", "RPE-r"],
                            lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("ate", "rpe_trans", "rpe_rot")))
