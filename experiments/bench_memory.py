@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from rvggt_jax.app.exports import atomic_write
 from rvggt_jax.resources import device_memory, host_rss_mib, peak_host_rss_mib
 
 
@@ -63,9 +64,7 @@ def plot(results, path):
         cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % 3], 1)
     cv2.putText(img, f"host RSS (MiB, 0..{ymax:.0f}) vs frames (0..{xmax})", (x0, 395),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    tmp = path.with_name(path.stem + ".partial.png")
-    cv2.imwrite(str(tmp), img)
-    os.replace(tmp, path)
+    atomic_write(path, cv2.imencode(".png", img)[1].tobytes())
 
 
 def main(argv=None):

@@ -2,7 +2,6 @@
 
 import argparse
 import json
-import os
 import platform
 import time
 from pathlib import Path
@@ -63,15 +62,15 @@ def options_for(args, policy):
 def write_results(args, results, table_md):
     import jax
 
+    from rvggt_jax.app.exports import atomic_write
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     record = {"args": {k: v for k, v in vars(args).items()}, "device": str(jax.devices()[0]),
               "jax": jax.__version__, "python": platform.python_version(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
               "results": results}
-    for name, text in (("results.json", json.dumps(record, indent=1)), ("results.md", table_md)):
-        tmp = out / (name + ".partial")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+    atomic_write(out / "results.json", json.dumps(record, indent=1))
+    atomic_write(out / "results.md", table_md)
     print(table_md)
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
 

@@ -32,11 +32,12 @@ over all compared values. Input errors: one line, exit 2.
 """
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from rvggt_jax.app.exports import atomic_write, npz_bytes
 
 TOLERANCE = 1e-4
 
@@ -46,12 +47,6 @@ def max_relative_error(ours, ref) -> float:
     if ours.shape != ref.shape:
         return float("inf")
     return float(np.max(np.abs(ours - ref)) / max(np.max(np.abs(ref)), 1e-30))
-
-
-def _save_npz_atomic(path: Path, arrays: dict):
-    tmp = path.with_name(path.name + ".partial.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
 
 
 def cmd_stream(args) -> int:
@@ -76,7 +71,7 @@ def cmd_stream(args) -> int:
                               capacity=args.capacity)
     arrays = {k: np.asarray(out[k]) for k in OUTPUT_NAMES}
     arrays["selected"] = np.asarray(out["selected"], np.int32)
-    _save_npz_atomic(Path(args.out), arrays)
+    atomic_write(Path(args.out), npz_bytes(arrays))
     print(f"wrote {args.out}: " + ", ".join(f"{k} {v.shape}" for k, v in arrays.items()))
     failed = 0
     for k in OUTPUT_NAMES:

@@ -1,6 +1,5 @@
 """A built-in default run: a procedurally rendered sequence through a tiny random model."""
 
-import time
 
 import numpy as np
 

@@ -15,7 +15,6 @@ A pose that is not finite joins no region and never touches the grid.
 
 import dataclasses
 import functools
-import math
 
 import flax.struct
 import jax

@@ -6,7 +6,6 @@ import os
 from pathlib import Path
 
 import jax
-import numpy as np
 import pytest
 
 jax.config.update("jax_platforms", "cpu")

@@ -118,6 +118,14 @@ def npy_bytes(array: np.ndarray) -> bytes:
     return bio.getvalue()
 
 
+def npz_bytes(arrays: dict) -> bytes:
+    import io
+
+    bio = io.BytesIO()
+    np.savez(bio, **arrays)
+    return bio.getvalue()
+
+
 def tum_lines(names, c2w: np.ndarray) -> str:
     """TUM trajectory: `timestamp tx ty tz qx qy qz qw` of camera-to-world poses."""
     lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = frame number)"]

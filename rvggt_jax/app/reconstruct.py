@@ -6,7 +6,6 @@ grow with the input's length; results leave the device once per chunk.
 """
 
 import dataclasses
-import json
 import platform
 import sys
 import time

@@ -6,7 +6,6 @@ stream options, the image size and capacity, which a resume must match.
 """
 
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -14,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.app import UserError
+from rvggt_jax.app.exports import atomic_write, npz_bytes
 from rvggt_jax.state import init_state
 
 FORMAT = "rvggt_jax-state-1"
@@ -29,10 +29,7 @@ def save_state(path: Path, state, meta: dict):
         a = np.asarray(leaf)
         arrays[name] = a.view(np.uint16) if a.dtype == jnp.bfloat16 else a
     arrays["__meta__"] = np.asarray(json.dumps({"format": FORMAT, **meta}))
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    atomic_write(Path(path), npz_bytes(arrays))
 
 
 def load_state(path: Path, cfg, expect: dict):
