@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rvggt_jax.app.exports import atomic_write
+from rvggt_jax.files import atomic_write
 from rvggt_jax.resources import device_memory, host_rss_mib, peak_host_rss_mib
 
 

@@ -62,7 +62,7 @@ def options_for(args, policy):
 def write_results(args, results, table_md):
     import jax
 
-    from rvggt_jax.app.exports import atomic_write
+    from rvggt_jax.files import atomic_write
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

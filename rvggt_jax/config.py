@@ -9,7 +9,7 @@ network is a Python int derived from it. Two sources: the full-size preset
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping, get_args
 
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.spatial import SpatialConfig
@@ -140,7 +140,8 @@ class ModelConfig:
         return d
 
 
-DTYPES = ("float32", "bfloat16")
+Dtype = Literal["float32", "bfloat16"]
+DTYPES: tuple[str, ...] = get_args(Dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,7 +162,7 @@ class StreamOptions:
         any length in constant memory.
     """
 
-    dtype: str = "float32"
+    dtype: Dtype = "float32"
     retrieval: RetrievalConfig = RetrievalConfig()
     spatial: SpatialConfig = SpatialConfig()
     bounded: bool = False

@@ -6,6 +6,7 @@ camera frame of frame 0.
 """
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def quat_to_mat(q):
@@ -43,3 +44,23 @@ def camera_to_world(w2c):
     rot_t = jnp.swapaxes(w2c[..., :3, :3], -1, -2)
     centre = -jnp.einsum("...ij,...j->...i", rot_t, w2c[..., :3, 3])
     return jnp.concatenate([rot_t, centre[..., None]], axis=-1)
+
+
+def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
+    """[3, 3] rotation -> unit quaternion (w, x, y, z), w >= 0."""
+    m = np.asarray(rot, np.float64)
+    t = np.trace(m)
+    if t > 0:
+        s = np.sqrt(t + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q) / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q

@@ -17,13 +17,16 @@ the compact list of candidates (tombstoned frames are skipped, not gaps).
 
 import dataclasses
 import functools
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-POLICIES = ("segment", "segment-paper", "topk", "window", "uniform", "random", "full")
-THRESHOLDS = {"mean": 0.0, "mean+0.3std": 0.3, "mean+0.6std": 0.6}
+Policy = Literal["segment", "segment-paper", "topk", "window", "uniform", "random", "full"]
+Threshold = Literal["mean", "mean+0.3std", "mean+0.6std"]
+POLICIES: tuple[str, ...] = get_args(Policy)
+THRESHOLDS = {"mean": 0.0, "mean+0.3std": 0.3, "mean+0.6std": 0.6}  # threshold = mean + w * std
 SEGMENT_MAX_RATIO = 0.35  # official KVRepository default, never overridden
 SEGMENT_MIN_GAP = 3  # merge segments whose start - previous end <= 3
 _BIG = np.int32(2**30)
@@ -41,10 +44,10 @@ class RetrievalConfig:
       seed: seed of the `random` policy.
     """
 
-    policy: str = "segment"
+    policy: Policy = "segment"
     top_k: int = 47
     anchor: int = 1
-    threshold: str = "mean+0.3std"
+    threshold: Threshold = "mean+0.3std"
     seed: int = 0
 
     def __post_init__(self):
@@ -223,7 +226,7 @@ def _paper_segment_sampling(cs, valid, n_valid, k, threshold_w):
     return jnp.where(exists[0] & (total > 0), chosen, _top_by_score(cs, valid, k))
 
 
-def select_mask(cfg: RetrievalConfig, scores, live, frame_ids, num_history):
+def select_mask(cfg: RetrievalConfig, scores, live, frame_ids, num_history) -> jax.Array:
     """bool [C]: the slots the current frame attends to.
 
     Args:
@@ -269,7 +272,7 @@ def select_mask(cfg: RetrievalConfig, scores, live, frame_ids, num_history):
     return jnp.where(num_history <= cfg.budget, live, anchors | picked)
 
 
-def select_slots(mask, frame_ids, size: int):
+def select_slots(mask, frame_ids, size: int) -> tuple[jax.Array, jax.Array]:
     """Fixed-size gather index of the selected slots, in ascending frame order.
 
     Returns (slots int32 [size], valid bool [size]); padding entries are masked.
@@ -279,7 +282,23 @@ def select_slots(mask, frame_ids, size: int):
     return slots, mask[slots]
 
 
-def relevance(query_desc, key_desc):
+def select_history(cfg: RetrievalConfig, scores, live, frame_ids, num_history) -> tuple[jax.Array, jax.Array]:
+    """The history one frame attends to, as a fixed-size gather index.
+
+    Args: as `select_mask` (scores float32 [C], live bool [C], frame_ids int32 [C],
+      num_history int32 []).
+    Returns:
+      (slots int32 [N], valid bool [N]) in ascending frame order, N = the budget (at
+      most C), or C for policy "full" (StreamVGGT: every live slot).
+    """
+    capacity = scores.shape[0]
+    if cfg.policy == "full":
+        return select_slots(live, frame_ids, capacity)
+    mask = select_mask(cfg, scores, live, frame_ids, num_history)
+    return select_slots(mask, frame_ids, min(cfg.budget, capacity))
+
+
+def relevance(query_desc, key_desc) -> jax.Array:
     """float32 [C]: head-averaged raw dot product of the query descriptor [H, Dh] with
     each slot's key descriptor [C, H, Dh] (no scaling, no softmax)."""
     return jnp.einsum("hd,chd->ch", query_desc, key_desc, precision=jax.lax.Precision.HIGHEST).mean(axis=1)

@@ -15,6 +15,7 @@ A pose that is not finite joins no region and never touches the grid.
 
 import dataclasses
 import functools
+from typing import Literal
 
 import flax.struct
 import jax
@@ -24,6 +25,7 @@ import numpy as np
 from rvggt_jax.pose import quat_to_mat
 
 NO_CELL = -(2**30)
+PoseReading = Literal["reference", "camera"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +42,7 @@ class SpatialConfig:
     """
 
     pose_aware: bool = False
-    pose_reading: str = "reference"
+    pose_reading: PoseReading = "reference"
     grid_k: int = 3
     dir_bins: int = 4
     warmup: int = 50

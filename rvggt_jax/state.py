@@ -1,14 +1,20 @@
-"""The stream state: a pytree of fixed-shape arrays carried from frame to frame.
+"""The stream state: a pytree of fixed-shape arrays carried from frame to frame, and the
+only functions that write it.
 
 Its shapes depend only on the model config, the image size and the slot capacity C
-chosen when it is made, never on how many frames have been streamed.
+chosen when it is made, never on how many frames have been streamed. Every per-slot
+write (K/V rows, camera cache, frame number, descriptor, pose record, tombstones)
+happens in `write_frame`; `make_room` is the bounded mode's eviction.
 """
 
 import flax.struct
+import jax
 import jax.numpy as jnp
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
-from rvggt_jax.spatial import SpatialMemory, init_memory
+from rvggt_jax.nn.history_attention import History
+from rvggt_jax.spatial import SpatialConfig, SpatialMemory, evict_for_space, init_memory, record_pose
+from rvggt_jax.spatial import scheduled_compression
 
 FREE = -1  # frame number of an empty slot
 
@@ -23,8 +29,6 @@ class StreamState:
         gathering slots yields the [H, Dh, N * P] operand of q @ k without a transpose.
       v: [L, H, C, P, Dh] cached values, kv dtype (a gather is [H, N * P, Dh]).
       frame_ids: int32 [C] frame number held by each slot, FREE (-1) if empty.
-      tombstoned: bool [C] slot's frame was dropped by the memory bound or compression:
-        never attended again, its metadata kept until the slot is reused.
       key_desc: float32 [C, H, Dh] layer-0 key descriptor of each slot (patch mean of the
         raw key, before k-norm and RoPE).
       cam_k: float32 [Lc, Hc, Dc, C, 4] camera-trunk keys: per block, slot and refinement
@@ -32,42 +36,87 @@ class StreamState:
       cam_v: float32 [Lc, Hc, C, 4, Dc] camera-trunk values.
       num_frames: int32 [] frames streamed so far (the next frame's number).
       overflowed: bool [] True once a frame found no free slot (its K/V were not cached).
+      tombstoned: bool [C] slot's frame was dropped by the memory bound or compression:
+        never attended again, its metadata kept until the slot is reused.
       memory: the pose-aware spatial memory of the slots (see `rvggt_jax.spatial`).
+      image_hw: (H, W) static: the frame size the state was made for (its RoPE grid).
     """
 
-    k: jnp.ndarray
-    v: jnp.ndarray
-    frame_ids: jnp.ndarray
-    key_desc: jnp.ndarray
-    cam_k: jnp.ndarray
-    cam_v: jnp.ndarray
-    num_frames: jnp.ndarray
-    overflowed: jnp.ndarray
-    tombstoned: jnp.ndarray
+    k: jax.Array
+    v: jax.Array
+    frame_ids: jax.Array
+    key_desc: jax.Array
+    cam_k: jax.Array
+    cam_v: jax.Array
+    num_frames: jax.Array
+    overflowed: jax.Array
+    tombstoned: jax.Array
     memory: SpatialMemory
+    image_hw: tuple[int, int] = flax.struct.field(pytree_node=False, default=(0, 0))
 
     @property
     def capacity(self) -> int:
-        return self.frame_ids.shape[0]
+        return self.frame_ids.shape[-1]
 
     @property
-    def stored(self):
+    def stored(self) -> jax.Array:
         """bool [C] slots that hold a frame's record (tombstoned included)."""
         return self.frame_ids != FREE
 
     @property
-    def live(self):
+    def live(self) -> jax.Array:
         """bool [C] slots whose frame can be attended."""
         return self.stored & ~self.tombstoned
 
     @property
-    def free(self):
+    def free(self) -> jax.Array:
         """bool [C] slots a new frame may take (empty or tombstoned)."""
         return ~self.live
 
     @property
     def image_tokens(self) -> int:
         return self.k.shape[-1]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(self))
+
+    def history(self, slots, valid) -> History:
+        """The aggregator's view of the selected slots (slots int32 [N], valid bool [N])."""
+        return History(k=self.k, v=self.v, slots=slots, valid=valid)
+
+    def camera_history(self, slot):
+        """The camera head's cache: keys [Lc, Hc, Dc, C*4], values [Lc, Hc, C*4, Dc] and the
+        mask [C*4] of every stored slot except `slot` (the one being written).
+
+        The official camera cache is never pruned: it sees every stored frame,
+        tombstoned ones included, until their slot is reused.
+        """
+        lc, hc, dc, c, it = self.cam_k.shape
+        keys = self.cam_k.reshape(lc, hc, dc, c * it)  # free reshapes: slot-major entries
+        values = self.cam_v.reshape(lc, hc, c * it, dc)
+        mask = jnp.repeat(self.stored & (jnp.arange(c) != slot), it)
+        return keys, values, mask
+
+
+@flax.struct.dataclass
+class FrameRecord:
+    """What one frame leaves in its slot.
+
+    Attributes:
+      k_rows: [L, H, Dh, P] keys of every global layer (kv layout).
+      v_rows: [L, H, P, Dh] values.
+      key_desc: float32 [H, Dh] layer-0 key descriptor.
+      cam_k, cam_v: float32 [Lc, 4, Hc, Dc] camera-trunk entries per block and iteration.
+      pose_enc: float32 [9] predicted pose (recorded in the spatial memory).
+    """
+
+    k_rows: jax.Array
+    v_rows: jax.Array
+    key_desc: jax.Array
+    cam_k: jax.Array
+    cam_v: jax.Array
+    pose_enc: jax.Array
 
 
 def init_state(cfg: ModelConfig, image_hw, capacity: int, kv_dtype=jnp.float32) -> StreamState:
@@ -89,4 +138,58 @@ def init_state(cfg: ModelConfig, image_hw, capacity: int, kv_dtype=jnp.float32) 
         overflowed=jnp.zeros((), bool),
         tombstoned=jnp.zeros((capacity,), bool),
         memory=init_memory(capacity),
+        image_hw=(int(image_hw[0]), int(image_hw[1])),
+    )
+
+
+def _write_slot(buf, slot, rows, axis):
+    """buf with `rows` written at index `slot` of `axis`, in place; a slot >= the axis
+    size writes nothing. rows has buf's shape without `axis`."""
+    c = buf.shape[axis]
+    ok = slot < c
+    slot = jnp.minimum(slot, c - 1)
+    old = jax.lax.dynamic_slice_in_dim(buf, slot, 1, axis=axis)
+    new = jnp.where(ok, jnp.expand_dims(rows.astype(buf.dtype), axis), old)
+    return jax.lax.dynamic_update_slice_in_dim(buf, new, slot, axis=axis)
+
+
+def next_slot(state: StreamState) -> jax.Array:
+    """int32 []: the first empty slot, else the tombstoned slot of the oldest frame,
+    else C (an out-of-range index that writes nothing)."""
+    empty = state.frame_ids == FREE
+    key = jnp.where(empty, -1, jnp.where(state.tombstoned, state.frame_ids, 2**30))
+    best = jnp.argmin(key)
+    return jnp.where(state.free.any(), best, state.capacity).astype(jnp.int32)
+
+
+def make_room(state: StreamState, spatial: SpatialConfig, anchor: int) -> StreamState:
+    """Bounded mode: when every slot is live, tombstone frames to free at least one
+    (region thinning, else the oldest non-anchor frame of the most populated region).
+    The O(C^2) grouping runs only when the memory is full (a `lax.cond`)."""
+    room = jax.lax.cond(~state.free.any(),
+                        lambda: evict_for_space(spatial, state.memory, state.live, state.frame_ids, anchor),
+                        lambda: jnp.zeros_like(state.tombstoned))
+    return state.replace(tombstoned=state.tombstoned | room)
+
+
+def write_frame(state: StreamState, slot, record: FrameRecord, spatial: SpatialConfig, anchor: int) -> StreamState:
+    """The state after the current frame: its record stored in `slot` (int32 []; C =
+    no free slot, nothing cached), its pose in the spatial memory, the periodic
+    compression's tombstones applied and the frame counter advanced."""
+    frame_ids = state.frame_ids.at[slot].set(state.num_frames, mode="drop")
+    tombstoned = state.tombstoned.at[slot].set(False, mode="drop")
+    memory = record_pose(state.memory, spatial, slot, record.pose_enc, frame_ids != FREE)
+    total = state.num_frames + 1
+    tombstoned |= scheduled_compression(spatial, memory, (frame_ids != FREE) & ~tombstoned, frame_ids, total, anchor)
+    return state.replace(
+        k=_write_slot(state.k, slot, record.k_rows, axis=3),  # k_rows [L, H, Dh, P]
+        v=_write_slot(state.v, slot, record.v_rows, axis=2),  # v_rows [L, H, P, Dh]
+        frame_ids=frame_ids,
+        tombstoned=tombstoned,
+        memory=memory,
+        key_desc=state.key_desc.at[slot].set(record.key_desc, mode="drop"),
+        cam_k=_write_slot(state.cam_k, slot, jnp.transpose(record.cam_k, (0, 2, 3, 1)), axis=3),  # [Lc, Hc, Dc, 4]
+        cam_v=_write_slot(state.cam_v, slot, jnp.transpose(record.cam_v, (0, 2, 1, 3)), axis=2),  # [Lc, Hc, 4, Dc]
+        num_frames=total,
+        overflowed=state.overflowed | (slot >= state.capacity),
     )

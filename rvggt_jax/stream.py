@@ -1,44 +1,74 @@
 """Streaming inference: a pure per-frame step and a whole-video `lax.scan`.
 
-`step(params, state, image) -> (state, outputs)` is the network for one frame: at
-global layer 0 the frame's query descriptor scores every cached slot, the retrieval
-policy picks a fixed-size set of history slots (all live slots for policy "full", i.e.
-StreamVGGT), every global layer attends to exactly those plus the frame itself, and the
-frame is then written into the next free slot. `stream` runs a [T, H, W, 3] video as
-one jitted scan whose carry is the state; nothing leaves the device inside it.
+`step(params, state, image) -> (state, FrameOutputs)` is the network for one frame,
+read top to bottom:
+  1. bounded mode: make room in a full memory (`state.make_room`);
+  2. patch embedding, frame block 0 and global block 0's projections, which give the
+     frame's retrieval descriptors (`aggregator.first_layer`);
+  3. retrieval: relevance of every cached slot, the policy's fixed-size choice of
+     history slots (`retrieval.select_history`; all live slots for "full", StreamVGGT);
+  4. the rest of the aggregator, every global layer attending to exactly those slots
+     plus the frame itself (`aggregator.finish`), then the camera and DPT heads;
+  5. the frame's record written into its slot (`state.write_frame`).
+`stream` runs a [T, H, W, 3] video as one jitted scan whose carry is the state; nothing
+leaves the device inside it.
 """
 
 import functools
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.config import ModelConfig, StreamOptions
-from rvggt_jax.nn.aggregator import aggregate, write_slot
+from rvggt_jax.nn import aggregator
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
-from rvggt_jax.retrieval import relevance, select_mask, select_slots
-from rvggt_jax.spatial import evict_for_space, record_pose, scheduled_compression
-from rvggt_jax.state import FREE, StreamState, init_state
+from rvggt_jax.retrieval import relevance, select_history
+from rvggt_jax.state import FREE, FrameRecord, StreamState, init_state, make_room, next_slot, write_frame
 
-OUTPUT_NAMES = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+@flax.struct.dataclass
+class FrameOutputs:
+    """What a frame produces (a leading [T] or [B, T] axis when stacked by a scan).
+
+    Attributes:
+      pose_enc: float32 [9] absT (3), quaternion xyzw (4), FoV h, w (2); see `rvggt_jax.pose`.
+      depth: float32 [H, W, 1]; depth_conf: float32 [H, W].
+      world_points: float32 [H, W, 3] in frame 0's camera; world_points_conf: float32 [H, W].
+      selected: int32 [N] history frame numbers attended, ascending, -1 padded (N = the
+        budget, or the capacity for policy "full").
+      selected_scores: float32 [N] their relevance, NaN where padded.
+    """
+
+    pose_enc: jax.Array
+    depth: jax.Array
+    depth_conf: jax.Array
+    world_points: jax.Array
+    world_points_conf: jax.Array
+    selected: jax.Array
+    selected_scores: jax.Array
+
+    def __getitem__(self, name: str) -> jax.Array:
+        """By-name access, for loops over `PREDICTIONS`."""
+        return getattr(self, name)
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        """Every field as a host array (one device-to-host transfer per field)."""
+        return {f: np.asarray(getattr(self, f)) for f in FIELDS}
+
+
+FIELDS = tuple(f.name for f in flax.struct.dataclasses.fields(FrameOutputs))
+PREDICTIONS = FIELDS[:5]  # the network's outputs, compared with the official code
 
 
 class CapacityError(ValueError):
     """The state has fewer free slots than frames to stream."""
 
 
-def _free_slot(state: StreamState):
-    """int32[]: the first empty slot, else the tombstoned slot of the oldest frame,
-    else C (an out-of-range index that writes nothing)."""
-    empty = state.frame_ids == FREE
-    key = jnp.where(empty, -1, jnp.where(state.tombstoned, state.frame_ids, 2**30))
-    best = jnp.argmin(key)
-    return jnp.where(state.free.any(), best, state.capacity).astype(jnp.int32)
-
-
-def step(params, state: StreamState, image, *, cfg: ModelConfig, options: StreamOptions = StreamOptions()):
+def step(params, state: StreamState, image, *, cfg: ModelConfig,
+         options: StreamOptions = StreamOptions()) -> tuple[StreamState, FrameOutputs]:
     """One frame.
 
     Args:
@@ -47,81 +77,35 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
       image: [H, W, 3] float in [0, 1], the size the state was made for.
       cfg, options: static configuration.
     Returns:
-      (new_state, outputs) with outputs pose_enc [9], depth [H, W, 1], depth_conf [H, W],
-      world_points [H, W, 3], world_points_conf [H, W], and the retrieval record
-      selected int32 [N] (history frame numbers attended, ascending, -1 padded; N =
-      budget, or the capacity for policy "full") and selected_scores float32 [N]
-      (their relevance, NaN where padded).
+      (new_state, outputs).
     """
     dtype = jnp.dtype(options.dtype)
     H, W, _ = image.shape
-    if cfg.tokens_per_frame(H, W) != state.image_tokens:
-        raise ValueError(f"image {H}x{W} does not match the state's token count {state.image_tokens}")
+    if (H, W) != tuple(state.image_hw):
+        raise ValueError(f"image {H}x{W} does not match the state's frame size "
+                         f"{state.image_hw[0]}x{state.image_hw[1]}")
     anchor = options.retrieval.anchor
     if options.bounded:
-        # Make room only when every slot is live (the O(C^2) grouping is skipped otherwise).
-        room = jax.lax.cond(~state.free.any(),
-                            lambda: evict_for_space(options.spatial, state.memory, state.live, state.frame_ids, anchor),
-                            lambda: jnp.zeros_like(state.tombstoned))
-        state = state.replace(tombstoned=state.tombstoned | room)
-    slot = _free_slot(state)
-    live = state.live
+        state = make_room(state, options.spatial, anchor)
+    slot = next_slot(state)
 
-    retrieval = options.retrieval
+    first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=state.num_frames == 0, dtype=dtype)
+    scores = relevance(first.query_desc, state.key_desc)  # [C]
+    slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
+    agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype)
 
-    def select_history(query_desc):
-        scores = relevance(query_desc, state.key_desc)  # [C]
-        if retrieval.policy == "full":
-            slots, valid = select_slots(live, state.frame_ids, state.capacity)
-        else:
-            mask = select_mask(retrieval, scores, live, state.frame_ids, state.num_frames)
-            slots, valid = select_slots(mask, state.frame_ids, min(retrieval.budget, state.capacity))
-        record = (jnp.where(valid, state.frame_ids[slots], FREE), jnp.where(valid, scores[slots], jnp.nan))
-        return slots, valid, record
+    pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))
+    depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg.dpt_tokens, (H, W)))
+    points, points_conf = point_outputs(dpt_head(params["point_head"], cfg, agg.dpt_tokens, (H, W)))
 
-    agg = aggregate(
-        params["aggregator"], cfg, image, state.k, state.v,
-        is_first=state.num_frames == 0, write_slot_index=slot,
-        select_history=select_history, dtype=dtype,
+    record = FrameRecord(k_rows=agg.k_rows, v_rows=agg.v_rows, key_desc=first.key_desc, cam_k=cam_k, cam_v=cam_v,
+                         pose_enc=pose_enc)
+    new_state = write_frame(state, slot, record, options.spatial, anchor)
+    outputs = FrameOutputs(
+        pose_enc=pose_enc, depth=depth, depth_conf=depth_conf, world_points=points, world_points_conf=points_conf,
+        selected=jnp.where(valid, state.frame_ids[slots], FREE),
+        selected_scores=jnp.where(valid, scores[slots], jnp.nan),
     )
-    lc, hc, dc, c, it = state.cam_k.shape
-    cam_hist_k = state.cam_k.reshape(lc, hc, dc, c * it)  # free reshapes: slot-major entries
-    cam_hist_v = state.cam_v.reshape(lc, hc, c * it, dc)
-    # The official camera cache is never pruned: it sees every stored frame, tombstoned
-    # ones included, until their slot is reused.
-    cam_mask = jnp.repeat(state.stored & (jnp.arange(state.capacity) != slot), it)
-    pose_enc, cam_k_new, cam_v_new = camera_head(
-        params["camera_head"], cfg, agg["last_tokens"][0], cam_hist_k, cam_hist_v, cam_mask)
-    depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg["dpt_tokens"], (H, W)))
-    points, points_conf = point_outputs(dpt_head(params["point_head"], cfg, agg["dpt_tokens"], (H, W)))
-
-    frame_ids = state.frame_ids.at[slot].set(state.num_frames, mode="drop")
-    tombstoned = state.tombstoned.at[slot].set(False, mode="drop")
-    memory = record_pose(state.memory, options.spatial, slot, pose_enc, frame_ids != FREE)
-    total = state.num_frames + 1
-    tombstoned |= scheduled_compression(options.spatial, memory, (frame_ids != FREE) & ~tombstoned,
-                                        frame_ids, total, anchor)
-    new_state = state.replace(
-        k=agg["kv_k"],
-        v=agg["kv_v"],
-        frame_ids=frame_ids,
-        tombstoned=tombstoned,
-        memory=memory,
-        key_desc=state.key_desc.at[slot].set(agg["key_desc"], mode="drop"),
-        cam_k=write_slot(state.cam_k, slot, jnp.transpose(cam_k_new, (0, 2, 3, 1)), axis=3),  # [Lc, Hc, Dc, 4]
-        cam_v=write_slot(state.cam_v, slot, jnp.transpose(cam_v_new, (0, 2, 1, 3)), axis=2),  # [Lc, Hc, 4, Dc]
-        num_frames=total,
-        overflowed=state.overflowed | (slot >= state.capacity),
-    )
-    outputs = {
-        "pose_enc": pose_enc,
-        "depth": depth,
-        "depth_conf": depth_conf,
-        "world_points": points,
-        "world_points_conf": points_conf,
-        "selected": agg["selection"][0],
-        "selected_scores": agg["selection"][1],
-    }
     return new_state, outputs
 
 
@@ -133,8 +117,19 @@ def _scan(params, state, frames, cfg, options):
     return jax.lax.scan(body, state, frames)
 
 
+def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> None:
+    """Raises CapacityError if an unbounded stream of `num_frames` more frames would not
+    fit the state's free slots (one host read, before the scan)."""
+    if options.bounded:
+        return
+    free = int(jnp.min(jnp.sum(state.free, axis=-1)))
+    if num_frames > free:
+        raise CapacityError(f"{num_frames} frames do not fit: the state has {free} free of {state.capacity} slots "
+                            "(make a larger state, or stream with StreamOptions(bounded=True))")
+
+
 def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
-           state: StreamState | None = None, capacity: int | None = None):
+           state: StreamState | None = None, capacity: int | None = None) -> tuple[StreamState, FrameOutputs]:
     """Streams a whole video through one jitted `lax.scan`.
 
     Args:
@@ -154,13 +149,8 @@ def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamO
         raise ValueError(f"frames must be [T, H, W, 3], got {tuple(frames.shape)}")
     t, h, w, _ = frames.shape
     if state is None:
-        kv_dtype = jnp.dtype(options.dtype)
-        state = init_state(cfg, (h, w), capacity if capacity is not None else t, kv_dtype)
-    if not options.bounded:
-        free = int(jnp.sum(state.free))  # one host read, before the scan
-        if t > free:
-            raise CapacityError(f"{t} frames do not fit: the state has {free} free of {state.capacity} slots "
-                                "(make a larger state, or stream with StreamOptions(bounded=True))")
+        state = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
+    check_fits(state, t, options)
     return _scan(params, state, frames, cfg, options)
 
 
@@ -170,7 +160,8 @@ def _scan_batch(params, states, frames, cfg, options):
 
 
 def stream_batch(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
-                 states: StreamState | None = None, capacity: int | None = None, devices=None):
+                 states: StreamState | None = None, capacity: int | None = None,
+                 devices=None) -> tuple[StreamState, FrameOutputs]:
     """B independent streams at once, sharded over the devices along the batch axis.
 
     Each stream is exactly what `stream` computes for it alone (the batch axis is a
@@ -195,10 +186,7 @@ def stream_batch(params, frames, *, cfg: ModelConfig, options: StreamOptions = S
     if states is None:
         one = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
         states = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), one)
-    if not options.bounded:
-        free = int(jnp.min(jnp.sum(states.free, axis=-1)))
-        if t > free:
-            raise CapacityError(f"{t} frames do not fit: a state has only {free} free slots")
+    check_fits(states, t, options)
     devices = list(devices if devices is not None else jax.devices())
     n = max(d for d in range(1, len(devices) + 1) if b % d == 0)
     mesh = Mesh(np.asarray(devices[:n]), ("batch",))

@@ -8,7 +8,7 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.config import ModelConfig
-from rvggt_jax.stream import OUTPUT_NAMES
+from rvggt_jax.stream import FIELDS, PREDICTIONS
 from rvggt_jax.state import init_state
 from rvggt_jax.testing import random_frames
 
@@ -21,8 +21,8 @@ def test_jit_equals_eager(small_model):
     with jax.disable_jit():
         for t in range(3):
             state, out = rvggt_jax.step(params, state, jnp.asarray(frames[t]), cfg=cfg)
-            for k, v in out.items():
-                np.testing.assert_allclose(np.asarray(v), np.asarray(jitted[k][t]), rtol=1e-5, atol=1e-5)
+            for k in FIELDS:
+                np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][t]), rtol=1e-5, atol=1e-5)
 
 
 def test_changing_one_patch_changes_other_tokens(small_model):
@@ -46,7 +46,7 @@ def test_frame_outputs_do_not_depend_on_later_frames(small_model):
     frames2[3] = random_frames(1, 28, 28, seed=9)[0]
     frames2[2] = frames2[2][::-1]
     _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
-    for k in OUTPUT_NAMES:
+    for k in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(a[k][:2]), np.asarray(b[k][:2]))
         assert not np.allclose(a[k][2:], b[k][2:])
     # ...and earlier frames do matter to later ones (history is attended).
@@ -75,7 +75,7 @@ def test_streaming_in_two_calls_equals_one(small_model):
     state = init_state(cfg, (28, 28), 4)
     state, a = rvggt_jax.stream(params, frames[:2], cfg=cfg, state=state)
     state, b = rvggt_jax.stream(params, frames[2:], cfg=cfg, state=state)
-    for k in whole:
+    for k in FIELDS:
         np.testing.assert_allclose(np.concatenate([a[k], b[k]]), whole[k], rtol=1e-6, atol=1e-6)
 
 
@@ -97,7 +97,7 @@ def test_bfloat16_option_runs_close_to_float32(small_model):
     _, f32 = rvggt_jax.stream(params, frames, cfg=cfg)
     state, bf16 = rvggt_jax.stream(params, frames, cfg=cfg, options=rvggt_jax.StreamOptions(dtype="bfloat16"))
     assert state.k.dtype == jnp.bfloat16
-    for k in OUTPUT_NAMES:
+    for k in PREDICTIONS:
         err = np.abs(np.asarray(bf16[k]) - np.asarray(f32[k])).max() / np.abs(np.asarray(f32[k])).max()
         assert 0 < err < 5e-2, (k, err)
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments.parity import check_metrics
+from rvggt_jax.parity import check_metrics
 from rvggt_jax.eval.depth_metrics import depth_metrics, pooled
 from rvggt_jax.eval.pose_metrics import pose_metrics, trajectory_metrics, tum_rows, umeyama_sim3
 from rvggt_jax.eval.recon_metrics import icp_point_to_point, lower_nanmedian, reconstruction_metrics
@@ -25,7 +25,7 @@ def test_official_metric_values(reference_dir):
 
 
 def test_metrics_command(reference_dir, capsys):
-    from experiments.parity import main
+    from rvggt_jax.parity import main
 
     rc = main(["metrics", "--inputs", str(reference_dir / "metrics_inputs.npz"),
                "--expected", str(reference_dir / "metrics_expected.json")])

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import rvggt_jax
-from experiments.parity import max_relative_error
-from rvggt_jax.stream import OUTPUT_NAMES
+from rvggt_jax.parity import max_relative_error
+from rvggt_jax.stream import PREDICTIONS
 from weights_convert.convert import convert_file
 
 TOL = 1e-4
@@ -16,7 +16,7 @@ def _check(params, cfg, ref_path):
     ref = np.load(ref_path)
     frames = ref["frames"].transpose(0, 2, 3, 1)
     _, out = rvggt_jax.stream(params, frames, cfg=cfg)
-    for name in OUTPUT_NAMES:
+    for name in PREDICTIONS:
         err = max_relative_error(out[name], ref[name])
         assert err < TOL, f"{name}: max rel err {err:.3e}"
 
@@ -38,7 +38,7 @@ def test_converted_file_round_trip(reference_dir, tiny_cfg, tmp_path):
 
 
 def test_parity_command(reference_dir, tmp_path):
-    from experiments.parity import main
+    from rvggt_jax.parity import main
 
     out = tmp_path / "out.npz"
     rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.pth"),
@@ -46,13 +46,13 @@ def test_parity_command(reference_dir, tmp_path):
                "--frames", str(reference_dir / "tiny_stream_full.npz"), "--out", str(out)])
     assert rc == 0
     got = np.load(out)
-    assert set(got.files) == set(OUTPUT_NAMES) | {"selected"}
+    assert set(got.files) == set(PREDICTIONS) | {"selected"}
     assert got["depth"].shape == (8, 56, 70, 1)
 
 
 def test_parity_command_fails_on_mismatch(reference_dir, tmp_path):
     """The command must exit non-zero when the outputs do not match."""
-    from experiments.parity import main
+    from rvggt_jax.parity import main
 
     ref = dict(np.load(reference_dir / "tiny_stream_full.npz"))
     ref["depth"] = ref["depth"] * 1.01

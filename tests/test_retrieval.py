@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import rvggt_jax
-from experiments.parity import max_relative_error, run_selection_cases
+from rvggt_jax.parity import max_relative_error, run_selection_cases
 from rvggt_jax.retrieval import RetrievalConfig, select_mask
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import OUTPUT_NAMES, _scan
+from rvggt_jax.stream import PREDICTIONS, _scan
 from rvggt_jax.testing import random_frames
 
 RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1, threshold="mean+0.3std")
@@ -27,14 +27,14 @@ def test_official_selection_cases_exact(reference_dir):
 
 
 def test_selection_command(reference_dir, capsys):
-    from experiments.parity import main
+    from rvggt_jax.parity import main
 
     assert main(["selection", "--cases", str(reference_dir / "selection_cases.jsonl")]) == 0
     assert "586 passed, 0 failed" in capsys.readouterr().out
 
 
 def test_selection_command_fails_on_wrong_answer(reference_dir, tmp_path, capsys):
-    from experiments.parity import main
+    from rvggt_jax.parity import main
 
     case = json.loads((reference_dir / "selection_cases.jsonl").read_text().splitlines()[0])
     case["selected"] = case["selected"][:-1]
@@ -49,7 +49,7 @@ def test_retrieval_stream_matches_official(reference_dir, tiny_cfg, tiny_params)
     record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
     options = rvggt_jax.StreamOptions(retrieval=RETRIEVE)
     state, out = rvggt_jax.stream(tiny_params, ref["frames"].transpose(0, 2, 3, 1), cfg=tiny_cfg, options=options)
-    for name in OUTPUT_NAMES:
+    for name in PREDICTIONS:
         assert max_relative_error(out[name], ref[name]) < 1e-4, name
     assert max_relative_error(state.key_desc, ref["key_descriptors"]) < 1e-4
     selected = np.asarray(out["selected"])
@@ -60,7 +60,7 @@ def test_retrieval_stream_matches_official(reference_dir, tiny_cfg, tiny_params)
 
 
 def test_parity_stream_command_writes_selected(reference_dir, tmp_path):
-    from experiments.parity import main
+    from rvggt_jax.parity import main
 
     out = tmp_path / "o.npz"
     rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.pth"),
@@ -110,7 +110,7 @@ def test_masked_slots_contribute_nothing(small_model):
     _, clean = rvggt_jax.stream(params, frames, cfg=cfg, state=state)
     noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
     _, out = rvggt_jax.stream(params, frames, cfg=cfg, state=noisy)
-    for k in OUTPUT_NAMES:
+    for k in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(clean[k]))
 
 
@@ -123,7 +123,7 @@ def test_budget_reached_only_after_history_exceeds_it(small_model):
     _, seg = rvggt_jax.stream(params, frames, cfg=cfg, options=seg_opts)
     # Frames 0..4 have at most anchor + top_k = 4 history frames: the same as full (up
     # to summation order: the gather widths differ).
-    for k in OUTPUT_NAMES:
+    for k in PREDICTIONS:
         assert max_relative_error(seg[k][:5], full[k][:5]) < 1e-5, k
         assert not np.allclose(np.asarray(seg[k][5:]), np.asarray(full[k][5:]))
     sel = np.asarray(seg["selected"])

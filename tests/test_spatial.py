@@ -5,7 +5,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.parity import check_spatial_trace, main
+from rvggt_jax.parity import check_spatial_trace, main
 from rvggt_jax.spatial import NO_CELL, SpatialConfig, init_memory, read_pose, record_pose
 
 

@@ -1,54 +1,16 @@
 """Output files of `rvggt reconstruct`. Every file is written atomically (a temporary
 name, then a rename), so an interrupted run never leaves a corrupt file."""
 
-import json
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from rvggt_jax.files import atomic_write, npy_bytes, npz_bytes, write_json  # noqa: F401  (re-exported)
+from rvggt_jax.pose import rotation_to_quaternion_wxyz
+
 DEPTH_PNG_SCALE = 1000.0  # depth PNG value = round(depth * 1000), clipped to 65535
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
-def atomic_write(path: Path, data: bytes | str):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the usual file mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_json(path: Path, obj):
-    atomic_write(path, json.dumps(obj, indent=1))
-
-
-def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
-    """[3, 3] rotation -> unit quaternion (w, x, y, z), w >= 0."""
-    m = np.asarray(rot, np.float64)
-    t = np.trace(m)
-    if t > 0:
-        s = np.sqrt(t + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q) / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 def ply_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
@@ -108,22 +70,6 @@ def depth_png_bytes(depth: np.ndarray) -> bytes:
     if not ok:
         raise OSError("PNG encoding failed")
     return buf.tobytes()
-
-
-def npy_bytes(array: np.ndarray) -> bytes:
-    import io
-
-    bio = io.BytesIO()
-    np.save(bio, array)
-    return bio.getvalue()
-
-
-def npz_bytes(arrays: dict) -> bytes:
-    import io
-
-    bio = io.BytesIO()
-    np.savez(bio, **arrays)
-    return bio.getvalue()
 
 
 def tum_lines(names, c2w: np.ndarray) -> str:

@@ -1,8 +1,7 @@
 """Lazy frame sources (video file, image folder, glob) with the official preprocessing.
 
-Official "crop" mode (`utils/load_fn.py`): width 518, height round(h * 518 / w / 14) * 14
-with PIL bicubic, then a centre crop of the height to 518 if taller. Frames are decoded
-one at a time, so the length of the input never costs memory.
+Frames are decoded one at a time, so the length of the input never costs memory, and
+preprocessed as the official code does (`rvggt_jax.preprocess`).
 """
 
 import glob as globlib
@@ -22,32 +21,9 @@ import numpy as np
 from PIL import Image  # noqa: E402
 
 from rvggt_jax.app import UserError
+from rvggt_jax.preprocess import TARGET_WIDTH, preprocess
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
-TARGET_WIDTH = 518
-PATCH = 14
-
-
-def target_size(height: int, width: int, target: int = TARGET_WIDTH) -> tuple[int, int]:
-    """(H, W) after the official crop-mode resize + crop."""
-    new_h = round(height * (target / width) / PATCH) * PATCH
-    return min(new_h, target), target
-
-
-def preprocess(rgb: np.ndarray, target: int = TARGET_WIDTH) -> np.ndarray:
-    """uint8 [h, w, 3] RGB -> float32 [H, W, 3] in [0, 1] (official crop mode)."""
-    h, w = rgb.shape[:2]
-    new_h = round(h * (target / w) / PATCH) * PATCH
-    if new_h < PATCH:
-        raise UserError(f"frame of {w}x{h} is too flat for a {target}-wide model input")
-    img = Image.fromarray(rgb).resize((target, new_h), Image.Resampling.BICUBIC)
-    out = np.asarray(img, np.float32) / 255.0
-    if new_h > target:
-        start = (new_h - target) // 2
-        out = out[start:start + target]
-    return out
-
-
 def _read_image(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as img:
@@ -160,7 +136,10 @@ class FrameSource:
                 return
             if rgb is None:
                 rgb = _read_image(self.files[src_i])
-            image = self._conform(preprocess(rgb, self.width), name)
+            try:
+                image = self._conform(preprocess(rgb, self.width), name)
+            except ValueError as e:
+                raise UserError(f"{name}: {e}") from None
             yield Frame(n, src_i, name, image)
             n += 1
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.app import UserError
-from rvggt_jax.app.exports import atomic_write, npz_bytes
+from rvggt_jax.files import atomic_write, npz_bytes
 from rvggt_jax.state import init_state
 
 FORMAT = "rvggt_jax-state-1"

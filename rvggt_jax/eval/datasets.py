@@ -332,7 +332,7 @@ def sintel_depth(root, max_frames=None, long_side=518):
 
 
 def _crop_mode(rgb, width=518):
-    from rvggt_jax.app.frames import preprocess
+    from rvggt_jax.preprocess import preprocess
 
     return preprocess(rgb, width)
 

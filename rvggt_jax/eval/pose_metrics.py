@@ -12,7 +12,7 @@ inverts them first.
 
 import numpy as np
 
-from rvggt_jax.app.exports import rotation_to_quaternion_wxyz
+from rvggt_jax.pose import rotation_to_quaternion_wxyz
 
 
 def quat_wxyz_to_matrix(q):

@@ -79,7 +79,7 @@ def write_bonn(root, n=4, seq="balloon2"):
 
 def write_tum(root, n=6, seq="rgbd_dataset_freiburg3_synth"):
     """root/<seq>/{rgb.txt, groundtruth.txt, rgb/*.png} (raw TUM layout)."""
-    from rvggt_jax.app.exports import rotation_to_quaternion_wxyz
+    from rvggt_jax.pose import rotation_to_quaternion_wxyz
 
     folder = Path(root) / seq
     (folder / "rgb").mkdir(parents=True, exist_ok=True)

@@ -3,10 +3,13 @@
 x <- x + ls1 * proj(Attn(LN1(x)));  x <- x + ls2 * fc2(GELU(fc1(LN2(x)))).
 Aggregator blocks add per-head q/k LayerNorm (eps 1e-5) and 2D RoPE after it.
 
-The block is split in two phases so that a caller can look at the projections (the
-retrieval descriptors) before deciding which history the attention sees.
+The block is split in phases so that a caller can look at the projections (the
+retrieval descriptors) and choose how the attention itself is computed (the global
+blocks' history attention) before the block finishes.
 """
 
+import flax.struct
+import jax
 import jax.numpy as jnp
 
 from rvggt_jax.nn import layers
@@ -15,7 +18,26 @@ from rvggt_jax.nn.rope import apply_rope
 QK_NORM_EPS = 1e-5
 
 
-def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None):
+@flax.struct.dataclass
+class AttentionInputs:
+    """The projections of a block's tokens, every field [T, H, Dh] float32.
+
+    Attributes:
+      q, k: final queries and keys (q/k-normed and rotated).
+      v: values.
+      q_normed: queries after q-norm, before RoPE (the retrieval query descriptor's source).
+      k_raw: keys straight from the qkv projection, before k-norm and RoPE (what the
+        official code caches and describes frames by).
+    """
+
+    q: jax.Array
+    k: jax.Array
+    v: jax.Array
+    q_normed: jax.Array
+    k_raw: jax.Array
+
+
+def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None) -> AttentionInputs:
     """Phase 1: LN1 and the q/k/v projections of the current tokens.
 
     Args:
@@ -25,10 +47,6 @@ def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None):
       ln_eps: eps of norm1/norm2 (1e-6 in DINOv2, 1e-5 elsewhere).
       dtype: matmul dtype.
       rope: optional (cos, sin) tables [T, Dh] applied to q and k after q/k-norm.
-    Returns:
-      dict of [T, H, Dh] arrays: "q" and "k" (final: normed and rotated), "v",
-      "q_normed" (after q-norm, before RoPE) and "k_raw" (qkv output, before k-norm
-      and RoPE: what the official code caches and describes frames by).
     """
     h = layers.layer_norm(x, p["norm1"], ln_eps)
     q, k_raw, v = layers.qkv_heads(h, p["attn"], num_heads, dtype)
@@ -41,32 +59,37 @@ def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None):
     if rope is not None:
         q = apply_rope(q, *rope)
         k = apply_rope(k, *rope)
-    return {"q": q, "k": k, "v": v, "q_normed": q_normed, "k_raw": k_raw}
+    return AttentionInputs(q=q, k=k, v=v, q_normed=q_normed, k_raw=k_raw)
 
 
-def attention_output(x, p, qkv, *, ln_eps, dtype=jnp.float32, history=()):
-    """Phase 2: attention over (history ++ own tokens), projection, residuals and MLP.
+def attention_output(x, p, attended, *, ln_eps, dtype=jnp.float32):
+    """Phase 2: projection of the attended values, residuals and MLP.
 
     Args:
       x: [T, D] the block input.
       p: block params.
-      qkv: the dict from `attention_inputs`.
+      attended: [T, H, Dh] the attention result for the block's queries.
       ln_eps: eps of norm2.
       dtype: matmul dtype.
-      history: sequence of cached parts (keys [H, Dh, K] in final form, values
-        [H, K, Dh], mask [K] bool) the current tokens attend to besides themselves; a
-        masked entry contributes nothing (see `layers.attention`).
     Returns:
       [T, D] block output.
     """
-    a = layers.attention(qkv["q"], qkv["k"], qkv["v"], None, dtype, extra=history)  # [T, H, Dh]
-    a = layers.linear(a.reshape(x.shape[0], -1), p["attn"]["proj"], dtype)
+    a = layers.linear(attended.reshape(x.shape[0], -1), p["attn"]["proj"], dtype)
     x = x + p["ls1"].astype(jnp.float32) * a
     h = layers.layer_norm(x, p["norm2"], ln_eps)
     return x + p["ls2"].astype(jnp.float32) * layers.mlp(h, p["mlp"], dtype)
 
 
 def block(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None, history=()):
-    """Both phases. Returns (x_out [T, D], the `attention_inputs` dict)."""
+    """The whole block, attending to its own tokens plus optional cached parts.
+
+    Args:
+      x: [T, D] tokens.
+      history: sequence of cached parts (keys [H, Dh, K] in final form, values
+        [H, K, Dh], mask [K] bool), see `layers.attention`.
+    Returns:
+      (x_out [T, D], the block's `AttentionInputs`).
+    """
     qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype, rope=rope)
-    return attention_output(x, p, qkv, ln_eps=ln_eps, dtype=dtype, history=history), qkv
+    attended = layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=history)
+    return attention_output(x, p, attended, ln_eps=ln_eps, dtype=dtype), qkv

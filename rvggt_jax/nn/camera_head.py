@@ -60,8 +60,8 @@ def camera_head(p, cfg: ModelConfig, camera_token, hist_k, hist_v, hist_mask):
             own = (jnp.transpose(own_k[b], (1, 2, 0)), jnp.swapaxes(own_v[b], 0, 1), iteration_ids < it)
             y, aux = block(y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS,
                            history=[(hist_k[b], hist_v[b], hist_mask), own])
-            own_k = own_k.at[b, it].set(aux["k"][0])
-            own_v = own_v.at[b, it].set(aux["v"][0])
+            own_k = own_k.at[b, it].set(aux.k[0])
+            own_v = own_v.at[b, it].set(aux.v[0])
         delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])
         raw = delta if raw is None else raw + delta
     return activate_pose(raw[0]), own_k, own_v

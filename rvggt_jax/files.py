@@ -1,0 +1,57 @@
+"""Writing files atomically: a temporary name in the same folder, then a rename, so an
+interrupted run never leaves a half-written file under the final name."""
+
+import io
+import json
+import os
+import secrets
+from pathlib import Path
+
+import numpy as np
+
+
+def atomic_write(path: str | Path, data: bytes | str) -> None:
+    """Writes `data` to `path` atomically, with the usual file mode (0666 less the
+    process umask, which is applied by the kernel and never changed here)."""
+    path = Path(path)
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.partial"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: str | Path, obj) -> None:
+    """Strict JSON (NaN and infinities are written as null, never as bare NaN/Infinity)."""
+    atomic_write(path, json.dumps(_finite(obj), indent=1, allow_nan=False))
+
+
+def _finite(obj):
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    bio = io.BytesIO()
+    np.save(bio, array)
+    return bio.getvalue()
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    bio = io.BytesIO()
+    np.savez(bio, **arrays)
+    return bio.getvalue()

@@ -1,0 +1,293 @@
+"""Parity commands against the official PyTorch outputs (stable interface).
+
+  python -m experiments.parity stream --checkpoint CKPT --config CONFIG.json \
+      --frames IN.npz --out OUT.npz [--dtype float32|bfloat16] \
+      [--policy full|segment|segment-paper|topk|window|uniform|random] [--top-k K] \
+      [--anchor A] [--threshold mean|mean+0.3std|mean+0.6std] [--capacity C]
+
+reads `frames` ([T, 3, H, W] float32 in [0, 1]) from IN.npz, streams them, writes the
+five outputs (frame axis first) and `selected` (int32 [T, A+K]: the history frame
+numbers each frame attended to, ascending, -1 padded; [T, C] for policy full) to
+OUT.npz and, when IN.npz also holds the outputs, prints the max relative error of
+each (max |ours - ref| / max |ref|) and exits 1 if any exceeds 1e-4. Without
+--policy the stream is full-cache StreamVGGT.
+
+  python -m experiments.parity selection --cases FILE.jsonl
+
+runs every case of the official selection record through the jitted policy and
+prints `N passed, M failed` (exit 1 on any failure).
+
+  python -m experiments.parity spatial --trace FILE.json
+
+feeds the trace's poses through our spatial memory (pose_reading "reference") and
+checks every snapshot: every frame's cell, the tombstoned set, the grid origin and
+size; prints `N passed, M failed` over the snapshots.
+
+  python -m experiments.parity metrics --inputs FILE.npz --expected FILE.json
+
+recomputes the official evaluation metrics on the synthetic inputs and compares them
+with the official values (tolerances of the fixtures README: depth and pose metrics
+1e-4 relative, Acc/Comp 1% relative, NC 1e-3 absolute); prints `N passed, M failed`
+over all compared values. Input errors: one line, exit 2.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rvggt_jax.files import atomic_write, npz_bytes
+
+TOLERANCE = 1e-4
+
+
+def max_relative_error(ours, ref) -> float:
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    if ours.shape != ref.shape:
+        return float("inf")
+    return float(np.max(np.abs(ours - ref)) / max(np.max(np.abs(ref)), 1e-30))
+
+
+def cmd_stream(args) -> int:
+    import jax.numpy as jnp
+
+    import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.stream import PREDICTIONS
+
+    cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
+    cfg, params = rvggt_jax.load(args.checkpoint, cfg)
+    data = np.load(args.frames)
+    if "frames" not in data.files:
+        raise ValueError(f"{args.frames} has no 'frames' array")
+    frames = np.asarray(data["frames"], np.float32)
+    if frames.ndim != 4 or frames.shape[1] != 3:
+        raise ValueError(f"frames must be [T, 3, H, W], got {frames.shape}")
+    cfg.check_image_size(*frames.shape[2:])
+    retrieval = RetrievalConfig(policy=args.policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
+    options = rvggt_jax.StreamOptions(dtype=args.dtype, retrieval=retrieval)
+    _, out = rvggt_jax.stream(params, jnp.asarray(frames.transpose(0, 2, 3, 1)), cfg=cfg, options=options,
+                              capacity=args.capacity)
+    arrays = {k: np.asarray(out[k]) for k in PREDICTIONS}
+    arrays["selected"] = np.asarray(out["selected"], np.int32)
+    atomic_write(Path(args.out), npz_bytes(arrays))
+    print(f"wrote {args.out}: " + ", ".join(f"{k} {v.shape}" for k, v in arrays.items()))
+    failed = 0
+    for k in PREDICTIONS:
+        if k in data.files:
+            err = max_relative_error(arrays[k], data[k])
+            ok = err <= TOLERANCE
+            failed += not ok
+            print(f"{k:18s} max rel err {err:.3e}  {'ok' if ok else 'FAIL'}")
+    return 1 if failed else 0
+
+
+def run_selection_cases(cases):
+    """[(case, selected list)] for official selection cases, one compile per setting.
+
+    Cases with the same settings are padded to one length and run as one vmapped
+    call of the jitted policy.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.retrieval import RetrievalConfig, select_mask
+
+    groups = {}
+    for i, c in enumerate(cases):
+        cfg = RetrievalConfig(policy="segment" if c["segment_sampling"] else "topk", top_k=int(c["top_k"]),
+                              anchor=int(c["anchor"]), threshold=c["threshold_mode"])
+        groups.setdefault(cfg, []).append(i)
+    width = max(8, 1 << (max(len(c["scores"]) for c in cases) - 1).bit_length())
+    results = [None] * len(cases)
+    for cfg, idx in groups.items():
+        scores = np.zeros((len(idx), width), np.float32)
+        frame_ids = np.full((len(idx), width), -1, np.int32)
+        live = np.zeros((len(idx), width), bool)
+        n_hist = np.zeros((len(idx),), np.int32)
+        for row, i in enumerate(idx):
+            n = len(cases[i]["scores"])
+            scores[row, :n] = cases[i]["scores"]
+            frame_ids[row, :n] = np.arange(n)
+            live[row, :n] = True
+            live[row, [d for d in cases[i]["deleted"] if 0 <= d < n]] = False
+            n_hist[row] = n
+        fn = jax.jit(jax.vmap(lambda s, l, f, n, cfg=cfg: select_mask(cfg, s, l, f, n)))
+        masks = np.asarray(fn(jnp.asarray(scores), jnp.asarray(live), jnp.asarray(frame_ids), jnp.asarray(n_hist)))
+        for row, i in enumerate(idx):
+            results[i] = np.nonzero(masks[row])[0].tolist()
+    return results
+
+
+def cmd_selection(args) -> int:
+    import json
+
+    lines = Path(args.cases).read_text().splitlines()
+    try:
+        cases = [json.loads(line) for line in lines if line.strip()]
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{args.cases}: not JSON lines ({e})") from None
+    if not cases:
+        raise ValueError(f"{args.cases}: no cases")
+    got = run_selection_cases(cases)
+    failed = [i for i, (c, g) in enumerate(zip(cases, got)) if g != sorted(c["selected"])]
+    for i in failed[:10]:
+        print(f"case {i} ({cases[i].get('kind')}, top_k {cases[i]['top_k']}): got {got[i]} want {cases[i]['selected']}")
+    print(f"{len(cases) - len(failed)} passed, {len(failed)} failed")
+    return 1 if failed else 0
+
+
+def check_spatial_trace(trace: dict):
+    """[(snapshot frame count, list of problems)] for the official spatial-memory trace."""
+    import jax
+
+    from rvggt_jax.spatial import SpatialConfig, replay_poses
+
+    p = trace["params"]
+    if not p.get("auto_grid", True):
+        raise ValueError("only the automatic bounding-box grid is supported")
+    cfg = SpatialConfig(pose_aware=True, grid_k=p["grid_k"], dir_bins=p["n_dir_bins"], warmup=p["warmup"],
+                        grid_update=p["grid_update_interval"], compression_interval=p["compression_interval"],
+                        protect_recent=p["protect_recent"], cap_ratio=p["region_cap_ratio"],
+                        delete_ratio=p["delete_ratio"], min_kv_ratio=p["min_kv_ratio"])
+    poses = np.asarray(trace["poses_T_quat_fov"], np.float32)
+    out = jax.jit(lambda x: replay_poses(cfg, x, int(p["anchor_frames"])))(poses)
+    out = {k: np.asarray(v) for k, v in out.items()}
+    results = []
+    for snap in trace["trace"]:
+        n = int(snap["after_frames"])
+        i = n - 1
+        problems = []
+        cells = out["cell"][i][:n].tolist()
+        wrong = [f for f, (a, b) in enumerate(zip(cells, snap["cell_per_frame"])) if a != b]
+        if wrong or len(snap["cell_per_frame"]) != n:
+            problems.append(f"cells differ for frames {wrong[:8]}")
+        deleted = np.nonzero(out["tombstoned"][i])[0].tolist()
+        if deleted != sorted(snap["deleted"]):
+            problems.append(f"tombstones: got {len(deleted)}, want {len(snap['deleted'])}")
+        if snap["grid_size"] is None:
+            if out["grid_size"][i] != 0:
+                problems.append("grid set too early")
+        elif (abs(out["grid_size"][i] - snap["grid_size"]) > 1e-5 * snap["grid_size"]
+              or np.abs(out["grid_origin"][i] - np.asarray(snap["grid_origin"])).max() > 1e-5):
+            problems.append("grid origin/size differ")
+        results.append((n, problems))
+    return results
+
+
+def cmd_spatial(args) -> int:
+    import json
+
+    try:
+        trace = json.loads(Path(args.trace).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{args.trace}: not JSON ({e})") from None
+    results = check_spatial_trace(trace)
+    failed = [(n, p) for n, p in results if p]
+    for n, problems in failed:
+        print(f"after {n} frames: " + "; ".join(problems))
+    print(f"{len(results) - len(failed)} passed, {len(failed)} failed")
+    return 1 if failed else 0
+
+
+FLOAT32_EPS = float(np.finfo(np.float32).eps)
+
+
+def check_metrics(inputs, expected):
+    """[(name, got, want, ok, rule)] for every official metric value in `expected`.
+
+    One rule needs saying: a value smaller than float32's machine epsilon (in these
+    fixtures only the Log RMSE of a perfect prediction, 3.9e-8) is the rounding noise
+    of the float32 log implementation (the official code calls torch.log on float32,
+    i.e. MKL's vsLn), which NumPy cannot reproduce bit for bit; it is compared with an
+    absolute tolerance of float32 epsilon instead of a relative one, and reported so.
+    """
+    from rvggt_jax.eval.depth_metrics import METRIC_NAMES, depth_metrics
+    from rvggt_jax.eval.pose_metrics import pose_metrics
+    from rvggt_jax.eval.recon_metrics import reconstruction_metrics
+
+    rows = []
+
+    def compare(name, got, want, rel=None, abs_=None):
+        if rel is not None:
+            ok, rule = abs(got - want) <= rel * abs(want), f"rel <= {rel:g}"
+            if not ok and abs(want) < FLOAT32_EPS:
+                ok, rule = abs(got - want) <= FLOAT32_EPS, "abs <= float32 eps (value below float32 resolution)"
+        else:
+            ok, rule = abs(got - want) <= abs_, f"abs <= {abs_:g}"
+        rows.append((name, float(got), float(want), bool(ok), rule))
+
+    for exp in expected.get("recon", []):
+        i = exp["case"]
+        got = reconstruction_metrics(inputs[f"recon{i}_camera_pose_c2w"], inputs[f"recon{i}_gt_pts3d_world"],
+                                     inputs[f"recon{i}_valid_mask"], inputs[f"recon{i}_pred_pts3d"])
+        for k in ("acc", "acc_med", "comp", "comp_med"):
+            compare(f"recon{i}.{k}", got[k], exp[k], rel=1e-2)
+        for k in ("nc1", "nc2", "nc1_med", "nc2_med", "nc"):
+            compare(f"recon{i}.{k}", got[k], exp[k], abs_=1e-3)
+    for exp in expected.get("depth", []):
+        i = exp["case"]
+        got = depth_metrics(inputs[f"depth{i}_pred"], inputs[f"depth{i}_gt"], max_depth=70, align="scale")
+        for k in (*METRIC_NAMES, "valid_pixels"):
+            compare(f"depth{i}.{k}", got[k], exp[k], rel=1e-4)
+    for exp in expected.get("pose", []):
+        i = exp["case"]
+        got = pose_metrics(inputs[f"pose{i}_pose_enc"], inputs[f"pose{i}_gt_c2w"])
+        for k in ("ate", "rpe_trans", "rpe_rot"):
+            compare(f"pose{i}.{k}", got[k], exp[k], rel=1e-4)
+    return rows
+
+
+def cmd_metrics(args) -> int:
+    import json
+
+    try:
+        inputs = dict(np.load(args.inputs))
+        expected = json.loads(Path(args.expected).read_text())
+    except (json.JSONDecodeError, ValueError) as e:
+        raise ValueError(f"cannot read the metric fixtures: {e}") from None
+    rows = check_metrics(inputs, expected)
+    failed = [r for r in rows if not r[3]]
+    for name, got, want, ok, rule in rows:
+        if not ok or "eps" in rule:
+            print(f"{name:24s} got {got:.9g} want {want:.9g}  {'ok' if ok else 'FAIL'} ({rule})")
+    print(f"{len(rows) - len(failed)} passed, {len(failed)} failed")
+    return 1 if failed else 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.parity")
+    sub = ap.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("stream", help="stream frames and compare with reference outputs")
+    s.add_argument("--checkpoint", required=True, help=".pth, .safetensors or converted file")
+    s.add_argument("--config", help="model config JSON (needed for non-standard official checkpoints)")
+    s.add_argument("--frames", required=True, help="npz with 'frames' [T, 3, H, W]")
+    s.add_argument("--out", required=True, help="output npz")
+    s.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    s.add_argument("--policy", default="full", help="history selection policy (default full = StreamVGGT)")
+    s.add_argument("--top-k", type=int, default=47)
+    s.add_argument("--anchor", type=int, default=1)
+    s.add_argument("--threshold", default="mean+0.3std")
+    s.add_argument("--capacity", type=int, default=None, help="history slots (default: number of frames)")
+    s.set_defaults(run=cmd_stream)
+    c = sub.add_parser("selection", help="check the selection policies against official cases")
+    c.add_argument("--cases", required=True, help="selection_cases.jsonl")
+    c.set_defaults(run=cmd_selection)
+    m = sub.add_parser("spatial", help="check the spatial memory against an official trace")
+    m.add_argument("--trace", required=True, help="spatial_memory_trace.json")
+    m.set_defaults(run=cmd_spatial)
+    e = sub.add_parser("metrics", help="check the evaluation metrics against official values")
+    e.add_argument("--inputs", required=True, help="metrics_inputs.npz")
+    e.add_argument("--expected", required=True, help="metrics_expected.json")
+    e.set_defaults(run=cmd_metrics)
+    args = ap.parse_args(argv)
+    try:
+        return args.run(args)
+    except (ValueError, OSError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,29 @@
+"""The official image preprocessing, "crop" mode (`utils/load_fn.py`): width 518, height
+round(h * 518 / w / 14) * 14 with PIL bicubic, then a centre crop of the height to 518
+if taller."""
+
+import numpy as np
+from PIL import Image
+
+PATCH = 14
+TARGET_WIDTH = 518
+
+
+def target_size(height: int, width: int, target: int = TARGET_WIDTH) -> tuple[int, int]:
+    """(H, W) after the official crop-mode resize + crop."""
+    new_h = round(height * (target / width) / PATCH) * PATCH
+    return min(new_h, target), target
+
+
+def preprocess(rgb: np.ndarray, target: int = TARGET_WIDTH) -> np.ndarray:
+    """uint8 [h, w, 3] RGB -> float32 [H, W, 3] in [0, 1] (official crop mode)."""
+    h, w = rgb.shape[:2]
+    new_h = round(h * (target / w) / PATCH) * PATCH
+    if new_h < PATCH:
+        raise ValueError(f"frame of {w}x{h} is too flat for a {target}-wide model input")
+    img = Image.fromarray(rgb).resize((target, new_h), Image.Resampling.BICUBIC)
+    out = np.asarray(img, np.float32) / 255.0
+    if new_h > target:
+        start = (new_h - target) // 2
+        out = out[start:start + target]
+    return out
