@@ -9,24 +9,6 @@ KNOWN_OUTPUTS = ("points.ply", "scene.glb", "cameras.json", "trajectory.txt", "r
 KNOWN_FOLDERS = ("colmap", "depth")
 
 
-def _add_stream_options(p):
-    g = p.add_argument_group("retrieval and memory")
-    g.add_argument("--policy", default="segment",
-                   help="segment (default), segment-paper, topk, window, uniform, random, full")
-    g.add_argument("--top-k", type=int, default=47, help="retrieved frames beyond the anchors (default 47)")
-    g.add_argument("--anchor", type=int, default=1, help="anchor frames always attended (default 1)")
-    g.add_argument("--threshold", default="mean+0.3std", help="segment threshold: mean, mean+0.3std, mean+0.6std")
-    g.add_argument("--capacity", type=int, default=128,
-                   help="history slots kept on the device (default 128; about 102 MB each at 518x392 in bf16)")
-    g.add_argument("--no-bound", action="store_true",
-                   help="fail when the slots are full instead of thinning the memory")
-    g.add_argument("--pose-aware", choices=("on", "off"), default="off",
-                   help="periodic pose-aware compression every 200 frames (default off, as the paper's runs)")
-    g.add_argument("--pose-reading", choices=("reference", "camera"), default="reference")
-    g.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
-                   help="auto: bfloat16 on an accelerator, float32 on the CPU")
-
-
 def _add_output_options(p):
     g = p.add_argument_group("outputs")
     g.add_argument("--out", required=True, help="output folder")
@@ -35,39 +17,33 @@ def _add_output_options(p):
     g.add_argument("--conf", type=float, default=50.0,
                    help="per frame, keep the points above this confidence percentile (default 50; 0 keeps all)")
     g.add_argument("--voxel", type=float, default=0.0, help="voxel size for point downsampling (default off)")
+    g.add_argument("--max-points", type=int, default=5_000_000,
+                   help="cap of the exported point cloud: a random subset of the kept points (default 5,000,000; "
+                        "0 = no cap, host memory then grows with the video)")
     g.add_argument("--no-depth", action="store_true", help="do not write depth/")
     g.add_argument("--save-state", default=None, help="write the stream state here at the end")
     g.add_argument("--resume", default=None, help="continue from a state saved with --save-state")
 
 
 def _options(args):
-    import jax
-
-    import rvggt_jax
     from rvggt_jax.app import UserError
-    from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.spatial import SpatialConfig
+    from rvggt_jax.arguments import stream_options
 
-    if args.top_k < 1:
-        raise UserError(f"--top-k must be >= 1, got {args.top_k}")
-    if args.anchor < 0:
-        raise UserError(f"--anchor must be >= 0, got {args.anchor}")
     if args.chunk < 1:
         raise UserError(f"--chunk must be >= 1, got {args.chunk}")
     if not 0 <= args.conf < 100:
         raise UserError(f"--conf is a percentile in [0, 100), got {args.conf}")
+    if args.max_points < 0:
+        raise UserError(f"--max-points must be >= 0, got {args.max_points}")
+    given = args.capacity
+    if given is None and not args.resume:
+        args.capacity = 128  # the default of a new stream (a resumed one keeps its state's)
     try:
-        retrieval = RetrievalConfig(policy=args.policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
+        return stream_options(args, capacity_known=args.capacity is not None)
     except ValueError as e:
         raise UserError(str(e)) from None
-    budget = retrieval.budget
-    if args.capacity < 1 or (args.policy != "full" and args.capacity < budget):
-        raise UserError(f"--capacity {args.capacity} is below the budget of {budget} frames (anchor + top-k)")
-    dtype = args.dtype
-    if dtype == "auto":
-        dtype = "float32" if jax.default_backend() == "cpu" else "bfloat16"
-    spatial = SpatialConfig(pose_aware=args.pose_aware == "on", pose_reading=args.pose_reading)
-    return rvggt_jax.StreamOptions(dtype=dtype, retrieval=retrieval, spatial=spatial, bounded=not args.no_bound)
+    finally:
+        args.capacity = given
 
 
 def _prepare_out(out: Path, overwrite: bool):
@@ -88,7 +64,8 @@ def _prepare_out(out: Path, overwrite: bool):
 def _settings(args):
     from rvggt_jax.app.reconstruct import OutputSettings
 
-    return OutputSettings(chunk=args.chunk, conf_percentile=args.conf, voxel=args.voxel, depth_maps=not args.no_depth)
+    return OutputSettings(chunk=args.chunk, conf_percentile=args.conf, voxel=args.voxel, depth_maps=not args.no_depth,
+                          max_points=args.max_points)
 
 
 def _load_weights(path, config_path):
@@ -114,15 +91,21 @@ def cmd_reconstruct(args):
     from rvggt_jax.app.frames import FrameSource
     from rvggt_jax.app.reconstruct import reconstruct
 
+    from rvggt_jax.app import UserError
+    from rvggt_jax.arguments import parse_size
+
     options = _options(args)
+    height, width = parse_size(args.size)
+    if height is not None:
+        raise UserError("rvggt reconstruct takes the model input width (--size W); the height follows the "
+                        "input's aspect ratio, as the official preprocessing does")
     source = FrameSource(args.input, every=args.every, fps=args.fps, max_frames=args.max_frames,
-                         target_width=args.width)
+                         target_width=width)
     out = Path(args.out)
     _prepare_out(out, args.overwrite)
     cfg, params = _load_weights(args.weights, args.config)
-    if args.width % cfg.patch_size:
-        from rvggt_jax.app import UserError
-        raise UserError(f"--width must be a multiple of {cfg.patch_size}, got {args.width}")
+    if width % cfg.patch_size:
+        raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
     record = reconstruct(source, cfg, params, out, options, args.capacity, _settings(args),
                          save_state_to=Path(args.save_state) if args.save_state else None,
                          resume_from=Path(args.resume) if args.resume else None,
@@ -148,8 +131,8 @@ def cmd_demo(args):
     _prepare_out(out, args.overwrite)
     cfg, params = small_model()
     args.policy, args.top_k, args.anchor, args.threshold = "segment", 4, 1, "mean+0.3std"
-    args.capacity, args.no_bound, args.pose_aware, args.pose_reading, args.dtype = 8, False, "off", "reference", "float32"
-    args.no_bound = False
+    args.capacity, args.bounded, args.pose_aware, args.pose_reading, args.dtype = 8, True, "off", "reference", "float32"
+    args.resume = None
     options = _options(args)
     record = reconstruct(ArraySource(synthetic_sequence(args.frames), "demo"), cfg, params, out, options,
                          args.capacity, _settings(args), settings_record={"demo": True, "frames": args.frames})
@@ -159,6 +142,8 @@ def cmd_demo(args):
 
 
 def main(argv=None) -> int:
+    from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias
+
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")
@@ -168,15 +153,18 @@ def main(argv=None) -> int:
     r.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     r.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
     r.add_argument("--max-frames", type=int, default=None)
-    r.add_argument("--width", type=int, default=518, help="model input width (official preprocessing: 518)")
-    _add_stream_options(r)
+    add_size_argument(r, "518", "model input width W (official preprocessing: 518; the height follows the "
+                               "aspect ratio, rounded to a multiple of 14 and cropped to at most 518)")
+    deprecated_alias(r, "--width", str)
+    add_stream_arguments(r, capacity=None, capacity_help="history slots kept on the device (default 128; about "
+                         "102 MB each at 518x392 in bf16; a resumed run keeps its state's)")
     _add_output_options(r)
     r.set_defaults(run=cmd_reconstruct)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")
     d.add_argument("--out", default="demo_out")
     d.add_argument("--overwrite", action="store_true")
     d.add_argument("--frames", type=int, default=12)
-    d.set_defaults(run=cmd_demo, chunk=4, conf=50.0, voxel=0.0, no_depth=False)
+    d.set_defaults(run=cmd_demo, chunk=4, conf=50.0, voxel=0.0, no_depth=False, max_points=5_000_000)
     c = sub.add_parser("convert", help="convert the official checkpoint (same as python -m weights_convert)")
     c.add_argument("rest", nargs=argparse.REMAINDER)
     c.set_defaults(run=None)

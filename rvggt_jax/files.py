@@ -55,3 +55,29 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     bio = io.BytesIO()
     np.savez(bio, **arrays)
     return bio.getvalue()
+
+
+class atomic_open:
+    """`with atomic_open(path) as f:` writes a binary file under a temporary name that
+    becomes `path` only when the block finishes without an exception (for outputs too
+    large to build in memory first)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    def __enter__(self):
+        while True:
+            self.tmp = self.path.parent / f".{self.path.name}.{secrets.token_hex(4)}.partial"
+            try:
+                self.file = os.fdopen(os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb")
+                return self.file
+            except FileExistsError:
+                continue
+
+    def __exit__(self, exc_type, exc, tb):
+        self.file.close()
+        if exc_type is None:
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+        return False

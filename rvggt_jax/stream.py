@@ -67,8 +67,8 @@ class CapacityError(ValueError):
     """The state has fewer free slots than frames to stream."""
 
 
-def step(params, state: StreamState, image, *, cfg: ModelConfig,
-         options: StreamOptions = StreamOptions()) -> tuple[StreamState, FrameOutputs]:
+def step(params, state: StreamState, image, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
+         is_frame=True) -> tuple[StreamState, FrameOutputs]:
     """One frame.
 
     Args:
@@ -76,6 +76,9 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig,
       state: the stream state (see `rvggt_jax.state`).
       image: [H, W, 3] float in [0, 1], the size the state was made for.
       cfg, options: static configuration.
+      is_frame: bool [] False for a padding frame (the chunk driver pads the last
+        chunk to the compiled length): it leaves the state exactly as it was and its
+        outputs are meaningless.
     Returns:
       (new_state, outputs).
     """
@@ -85,9 +88,10 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig,
         raise ValueError(f"image {H}x{W} does not match the state's frame size "
                          f"{state.image_hw[0]}x{state.image_hw[1]}")
     anchor = options.retrieval.anchor
+    before = state
     if options.bounded:
         state = make_room(state, options.spatial, anchor)
-    slot = next_slot(state)
+    slot = jnp.where(is_frame, next_slot(state), state.capacity)  # a padding frame writes no slot
 
     first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=state.num_frames == 0, dtype=dtype)
     scores = relevance(first.query_desc, state.key_desc)  # [C]
@@ -101,6 +105,12 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig,
     record = FrameRecord(k_rows=agg.k_rows, v_rows=agg.v_rows, key_desc=first.key_desc, cam_k=cam_k, cam_v=cam_v,
                          pose_enc=pose_enc)
     new_state = write_frame(state, slot, record, options.spatial, anchor)
+    # A padding frame wrote no slot; its small per-stream fields are put back as they
+    # were (the large buffers are left out: selecting them would copy them).
+    new_state = new_state.replace(**{
+        name: jax.tree.map(lambda new, old: jnp.where(is_frame, new, old), getattr(new_state, name),
+                           getattr(before, name))
+        for name in ("frame_ids", "key_desc", "num_frames", "overflowed", "tombstoned", "memory")})
     outputs = FrameOutputs(
         pose_enc=pose_enc, depth=depth, depth_conf=depth_conf, world_points=points, world_points_conf=points_conf,
         selected=jnp.where(valid, state.frame_ids[slots], FREE),
@@ -110,11 +120,16 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig,
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "options"))
-def _scan(params, state, frames, cfg, options):
-    def body(state, image):
-        return step(params, state, image, cfg=cfg, options=options)
+def _scan(params, state, frames, cfg, options, is_frame=None):
+    """frames [T, H, W, 3]; is_frame bool [T] (None: all real frames)."""
+    if is_frame is None:
+        is_frame = jnp.ones(frames.shape[:1], bool)
 
-    return jax.lax.scan(body, state, frames)
+    def body(state, xs):
+        image, real = xs
+        return step(params, state, image, cfg=cfg, options=options, is_frame=real)
+
+    return jax.lax.scan(body, state, (frames, is_frame))
 
 
 def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> None:
@@ -157,6 +172,16 @@ def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamO
 @functools.partial(jax.jit, static_argnames=("cfg", "options"))
 def _scan_batch(params, states, frames, cfg, options):
     return jax.vmap(lambda s, f: _scan.__wrapped__(params, s, f, cfg, options))(states, frames)
+
+
+def stream_padded(params, frames, num_frames: int, *, cfg: ModelConfig, options: StreamOptions,
+                  state: StreamState) -> tuple[StreamState, FrameOutputs]:
+    """`stream` over the first `num_frames` of `frames` [T, H, W, 3]; the rest is padding
+    that leaves the state untouched, so chunks of one length T compile once. Outputs
+    have all T rows; rows from num_frames on are meaningless."""
+    frames = jnp.asarray(frames, jnp.float32)
+    is_frame = jnp.arange(frames.shape[0]) < num_frames
+    return _scan(params, state, frames, cfg, options, is_frame)
 
 
 def stream_batch(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),

@@ -33,7 +33,7 @@ def images(tmp_path_factory):
 @pytest.fixture(scope="module")
 def weights(reference_dir):
     return ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"),
-            "--config", str(reference_dir / "tiny_config.json"), "--width", "70"]
+            "--config", str(reference_dir / "tiny_config.json"), "--size", "70"]
 
 
 def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path):

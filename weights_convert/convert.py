@@ -163,18 +163,23 @@ def load_official(path, config: ModelConfig | None = None):
     """Reads an official checkpoint into (config, params as nested NumPy dict)."""
     source = read_checkpoint(path)
     if is_converted(source):
-        return load_converted(source)
+        return load_converted(source, config)
     cfg = infer_config(source, config)
     sources, targets = plan(source, cfg)
     flat = {name: _materialize(source, sources[name], shp) for name, shp in targets.items()}
     return cfg, unflatten(flat)
 
 
-def load_converted(source: SafetensorsFile):
-    """Reads one of our own files: config from metadata, leaves checked against it."""
+def load_converted(source: SafetensorsFile, config: ModelConfig | None = None):
+    """Reads one of our own files: config from metadata, leaves checked against it; a
+    given `config` must equal the file's own."""
     if source.metadata.get("version") != FORMAT_VERSION:
         raise ConversionError(f"{source.path}: unsupported {FORMAT} version {source.metadata.get('version')}")
     cfg = ModelConfig.from_dict(json.loads(source.metadata["config"]))
+    if config is not None and config != cfg:
+        wrong = [f"{k}: given {v} vs file {cfg.to_dict()[k]}" for k, v in config.to_dict().items()
+                 if cfg.to_dict()[k] != v]
+        raise ConversionError(f"{source.path}: the given config differs from the file's own: " + "; ".join(wrong))
     targets = flatten(param_shapes(cfg))
     have = set(source.keys())
     missing, extra = sorted(set(targets) - have), sorted(have - set(targets))

@@ -1,5 +1,5 @@
 """The end-user tool: frame sources, exports and the reconstruct pipeline."""
 
+from rvggt_jax.errors import UserError
 
-class UserError(Exception):
-    """Bad input or options: reported as one line, exit code 2."""
+__all__ = ["UserError"]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rvggt_jax.files import atomic_write, npy_bytes, npz_bytes, write_json  # noqa: F401  (re-exported)
+from rvggt_jax.files import atomic_open, atomic_write
 from rvggt_jax.pose import rotation_to_quaternion_wxyz
 
 DEPTH_PNG_SCALE = 1000.0  # depth PNG value = round(depth * 1000), clipped to 65535
@@ -38,22 +38,35 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float):
     return (mean_xyz / counts[:, None]).astype(np.float32), np.round(mean_rgb / counts[:, None]).astype(np.uint8)
 
 
+POINT_RECORD = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
+
+
 class PointSpool:
-    """Accumulates coloured points on disk chunk by chunk (bounded memory)."""
+    """Accumulates coloured points on disk chunk by chunk, so the whole video's points
+    are never in memory; `sample` reads back at most a given number of them."""
 
     def __init__(self, folder: Path):
         self._file = tempfile.NamedTemporaryFile(dir=folder, prefix=".points.", suffix=".spool", delete=False)
         self.count = 0
 
     def add(self, xyz: np.ndarray, rgb: np.ndarray):
-        rec = np.empty(len(xyz), dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+        """xyz float32 [N, 3], rgb uint8 [N, 3]."""
+        rec = np.empty(len(xyz), dtype=POINT_RECORD)
         rec["xyz"], rec["rgb"] = xyz, rgb
         self._file.write(rec.tobytes())
         self._file.flush()
         self.count += len(xyz)
 
-    def read(self):
-        rec = np.fromfile(self._file.name, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    def sample(self, max_points: int, seed: int = 0):
+        """(xyz float32 [M, 3], rgb uint8 [M, 3]) with M = min(count, max_points): every
+        point, or a uniform random subset without replacement (seeded), read from the
+        spool file without loading the rest. max_points 0 = every point."""
+        if self.count == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+        rec = np.memmap(self._file.name, dtype=POINT_RECORD, mode="r", shape=(self.count,))
+        if max_points and self.count > max_points:
+            rec = rec[np.sort(np.random.default_rng(seed).choice(self.count, max_points, replace=False))]
+        rec = np.array(rec)  # a copy of at most max_points records
         return rec["xyz"], rec["rgb"]
 
     def close(self):
@@ -72,10 +85,11 @@ def depth_png_bytes(depth: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def tum_lines(names, c2w: np.ndarray) -> str:
-    """TUM trajectory: `timestamp tx ty tz qx qy qz qw` of camera-to-world poses."""
+def tum_lines(frame_numbers, c2w: np.ndarray) -> str:
+    """TUM trajectory: `timestamp tx ty tz qx qy qz qw` of camera-to-world poses [N, 3, 4],
+    the timestamp being each pose's frame number in the stream."""
     lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = frame number)"]
-    for i, m in enumerate(c2w):
+    for i, m in zip(frame_numbers, c2w):
         w, x, y, z = rotation_to_quaternion_wxyz(m[:3, :3])
         t = m[:3, 3]
         lines.append(f"{i} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {x:.9g} {y:.9g} {z:.9g} {w:.9g}")
@@ -95,11 +109,14 @@ def write_colmap(folder: Path, names, w2c: np.ndarray, intrinsics: np.ndarray, i
         imgs.append(f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} "
                     f"{i + 1} {name}.png")
         imgs.append("")
-    pts = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]"]
-    pts += [f"{j + 1} {p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {c[0]} {c[1]} {c[2]} 0" for j, (p, c) in enumerate(zip(xyz, rgb))]
     atomic_write(folder / "cameras.txt", "\n".join(cams) + "\n")
     atomic_write(folder / "images.txt", "\n".join(imgs) + "\n")
-    atomic_write(folder / "points3D.txt", "\n".join(pts) + "\n")
+    with atomic_open(folder / "points3D.txt") as f:
+        f.write(b"# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
+        for start in range(0, len(xyz), 65536):  # formatted a block at a time, never one string per point
+            ids = np.arange(start + 1, start + 1 + len(xyz[start:start + 65536]))
+            block = np.column_stack([ids, xyz[start:start + 65536].astype(np.float64), rgb[start:start + 65536]])
+            np.savetxt(f, block, fmt="%d %.7g %.7g %.7g %d %d %d 0")
 
 
 def frustum_mesh(c2w: np.ndarray, k: np.ndarray, image_hw, scale: float):

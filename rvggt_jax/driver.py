@@ -1,0 +1,139 @@
+"""The chunk driver: a video of any length through the jitted scan, a chunk at a time.
+
+Every entry point (the `rvggt` tool, the evaluation runner, the benchmarks, the GPU
+checks) streams through `stream_chunks`. It
+- takes frames lazily from any iterable, so the input's length never costs memory;
+- pads the last chunk to the chunk length (padding frames leave the state untouched),
+  so a video compiles once;
+- overlaps the device with the host: chunk k+1 is dispatched before chunk k's outputs
+  are copied to the host and handed to the caller;
+- checks an unbounded stream's capacity without a device round trip per chunk.
+"""
+
+import dataclasses
+import time
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import jax
+import numpy as np
+
+from rvggt_jax.config import ModelConfig, StreamOptions
+from rvggt_jax.state import StreamState, init_state
+from rvggt_jax.stream import FIELDS, CapacityError, check_fits, stream_padded
+
+
+@dataclasses.dataclass
+class ChunkResult:
+    """One finished chunk.
+
+    Attributes:
+      items: the caller's items of the chunk's real frames, in order.
+      outputs: host arrays [n, ...] of the requested `FrameOutputs` fields (padding removed).
+      state: the stream state after the chunk (on the device).
+      first_frame: frame number of items[0] in the stream.
+      seconds: wall time from this chunk's dispatch (or the previous chunk's arrival,
+        whichever is later) to its outputs' arrival on the host; the first chunk's
+        includes compilation.
+    """
+
+    items: list
+    outputs: dict[str, np.ndarray]
+    state: StreamState
+    first_frame: int
+    seconds: float
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+def _batches(items: Iterable, size: int) -> Iterator[list]:
+    batch = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def stream_chunks(params, items: Iterable, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
+                  state: StreamState | None = None, capacity: int | None = None, chunk: int = 8,
+                  image_of: Callable[[Any], np.ndarray] = lambda item: item,
+                  keep: Sequence[str] = FIELDS, overlap: bool = True) -> Iterator[ChunkResult]:
+    """Streams `items` through the model, yielding one `ChunkResult` per chunk.
+
+    Args:
+      params: model parameters.
+      items: frames, or anything `image_of` turns into a float32 [H, W, 3] frame in [0, 1].
+      cfg, options: static configuration.
+      state: the state to continue from, or None for a new one of `capacity` slots made
+        at the first frame's size.
+      capacity: slots of a new state (required when `state` is None).
+      chunk: frames per jitted scan call (the compiled length).
+      keep: the output fields copied to the host.
+      overlap: dispatch the next chunk before handing over this one (False: each chunk
+        runs alone, for clean per-chunk timings).
+    Raises:
+      CapacityError: before dispatching a chunk an unbounded state cannot hold.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    keep = tuple(keep)
+    pending = None  # (items, outputs on device, state, first frame, dispatch time)
+    ready_at = time.perf_counter()
+    free_known = None  # unbounded mode: free slots at the last host read, minus frames sent since
+    next_frame = int(state.num_frames) if state is not None else 0  # one host read, before the first chunk
+    for batch in _batches(items, chunk):
+        images = np.stack([np.asarray(image_of(item), np.float32) for item in batch])
+        if state is None:
+            if capacity is None:
+                raise ValueError("a new stream needs a capacity")
+            state = init_state(cfg, images.shape[1:3], capacity, np.dtype(options.dtype))
+        if images.shape[1:3] != tuple(state.image_hw):
+            raise ValueError(f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "
+                             f"{state.image_hw[1]}x{state.image_hw[0]}")
+        if not options.bounded:
+            if free_known is None or len(batch) > free_known:
+                check_fits(state, len(batch), options)  # a host read only when the count says it may not fit
+                free_known = int(np.min(np.sum(np.asarray(state.free), axis=-1)))
+            free_known -= len(batch)
+        if len(batch) < chunk:
+            images = np.concatenate([images, np.zeros((chunk - len(batch),) + images.shape[1:], np.float32)])
+        first_frame, next_frame = next_frame, next_frame + len(batch)
+        dispatched = time.perf_counter()
+        state, out = stream_padded(params, images, len(batch), cfg=cfg, options=options, state=state)
+        if pending is not None:
+            result = _receive(pending, keep, ready_at)
+            ready_at = time.perf_counter()
+            yield result
+        pending = (batch, out, state, first_frame, dispatched)
+        if not overlap:
+            result = _receive(pending, keep, ready_at)
+            ready_at = time.perf_counter()
+            pending = None
+            yield result
+    if pending is not None:
+        yield _receive(pending, keep, ready_at)
+
+
+def _receive(pending, keep, ready_at) -> ChunkResult:
+    batch, out, state, first_frame, dispatched = pending
+    host = {name: np.asarray(getattr(out, name))[:len(batch)] for name in keep}
+    jax.block_until_ready(state)
+    return ChunkResult(items=batch, outputs=host, state=state, first_frame=first_frame,
+                       seconds=time.perf_counter() - max(dispatched, ready_at))
+
+
+def stream_all(params, items: Iterable, **kwargs) -> tuple[StreamState, dict[str, np.ndarray]]:
+    """`stream_chunks` to the end: (final state, every kept output concatenated [T, ...])."""
+    parts, state = [], kwargs.get("state")
+    for result in stream_chunks(params, items, **kwargs):
+        parts.append(result.outputs)
+        state = result.state
+    if not parts:
+        raise ValueError("no frames to stream")
+    return state, {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+__all__ = ["CapacityError", "ChunkResult", "stream_all", "stream_chunks"]
