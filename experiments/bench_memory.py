@@ -2,8 +2,8 @@
 
   python -m experiments.bench_memory --frames 10000 --capacity 32 --out runs/bench_memory
 
-Streams synthetic frames through a random-weight model (--config JSON, default
-rvggt_jax.testing.small_config) in
+Streams synthetic frames through a random-weight model (--config: a preset or JSON,
+default the "small" preset) in
 fixed-size chunks (one compile per chunk shape) for three settings: `full`
 (StreamVGGT, capacity = all frames up to --full-frames), `segment` with a fixed
 capacity and no bound (it must stop at the capacity), and `segment` bounded (any
@@ -29,20 +29,19 @@ def _device_mib() -> float:
 
 
 def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
-    import rvggt_jax
-    from rvggt_jax.state import init_state
+    import itertools
+
+    from rvggt_jax.driver import stream_chunks
     from rvggt_jax.testing import random_frames
 
-    state = init_state(cfg, (h, w), capacity)
-    state_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(state))
-    rows, done, t0 = [], 0, time.perf_counter()
+    rows, t0 = [], time.perf_counter()
     frames = random_frames(chunk, h, w, seed=1)
-    while done < total:
-        state, out = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=state)
-        jax.block_until_ready(out["depth"])
-        done += chunk
-        rows.append({"frames": done, "rss_mib": host_rss_mib(), "device_mib": _device_mib(),
+    video = itertools.islice(itertools.cycle(frames), total)  # a lazy stream of `total` frames
+    for r in stream_chunks(params, video, cfg=cfg, options=options, capacity=capacity, chunk=chunk, keep=("depth",)):
+        state_bytes = r.state.nbytes
+        rows.append({"frames": r.first_frame + len(r), "rss_mib": host_rss_mib(), "device_mib": _device_mib(),
                      "state_bytes": state_bytes, "seconds": time.perf_counter() - t0})
+    done = rows[-1]["frames"]
     print(f"{name}: {done} frames, state {state_bytes / 2**20:.2f} MiB, RSS {rows[0]['rss_mib']:.0f} -> "
           f"{rows[-1]['rss_mib']:.0f} MiB, {rows[-1]['seconds']:.1f} s")
     return rows
@@ -74,19 +73,17 @@ def main(argv=None):
     ap.add_argument("--full-frames", type=int, default=500, help="length of the full-cache run")
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--out", default="runs/bench_memory")
-    ap.add_argument("--config", default=None, help="model config JSON (e.g. the fixtures' tiny_config.json)")
+    ap.add_argument("--config", default="small", help="model config: a preset (rvggt_jax.presets) or JSON")
     ap.add_argument("--size", default="28x42", help="frame HxW, multiples of 14")
     args = ap.parse_args(argv)
     import rvggt_jax
+    from rvggt_jax.arguments import exact_size
+    from rvggt_jax.presets import resolve_config
     from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.testing import small_model
 
-    if args.config:
-        cfg = rvggt_jax.ModelConfig.from_json(args.config)
-        params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
-    else:
-        cfg, params = small_model()
-    h, w = (int(v) for v in args.size.lower().split("x"))
+    cfg = resolve_config(args.config)
+    params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
+    h, w = exact_size(args.size)
     seg = RetrievalConfig(policy="segment", top_k=args.capacity - 2, anchor=1)
     results = {
         "full (StreamVGGT)": run_setting("full", cfg, params, rvggt_jax.StreamOptions(
@@ -101,7 +98,7 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"machine": os.uname().machine, "cpus": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "image": [h, w], "config": args.config or "rvggt_jax.testing.small_config",
+            "backend": jax.default_backend(), "image": [h, w], "config": args.config,
             "max_rss_mib": peak_host_rss_mib()}
     (out / "results.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     plot(results, out / "memory.png")

@@ -15,8 +15,8 @@ frame as it does; the ratio of median per-frame latencies over the last fifth of
 frames is reported, plus the max relative output difference as a sanity check. Writes
 results.json and latency.png.
 
-Configs: `tiny` (the fixtures' tiny_config.json, 56x70 frames), `mid` (C 256, 8+8
-blocks, 112x154 frames), `full` (StreamVGGT, 392x518), or a JSON path.
+Configs: the presets of `rvggt_jax.presets` (`tiny` = the fixtures' tiny_config.json,
+56x70 frames; `mid`, C 256, 8+8 blocks, 112x154; `full`, StreamVGGT, 392x518) or a JSON path.
 """
 
 import argparse
@@ -33,22 +33,6 @@ import numpy as np
 from rvggt_jax.resources import host_rss_mib, peak_host_rss_mib
 
 REPO = Path(__file__).resolve().parents[1]
-MID = dict(embed_dim=256, depth=8, num_heads=8, vit_dim=256, vit_depth=6, vit_heads=8, cam_trunk_depth=2,
-           cam_heads=8, dpt_features=64, dpt_out_channels=[64, 128, 256, 256], dpt_layers=[1, 3, 5, 7],
-           img_size=518, patch_size=14, num_register_tokens=4)
-SIZES = {"tiny": (56, 70), "mid": (112, 154), "full": (392, 518)}
-
-
-def resolve_config(name):
-    from rvggt_jax.config import ModelConfig
-
-    if name == "tiny":
-        return ModelConfig.from_json(REPO.parent / "shared" / "fixtures" / "reference" / "tiny_config.json")
-    if name == "mid":
-        return ModelConfig.from_dict(MID)
-    if name == "full":
-        return ModelConfig.streamvggt()
-    return ModelConfig.from_json(name)
 
 
 def estimate_flops(cfg, h, w, history_frames):
@@ -69,23 +53,21 @@ def estimate_flops(cfg, h, w, history_frames):
 
 
 def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype, bounded=False):
+    """Per-chunk latency [(frames done, seconds per frame)], the outputs and the device peak."""
     import jax
 
     import rvggt_jax
+    from rvggt_jax.driver import stream_chunks
     from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.state import init_state
 
     options = rvggt_jax.StreamOptions(dtype=dtype, retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor),
                                       bounded=bounded)
-    state = init_state(cfg, frames.shape[1:3], capacity, np.dtype(dtype))
+    whole = frames[:len(frames) - len(frames) % chunk]  # whole chunks only: every timing is a full chunk
     per_chunk, outs = [], []
-    for start in range(0, len(frames) - len(frames) % chunk, chunk):
-        batch = jax.device_put(frames[start:start + chunk])
-        t0 = time.perf_counter()
-        state, out = rvggt_jax.stream(params, batch, cfg=cfg, options=options, state=state)
-        jax.block_until_ready(out["depth"])
-        per_chunk.append((start + chunk, (time.perf_counter() - t0) / chunk))
-        outs.append({k: np.asarray(out[k]) for k in ("pose_enc", "depth", "world_points")})
+    for r in stream_chunks(params, whole, cfg=cfg, options=options, capacity=capacity, chunk=chunk,
+                           keep=("pose_enc", "depth", "world_points"), overlap=False):
+        per_chunk.append((r.first_frame + len(r), r.seconds / len(r)))
+        outs.append(r.outputs)
     dev = jax.devices()[0].memory_stats() or {}
     merged = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     return per_chunk, merged, dev.get("peak_bytes_in_use")
@@ -152,9 +134,11 @@ def main(argv=None):
     import jax
 
     import rvggt_jax
+    from rvggt_jax.arguments import exact_size
+    from rvggt_jax.presets import default_size, resolve_config
 
     cfg = resolve_config(args.config)
-    h, w = (int(v) for v in args.size.lower().split("x")) if args.size else SIZES.get(args.config, (56, 70))
+    h, w = exact_size(args.size) if args.size else default_size(args.config)
     t_max = max(args.lengths)
     frames = np.random.default_rng(0).uniform(0, 1, (t_max, h, w, 3)).astype(np.float32)
     out = Path(args.out)

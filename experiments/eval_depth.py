@@ -13,16 +13,21 @@ import sys
 import cv2
 import numpy as np
 
-from experiments.eval_common import markdown_table, parser, run_grid, write_results
+from rvggt_jax.arguments import parse_size
+from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
 
 MAX_DEPTH = {"bonn": 70.0, "sintel-depth": 70.0, "kitti": 80.0}
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], ("bonn", "kitti", "sintel-depth"), [200])
+    ap = parser(__doc__.splitlines()[0], ("bonn", "kitti", "sintel-depth"), [200], "518",
+                "model input long side L (--size L; official: 518; the other side follows the aspect ratio)")
     ap.add_argument("--align", default="scale", choices=("scale", "scale&shift", "metric"))
-    ap.add_argument("--long-side", type=int, default=518, help="model input long side (official: 518)")
+    with_old_size_flag(ap, "--long-side", str)
     args = ap.parse_args(argv)
+    height, long_side = parse_size(args.size)
+    if height is not None:
+        ap.error("the depth loaders take the long side only: --size L")
     from rvggt_jax.eval import datasets
     from rvggt_jax.eval.depth_metrics import depth_metrics, pooled
 
@@ -36,7 +41,7 @@ def main(argv=None):
         m = depth_metrics(pred, gt, MAX_DEPTH[args.dataset], args.align, clip)
         return m, f"AbsRel {m['Abs Rel']:.4f} d<1.25 {m['δ < 1.25']:.4f}"
 
-    results = run_grid(args, lambda n: loader(args.root, max_frames=n, long_side=args.long_side), ("depth",),
+    results = run_grid(args, lambda n: loader(args.root, max_frames=n, long_side=long_side), ("depth",),
                        evaluate, pooled)
     table = markdown_table(f"Video depth, {args.dataset}, {args.align} alignment (Abs Rel / δ<1.25)", list(results),
                            args.frames, ["Abs Rel", "δ<1.25"],

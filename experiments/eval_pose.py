@@ -12,14 +12,19 @@ import sys
 
 import numpy as np
 
-from experiments.eval_common import markdown_table, parser, run_grid, write_results
+from rvggt_jax.arguments import parse_size
+from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], ("tum", "sintel-pose"), [90])
+    ap = parser(__doc__.splitlines()[0], ("tum", "sintel-pose"), [90], "518",
+                "model input width W (--size W; official: 518; the height follows the aspect ratio)")
     ap.add_argument("--reading", default="official", choices=("official", "corrected"))
-    ap.add_argument("--width", type=int, default=518, help="model input width (official: 518)")
+    with_old_size_flag(ap, "--width", str)
     args = ap.parse_args(argv)
+    height, width = parse_size(args.size)
+    if height is not None:
+        ap.error("the pose loaders take the width only: --size W")
     from rvggt_jax.eval import datasets
     from rvggt_jax.eval.pose_metrics import pose_metrics
 
@@ -33,7 +38,7 @@ def main(argv=None):
             return None
         return {k: m[k] for k in keys}, f"ATE {m['ate']:.4f} RPE-t {m['rpe_trans']:.4f} RPE-r {m['rpe_rot']:.3f}"
 
-    results = run_grid(args, lambda n: loader(args.root, max_frames=n, width=args.width), ("pose_enc",), evaluate,
+    results = run_grid(args, lambda n: loader(args.root, max_frames=n, width=width), ("pose_enc",), evaluate,
                        lambda rows: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys})
     table = markdown_table(f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)", list(results),
                            args.frames, ["ATE", "RPE-t", "RPE-r"],

@@ -12,19 +12,22 @@ import sys
 
 import numpy as np
 
-from experiments.eval_common import markdown_table, parser, run_grid, write_results
+from rvggt_jax.arguments import exact_size
+from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
 
 KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc2", "nc1_med", "nc2_med", "nc", "nc_med")
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], ("7scenes", "nrgbd"), [200])
-    ap.add_argument("--resolution", default="518x392", help="model input WxH (official: 518x392)")
+    ap = parser(__doc__.splitlines()[0], ("7scenes", "nrgbd"), [200], "392x518",
+                "model input HxW (official: 392x518)")
+    with_old_size_flag(ap, "--resolution", lambda wxh: "x".join(reversed(wxh.lower().split("x"))))
     args = ap.parse_args(argv)
     from rvggt_jax.eval import datasets
     from rvggt_jax.eval.recon_metrics import reconstruction_metrics
 
-    res = tuple(int(v) for v in args.resolution.lower().split("x"))
+    height, width = exact_size(args.size)
+    res = (width, height)  # the loaders take (W, H), as the official code
     loader = datasets.DATASETS[args.dataset][1]
 
     def evaluate(out, truth):

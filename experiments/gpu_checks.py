@@ -14,7 +14,6 @@ Prints one JSON summary and writes it to OUT/summary.json.
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,7 @@ import numpy as np
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="full", help="full, mid, tiny or a JSON path")
+    ap.add_argument("--config", default="full", help="a preset (full, mid, tiny, small) or a JSON path")
     ap.add_argument("--size", default="392x518")
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--chunk", type=int, default=20)
@@ -33,26 +32,27 @@ def main(argv=None):
     import jax
 
     import rvggt_jax
-    from experiments.bench_speed import estimate_flops, resolve_config
+    from experiments.bench_speed import estimate_flops
+    from rvggt_jax.arguments import exact_size
+    from rvggt_jax.driver import stream_chunks
+    from rvggt_jax.presets import resolve_config
     from rvggt_jax.retrieval import RetrievalConfig
     from rvggt_jax.resources import device_memory
-    from rvggt_jax.state import init_state
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = resolve_config(args.config)
-    h, w = (int(v) for v in args.size.lower().split("x"))
+    h, w = exact_size(args.size)
     params = jax.jit(lambda k: rvggt_jax.init_params(cfg, k))(jax.random.PRNGKey(0))
     options = rvggt_jax.StreamOptions(dtype=args.dtype, retrieval=RetrievalConfig(policy="segment", top_k=47, anchor=1),
                                       bounded=True)
-    state = init_state(cfg, (h, w), args.capacity, np.dtype(args.dtype))
     frames = np.random.default_rng(0).uniform(0, 1, (args.chunk, h, w, 3)).astype(np.float32)
-    per_chunk = []
-    for _ in range(max(2, args.frames // args.chunk)):
-        t0 = time.perf_counter()
-        state, res = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=state)
-        jax.block_until_ready(res["depth"])
-        per_chunk.append((time.perf_counter() - t0) / args.chunk)
+    video = [frames[i % args.chunk] for i in range(max(2, args.frames // args.chunk) * args.chunk)]
+    per_chunk, state = [], None
+    for r in stream_chunks(params, video, cfg=cfg, options=options, capacity=args.capacity, chunk=args.chunk,
+                           keep=("depth",), overlap=False):
+        per_chunk.append(r.seconds / len(r))
+        state = r.state
     steady = float(np.median(per_chunk[1:]))
     flops = estimate_flops(cfg, h, w, 48)
     _, peak = device_memory()
@@ -62,7 +62,7 @@ def main(argv=None):
         "ms_per_frame": 1e3 * steady, "first_chunk_s_incl_compile": per_chunk[0] * args.chunk,
         "tflop_per_frame_estimate": flops / 1e12, "achieved_tflop_s": flops / steady / 1e12,
         "device_peak_gib": peak / 2**30 if peak is not None else None,
-        "state_mib": sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(state)) / 2**20,
+        "state_mib": state.nbytes / 2**20,
     }
     print(json.dumps(summary, indent=1), flush=True)
     from experiments import eval_recon
@@ -74,7 +74,7 @@ def main(argv=None):
     if args.config != "full":
         cfg_path = out / "config.json"
         cfg_path.write_text(json.dumps(cfg.to_dict()))
-        eval_args += ["--config", str(cfg_path), "--resolution", f"{w}x{h}"]
+        eval_args += ["--config", str(cfg_path), "--size", f"{h}x{w}"]
     eval_recon.main(eval_args)
     summary["recon_harness"] = json.loads((out / "recon_smoke" / "results.json").read_text())["results"]
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rvggt_jax.errors import UserError
 from rvggt_jax.files import atomic_write, npz_bytes
 
 TOLERANCE = 1e-4
@@ -53,7 +54,7 @@ def cmd_stream(args) -> int:
     import jax.numpy as jnp
 
     import rvggt_jax
-    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.arguments import stream_options
     from rvggt_jax.stream import PREDICTIONS
 
     cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
@@ -65,8 +66,7 @@ def cmd_stream(args) -> int:
     if frames.ndim != 4 or frames.shape[1] != 3:
         raise ValueError(f"frames must be [T, 3, H, W], got {frames.shape}")
     cfg.check_image_size(*frames.shape[2:])
-    retrieval = RetrievalConfig(policy=args.policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
-    options = rvggt_jax.StreamOptions(dtype=args.dtype, retrieval=retrieval)
+    options = stream_options(args)
     _, out = rvggt_jax.stream(params, jnp.asarray(frames.transpose(0, 2, 3, 1)), cfg=cfg, options=options,
                               capacity=args.capacity)
     arrays = {k: np.asarray(out[k]) for k in PREDICTIONS}
@@ -257,6 +257,8 @@ def cmd_metrics(args) -> int:
 
 
 def main(argv=None) -> int:
+    from rvggt_jax.arguments import add_stream_arguments
+
     ap = argparse.ArgumentParser(prog="python -m experiments.parity")
     sub = ap.add_subparsers(dest="command", required=True)
     s = sub.add_parser("stream", help="stream frames and compare with reference outputs")
@@ -264,12 +266,7 @@ def main(argv=None) -> int:
     s.add_argument("--config", help="model config JSON (needed for non-standard official checkpoints)")
     s.add_argument("--frames", required=True, help="npz with 'frames' [T, 3, H, W]")
     s.add_argument("--out", required=True, help="output npz")
-    s.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-    s.add_argument("--policy", default="full", help="history selection policy (default full = StreamVGGT)")
-    s.add_argument("--top-k", type=int, default=47)
-    s.add_argument("--anchor", type=int, default=1)
-    s.add_argument("--threshold", default="mean+0.3std")
-    s.add_argument("--capacity", type=int, default=None, help="history slots (default: number of frames)")
+    add_stream_arguments(s, capacity=None, bounded=False, dtype="float32", policy="full")
     s.set_defaults(run=cmd_stream)
     c = sub.add_parser("selection", help="check the selection policies against official cases")
     c.add_argument("--cases", required=True, help="selection_cases.jsonl")
@@ -284,7 +281,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, OSError, KeyError) as e:
+    except (ValueError, OSError, KeyError, UserError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

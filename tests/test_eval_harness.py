@@ -1,12 +1,17 @@
 """The evaluation harness end to end on a synthetic scene with exact ground truth."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rvggt_jax.eval import datasets, synthetic
 from rvggt_jax.eval.recon_metrics import reconstruction_metrics
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -57,18 +62,23 @@ def test_wrong_root_names_the_expected_layout(tmp_path):
         datasets.tum_dynamics(tmp_path / "empty")
 
 
-def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
-    from experiments import eval_depth, eval_pose, eval_recon
+def _script(name, *args):
+    """Runs `python -m experiments.NAME` as a user would (tests do not import experiments/)."""
+    r = subprocess.run([sys.executable, "-m", f"experiments.{name}", *map(str, args)], capture_output=True, text=True,
+                       cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r
 
-    w = ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"),
-         "--config", str(reference_dir / "tiny_config.json")]
-    eval_recon.main(["--dataset", "7scenes", "--root", str(scene / "7scenes"), *w, "--frames", "3",
-                     "--policy", "segment", "window", "--top-k", "1", "--resolution", "70x56",
-                     "--out", str(tmp_path / "recon")])
-    eval_depth.main(["--dataset", "bonn", "--root", str(scene / "bonn"), *w, "--frames", "4", "--top-k", "2",
-                     "--long-side", "70", "--out", str(tmp_path / "depth")])
-    eval_pose.main(["--dataset", "tum", "--root", str(scene / "tum"), *w, "--frames", "6", "--top-k", "2",
-                    "--width", "70", "--out", str(tmp_path / "pose")])
+
+def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
+    w = ["--weights", reference_dir / "tiny_checkpoint.safetensors", "--config", reference_dir / "tiny_config.json"]
+    _script("eval_recon", "--dataset", "7scenes", "--root", scene / "7scenes", *w, "--frames", "3",
+            "--policy", "segment", "window", "--top-k", "1", "--size", "56x70", "--out", tmp_path / "recon")
+    _script("eval_depth", "--dataset", "bonn", "--root", scene / "bonn", *w, "--frames", "4", "--top-k", "2",
+            "--size", "70", "--out", tmp_path / "depth")
+    old = _script("eval_pose", "--dataset", "tum", "--root", scene / "tum", *w, "--frames", "6", "--top-k", "2",
+                  "--width", "70", "--out", tmp_path / "pose")
+    assert "--width is deprecated; use --size 70" in old.stderr
     recon = json.loads((tmp_path / "recon/results.json").read_text())["results"]
     assert set(recon) == {"segment", "window"}
     assert np.isfinite(recon["segment"]["3"]["mean"]["acc"])
@@ -77,3 +87,16 @@ def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
     pose = json.loads((tmp_path / "pose/results.json").read_text())["results"]["segment"]["6"]["mean"]
     assert np.isfinite(pose["ate"]) and np.isfinite(pose["rpe_rot"])
     assert "| segment |" in (tmp_path / "pose/results.md").read_text()
+
+
+def test_eval_options_keep_the_pose_reading():
+    """Bug: the evaluation's options dropped --pose-reading (always "reference")."""
+    from rvggt_jax.arguments import stream_options
+    from rvggt_jax.eval.harness import parser
+
+    ap = parser("x", ("tum",), [6], "518", "width")
+    args = ap.parse_args(["--dataset", "tum", "--root", "r", "--weights", "random", "--out", "o",
+                          "--pose-reading", "camera", "--pose-aware", "--policy", "window", "segment"])
+    options = stream_options(args, "segment")
+    assert options.spatial.pose_reading == "camera" and options.spatial.pose_aware
+    assert options.retrieval.policy == "segment" and not options.bounded

@@ -1,4 +1,5 @@
-"""Shared command line, model loading and result tables of the eval_* scripts."""
+"""What every evaluation script shares: its command line, the model, the stream over
+one sequence, the (policy x length x sequence) grid and the result files."""
 
 import argparse
 import json
@@ -6,37 +7,45 @@ import platform
 import time
 from pathlib import Path
 
-from rvggt_jax.retrieval import POLICIES
+import numpy as np
+
+from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias, stream_options
+from rvggt_jax.driver import stream_chunks
+from rvggt_jax.files import atomic_write
 
 
-def parser(description, datasets, default_frames):
+def parser(description: str, datasets, default_frames, size_default: str, size_help: str) -> argparse.ArgumentParser:
+    """The shared command line of the eval_* scripts (their own flags are added after)."""
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--dataset", required=True, choices=datasets)
     ap.add_argument("--root", required=True, help="dataset root (see rvggt_jax/eval/datasets.py for the layout)")
     ap.add_argument("--weights", required=True,
                     help="converted or official checkpoint, or 'random' (seeded random weights of --config, "
                          "default the full-size model: a smoke run, no accuracy meaning)")
-    ap.add_argument("--config", default=None, help="model config JSON (non-standard checkpoints only)")
+    ap.add_argument("--config", default=None, help="model config: a preset name or JSON (non-standard checkpoints)")
     ap.add_argument("--frames", type=int, nargs="+", default=default_frames, help="sequence lengths to evaluate")
-    ap.add_argument("--policy", nargs="+", default=["segment"], choices=POLICIES)
-    ap.add_argument("--top-k", type=int, default=47)
-    ap.add_argument("--anchor", type=int, default=1)
-    ap.add_argument("--threshold", default="mean+0.3std")
-    ap.add_argument("--pose-aware", action="store_true", help="periodic pose-aware compression")
-    ap.add_argument("--capacity", type=int, default=None, help="history slots (default: all frames, bounded off)")
-    ap.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
-    ap.add_argument("--chunk", type=int, default=16)
+    add_stream_arguments(ap, capacity=None, bounded=False, many_policies=True)
+    add_size_argument(ap, size_default, size_help)
+    ap.add_argument("--chunk", type=int, default=16, help="frames per compiled scan call")
     ap.add_argument("--max-sequences", type=int, default=None, help="only the first N sequences (smoke runs)")
     ap.add_argument("--out", required=True, help="output folder for results.json and results.md")
     return ap
 
 
+def with_old_size_flag(ap: argparse.ArgumentParser, flag: str, to_size) -> argparse.ArgumentParser:
+    """Keeps a script's former frame-size flag working for one release."""
+    deprecated_alias(ap, flag, to_size)
+    return ap
+
+
 def load_model(args):
+    """(config, params) from --weights / --config ('random': seeded random weights)."""
     import jax
 
     import rvggt_jax
+    from rvggt_jax.presets import resolve_config
 
-    cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
+    cfg = resolve_config(args.config) if args.config else None
     if args.weights == "random":
         cfg = cfg or rvggt_jax.ModelConfig.streamvggt()
         print("random weights: the numbers below say the harness runs, nothing about accuracy", flush=True)
@@ -44,29 +53,39 @@ def load_model(args):
     return rvggt_jax.load(args.weights, cfg)
 
 
-def options_for(args, policy):
-    import jax
+def stream_sequence(params, cfg, options, sequence, capacity=None, chunk=16, keep=("pose_enc", "depth", "world_points")):
+    """Streams one evaluation sequence and keeps what the metrics need.
 
-    import rvggt_jax
-    from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.spatial import SpatialConfig
+    Args:
+      sequence: a `datasets.Sequence` (yields dicts with an "image" and ground truth).
+      capacity: history slots (default: the sequence length, i.e. nothing is evicted,
+        as the official runs keep every frame).
+      keep: model outputs to return.
+    Returns:
+      (outputs {name: [T, ...]} NumPy, ground truth list of per-frame dicts without
+      the image, selected [T, N] history frame numbers).
+    """
+    truth = []
 
-    dtype = args.dtype if args.dtype != "auto" else ("float32" if jax.default_backend() == "cpu" else "bfloat16")
-    return rvggt_jax.StreamOptions(
-        dtype=dtype,
-        retrieval=RetrievalConfig(policy=policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold),
-        spatial=SpatialConfig(pose_aware=args.pose_aware),
-        bounded=args.capacity is not None)
+    def image_of(frame):
+        image = frame.pop("image")
+        truth.append(frame)
+        return image
+
+    parts = [r.outputs for r in stream_chunks(params, iter(sequence), cfg=cfg, options=options,
+                                              capacity=capacity or sequence.num_frames, chunk=chunk,
+                                              image_of=image_of, keep=(*keep, "selected"))]
+    outputs = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    selected = outputs.pop("selected")
+    return outputs, truth, selected
 
 
 def write_results(args, results, table_md):
     import jax
 
-    from rvggt_jax.files import atomic_write
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"args": {k: v for k, v in vars(args).items()}, "device": str(jax.devices()[0]),
+    record = {"args": dict(vars(args)), "device": str(jax.devices()[0]),
               "jax": jax.__version__, "python": platform.python_version(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
               "results": results}
     atomic_write(out / "results.json", json.dumps(record, indent=1))
@@ -94,12 +113,10 @@ def run_grid(args, sequences_for, keep, evaluate, summarize):
     Returns:
       {policy: {str(n): {"mean": ..., "sequences": {name: metrics}}}}
     """
-    from rvggt_jax.eval.runner import stream_sequence
-
     cfg, params = load_model(args)
     results = {}
     for policy in args.policy:
-        options = options_for(args, policy)
+        options = stream_options(args, policy)
         for n in args.frames:
             per_seq = {}
             for seq in sequences_for(n)[:args.max_sequences]:
