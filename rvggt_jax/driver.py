@@ -84,22 +84,17 @@ def stream_chunks(params, items: Iterable, *, cfg: ModelConfig, options: StreamO
     ready_at = time.perf_counter()
     free_known = None  # unbounded mode: free slots at the last host read, minus frames sent since
     next_frame = int(state.num_frames) if state is not None else 0  # one host read, before the first chunk
-    for batch in _batches(items, chunk):
-        images = np.stack([np.asarray(image_of(item), np.float32) for item in batch])
-        if state is None:
-            if capacity is None:
-                raise ValueError("a new stream needs a capacity")
-            state = init_state(cfg, images.shape[1:3], capacity, np.dtype(options.dtype))
-        if images.shape[1:3] != tuple(state.image_hw):
-            raise ValueError(f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "
-                             f"{state.image_hw[1]}x{state.image_hw[0]}")
-        if not options.bounded:
-            if free_known is None or len(batch) > free_known:
-                check_fits(state, len(batch), options)  # a host read only when the count says it may not fit
-                free_known = int(np.min(np.sum(np.asarray(state.free), axis=-1)))
-            free_known -= len(batch)
-        if len(batch) < chunk:
-            images = np.concatenate([images, np.zeros((chunk - len(batch),) + images.shape[1:], np.float32)])
+    batches = _batches(items, chunk)
+    while True:
+        try:  # reading and checking the next chunk; on any failure the chunk in flight is still handed over
+            batch = next(batches, None)
+            if batch is None:
+                break
+            images, state, free_known = _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known)
+        except BaseException:
+            if pending is not None:
+                yield _receive(pending, keep, ready_at)
+            raise
         first_frame, next_frame = next_frame, next_frame + len(batch)
         dispatched = time.perf_counter()
         state, out = stream_padded(params, images, len(batch), cfg=cfg, options=options, state=state)
@@ -115,6 +110,27 @@ def stream_chunks(params, items: Iterable, *, cfg: ModelConfig, options: StreamO
             yield result
     if pending is not None:
         yield _receive(pending, keep, ready_at)
+
+
+def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
+    """The chunk's frames [chunk, H, W, 3] (padded), the state (made at the first frame's
+    size if None) and the host's count of free slots, after the checks."""
+    images = np.stack([np.asarray(image_of(item), np.float32) for item in batch])
+    if state is None:
+        if capacity is None:
+            raise ValueError("a new stream needs a capacity")
+        state = init_state(cfg, images.shape[1:3], capacity, np.dtype(options.dtype))
+    if images.shape[1:3] != tuple(state.image_hw):
+        raise ValueError(f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "
+                         f"{state.image_hw[1]}x{state.image_hw[0]}")
+    if not options.bounded:
+        if free_known is None or len(batch) > free_known:
+            check_fits(state, len(batch), options)  # a host read only when the count says it may not fit
+            free_known = int(np.min(np.sum(np.asarray(state.free), axis=-1)))
+        free_known -= len(batch)
+    if len(batch) < chunk:
+        images = np.concatenate([images, np.zeros((chunk - len(batch),) + images.shape[1:], np.float32)])
+    return images, state, free_known
 
 
 def _receive(pending, keep, ready_at) -> ChunkResult:

@@ -51,7 +51,8 @@ class OutputSettings:
 class Progress:
     """One status line on stderr: frames, frames/s, host and device memory."""
 
-    def __init__(self, stream=sys.stderr):
+    def __init__(self, stream=None):
+        stream = stream or sys.stderr  # looked up per run, not bound at import
         self.stream, self.t0, self.tty = stream, time.perf_counter(), stream.isatty()
 
     def update(self, frames, steady_fps):

@@ -1,0 +1,61 @@
+"""The chunk driver: equal to one scan, one compile for a whole video (padded last
+chunk), padding leaves the state untouched, capacity checked before dispatch."""
+
+import jax
+import numpy as np
+import pytest
+
+import rvggt_jax
+from rvggt_jax.driver import stream_all, stream_chunks
+from rvggt_jax.retrieval import RetrievalConfig
+from rvggt_jax.state import init_state
+from rvggt_jax.stream import FIELDS, _scan, stream_padded
+from rvggt_jax.testing import random_frames
+
+OPTIONS = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
+
+
+def test_chunks_equal_one_scan_and_compile_once(small_model):
+    cfg, params = small_model
+    frames = random_frames(11, 28, 28)
+    state1, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=OPTIONS, capacity=4)
+    list(stream_chunks(params, frames[:4], cfg=cfg, options=OPTIONS, capacity=4, chunk=4))  # compile the chunk
+    compiled = _scan._cache_size()
+    results = list(stream_chunks(params, iter(frames), cfg=cfg, options=OPTIONS, capacity=4, chunk=4))
+    assert _scan._cache_size() == compiled  # 4 + 4 + 3 frames: the short last chunk is padded, no new compile
+    assert [(r.first_frame, len(r)) for r in results] == [(0, 4), (4, 4), (8, 3)]
+    for k in FIELDS:
+        np.testing.assert_array_equal(np.concatenate([r.outputs[k] for r in results]), np.asarray(whole[k]), err_msg=k)
+    for a, b in zip(jax.tree.leaves(results[-1].state), jax.tree.leaves(state1)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_padding_frames_leave_the_state_untouched(small_model):
+    cfg, params = small_model
+    state = init_state(cfg, (28, 28), 3)
+    state, _ = rvggt_jax.stream(params, random_frames(3, 28, 28), cfg=cfg, options=OPTIONS, state=state)  # full
+    padded, _ = stream_padded(params, random_frames(4, 28, 28, seed=5), 0, cfg=cfg, options=OPTIONS, state=state)
+    for a, b in zip(jax.tree.leaves(padded), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_unbounded_overflow_is_refused_before_the_chunk_runs(small_model):
+    cfg, params = small_model
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1))
+    done = []
+    with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
+        for r in stream_chunks(params, random_frames(7, 28, 28), cfg=cfg, options=options, capacity=5, chunk=3):
+            done.append(r.first_frame)
+    assert done == [0]  # frames 0-2 ran and were handed over; 3-5 would not fit and never ran
+    state, out = stream_all(params, random_frames(5, 28, 28), cfg=cfg, options=options, capacity=5, chunk=3)
+    assert out["depth"].shape[0] == 5 and np.asarray(state.frame_ids).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_frames_of_another_size_are_refused(small_model):
+    """Bug: step checked only the token count, so a 28x42 state accepted 42x28 frames."""
+    cfg, params = small_model
+    state = init_state(cfg, (28, 42), 4)
+    with pytest.raises(ValueError, match="does not match"):
+        rvggt_jax.stream(params, random_frames(1, 42, 28), cfg=cfg, state=state)
+    with pytest.raises(ValueError, match="does not match"):
+        list(stream_chunks(params, random_frames(2, 42, 28), cfg=cfg, state=state))

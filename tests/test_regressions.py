@@ -1,0 +1,140 @@
+"""Bugs found in review, each reproduced before it was fixed (issue 10)."""
+
+import importlib
+import json
+import os
+
+import numpy as np
+import pytest
+
+from rvggt_jax.cli import main
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    import cv2
+
+    folder = tmp_path_factory.mktemp("imgs")
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (56, 70 + 4 * 8, 3), dtype=np.uint8)
+    for i in range(8):
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i:4 * i + 70])
+    return folder
+
+
+@pytest.fixture(scope="module")
+def weights(reference_dir):
+    return ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"),
+            "--config", str(reference_dir / "tiny_config.json"), "--size", "70", "--top-k", "2"]
+
+
+def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_path, capsys):
+    s1, s2 = tmp_path / "s1.npz", tmp_path / "s2.npz"
+    assert main(["reconstruct", str(images), *weights, "--capacity", "6", "--max-frames", "3",
+                 "--out", str(tmp_path / "a"), "--save-state", str(s1)]) == 0
+    # Another --capacity on resume is an error, not silently ignored.
+    assert main(["reconstruct", str(images), *weights, "--capacity", "8", "--resume", str(s1),
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "cannot change it" in capsys.readouterr().err
+    # Resumed and saved again: the file records the state's 6 slots and resumes.
+    assert main(["reconstruct", str(images), *weights, "--resume", str(s1), "--max-frames", "5",
+                 "--out", str(tmp_path / "b"), "--save-state", str(s2)]) == 0
+    assert json.loads(str(np.load(s2)["__meta__"]))["capacity"] == 6
+    assert main(["reconstruct", str(images), *weights, "--resume", str(s2), "--out", str(tmp_path / "c")]) == 0
+    cams = json.loads((tmp_path / "c/cameras.json").read_text())["frames"]
+    assert [c["frame"] for c in cams] == [5, 6, 7]
+    stamps = [line.split()[0] for line in (tmp_path / "c/trajectory.txt").read_text().splitlines()[1:]]
+    assert stamps == ["5", "6", "7"]  # TUM timestamps are the frame numbers, as in cameras.json
+    assert json.loads((tmp_path / "c/run.json").read_text())["stream"]["capacity"] == 6
+
+
+def test_resume_with_another_sampling_is_refused(images, weights, tmp_path, capsys):
+    state = tmp_path / "s.npz"
+    assert main(["reconstruct", str(images), *weights, "--capacity", "6", "--max-frames", "3",
+                 "--out", str(tmp_path / "a"), "--save-state", str(state)]) == 0
+    capsys.readouterr()
+    assert main(["reconstruct", str(images), *weights, "--every", "2", "--resume", str(state),
+                 "--out", str(tmp_path / "b")]) == 2
+    assert "another input or sampling" in capsys.readouterr().err
+    other = tmp_path / "other"
+    other.mkdir()
+    for f in sorted(images.iterdir())[1:]:  # the same folder with its first image gone
+        (other / f.name).write_bytes(f.read_bytes())
+    meta = json.loads(str(np.load(state)["__meta__"]))
+    meta["sampling"]["input"] = str(other.resolve())  # even if the recorded input were this folder...
+    arrays = dict(np.load(state))
+    arrays["__meta__"] = np.asarray(json.dumps(meta))
+    np.savez(tmp_path / "s2.npz", **arrays)
+    assert main(["reconstruct", str(other), *weights, "--resume", str(tmp_path / "s2.npz"),
+                 "--out", str(tmp_path / "c")]) == 2
+    assert "does not line up" in capsys.readouterr().err  # ...its frames are not the ones the state saw
+
+
+def test_point_export_is_capped(images, weights, tmp_path):
+    out = tmp_path / "o"
+    assert main(["reconstruct", str(images), *weights, "--capacity", "6", "--conf", "0", "--max-points", "500",
+                 "--out", str(out)]) == 0
+    header = (out / "points.ply").read_bytes()[:300].decode(errors="ignore")
+    assert "element vertex 500\n" in header
+    run = json.loads((out / "run.json").read_text())
+    assert run["points"] == 500 and run["point_export"]["kept_points"] == 8 * 56 * 70
+    assert run["point_export"]["thinning"] == "random subset"
+    lines = (out / "colmap/points3D.txt").read_text().splitlines()
+    assert len(lines) == 501 and lines[1].startswith("1 ") and lines[-1].startswith("500 ")
+
+
+def test_spool_sample_is_uniform_without_replacement(tmp_path):
+    from rvggt_jax.app.exports import PointSpool
+
+    spool = PointSpool(tmp_path)
+    for i in range(10):
+        xyz = np.arange(i * 1000, (i + 1) * 1000, dtype=np.float32)[:, None].repeat(3, 1)
+        spool.add(xyz, np.zeros((1000, 3), np.uint8))
+    xyz, _ = spool.sample(2000)
+    assert len(xyz) == 2000 and len(np.unique(xyz[:, 0])) == 2000
+    assert 0.3 < np.mean(xyz[:, 0] < 5000) < 0.7  # both halves of the video are represented
+    assert len(spool.sample(0)[0]) == 10_000
+    spool.close()
+    assert not list(tmp_path.iterdir())
+
+
+def test_writing_files_never_touches_the_umask(tmp_path, monkeypatch):
+    """Bug: importing the exports set os.umask(0) (process-wide) to read it."""
+    import rvggt_jax.app.exports as exports
+    import rvggt_jax.files as files
+
+    current = os.umask(0o022)
+    os.umask(current)
+
+    def forbidden(*_):
+        raise AssertionError("os.umask called")
+
+    monkeypatch.setattr(os, "umask", forbidden)
+    importlib.reload(files)
+    importlib.reload(exports)
+    files.atomic_write(tmp_path / "a.txt", "x")
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~current
+    monkeypatch.undo()
+    importlib.reload(files)
+    importlib.reload(exports)
+
+
+def test_a_given_config_must_match_a_converted_file(reference_dir, tiny_cfg, tmp_path):
+    """Bug: a config passed with a converted file was never checked against its metadata."""
+    import dataclasses
+
+    import rvggt_jax
+    from weights_convert.convert import ConversionError, convert_file
+
+    converted = tmp_path / "tiny.safetensors"
+    convert_file(reference_dir / "tiny_checkpoint.safetensors", converted, tiny_cfg, show_progress=False)
+    assert rvggt_jax.load(converted, tiny_cfg)[0] == tiny_cfg
+    with pytest.raises(ConversionError, match="num_heads: given 2 vs file 4"):
+        rvggt_jax.load(converted, dataclasses.replace(tiny_cfg, num_heads=2))
+
+
+def test_tiny_preset_is_the_fixture_config(reference_dir):
+    from rvggt_jax.config import ModelConfig
+    from rvggt_jax.presets import PRESETS
+
+    assert PRESETS["tiny"][0] == ModelConfig.from_json(reference_dir / "tiny_config.json")
