@@ -39,11 +39,20 @@ def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
     video = itertools.islice(itertools.cycle(frames), total)  # a lazy stream of `total` frames
     for r in stream_chunks(params, video, cfg=cfg, options=options, capacity=capacity, chunk=chunk, keep=("depth",)):
         state_bytes = r.state.nbytes
-        rows.append({"frames": r.first_frame + len(r), "rss_mib": host_rss_mib(), "device_mib": _device_mib(),
-                     "state_bytes": state_bytes, "seconds": time.perf_counter() - t0})
+        rows.append(
+            {
+                "frames": r.first_frame + len(r),
+                "rss_mib": host_rss_mib(),
+                "device_mib": _device_mib(),
+                "state_bytes": state_bytes,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
     done = rows[-1]["frames"]
-    print(f"{name}: {done} frames, state {state_bytes / 2**20:.2f} MiB, RSS {rows[0]['rss_mib']:.0f} -> "
-          f"{rows[-1]['rss_mib']:.0f} MiB, {rows[-1]['seconds']:.1f} s")
+    print(
+        f"{name}: {done} frames, state {state_bytes / 2**20:.2f} MiB, RSS {rows[0]['rss_mib']:.0f} -> "
+        f"{rows[-1]['rss_mib']:.0f} MiB, {rows[-1]['seconds']:.1f} s"
+    )
     return rows
 
 
@@ -57,12 +66,20 @@ def plot(results, path):
     x0, y0, x1, y1 = 60, 360, 620, 30
     cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
     for i, (name, rows) in enumerate(results.items()):
-        pts = np.array([[x0 + (x1 - x0) * r["frames"] / xmax, y0 - (y0 - y1) * r["rss_mib"] / ymax]
-                        for r in rows], np.int32)
+        pts = np.array(
+            [[x0 + (x1 - x0) * r["frames"] / xmax, y0 - (y0 - y1) * r["rss_mib"] / ymax] for r in rows], np.int32
+        )
         cv2.polylines(img, [pts], False, colours[i % 3], 2)
         cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % 3], 1)
-    cv2.putText(img, f"host RSS (MiB, 0..{ymax:.0f}) vs frames (0..{xmax})", (x0, 395),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(
+        img,
+        f"host RSS (MiB, 0..{ymax:.0f}) vs frames (0..{xmax})",
+        (x0, 395),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.5,
+        (0, 0, 0),
+        1,
+    )
     atomic_write(path, cv2.imencode(".png", img)[1].tobytes())
 
 
@@ -86,20 +103,51 @@ def main(argv=None):
     h, w = exact_size(args.size)
     seg = RetrievalConfig(policy="segment", top_k=args.capacity - 2, anchor=1)
     results = {
-        "full (StreamVGGT)": run_setting("full", cfg, params, rvggt_jax.StreamOptions(
-            retrieval=RetrievalConfig(policy="full")), args.full_frames, args.full_frames, args.chunk, h, w),
-        f"segment, capacity {args.capacity}, unbounded": run_setting("segment", cfg, params, rvggt_jax.StreamOptions(
-            retrieval=seg), args.capacity, args.capacity // args.chunk * args.chunk or args.capacity,
-            min(args.chunk, args.capacity), h, w),
-        f"segment, capacity {args.capacity}, bounded": run_setting("segment-bounded", cfg, params,
-                                                                   rvggt_jax.StreamOptions(retrieval=seg, bounded=True),
-                                                                   args.capacity, args.frames, args.chunk, h, w),
+        "full (StreamVGGT)": run_setting(
+            "full",
+            cfg,
+            params,
+            rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="full")),
+            args.full_frames,
+            args.full_frames,
+            args.chunk,
+            h,
+            w,
+        ),
+        f"segment, capacity {args.capacity}, unbounded": run_setting(
+            "segment",
+            cfg,
+            params,
+            rvggt_jax.StreamOptions(retrieval=seg),
+            args.capacity,
+            args.capacity // args.chunk * args.chunk or args.capacity,
+            min(args.chunk, args.capacity),
+            h,
+            w,
+        ),
+        f"segment, capacity {args.capacity}, bounded": run_setting(
+            "segment-bounded",
+            cfg,
+            params,
+            rvggt_jax.StreamOptions(retrieval=seg, bounded=True),
+            args.capacity,
+            args.frames,
+            args.chunk,
+            h,
+            w,
+        ),
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"machine": os.uname().machine, "cpus": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "image": [h, w], "config": args.config,
-            "max_rss_mib": peak_host_rss_mib()}
+    meta = {
+        "machine": os.uname().machine,
+        "cpus": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "image": [h, w],
+        "config": args.config,
+        "max_rss_mib": peak_host_rss_mib(),
+    }
     (out / "results.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     plot(results, out / "memory.png")
     print(f"wrote {out / 'results.json'} and {out / 'memory.png'}")

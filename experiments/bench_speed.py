@@ -25,7 +25,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -60,12 +59,21 @@ def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype,
     from rvggt_jax.driver import stream_chunks
     from rvggt_jax.retrieval import RetrievalConfig
 
-    options = rvggt_jax.StreamOptions(dtype=dtype, retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor),
-                                      bounded=bounded)
-    whole = frames[:len(frames) - len(frames) % chunk]  # whole chunks only: every timing is a full chunk
+    options = rvggt_jax.StreamOptions(
+        dtype=dtype, retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor), bounded=bounded
+    )
+    whole = frames[: len(frames) - len(frames) % chunk]  # whole chunks only: every timing is a full chunk
     per_chunk, outs = [], []
-    for r in stream_chunks(params, whole, cfg=cfg, options=options, capacity=capacity, chunk=chunk,
-                           keep=("pose_enc", "depth", "world_points"), overlap=False):
+    for r in stream_chunks(
+        params,
+        whole,
+        cfg=cfg,
+        options=options,
+        capacity=capacity,
+        chunk=chunk,
+        keep=("pose_enc", "depth", "world_points"),
+        overlap=False,
+    ):
         per_chunk.append((r.first_frame + len(r), r.seconds / len(r)))
         outs.append(r.outputs)
     dev = jax.devices()[0].memory_stats() or {}
@@ -82,9 +90,27 @@ def run_official(args, cfg_path, weights, frames, policy, top_k, anchor, workdir
     fpath = Path(workdir) / f"frames_{policy}.npz"
     np.savez(fpath, frames=frames.transpose(0, 3, 1, 2))
     out = Path(workdir) / f"official_{policy}.npz"
-    cmd = [args.official_python, str(REPO / "experiments" / "official_runner.py"), "run", "--checkout", args.official,
-           "--config", str(cfg_path), "--weights", str(weights), "--frames", str(fpath), "--out", str(out),
-           "--policy", policy, "--top-k", str(top_k), "--anchor", str(anchor)]
+    cmd = [
+        args.official_python,
+        str(REPO / "experiments" / "official_runner.py"),
+        "run",
+        "--checkout",
+        args.official,
+        "--config",
+        str(cfg_path),
+        "--weights",
+        str(weights),
+        "--frames",
+        str(fpath),
+        "--out",
+        str(out),
+        "--policy",
+        policy,
+        "--top-k",
+        str(top_k),
+        "--anchor",
+        str(anchor),
+    ]
     subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
     return dict(np.load(out))
 
@@ -99,17 +125,40 @@ def plot(results, path):
     ymax = max(v for _, d in series for v in d.values()) * 1.15
     x0, y0, x1, y1 = 60, 360, 620, 30
     cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
-    colours = [(200, 60, 30), (30, 140, 30), (30, 30, 200), (160, 40, 160), (0, 150, 200), (120, 120, 0),
-               (90, 90, 90), (0, 90, 255)]
+    colours = [
+        (200, 60, 30),
+        (30, 140, 30),
+        (30, 30, 200),
+        (160, 40, 160),
+        (0, 150, 200),
+        (120, 120, 0),
+        (90, 90, 90),
+        (0, 90, 255),
+    ]
     for i, (name, d) in enumerate(series):
-        pts = np.array([[x0 + (x1 - x0) * np.log(int(t) / xs[0] + 1e-9) / max(np.log(xs[-1] / xs[0]), 1e-9),
-                         y0 - (y0 - y1) * v / ymax] for t, v in sorted(d.items(), key=lambda kv: int(kv[0]))], np.int32)
+        pts = np.array(
+            [
+                [
+                    x0 + (x1 - x0) * np.log(int(t) / xs[0] + 1e-9) / max(np.log(xs[-1] / xs[0]), 1e-9),
+                    y0 - (y0 - y1) * v / ymax,
+                ]
+                for t, v in sorted(d.items(), key=lambda kv: int(kv[0]))
+            ],
+            np.int32,
+        )
         cv2.polylines(img, [pts], False, colours[i % len(colours)], 2)
         for p in pts:
             cv2.circle(img, tuple(int(c) for c in p), 3, colours[i % len(colours)], -1)
         cv2.putText(img, name, (x0 + 10, y1 + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[i % len(colours)], 1)
-    cv2.putText(img, f"ms per frame (0..{ymax:.1f}) vs frames streamed T (log, {xs[0]}..{xs[-1]})", (x0, 395),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(
+        img,
+        f"ms per frame (0..{ymax:.1f}) vs frames streamed T (log, {xs[0]}..{xs[-1]})",
+        (x0, 395),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (0, 0, 0),
+        1,
+    )
     cv2.imwrite(str(path), img)
 
 
@@ -123,8 +172,9 @@ def main(argv=None):
     ap.add_argument("--anchor", type=int, default=1)
     ap.add_argument("--chunk", type=int, default=10)
     ap.add_argument("--capacity", type=int, default=None, help="history slots (default: max length, nothing evicted)")
-    ap.add_argument("--bounded-capacity", type=int, default=64,
-                    help="also run with this many slots in bounded mode (0 = skip)")
+    ap.add_argument(
+        "--bounded-capacity", type=int, default=64, help="also run with this many slots in bounded mode (0 = skip)"
+    )
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--official", default=None, help="path of a RetrieveVGGT checkout (optional)")
     ap.add_argument("--official-python", default=sys.executable, help="a Python with torch for the official code")
@@ -143,17 +193,40 @@ def main(argv=None):
     frames = np.random.default_rng(0).uniform(0, 1, (t_max, h, w, 3)).astype(np.float32)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = {"meta": {"config": args.config, "image_hw": [h, w], "lengths": args.lengths, "chunk": args.chunk,
-                        "dtype": args.dtype, "device": str(jax.devices()[0]), "cpus": os.cpu_count(),
-                        "jax": jax.__version__, "machine": os.uname().machine}, "ours": {}}
+    results = {
+        "meta": {
+            "config": args.config,
+            "image_hw": [h, w],
+            "lengths": args.lengths,
+            "chunk": args.chunk,
+            "dtype": args.dtype,
+            "device": str(jax.devices()[0]),
+            "cpus": os.cpu_count(),
+            "jax": jax.__version__,
+            "machine": os.uname().machine,
+        },
+        "ours": {},
+    }
     with tempfile.TemporaryDirectory() as tmp:
         cfg_path = Path(tmp) / "config.json"
         cfg_path.write_text(json.dumps(cfg.to_dict()))
         if args.official:
             weights = Path(tmp) / "weights.safetensors"
-            subprocess.run([args.official_python, str(REPO / "experiments" / "official_runner.py"), "init",
-                            "--checkout", args.official, "--config", str(cfg_path), "--weights", str(weights)],
-                           check=True, stderr=subprocess.DEVNULL)
+            subprocess.run(
+                [
+                    args.official_python,
+                    str(REPO / "experiments" / "official_runner.py"),
+                    "init",
+                    "--checkout",
+                    args.official,
+                    "--config",
+                    str(cfg_path),
+                    "--weights",
+                    str(weights),
+                ],
+                check=True,
+                stderr=subprocess.DEVNULL,
+            )
             _, params = rvggt_jax.load(weights, cfg)  # the official random weights, converted
         else:
             params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
@@ -164,41 +237,58 @@ def main(argv=None):
             for mode, (capacity, bounded) in runs.items():
                 if policy == "full" and bounded and capacity < args.top_k + args.anchor:
                     continue
-                per_chunk, outs, peak = run_ours(cfg, params, frames, policy, args.top_k, args.anchor, args.chunk,
-                                                 capacity, args.dtype, bounded)
+                per_chunk, outs, peak = run_ours(
+                    cfg, params, frames, policy, args.top_k, args.anchor, args.chunk, capacity, args.dtype, bounded
+                )
                 steady = latency_at(per_chunk, t_max)
                 lat = {str(t): 1e3 * latency_at(per_chunk, t) for t in args.lengths}
                 history = min(capacity, t_max) - 1 if policy == "full" else min(t_max - 1, args.top_k + args.anchor)
                 results["ours"][f"{policy} ({mode}, capacity {capacity})"] = {
-                    "latency_ms": lat, "fps": {t: 1e3 / v for t, v in lat.items()},
+                    "latency_ms": lat,
+                    "fps": {t: 1e3 / v for t, v in lat.items()},
                     "latency_ratio_max_T_vs_100": (lat[str(t_max)] / lat["100"]) if "100" in lat else None,
                     "first_chunk_s_incl_compile": per_chunk[0][1] * args.chunk,
                     "compile_s_estimate": per_chunk[0][1] * args.chunk - steady * args.chunk,
-                    "device_peak_bytes": peak, "host_rss_mib": host_rss_mib(),
+                    "device_peak_bytes": peak,
+                    "host_rss_mib": host_rss_mib(),
                     "flops_per_frame_at_max_T": estimate_flops(cfg, h, w, history),
                 }
-                print(f"ours {policy} {mode} (capacity {capacity}): "
-                      + ", ".join(f"T={t}: {v:.2f} ms" for t, v in lat.items()), flush=True)
+                print(
+                    f"ours {policy} {mode} (capacity {capacity}): "
+                    + ", ".join(f"T={t}: {v:.2f} ms" for t, v in lat.items()),
+                    flush=True,
+                )
             if args.official:
                 n = args.official_length
                 # Same frames, same weights, and the same memory as the official code: every
                 # frame kept (capacity = n).
-                per_chunk, outs, _ = run_ours(cfg, params, frames[:n], policy, args.top_k, args.anchor, args.chunk,
-                                              n, args.dtype)
-                ours_ms = 1e3 * float(np.median([sec for _, sec in per_chunk[1:]][-max(1, n // (5 * args.chunk)):]))
+                per_chunk, outs, _ = run_ours(
+                    cfg, params, frames[:n], policy, args.top_k, args.anchor, args.chunk, n, args.dtype
+                )
+                ours_ms = 1e3 * float(np.median([sec for _, sec in per_chunk[1:]][-max(1, n // (5 * args.chunk)) :]))
                 off = run_official(args, cfg_path, weights, frames[:n], policy, args.top_k, args.anchor, tmp)
                 secs = off["frame_seconds"]
-                off_ms = 1e3 * float(np.median(secs[-max(5, n // 5):]))
-                diff = {k: float(np.abs(outs[k] - off[k].reshape(outs[k].shape)).max()
-                                 / np.abs(off[k]).max()) for k in ("pose_enc", "depth", "world_points")}
+                off_ms = 1e3 * float(np.median(secs[-max(5, n // 5) :]))
+                diff = {
+                    k: float(np.abs(outs[k] - off[k].reshape(outs[k].shape)).max() / np.abs(off[k]).max())
+                    for k in ("pose_enc", "depth", "world_points")
+                }
                 results.setdefault("official", {})[policy] = {
-                    "latency_ms": {str(t): 1e3 * float(np.median(secs[max(5, int(0.9 * t)):t]))
-                                   for t in args.lengths if t <= n},
-                    "frames": n, "official_ms_last_fifth": off_ms, "ours_ms_last_fifth_capacity_n": ours_ms,
-                    "speedup_ours_vs_official": off_ms / ours_ms, "max_rel_output_diff": diff}
-                print(f"side by side, {policy}, last fifth of {n} frames: official {off_ms:.2f} ms/frame, "
-                      f"ours {ours_ms:.2f} ms/frame -> {off_ms / ours_ms:.1f}x; max rel output diff "
-                      + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()), flush=True)
+                    "latency_ms": {
+                        str(t): 1e3 * float(np.median(secs[max(5, int(0.9 * t)) : t])) for t in args.lengths if t <= n
+                    },
+                    "frames": n,
+                    "official_ms_last_fifth": off_ms,
+                    "ours_ms_last_fifth_capacity_n": ours_ms,
+                    "speedup_ours_vs_official": off_ms / ours_ms,
+                    "max_rel_output_diff": diff,
+                }
+                print(
+                    f"side by side, {policy}, last fifth of {n} frames: official {off_ms:.2f} ms/frame, "
+                    f"ours {ours_ms:.2f} ms/frame -> {off_ms / ours_ms:.1f}x; max rel output diff "
+                    + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()),
+                    flush=True,
+                )
     results["meta"]["max_rss_mib"] = peak_host_rss_mib()
     (out / "results.json").write_text(json.dumps(results, indent=1))
     plot(results, out / "latency.png")

@@ -20,8 +20,13 @@ MAX_DEPTH = {"bonn": 70.0, "sintel-depth": 70.0, "kitti": 80.0}
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], ("bonn", "kitti", "sintel-depth"), [200], "518",
-                "model input long side L (--size L; official: 518; the other side follows the aspect ratio)")
+    ap = parser(
+        __doc__.splitlines()[0],
+        ("bonn", "kitti", "sintel-depth"),
+        [200],
+        "518",
+        "model input long side L (--size L; official: 518; the other side follows the aspect ratio)",
+    )
     ap.add_argument("--align", default="scale", choices=("scale", "scale&shift", "metric"))
     with_old_size_flag(ap, "--long-side", str)
     args = ap.parse_args(argv)
@@ -36,16 +41,22 @@ def main(argv=None):
 
     def evaluate(out, truth):
         gt = np.stack([t["depth"] for t in truth])
-        pred = np.stack([cv2.resize(d[..., 0], (gt.shape[2], gt.shape[1]), interpolation=cv2.INTER_CUBIC)
-                         for d in out["depth"]])
+        pred = np.stack(
+            [cv2.resize(d[..., 0], (gt.shape[2], gt.shape[1]), interpolation=cv2.INTER_CUBIC) for d in out["depth"]]
+        )
         m = depth_metrics(pred, gt, MAX_DEPTH[args.dataset], args.align, clip)
         return m, f"AbsRel {m['Abs Rel']:.4f} d<1.25 {m['δ < 1.25']:.4f}"
 
-    results = run_grid(args, lambda n: loader(args.root, max_frames=n, long_side=long_side), ("depth",),
-                       evaluate, pooled)
-    table = markdown_table(f"Video depth, {args.dataset}, {args.align} alignment (Abs Rel / δ<1.25)", list(results),
-                           args.frames, ["Abs Rel", "δ<1.25"],
-                           lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("Abs Rel", "δ < 1.25")))
+    results = run_grid(
+        args, lambda n: loader(args.root, max_frames=n, long_side=long_side), ("depth",), evaluate, pooled
+    )
+    table = markdown_table(
+        f"Video depth, {args.dataset}, {args.align} alignment (Abs Rel / δ<1.25)",
+        list(results),
+        args.frames,
+        ["Abs Rel", "δ<1.25"],
+        lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("Abs Rel", "δ < 1.25")),
+    )
     write_results(args, results, table)
 
 

@@ -17,8 +17,13 @@ from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_si
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], ("tum", "sintel-pose"), [90], "518",
-                "model input width W (--size W; official: 518; the height follows the aspect ratio)")
+    ap = parser(
+        __doc__.splitlines()[0],
+        ("tum", "sintel-pose"),
+        [90],
+        "518",
+        "model input width W (--size W; official: 518; the height follows the aspect ratio)",
+    )
     ap.add_argument("--reading", default="official", choices=("official", "corrected"))
     with_old_size_flag(ap, "--width", str)
     args = ap.parse_args(argv)
@@ -38,11 +43,20 @@ def main(argv=None):
             return None
         return {k: m[k] for k in keys}, f"ATE {m['ate']:.4f} RPE-t {m['rpe_trans']:.4f} RPE-r {m['rpe_rot']:.3f}"
 
-    results = run_grid(args, lambda n: loader(args.root, max_frames=n, width=width), ("pose_enc",), evaluate,
-                       lambda rows: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys})
-    table = markdown_table(f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)", list(results),
-                           args.frames, ["ATE", "RPE-t", "RPE-r"],
-                           lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("ate", "rpe_trans", "rpe_rot")))
+    results = run_grid(
+        args,
+        lambda n: loader(args.root, max_frames=n, width=width),
+        ("pose_enc",),
+        evaluate,
+        lambda rows: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys},
+    )
+    table = markdown_table(
+        f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)",
+        list(results),
+        args.frames,
+        ["ATE", "RPE-t", "RPE-r"],
+        lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("ate", "rpe_trans", "rpe_rot")),
+    )
     write_results(args, results, table)
 
 

@@ -19,8 +19,7 @@ KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc2", "nc1_med", "nc2_med"
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], ("7scenes", "nrgbd"), [200], "392x518",
-                "model input HxW (official: 392x518)")
+    ap = parser(__doc__.splitlines()[0], ("7scenes", "nrgbd"), [200], "392x518", "model input HxW (official: 392x518)")
     with_old_size_flag(ap, "--resolution", lambda wxh: "x".join(reversed(wxh.lower().split("x"))))
     args = ap.parse_args(argv)
     from rvggt_jax.eval import datasets
@@ -31,16 +30,31 @@ def main(argv=None):
     loader = datasets.DATASETS[args.dataset][1]
 
     def evaluate(out, truth):
-        m = reconstruction_metrics(np.stack([t["c2w"] for t in truth]), np.stack([t["pts3d"] for t in truth]),
-                                   np.stack([t["valid"] for t in truth]), out["world_points"])
-        return ({k: m[k] for k in KEYS} | {"frames": len(truth)},
-                f"Acc {m['acc']:.4f} Comp {m['comp']:.4f} NC {m['nc']:.4f}")
+        m = reconstruction_metrics(
+            np.stack([t["c2w"] for t in truth]),
+            np.stack([t["pts3d"] for t in truth]),
+            np.stack([t["valid"] for t in truth]),
+            out["world_points"],
+        )
+        return (
+            {k: m[k] for k in KEYS} | {"frames": len(truth)},
+            f"Acc {m['acc']:.4f} Comp {m['comp']:.4f} NC {m['nc']:.4f}",
+        )
 
-    results = run_grid(args, lambda n: loader(args.root, max_frames=n, resolution=res), ("world_points",), evaluate,
-                       lambda rows: {k: float(np.mean([r[k] for r in rows])) for k in KEYS})
-    table = markdown_table(f"3D reconstruction, {args.dataset} (Acc / Comp / NC)", list(results), args.frames,
-                           ["Acc", "Comp", "NC"],
-                           lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("acc", "comp", "nc")))
+    results = run_grid(
+        args,
+        lambda n: loader(args.root, max_frames=n, resolution=res),
+        ("world_points",),
+        evaluate,
+        lambda rows: {k: float(np.mean([r[k] for r in rows])) for k in KEYS},
+    )
+    table = markdown_table(
+        f"3D reconstruction, {args.dataset} (Acc / Comp / NC)",
+        list(results),
+        args.frames,
+        ["Acc", "Comp", "NC"],
+        lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("acc", "comp", "nc")),
+    )
     write_results(args, results, table)
 
 

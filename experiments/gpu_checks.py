@@ -36,31 +36,46 @@ def main(argv=None):
     from rvggt_jax.arguments import exact_size
     from rvggt_jax.driver import stream_chunks
     from rvggt_jax.presets import resolve_config
-    from rvggt_jax.retrieval import RetrievalConfig
     from rvggt_jax.resources import device_memory
+    from rvggt_jax.retrieval import RetrievalConfig
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = resolve_config(args.config)
     h, w = exact_size(args.size)
     params = jax.jit(lambda k: rvggt_jax.init_params(cfg, k))(jax.random.PRNGKey(0))
-    options = rvggt_jax.StreamOptions(dtype=args.dtype, retrieval=RetrievalConfig(policy="segment", top_k=47, anchor=1),
-                                      bounded=True)
+    options = rvggt_jax.StreamOptions(
+        dtype=args.dtype, retrieval=RetrievalConfig(policy="segment", top_k=47, anchor=1), bounded=True
+    )
     frames = np.random.default_rng(0).uniform(0, 1, (args.chunk, h, w, 3)).astype(np.float32)
     video = [frames[i % args.chunk] for i in range(max(2, args.frames // args.chunk) * args.chunk)]
     per_chunk, state = [], None
-    for r in stream_chunks(params, video, cfg=cfg, options=options, capacity=args.capacity, chunk=args.chunk,
-                           keep=("depth",), overlap=False):
+    for r in stream_chunks(
+        params,
+        video,
+        cfg=cfg,
+        options=options,
+        capacity=args.capacity,
+        chunk=args.chunk,
+        keep=("depth",),
+        overlap=False,
+    ):
         per_chunk.append(r.seconds / len(r))
         state = r.state
     steady = float(np.median(per_chunk[1:]))
     flops = estimate_flops(cfg, h, w, 48)
     _, peak = device_memory()
     summary = {
-        "device": str(jax.devices()[0]), "config": args.config, "image_hw": [h, w], "dtype": args.dtype,
-        "frames": len(per_chunk) * args.chunk, "capacity": args.capacity,
-        "ms_per_frame": 1e3 * steady, "first_chunk_s_incl_compile": per_chunk[0] * args.chunk,
-        "tflop_per_frame_estimate": flops / 1e12, "achieved_tflop_s": flops / steady / 1e12,
+        "device": str(jax.devices()[0]),
+        "config": args.config,
+        "image_hw": [h, w],
+        "dtype": args.dtype,
+        "frames": len(per_chunk) * args.chunk,
+        "capacity": args.capacity,
+        "ms_per_frame": 1e3 * steady,
+        "first_chunk_s_incl_compile": per_chunk[0] * args.chunk,
+        "tflop_per_frame_estimate": flops / 1e12,
+        "achieved_tflop_s": flops / steady / 1e12,
         "device_peak_gib": peak / 2**30 if peak is not None else None,
         "state_mib": state.nbytes / 2**20,
     }
@@ -69,8 +84,20 @@ def main(argv=None):
     from rvggt_jax.eval import synthetic
 
     synthetic.write_7scenes(out / "synthetic_7scenes", n=6)
-    eval_args = ["--dataset", "7scenes", "--root", str(out / "synthetic_7scenes"), "--weights", "random",
-                 "--frames", "3", "--dtype", args.dtype, "--out", str(out / "recon_smoke")]
+    eval_args = [
+        "--dataset",
+        "7scenes",
+        "--root",
+        str(out / "synthetic_7scenes"),
+        "--weights",
+        "random",
+        "--frames",
+        "3",
+        "--dtype",
+        args.dtype,
+        "--out",
+        str(out / "recon_smoke"),
+    ]
     if args.config != "full":
         cfg_path = out / "config.json"
         cfg_path.write_text(json.dumps(cfg.to_dict()))

@@ -52,20 +52,40 @@ def build_model(cfg: dict):
     from streamvggt.models.streamvggt import StreamVGGT
 
     c = cfg["embed_dim"]
-    agg = Aggregator(img_size=cfg["img_size"], patch_size=cfg["patch_size"], embed_dim=c, depth=cfg["depth"],
-                     num_heads=cfg["num_heads"], num_register_tokens=cfg["num_register_tokens"], patch_embed="conv")
+    agg = Aggregator(
+        img_size=cfg["img_size"],
+        patch_size=cfg["patch_size"],
+        embed_dim=c,
+        depth=cfg["depth"],
+        num_heads=cfg["num_heads"],
+        num_register_tokens=cfg["num_register_tokens"],
+        patch_embed="conv",
+    )
     agg.patch_embed = DinoVisionTransformer(
-        img_size=cfg["img_size"], patch_size=cfg["patch_size"], embed_dim=cfg["vit_dim"], depth=cfg["vit_depth"],
-        num_heads=cfg["vit_heads"], mlp_ratio=4, block_fn=partial(Block, attn_class=MemEffAttention),
-        num_register_tokens=cfg["num_register_tokens"], interpolate_antialias=True, interpolate_offset=0.0,
-        block_chunks=0, init_values=1.0)
+        img_size=cfg["img_size"],
+        patch_size=cfg["patch_size"],
+        embed_dim=cfg["vit_dim"],
+        depth=cfg["vit_depth"],
+        num_heads=cfg["vit_heads"],
+        mlp_ratio=4,
+        block_fn=partial(Block, attn_class=MemEffAttention),
+        num_register_tokens=cfg["num_register_tokens"],
+        interpolate_antialias=True,
+        interpolate_offset=0.0,
+        block_chunks=0,
+        init_values=1.0,
+    )
     agg.patch_embed.mask_token.requires_grad_(False)
     model = StreamVGGT.__new__(StreamVGGT)
     nn.Module.__init__(model)
     model.aggregator = agg
     model.camera_head = CameraHead(dim_in=2 * c, trunk_depth=cfg["cam_trunk_depth"], num_heads=cfg["cam_heads"])
-    dpt = dict(dim_in=2 * c, features=cfg["dpt_features"], out_channels=list(cfg["dpt_out_channels"]),
-               intermediate_layer_idx=list(cfg["dpt_layers"]))
+    dpt = dict(
+        dim_in=2 * c,
+        features=cfg["dpt_features"],
+        out_channels=list(cfg["dpt_out_channels"]),
+        intermediate_layer_idx=list(cfg["dpt_layers"]),
+    )
     model.point_head = DPTHead(output_dim=4, activation="inv_log", conf_activation="expp1", **dpt)
     model.depth_head = DPTHead(output_dim=2, activation="exp", conf_activation="expp1", **dpt)
     model.track_head = None
@@ -101,21 +121,28 @@ def main(argv=None):
 
     model.load_state_dict(load_file(args.weights), strict=True)
     if args.policy != "full":
-        model.aggregator.enable_query_driven(top_k_frames=args.top_k, anchor_frames=args.anchor,
-                                             use_segment_sampling=args.policy == "segment",
-                                             segment_threshold_mode=args.threshold)
+        model.aggregator.enable_query_driven(
+            top_k_frames=args.top_k,
+            anchor_frames=args.anchor,
+            use_segment_sampling=args.policy == "segment",
+            segment_threshold_mode=args.threshold,
+        )
     frames = torch.from_numpy(np.load(args.frames)["frames"])
     stamps = []
     with torch.no_grad():
         t0 = time.perf_counter()
-        out = model.inference([{"img": f[None]} for f in frames],
-                              frame_writer=lambda i, frame, res: stamps.append(time.perf_counter()))
+        out = model.inference(
+            [{"img": f[None]} for f in frames], frame_writer=lambda i, frame, res: stamps.append(time.perf_counter())
+        )
     times = np.diff(np.asarray([t0] + stamps))
     ress = out.ress
-    np.savez(args.out, frame_seconds=times,
-             pose_enc=np.stack([r["camera_pose"][0].numpy() for r in ress]),
-             depth=np.stack([r["depth"][0].numpy() for r in ress]),
-             world_points=np.stack([r["pts3d_in_other_view"][0].numpy() for r in ress]))
+    np.savez(
+        args.out,
+        frame_seconds=times,
+        pose_enc=np.stack([r["camera_pose"][0].numpy() for r in ress]),
+        depth=np.stack([r["depth"][0].numpy() for r in ress]),
+        world_points=np.stack([r["pts3d_in_other_view"][0].numpy() for r in ress]),
+    )
     return 0
 
 

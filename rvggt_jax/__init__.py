@@ -2,14 +2,25 @@
 
 from rvggt_jax.checkpoint import load
 from rvggt_jax.config import ModelConfig, StreamOptions
-from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
 from rvggt_jax.params import init_params
+from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import CapacityError, step, stream, stream_batch
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CapacityError", "ModelConfig", "camera_to_world", "extrinsics", "intrinsics", "load", "StreamOptions", "StreamState",
-    "init_params", "init_state", "step", "stream", "stream_batch",
+    "CapacityError",
+    "ModelConfig",
+    "camera_to_world",
+    "extrinsics",
+    "intrinsics",
+    "load",
+    "StreamOptions",
+    "StreamState",
+    "init_params",
+    "init_state",
+    "step",
+    "stream",
+    "stream_batch",
 ]

@@ -8,6 +8,7 @@ checks (`stream_options`).
 
 import argparse
 import sys
+from collections.abc import Callable
 
 from rvggt_jax.config import DTYPES, StreamOptions
 from rvggt_jax.errors import UserError
@@ -40,7 +41,7 @@ def add_size_argument(parser: argparse.ArgumentParser, default: str | None, help
     parser.add_argument("--size", default=default, help=help)
 
 
-def deprecated_alias(parser: argparse.ArgumentParser, flag: str, to_size) -> None:
+def deprecated_alias(parser: argparse.ArgumentParser, flag: str, to_size: Callable[[str], str]) -> None:
     """Keeps an old frame-size flag working for one release: it fills --size and says so."""
 
     class Alias(argparse.Action):
@@ -51,9 +52,16 @@ def deprecated_alias(parser: argparse.ArgumentParser, flag: str, to_size) -> Non
     parser.add_argument(flag, action=Alias, help=argparse.SUPPRESS)
 
 
-def add_stream_arguments(parser: argparse.ArgumentParser, *, capacity: int | None = 128, bounded: bool = True,
-                         dtype: str = "auto", policy: str = "segment", many_policies: bool = False,
-                         capacity_help: str | None = None) -> None:
+def add_stream_arguments(
+    parser: argparse.ArgumentParser,
+    *,
+    capacity: int | None = 128,
+    bounded: bool = True,
+    dtype: str = "auto",
+    policy: str = "segment",
+    many_policies: bool = False,
+    capacity_help: str | None = None,
+) -> None:
     """The retrieval and memory options, with this entry point's defaults.
 
     capacity None means "one slot per frame" (nothing is ever evicted) unless
@@ -68,22 +76,51 @@ def add_stream_arguments(parser: argparse.ArgumentParser, *, capacity: int | Non
     g.add_argument("--top-k", type=int, default=47, help="retrieved frames beyond the anchors (default 47)")
     g.add_argument("--anchor", type=int, default=1, help="anchor frames always attended (default 1)")
     g.add_argument("--threshold", default="mean+0.3std", choices=tuple(THRESHOLDS), help="segment threshold")
-    g.add_argument("--capacity", type=int, default=capacity,
-                   help=capacity_help or ("history slots kept on the device" + (
-                       f" (default {capacity}; about 102 MB each at 518x392 in bf16)" if capacity
-                       else " (default: one per frame)")))
+    g.add_argument(
+        "--capacity",
+        type=int,
+        default=capacity,
+        help=capacity_help
+        or (
+            "history slots kept on the device"
+            + (
+                f" (default {capacity}; about 102 MB each at 518x392 in bf16)"
+                if capacity
+                else " (default: one per frame)"
+            )
+        ),
+    )
     if bounded:
-        g.add_argument("--no-bound", dest="bounded", action="store_false",
-                       help="fail when the slots are full instead of thinning the memory")
+        g.add_argument(
+            "--no-bound",
+            dest="bounded",
+            action="store_false",
+            help="fail when the slots are full instead of thinning the memory",
+        )
     else:
-        g.add_argument("--bound", dest="bounded", action="store_true",
-                       help="thin a full memory instead of failing (needs --capacity)")
-    g.add_argument("--pose-aware", nargs="?", const="on", default="off", choices=("on", "off"),
-                   help="periodic pose-aware compression every 200 frames (default off, as the paper's runs)")
-    g.add_argument("--pose-reading", choices=("reference", "camera"), default="reference",
-                   help="how the spatial memory reads the pose vector (default: as the official code)")
-    g.add_argument("--dtype", choices=("auto", *DTYPES), default=dtype,
-                   help="auto: bfloat16 on an accelerator, float32 on the CPU")
+        g.add_argument(
+            "--bound",
+            dest="bounded",
+            action="store_true",
+            help="thin a full memory instead of failing (needs --capacity)",
+        )
+    g.add_argument(
+        "--pose-aware",
+        nargs="?",
+        const="on",
+        default="off",
+        choices=("on", "off"),
+        help="periodic pose-aware compression every 200 frames (default off, as the paper's runs)",
+    )
+    g.add_argument(
+        "--pose-reading",
+        choices=("reference", "camera"),
+        default="reference",
+        help="how the spatial memory reads the pose vector (default: as the official code)",
+    )
+    g.add_argument(
+        "--dtype", choices=("auto", *DTYPES), default=dtype, help="auto: bfloat16 on an accelerator, float32 on the CPU"
+    )
 
 
 def resolve_dtype(name: str) -> str:
@@ -109,10 +146,12 @@ def stream_options(args: argparse.Namespace, policy: str | None = None, capacity
     retrieval = RetrievalConfig(policy=policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
     if args.capacity is not None:
         if args.capacity < 1 or (policy != "full" and args.capacity < retrieval.budget):
-            raise UserError(f"--capacity {args.capacity} is below the budget of {retrieval.budget} frames "
-                            "(anchor + top-k)")
+            raise UserError(
+                f"--capacity {args.capacity} is below the budget of {retrieval.budget} frames (anchor + top-k)"
+            )
     elif args.bounded and capacity_known:
         raise UserError("a bounded memory needs --capacity")
     spatial = SpatialConfig(pose_aware=args.pose_aware == "on", pose_reading=args.pose_reading)
-    return StreamOptions(dtype=resolve_dtype(args.dtype), retrieval=retrieval, spatial=spatial,
-                         bounded=bool(args.bounded))
+    return StreamOptions(
+        dtype=resolve_dtype(args.dtype), retrieval=retrieval, spatial=spatial, bounded=bool(args.bounded)
+    )

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from rvggt_jax.config import ModelConfig
 
 
-def load(path: str | Path, config: ModelConfig | None = None):
+def load(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConfig, dict]:
     """Returns (ModelConfig, params pytree of jax arrays).
 
     Args:

@@ -8,8 +8,9 @@ network is a Python int derived from it. Two sources: the full-size preset
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, Mapping, get_args
+from typing import Any, Literal, get_args
 
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.spatial import SpatialConfig
@@ -70,7 +71,7 @@ class ModelConfig:
             problems.append("aggregator head_dim must be a multiple of 4 (2D RoPE)")
         if len(self.dpt_out_channels) != 4 or len(self.dpt_layers) != 4:
             problems.append("dpt_out_channels and dpt_layers need 4 entries each")
-        if any(not 0 <= l < self.depth for l in self.dpt_layers):
+        if any(not 0 <= layer < self.depth for layer in self.dpt_layers):
             problems.append(f"dpt_layers {self.dpt_layers} outside [0, {self.depth})")
         if self.img_size % self.patch_size:
             problems.append("img_size must be a multiple of patch_size")
@@ -106,9 +107,7 @@ class ModelConfig:
 
     def check_image_size(self, height: int, width: int) -> None:
         if height <= 0 or width <= 0 or height % self.patch_size or width % self.patch_size:
-            raise ValueError(
-                f"image size {height}x{width} must be positive multiples of {self.patch_size}"
-            )
+            raise ValueError(f"image size {height}x{width} must be positive multiples of {self.patch_size}")
 
     # ---- presets and serialisation ---------------------------------------
     @classmethod

@@ -12,12 +12,14 @@ checks) streams through `stream_chunks`. It
 
 import dataclasses
 import time
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 import jax
 import numpy as np
 
 from rvggt_jax.config import ModelConfig, StreamOptions
+from rvggt_jax.params import Params
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import FIELDS, CapacityError, check_fits, stream_padded
 
@@ -57,10 +59,19 @@ def _batches(items: Iterable, size: int) -> Iterator[list]:
         yield batch
 
 
-def stream_chunks(params, items: Iterable, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
-                  state: StreamState | None = None, capacity: int | None = None, chunk: int = 8,
-                  image_of: Callable[[Any], np.ndarray] = lambda item: item,
-                  keep: Sequence[str] = FIELDS, overlap: bool = True) -> Iterator[ChunkResult]:
+def stream_chunks(
+    params: Params,
+    items: Iterable,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    state: StreamState | None = None,
+    capacity: int | None = None,
+    chunk: int = 8,
+    image_of: Callable[[Any], np.ndarray] = lambda item: item,
+    keep: Sequence[str] = FIELDS,
+    overlap: bool = True,
+) -> Iterator[ChunkResult]:
     """Streams `items` through the model, yielding one `ChunkResult` per chunk.
 
     Args:
@@ -121,8 +132,10 @@ def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
             raise ValueError("a new stream needs a capacity")
         state = init_state(cfg, images.shape[1:3], capacity, np.dtype(options.dtype))
     if images.shape[1:3] != tuple(state.image_hw):
-        raise ValueError(f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "
-                         f"{state.image_hw[1]}x{state.image_hw[0]}")
+        raise ValueError(
+            f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "
+            f"{state.image_hw[1]}x{state.image_hw[0]}"
+        )
     if not options.bounded:
         if free_known is None or len(batch) > free_known:
             check_fits(state, len(batch), options)  # a host read only when the count says it may not fit
@@ -135,13 +148,18 @@ def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
 
 def _receive(pending, keep, ready_at) -> ChunkResult:
     batch, out, state, first_frame, dispatched = pending
-    host = {name: np.asarray(getattr(out, name))[:len(batch)] for name in keep}
+    host = {name: np.asarray(getattr(out, name))[: len(batch)] for name in keep}
     jax.block_until_ready(state)
-    return ChunkResult(items=batch, outputs=host, state=state, first_frame=first_frame,
-                       seconds=time.perf_counter() - max(dispatched, ready_at))
+    return ChunkResult(
+        items=batch,
+        outputs=host,
+        state=state,
+        first_frame=first_frame,
+        seconds=time.perf_counter() - max(dispatched, ready_at),
+    )
 
 
-def stream_all(params, items: Iterable, **kwargs) -> tuple[StreamState, dict[str, np.ndarray]]:
+def stream_all(params: Params, items: Iterable, **kwargs: Any) -> tuple[StreamState, dict[str, np.ndarray]]:
     """`stream_chunks` to the end: (final state, every kept output concatenated [T, ...])."""
     parts, state = [], kwargs.get("state")
     for result in stream_chunks(params, items, **kwargs):

@@ -6,6 +6,7 @@ import json
 import os
 import secrets
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +31,7 @@ def atomic_write(path: str | Path, data: bytes | str) -> None:
         raise
 
 
-def write_json(path: str | Path, obj) -> None:
+def write_json(path: str | Path, obj: Any) -> None:
     """Strict JSON (NaN and infinities are written as null, never as bare NaN/Infinity)."""
     atomic_write(path, json.dumps(_finite(obj), indent=1, allow_nan=False))
 

@@ -29,10 +29,14 @@ a LayerNorm is {scale, bias}. The track head is not part of the model (its check
 keys are skipped by an explicit allow-list in the converter).
 """
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
 from rvggt_jax.config import MLP_RATIO, POSE_DIM, ModelConfig
+
+Params = dict[str, Any]  # nested parameter dict (naming scheme above); leaves are arrays
 
 
 def _ln(d):
@@ -56,8 +60,11 @@ def _block(d, qk_norm, head_dim=None):
         attn["q_norm"] = _ln(head_dim)
         attn["k_norm"] = _ln(head_dim)
     return {
-        "norm1": _ln(d), "attn": attn, "ls1": (d,),
-        "norm2": _ln(d), "mlp": {"fc1": _lin(d, MLP_RATIO * d), "fc2": _lin(MLP_RATIO * d, d)},
+        "norm1": _ln(d),
+        "attn": attn,
+        "ls1": (d,),
+        "norm2": _ln(d),
+        "mlp": {"fc1": _lin(d, MLP_RATIO * d), "fc2": _lin(MLP_RATIO * d, d)},
         "ls2": (d,),
     }
 
@@ -69,8 +76,9 @@ def _stack(n, tree):
 def _dpt(cfg: ModelConfig, output_dim):
     f, oc, cin = cfg.dpt_features, cfg.dpt_out_channels, cfg.cam_dim
     rcu = {"conv1": _conv(3, f, f), "conv2": _conv(3, f, f)}
-    refine = {f"refinenet{i}": {"out_conv": _conv(1, f, f), "res_conf_unit1": rcu, "res_conf_unit2": rcu}
-              for i in (1, 2, 3)}
+    refine = {
+        f"refinenet{i}": {"out_conv": _conv(1, f, f), "res_conf_unit1": rcu, "res_conf_unit2": rcu} for i in (1, 2, 3)
+    }
     refine["refinenet4"] = {"out_conv": _conv(1, f, f), "res_conf_unit2": rcu}
     scratch = {f"layer{i + 1}_rn": _conv(3, oc[i], f, bias=False) for i in range(4)}
     scratch.update(refine)
@@ -121,7 +129,7 @@ def param_shapes(cfg: ModelConfig) -> dict:
     }
 
 
-def flatten(tree, sep="/") -> dict:
+def flatten(tree: dict, sep: str = "/") -> dict:
     """Nested dict -> {"a/b/c": leaf}."""
     out = {}
 
@@ -148,7 +156,7 @@ def unflatten(flat: dict, sep="/") -> dict:
     return tree
 
 
-def init_params(cfg: ModelConfig, key, dtype=jnp.float32) -> dict:
+def init_params(cfg: ModelConfig, key: jax.Array, dtype: jnp.dtype = jnp.float32) -> Params:
     """Random parameters (for tests and the demo; they give no meaningful geometry).
 
     Scales are chosen so that every path visibly moves the outputs: fan-in scaled

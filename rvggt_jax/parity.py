@@ -32,10 +32,12 @@ over all compared values. Input errors: one line, exit 2.
 """
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from rvggt_jax.errors import UserError
 from rvggt_jax.files import atomic_write, npz_bytes
@@ -43,14 +45,14 @@ from rvggt_jax.files import atomic_write, npz_bytes
 TOLERANCE = 1e-4
 
 
-def max_relative_error(ours, ref) -> float:
+def max_relative_error(ours: ArrayLike, ref: ArrayLike) -> float:
     ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
     if ours.shape != ref.shape:
         return float("inf")
     return float(np.max(np.abs(ours - ref)) / max(np.max(np.abs(ref)), 1e-30))
 
 
-def cmd_stream(args) -> int:
+def cmd_stream(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
 
     import rvggt_jax
@@ -67,8 +69,9 @@ def cmd_stream(args) -> int:
         raise ValueError(f"frames must be [T, 3, H, W], got {frames.shape}")
     cfg.check_image_size(*frames.shape[2:])
     options = stream_options(args)
-    _, out = rvggt_jax.stream(params, jnp.asarray(frames.transpose(0, 2, 3, 1)), cfg=cfg, options=options,
-                              capacity=args.capacity)
+    _, out = rvggt_jax.stream(
+        params, jnp.asarray(frames.transpose(0, 2, 3, 1)), cfg=cfg, options=options, capacity=args.capacity
+    )
     arrays = {k: np.asarray(out[k]) for k in PREDICTIONS}
     arrays["selected"] = np.asarray(out["selected"], np.int32)
     atomic_write(Path(args.out), npz_bytes(arrays))
@@ -83,21 +86,34 @@ def cmd_stream(args) -> int:
     return 1 if failed else 0
 
 
-def run_selection_cases(cases):
+@functools.cache
+def _batched_policy(cfg):
+    """The jitted, vmapped policy of one setting (compiled once per process and shape)."""
+    import jax
+
+    from rvggt_jax.retrieval import select_mask
+
+    return jax.jit(jax.vmap(lambda s, live, f, n: select_mask(cfg, s, live, f, n)))
+
+
+def run_selection_cases(cases: list[dict]) -> list[list[int]]:
     """[(case, selected list)] for official selection cases, one compile per setting.
 
     Cases with the same settings are padded to one length and run as one vmapped
     call of the jitted policy.
     """
-    import jax
     import jax.numpy as jnp
 
-    from rvggt_jax.retrieval import RetrievalConfig, select_mask
+    from rvggt_jax.retrieval import RetrievalConfig
 
     groups = {}
     for i, c in enumerate(cases):
-        cfg = RetrievalConfig(policy="segment" if c["segment_sampling"] else "topk", top_k=int(c["top_k"]),
-                              anchor=int(c["anchor"]), threshold=c["threshold_mode"])
+        cfg = RetrievalConfig(
+            policy="segment" if c["segment_sampling"] else "topk",
+            top_k=int(c["top_k"]),
+            anchor=int(c["anchor"]),
+            threshold=c["threshold_mode"],
+        )
         groups.setdefault(cfg, []).append(i)
     width = max(8, 1 << (max(len(c["scores"]) for c in cases) - 1).bit_length())
     results = [None] * len(cases)
@@ -113,14 +129,14 @@ def run_selection_cases(cases):
             live[row, :n] = True
             live[row, [d for d in cases[i]["deleted"] if 0 <= d < n]] = False
             n_hist[row] = n
-        fn = jax.jit(jax.vmap(lambda s, l, f, n, cfg=cfg: select_mask(cfg, s, l, f, n)))
+        fn = _batched_policy(cfg)
         masks = np.asarray(fn(jnp.asarray(scores), jnp.asarray(live), jnp.asarray(frame_ids), jnp.asarray(n_hist)))
         for row, i in enumerate(idx):
             results[i] = np.nonzero(masks[row])[0].tolist()
     return results
 
 
-def cmd_selection(args) -> int:
+def cmd_selection(args: argparse.Namespace) -> int:
     import json
 
     lines = Path(args.cases).read_text().splitlines()
@@ -138,7 +154,7 @@ def cmd_selection(args) -> int:
     return 1 if failed else 0
 
 
-def check_spatial_trace(trace: dict):
+def check_spatial_trace(trace: dict) -> list[tuple[int, list[str]]]:
     """[(snapshot frame count, list of problems)] for the official spatial-memory trace."""
     import jax
 
@@ -147,10 +163,18 @@ def check_spatial_trace(trace: dict):
     p = trace["params"]
     if not p.get("auto_grid", True):
         raise ValueError("only the automatic bounding-box grid is supported")
-    cfg = SpatialConfig(pose_aware=True, grid_k=p["grid_k"], dir_bins=p["n_dir_bins"], warmup=p["warmup"],
-                        grid_update=p["grid_update_interval"], compression_interval=p["compression_interval"],
-                        protect_recent=p["protect_recent"], cap_ratio=p["region_cap_ratio"],
-                        delete_ratio=p["delete_ratio"], min_kv_ratio=p["min_kv_ratio"])
+    cfg = SpatialConfig(
+        pose_aware=True,
+        grid_k=p["grid_k"],
+        dir_bins=p["n_dir_bins"],
+        warmup=p["warmup"],
+        grid_update=p["grid_update_interval"],
+        compression_interval=p["compression_interval"],
+        protect_recent=p["protect_recent"],
+        cap_ratio=p["region_cap_ratio"],
+        delete_ratio=p["delete_ratio"],
+        min_kv_ratio=p["min_kv_ratio"],
+    )
     poses = np.asarray(trace["poses_T_quat_fov"], np.float32)
     out = jax.jit(lambda x: replay_poses(cfg, x, int(p["anchor_frames"])))(poses)
     out = {k: np.asarray(v) for k, v in out.items()}
@@ -169,14 +193,16 @@ def check_spatial_trace(trace: dict):
         if snap["grid_size"] is None:
             if out["grid_size"][i] != 0:
                 problems.append("grid set too early")
-        elif (abs(out["grid_size"][i] - snap["grid_size"]) > 1e-5 * snap["grid_size"]
-              or np.abs(out["grid_origin"][i] - np.asarray(snap["grid_origin"])).max() > 1e-5):
+        elif (
+            abs(out["grid_size"][i] - snap["grid_size"]) > 1e-5 * snap["grid_size"]
+            or np.abs(out["grid_origin"][i] - np.asarray(snap["grid_origin"])).max() > 1e-5
+        ):
             problems.append("grid origin/size differ")
         results.append((n, problems))
     return results
 
 
-def cmd_spatial(args) -> int:
+def cmd_spatial(args: argparse.Namespace) -> int:
     import json
 
     try:
@@ -194,7 +220,7 @@ def cmd_spatial(args) -> int:
 FLOAT32_EPS = float(np.finfo(np.float32).eps)
 
 
-def check_metrics(inputs, expected):
+def check_metrics(inputs: dict, expected: dict) -> list[tuple[str, float, float, bool, str]]:
     """[(name, got, want, ok, rule)] for every official metric value in `expected`.
 
     One rule needs saying: a value smaller than float32's machine epsilon (in these
@@ -220,8 +246,12 @@ def check_metrics(inputs, expected):
 
     for exp in expected.get("recon", []):
         i = exp["case"]
-        got = reconstruction_metrics(inputs[f"recon{i}_camera_pose_c2w"], inputs[f"recon{i}_gt_pts3d_world"],
-                                     inputs[f"recon{i}_valid_mask"], inputs[f"recon{i}_pred_pts3d"])
+        got = reconstruction_metrics(
+            inputs[f"recon{i}_camera_pose_c2w"],
+            inputs[f"recon{i}_gt_pts3d_world"],
+            inputs[f"recon{i}_valid_mask"],
+            inputs[f"recon{i}_pred_pts3d"],
+        )
         for k in ("acc", "acc_med", "comp", "comp_med"):
             compare(f"recon{i}.{k}", got[k], exp[k], rel=1e-2)
         for k in ("nc1", "nc2", "nc1_med", "nc2_med", "nc"):
@@ -239,7 +269,7 @@ def check_metrics(inputs, expected):
     return rows
 
 
-def cmd_metrics(args) -> int:
+def cmd_metrics(args: argparse.Namespace) -> int:
     import json
 
     try:
@@ -256,7 +286,7 @@ def cmd_metrics(args) -> int:
     return 1 if failed else 0
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     from rvggt_jax.arguments import add_stream_arguments
 
     ap = argparse.ArgumentParser(prog="python -m experiments.parity")

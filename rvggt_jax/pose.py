@@ -5,41 +5,46 @@ world-to-camera in OpenCV axes (x right, y down, z forward); the world frame is 
 camera frame of frame 0.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 
-def quat_to_mat(q):
+def quat_to_mat(q: jax.Array) -> jax.Array:
     """[..., 4] quaternion (x, y, z, w), not necessarily unit -> [..., 3, 3] rotation."""
     i, j, k, r = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     two_s = 2.0 / jnp.sum(q * q, axis=-1)
     rows = [
-        1 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r),
-        two_s * (i * j + k * r), 1 - two_s * (i * i + k * k), two_s * (j * k - i * r),
-        two_s * (i * k - j * r), two_s * (j * k + i * r), 1 - two_s * (i * i + j * j),
+        1 - two_s * (j * j + k * k),
+        two_s * (i * j - k * r),
+        two_s * (i * k + j * r),
+        two_s * (i * j + k * r),
+        1 - two_s * (i * i + k * k),
+        two_s * (j * k - i * r),
+        two_s * (i * k - j * r),
+        two_s * (j * k + i * r),
+        1 - two_s * (i * i + j * j),
     ]
     return jnp.stack(rows, axis=-1).reshape(q.shape[:-1] + (3, 3))
 
 
-def extrinsics(pose_enc):
+def extrinsics(pose_enc: jax.Array) -> jax.Array:
     """[..., 9] -> [..., 3, 4] world-to-camera [R | t]."""
     rot = quat_to_mat(pose_enc[..., 3:7])
     return jnp.concatenate([rot, pose_enc[..., :3, None]], axis=-1)
 
 
-def intrinsics(pose_enc, image_hw):
+def intrinsics(pose_enc: jax.Array, image_hw: tuple[int, int]) -> jax.Array:
     """[..., 9] and (H, W) -> [..., 3, 3] pinhole K with the principal point at the centre."""
     height, width = image_hw
     fy = (height / 2.0) / jnp.tan(pose_enc[..., 7] / 2.0)
     fx = (width / 2.0) / jnp.tan(pose_enc[..., 8] / 2.0)
     zero, one = jnp.zeros_like(fx), jnp.ones_like(fx)
-    rows = [fx, zero, jnp.full_like(fx, width / 2.0),
-            zero, fy, jnp.full_like(fx, height / 2.0),
-            zero, zero, one]
+    rows = [fx, zero, jnp.full_like(fx, width / 2.0), zero, fy, jnp.full_like(fx, height / 2.0), zero, zero, one]
     return jnp.stack(rows, axis=-1).reshape(fx.shape + (3, 3))
 
 
-def camera_to_world(w2c):
+def camera_to_world(w2c: jax.Array) -> jax.Array:
     """[..., 3, 4] world-to-camera -> [..., 3, 4] camera-to-world [R^T | -R^T t]."""
     rot_t = jnp.swapaxes(w2c[..., :3, :3], -1, -2)
     centre = -jnp.einsum("...ij,...j->...i", rot_t, w2c[..., :3, 3])

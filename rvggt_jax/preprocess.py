@@ -25,5 +25,5 @@ def preprocess(rgb: np.ndarray, target: int = TARGET_WIDTH) -> np.ndarray:
     out = np.asarray(img, np.float32) / 255.0
     if new_h > target:
         start = (new_h - target) // 2
-        out = out[start:start + target]
+        out = out[start : start + target]
     return out

@@ -1,21 +1,55 @@
 """Named model configurations and their default frame sizes, in one place.
 
-  full   the published StreamVGGT (1.2B parameters), 392x518 frames (the paper's size)
-  mid    C 256, 8 + 8 blocks: a CPU-sized model with the real structure, 112x154
-  tiny   the reference fixtures' tiny_config.json (their random checkpoint fits it), 56x70
-  small  the smallest useful model (tests, the demo), 28x28
+full   the published StreamVGGT (1.2B parameters), 392x518 frames (the paper's size)
+mid    C 256, 8 + 8 blocks: a CPU-sized model with the real structure, 112x154
+tiny   the reference fixtures' tiny_config.json (their random checkpoint fits it), 56x70
+small  the smallest useful model (tests, the demo), 28x28
 """
 
 from pathlib import Path
 
 from rvggt_jax.config import ModelConfig
 
-_MID = dict(embed_dim=256, depth=8, num_heads=8, vit_dim=256, vit_depth=6, vit_heads=8, cam_trunk_depth=2,
-            cam_heads=8, dpt_features=64, dpt_out_channels=(64, 128, 256, 256), dpt_layers=(1, 3, 5, 7))
-_TINY = dict(embed_dim=64, depth=4, num_heads=4, vit_dim=64, vit_depth=2, vit_heads=4, cam_trunk_depth=2,
-             cam_heads=4, dpt_features=32, dpt_out_channels=(16, 32, 64, 64), dpt_layers=(0, 1, 2, 3))
-_SMALL = dict(embed_dim=32, depth=2, num_heads=2, vit_dim=32, vit_depth=1, vit_heads=2, cam_trunk_depth=1,
-              cam_heads=2, dpt_features=16, dpt_out_channels=(8, 16, 16, 16), dpt_layers=(0, 1, 1, 1), img_size=56)
+_MID = dict(
+    embed_dim=256,
+    depth=8,
+    num_heads=8,
+    vit_dim=256,
+    vit_depth=6,
+    vit_heads=8,
+    cam_trunk_depth=2,
+    cam_heads=8,
+    dpt_features=64,
+    dpt_out_channels=(64, 128, 256, 256),
+    dpt_layers=(1, 3, 5, 7),
+)
+_TINY = dict(
+    embed_dim=64,
+    depth=4,
+    num_heads=4,
+    vit_dim=64,
+    vit_depth=2,
+    vit_heads=4,
+    cam_trunk_depth=2,
+    cam_heads=4,
+    dpt_features=32,
+    dpt_out_channels=(16, 32, 64, 64),
+    dpt_layers=(0, 1, 2, 3),
+)
+_SMALL = dict(
+    embed_dim=32,
+    depth=2,
+    num_heads=2,
+    vit_dim=32,
+    vit_depth=1,
+    vit_heads=2,
+    cam_trunk_depth=1,
+    cam_heads=2,
+    dpt_features=16,
+    dpt_out_channels=(8, 16, 16, 16),
+    dpt_layers=(0, 1, 1, 1),
+    img_size=56,
+)
 
 PRESETS: dict[str, tuple[ModelConfig, tuple[int, int]]] = {
     "full": (ModelConfig.streamvggt(), (392, 518)),

@@ -19,7 +19,7 @@ def peak_host_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def device_memory():
+def device_memory() -> tuple[int | None, int | None]:
     """(bytes in use, peak bytes) of the first device, or (None, None) where the backend
     does not report them (the CPU)."""
     import jax

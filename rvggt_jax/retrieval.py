@@ -89,7 +89,7 @@ def _top_by_score(cs, member, count, later_wins_ties=False):
     return member & (_rank(-cs, member) < count)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _official_offsets(max_len: int, max_quota: int) -> np.ndarray:
     """int32 [max_len + 1, max_quota + 1, max_quota]: Python's int(i * ((L-1)/(q-1))).
 
@@ -221,12 +221,13 @@ def _paper_segment_sampling(cs, valid, n_valid, k, threshold_w):
     centre = ((2 * bin_of + 1) * (l_at - 1)) // (2 * n_rest)
     picked = in_seg & ((pos == p_at) | ((q_at > 1) & (pos != p_at) & (rest_idx == centre)))
     count = jnp.sum(picked)
-    chosen = jnp.where(count >= k, _top_by_score(cs, picked, k),
-                       picked | _top_by_score(cs, valid & ~picked, k - count))
+    chosen = jnp.where(count >= k, _top_by_score(cs, picked, k), picked | _top_by_score(cs, valid & ~picked, k - count))
     return jnp.where(exists[0] & (total > 0), chosen, _top_by_score(cs, valid, k))
 
 
-def select_mask(cfg: RetrievalConfig, scores, live, frame_ids, num_history) -> jax.Array:
+def select_mask(
+    cfg: RetrievalConfig, scores: jax.Array, live: jax.Array, frame_ids: jax.Array, num_history: jax.Array
+) -> jax.Array:
     """bool [C]: the slots the current frame attends to.
 
     Args:
@@ -272,7 +273,7 @@ def select_mask(cfg: RetrievalConfig, scores, live, frame_ids, num_history) -> j
     return jnp.where(num_history <= cfg.budget, live, anchors | picked)
 
 
-def select_slots(mask, frame_ids, size: int) -> tuple[jax.Array, jax.Array]:
+def select_slots(mask: jax.Array, frame_ids: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
     """Fixed-size gather index of the selected slots, in ascending frame order.
 
     Returns (slots int32 [size], valid bool [size]); padding entries are masked.
@@ -282,7 +283,9 @@ def select_slots(mask, frame_ids, size: int) -> tuple[jax.Array, jax.Array]:
     return slots, mask[slots]
 
 
-def select_history(cfg: RetrievalConfig, scores, live, frame_ids, num_history) -> tuple[jax.Array, jax.Array]:
+def select_history(
+    cfg: RetrievalConfig, scores: jax.Array, live: jax.Array, frame_ids: jax.Array, num_history: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """The history one frame attends to, as a fixed-size gather index.
 
     Args: as `select_mask` (scores float32 [C], live bool [C], frame_ids int32 [C],
@@ -298,7 +301,7 @@ def select_history(cfg: RetrievalConfig, scores, live, frame_ids, num_history) -
     return select_slots(mask, frame_ids, min(cfg.budget, capacity))
 
 
-def relevance(query_desc, key_desc) -> jax.Array:
+def relevance(query_desc: jax.Array, key_desc: jax.Array) -> jax.Array:
     """float32 [C]: head-averaged raw dot product of the query descriptor [H, Dh] with
     each slot's key descriptor [C, H, Dh] (no scaling, no softmax)."""
     return jnp.einsum("hd,chd->ch", query_desc, key_desc, precision=jax.lax.Precision.HIGHEST).mean(axis=1)

@@ -9,15 +9,21 @@ a 4.7 GB conversion never holds more than one tensor in memory.
 import json
 import os
 import struct
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 
 _DTYPES = {
-    "F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np.dtype("<f2"),
-    "I64": np.dtype("<i8"), "I32": np.dtype("<i4"), "I16": np.dtype("<i2"), "I8": np.dtype("i1"),
-    "U8": np.dtype("u1"), "BOOL": np.dtype("?"),
+    "F64": np.dtype("<f8"),
+    "F32": np.dtype("<f4"),
+    "F16": np.dtype("<f2"),
+    "I64": np.dtype("<i8"),
+    "I32": np.dtype("<i4"),
+    "I16": np.dtype("<i2"),
+    "I8": np.dtype("i1"),
+    "U8": np.dtype("u1"),
+    "BOOL": np.dtype("?"),
 }
 _BF16 = "BF16"
 _NAMES = {v: k for k, v in _DTYPES.items()}
@@ -83,14 +89,21 @@ class SafetensorsFile:
         count = int(np.prod(shape)) if shape else 1
         if (b - a) != count * dt.itemsize:
             raise SafetensorsError(f"{self.path}: size mismatch for {name!r}")
-        arr = np.memmap(self.path, dtype=dt, mode="r", offset=self._data_start + a, shape=(count,)) \
-            if count else np.zeros((0,), dt)
+        arr = (
+            np.memmap(self.path, dtype=dt, mode="r", offset=self._data_start + a, shape=(count,))
+            if count
+            else np.zeros((0,), dt)
+        )
         arr = np.asarray(arr).reshape(shape)
         return _bf16_to_f32(arr) if kind == _BF16 else arr
 
 
-def write_streaming(path: str | Path, entries: Iterable[tuple[str, tuple, np.dtype, Callable[[], np.ndarray]]],
-                    metadata: dict[str, str] | None = None, progress: Callable[[str], None] | None = None):
+def write_streaming(
+    path: str | Path,
+    entries: Iterable[tuple[str, tuple, np.dtype, Callable[[], np.ndarray]]],
+    metadata: dict[str, str] | None = None,
+    progress: Callable[[str], None] | None = None,
+):
     """Writes tensors produced one at a time, atomically (temp file + rename).
 
     Args:
@@ -104,8 +117,11 @@ def write_streaming(path: str | Path, entries: Iterable[tuple[str, tuple, np.dty
     header, offset = {}, 0
     for name, shape, dtype, _ in entries:
         nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize if shape else np.dtype(dtype).itemsize
-        header[name] = {"dtype": _NAMES[np.dtype(dtype).newbyteorder("<")], "shape": list(shape),
-                        "data_offsets": [offset, offset + nbytes]}
+        header[name] = {
+            "dtype": _NAMES[np.dtype(dtype).newbyteorder("<")],
+            "shape": list(shape),
+            "data_offsets": [offset, offset + nbytes],
+        }
         offset += nbytes
     if metadata:
         header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}

@@ -39,6 +39,17 @@ class SpatialConfig:
         (position = pose_enc[0:3], the w2c translation; direction from pose_enc[3:7]
         read as (w, x, y, z), the third column of R); "camera" uses the camera centre
         -R^T t and the true optical axis R^T e_z from the (x, y, z, w) quaternion.
+      grid_k: the bounding box's diameter is cut into grid_k cells per side (K).
+      dir_bins: viewing-direction bins of the azimuth (D).
+      warmup: finite poses before the first grid (frames sit in cell 0 until then).
+      grid_update: the grid is refreshed every this many finite poses.
+      compression_interval, compression_start: compression runs every interval frames
+        from `compression_start` on (with `pose_aware`).
+      protect_recent: the newest frames never compressed or evicted.
+      cap_ratio: region cap = mean region occupancy x cap_ratio.
+      delete_ratio: an over-full region keeps max(2, int(n (1 - delete_ratio))) frames.
+      min_kv_ratio: compression runs only while live frames >= total x min_kv_ratio.
+      min_compressible: and only with at least this many eligible frames.
     """
 
     pose_aware: bool = False
@@ -63,13 +74,13 @@ class SpatialConfig:
 @flax.struct.dataclass
 class SpatialMemory:
     """Attributes:
-      position: float32 [C, 3] per slot.
-      direction: float32 [C, 3] per slot (unit viewing direction).
-      has_pose: bool [C] slot's pose was finite (it belongs to a region).
-      cell: int32 [C, 4] grid cell [ix, iy, iz, dir_bin] of each slot.
-      bbox_min, bbox_max: float32 [3] grow-only bounding box of every finite position.
-      num_poses: int32 [] finite poses seen (the grid schedule counts these).
-      grid_origin: float32 [3]; grid_size: float32 [] (0 = no grid yet).
+    position: float32 [C, 3] per slot.
+    direction: float32 [C, 3] per slot (unit viewing direction).
+    has_pose: bool [C] slot's pose was finite (it belongs to a region).
+    cell: int32 [C, 4] grid cell [ix, iy, iz, dir_bin] of each slot.
+    bbox_min, bbox_max: float32 [3] grow-only bounding box of every finite position.
+    num_poses: int32 [] finite poses seen (the grid schedule counts these).
+    grid_origin: float32 [3]; grid_size: float32 [] (0 = no grid yet).
     """
 
     position: jnp.ndarray
@@ -97,7 +108,7 @@ def init_memory(capacity: int) -> SpatialMemory:
     )
 
 
-def read_pose(pose_enc, reading: str):
+def read_pose(pose_enc: jax.Array, reading: PoseReading) -> tuple[jax.Array, jax.Array]:
     """pose_enc [9] -> (position [3], direction [3])."""
     if reading == "reference":
         w, x, y, z = pose_enc[3], pose_enc[4], pose_enc[5], pose_enc[6]
@@ -127,8 +138,13 @@ def _grid_params(mem, grid_k):
     return mem.bbox_min, size, ok
 
 
-def record_pose(mem: SpatialMemory, cfg: SpatialConfig, slot, pose_enc, stored) -> SpatialMemory:
-    """Adds the current frame's pose in `slot` and keeps the grid up to date.
+def record_pose(
+    mem: SpatialMemory, cfg: SpatialConfig, slot: jax.Array, pose_enc: jax.Array, stored: jax.Array
+) -> SpatialMemory:
+    """Records the current frame's position, direction and cell in `slot`, grows the
+    bounding box and rebuilds the grid when the schedule says so (warm-up, then every
+    `grid_update` finite poses; earlier cells are re-gridded only if the cell side
+    changed by more than 50%). A non-finite pose joins no region and touches nothing.
 
     Args:
       mem: spatial memory.
@@ -147,7 +163,9 @@ def record_pose(mem: SpatialMemory, cfg: SpatialConfig, slot, pose_enc, stored) 
         position=mem.position.at[slot].set(jnp.where(finite, position, 0.0), mode="drop"),
         direction=mem.direction.at[slot].set(jnp.where(finite, direction, 0.0), mode="drop"),
         has_pose=mem.has_pose.at[slot].set(finite, mode="drop"),
-        bbox_min=bbox_min, bbox_max=bbox_max, num_poses=n,
+        bbox_min=bbox_min,
+        bbox_max=bbox_max,
+        num_poses=n,
     )
     origin, size, ok = _grid_params(mem, cfg.grid_k)
     at_warmup = finite & (n == cfg.warmup)
@@ -166,7 +184,7 @@ def record_pose(mem: SpatialMemory, cfg: SpatialConfig, slot, pose_enc, stored) 
     return mem.replace(cell=cell)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _stride_keep_table(max_n: int, delete_ratio: float) -> np.ndarray:
     """bool [max_n + 1, max_n]: ranks kept when a region of n frames is thinned.
 
@@ -185,7 +203,9 @@ def _stride_keep_table(max_n: int, delete_ratio: float) -> np.ndarray:
     return t
 
 
-def thin_regions(cfg: SpatialConfig, cell, eligible, frame_ids, cap_ratio=None):
+def thin_regions(
+    cfg: SpatialConfig, cell: jax.Array, eligible: jax.Array, frame_ids: jax.Array, cap_ratio: float | None = None
+) -> jax.Array:
     """bool [C]: slots to tombstone so that no region holds more than its share.
 
     Regions are distinct cells among the `eligible` slots (bool [C]); cap = mean
@@ -207,7 +227,9 @@ def thin_regions(cfg: SpatialConfig, cell, eligible, frame_ids, cap_ratio=None):
     return over & ~keep
 
 
-def scheduled_compression(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, total, anchor):
+def scheduled_compression(
+    cfg: SpatialConfig, mem: SpatialMemory, live: jax.Array, frame_ids: jax.Array, total: jax.Array, anchor: int
+) -> jax.Array:
     """bool [C]: the official periodic compression's tombstones after `total` frames.
 
     The O(C^2) region grouping runs only on the frames where compression is due (a
@@ -221,11 +243,14 @@ def scheduled_compression(cfg: SpatialConfig, mem: SpatialMemory, live, frame_id
     protect_start = jnp.maximum(anchor, total - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
     enough = jnp.sum(eligible) >= cfg.min_compressible
-    return jax.lax.cond(due & enough, lambda: thin_regions(cfg, mem.cell, eligible, frame_ids),
-                        lambda: jnp.zeros_like(live))
+    return jax.lax.cond(
+        due & enough, lambda: thin_regions(cfg, mem.cell, eligible, frame_ids), lambda: jnp.zeros_like(live)
+    )
 
 
-def evict_for_space(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, anchor):
+def evict_for_space(
+    cfg: SpatialConfig, mem: SpatialMemory, live: jax.Array, frame_ids: jax.Array, anchor: int
+) -> jax.Array:
     """bool [C]: tombstones that make room when every slot is live.
 
     First the region thinning over the unprotected frames; if it frees nothing, the
@@ -235,8 +260,11 @@ def evict_for_space(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, anc
     newest = jnp.max(jnp.where(live, frame_ids, -1))
     protect_start = jnp.maximum(anchor, newest + 1 - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
-    thinned = jax.lax.cond(jnp.sum(eligible) >= cfg.min_compressible,
-                           lambda: thin_regions(cfg, mem.cell, eligible, frame_ids), lambda: jnp.zeros_like(live))
+    thinned = jax.lax.cond(
+        jnp.sum(eligible) >= cfg.min_compressible,
+        lambda: thin_regions(cfg, mem.cell, eligible, frame_ids),
+        lambda: jnp.zeros_like(live),
+    )
     candidates = live & (frame_ids >= anchor)
     cell = jnp.where(mem.has_pose[:, None], mem.cell, NO_CELL)  # pose-less frames share one group
     same = jnp.all(cell[:, None, :] == cell[None, :, :], axis=-1) & candidates[:, None] & candidates[None, :]
@@ -248,7 +276,7 @@ def evict_for_space(cfg: SpatialConfig, mem: SpatialMemory, live, frame_ids, anc
     return jnp.where(jnp.any(thinned), thinned, victim)
 
 
-def replay_poses(cfg: SpatialConfig, poses, anchor: int = 1):
+def replay_poses(cfg: SpatialConfig, poses: jax.Array, anchor: int = 1) -> dict[str, jax.Array]:
     """Feeds a pose sequence through the memory with one slot per frame (no model).
 
     Args:
@@ -268,8 +296,12 @@ def replay_poses(cfg: SpatialConfig, poses, anchor: int = 1):
         mem = record_pose(mem, cfg, frame, pose, stored)
         live = stored & ~tomb
         tomb = tomb | scheduled_compression(cfg, mem, live, frame_ids, frame + 1, anchor)
-        return (mem, tomb), {"cell": mem.cell, "tombstoned": tomb, "grid_origin": mem.grid_origin,
-                             "grid_size": mem.grid_size}
+        return (mem, tomb), {
+            "cell": mem.cell,
+            "tombstoned": tomb,
+            "grid_origin": mem.grid_origin,
+            "grid_size": mem.grid_size,
+        }
 
     carry = (init_memory(t), jnp.zeros((t,), bool))
     _, out = jax.lax.scan(body, carry, (ids, jnp.asarray(poses, jnp.float32)))

@@ -10,11 +10,18 @@ happens in `write_frame`; `make_room` is the bounded mode's eviction.
 import flax.struct
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn.history_attention import History
-from rvggt_jax.spatial import SpatialConfig, SpatialMemory, evict_for_space, init_memory, record_pose
-from rvggt_jax.spatial import scheduled_compression
+from rvggt_jax.spatial import (
+    SpatialConfig,
+    SpatialMemory,
+    evict_for_space,
+    init_memory,
+    record_pose,
+    scheduled_compression,
+)
 
 FREE = -1  # frame number of an empty slot
 
@@ -81,11 +88,11 @@ class StreamState:
     def nbytes(self) -> int:
         return sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(self))
 
-    def history(self, slots, valid) -> History:
+    def history(self, slots: jax.Array, valid: jax.Array) -> History:
         """The aggregator's view of the selected slots (slots int32 [N], valid bool [N])."""
         return History(k=self.k, v=self.v, slots=slots, valid=valid)
 
-    def camera_history(self, slot):
+    def camera_history(self, slot: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The camera head's cache: keys [Lc, Hc, Dc, C*4], values [Lc, Hc, C*4, Dc] and the
         mask [C*4] of every stored slot except `slot` (the one being written).
 
@@ -119,7 +126,9 @@ class FrameRecord:
     pose_enc: jax.Array
 
 
-def init_state(cfg: ModelConfig, image_hw, capacity: int, kv_dtype=jnp.float32) -> StreamState:
+def init_state(
+    cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_dtype: DTypeLike = jnp.float32
+) -> StreamState:
     """An empty state for images of size image_hw = (H, W) with `capacity` history slots."""
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
@@ -166,13 +175,17 @@ def make_room(state: StreamState, spatial: SpatialConfig, anchor: int) -> Stream
     """Bounded mode: when every slot is live, tombstone frames to free at least one
     (region thinning, else the oldest non-anchor frame of the most populated region).
     The O(C^2) grouping runs only when the memory is full (a `lax.cond`)."""
-    room = jax.lax.cond(~state.free.any(),
-                        lambda: evict_for_space(spatial, state.memory, state.live, state.frame_ids, anchor),
-                        lambda: jnp.zeros_like(state.tombstoned))
+    room = jax.lax.cond(
+        ~state.free.any(),
+        lambda: evict_for_space(spatial, state.memory, state.live, state.frame_ids, anchor),
+        lambda: jnp.zeros_like(state.tombstoned),
+    )
     return state.replace(tombstoned=state.tombstoned | room)
 
 
-def write_frame(state: StreamState, slot, record: FrameRecord, spatial: SpatialConfig, anchor: int) -> StreamState:
+def write_frame(
+    state: StreamState, slot: jax.Array, record: FrameRecord, spatial: SpatialConfig, anchor: int
+) -> StreamState:
     """The state after the current frame: its record stored in `slot` (int32 []; C =
     no free slot, nothing cached), its pose in the spatial memory, the periodic
     compression's tombstones applied and the frame counter advanced."""

@@ -20,11 +20,13 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.nn import aggregator
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
+from rvggt_jax.params import Params
 from rvggt_jax.retrieval import relevance, select_history
 from rvggt_jax.state import FREE, FrameRecord, StreamState, init_state, make_room, next_slot, write_frame
 
@@ -67,8 +69,15 @@ class CapacityError(ValueError):
     """The state has fewer free slots than frames to stream."""
 
 
-def step(params, state: StreamState, image, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
-         is_frame=True) -> tuple[StreamState, FrameOutputs]:
+def step(
+    params: Params,
+    state: StreamState,
+    image: jax.Array,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    is_frame: jax.Array | bool = True,
+) -> tuple[StreamState, FrameOutputs]:
     """One frame.
 
     Args:
@@ -85,8 +94,7 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
     dtype = jnp.dtype(options.dtype)
     H, W, _ = image.shape
     if (H, W) != tuple(state.image_hw):
-        raise ValueError(f"image {H}x{W} does not match the state's frame size "
-                         f"{state.image_hw[0]}x{state.image_hw[1]}")
+        raise ValueError(f"image {H}x{W} does not match the state's frame size {state.image_hw[0]}x{state.image_hw[1]}")
     anchor = options.retrieval.anchor
     before = state
     if options.bounded:
@@ -102,17 +110,26 @@ def step(params, state: StreamState, image, *, cfg: ModelConfig, options: Stream
     depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg.dpt_tokens, (H, W)))
     points, points_conf = point_outputs(dpt_head(params["point_head"], cfg, agg.dpt_tokens, (H, W)))
 
-    record = FrameRecord(k_rows=agg.k_rows, v_rows=agg.v_rows, key_desc=first.key_desc, cam_k=cam_k, cam_v=cam_v,
-                         pose_enc=pose_enc)
+    record = FrameRecord(
+        k_rows=agg.k_rows, v_rows=agg.v_rows, key_desc=first.key_desc, cam_k=cam_k, cam_v=cam_v, pose_enc=pose_enc
+    )
     new_state = write_frame(state, slot, record, options.spatial, anchor)
     # A padding frame wrote no slot; its small per-stream fields are put back as they
     # were (the large buffers are left out: selecting them would copy them).
-    new_state = new_state.replace(**{
-        name: jax.tree.map(lambda new, old: jnp.where(is_frame, new, old), getattr(new_state, name),
-                           getattr(before, name))
-        for name in ("frame_ids", "key_desc", "num_frames", "overflowed", "tombstoned", "memory")})
+    new_state = new_state.replace(
+        **{
+            name: jax.tree.map(
+                lambda new, old: jnp.where(is_frame, new, old), getattr(new_state, name), getattr(before, name)
+            )
+            for name in ("frame_ids", "key_desc", "num_frames", "overflowed", "tombstoned", "memory")
+        }
+    )
     outputs = FrameOutputs(
-        pose_enc=pose_enc, depth=depth, depth_conf=depth_conf, world_points=points, world_points_conf=points_conf,
+        pose_enc=pose_enc,
+        depth=depth,
+        depth_conf=depth_conf,
+        world_points=points,
+        world_points_conf=points_conf,
         selected=jnp.where(valid, state.frame_ids[slots], FREE),
         selected_scores=jnp.where(valid, scores[slots], jnp.nan),
     )
@@ -139,12 +156,21 @@ def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> N
         return
     free = int(jnp.min(jnp.sum(state.free, axis=-1)))
     if num_frames > free:
-        raise CapacityError(f"{num_frames} frames do not fit: the state has {free} free of {state.capacity} slots "
-                            "(make a larger state, or stream with StreamOptions(bounded=True))")
+        raise CapacityError(
+            f"{num_frames} frames do not fit: the state has {free} free of {state.capacity} slots "
+            "(make a larger state, or stream with StreamOptions(bounded=True))"
+        )
 
 
-def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
-           state: StreamState | None = None, capacity: int | None = None) -> tuple[StreamState, FrameOutputs]:
+def stream(
+    params: Params,
+    frames: ArrayLike,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    state: StreamState | None = None,
+    capacity: int | None = None,
+) -> tuple[StreamState, FrameOutputs]:
     """Streams a whole video through one jitted `lax.scan`.
 
     Args:
@@ -166,7 +192,7 @@ def stream(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamO
     if state is None:
         state = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
     check_fits(state, t, options)
-    return _scan(params, state, frames, cfg, options)
+    return _scan(params, state, frames, cfg, options, jnp.ones((t,), bool))  # the chunk driver's program too
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "options"))
@@ -174,8 +200,9 @@ def _scan_batch(params, states, frames, cfg, options):
     return jax.vmap(lambda s, f: _scan.__wrapped__(params, s, f, cfg, options))(states, frames)
 
 
-def stream_padded(params, frames, num_frames: int, *, cfg: ModelConfig, options: StreamOptions,
-                  state: StreamState) -> tuple[StreamState, FrameOutputs]:
+def stream_padded(
+    params: Params, frames: ArrayLike, num_frames: int, *, cfg: ModelConfig, options: StreamOptions, state: StreamState
+) -> tuple[StreamState, FrameOutputs]:
     """`stream` over the first `num_frames` of `frames` [T, H, W, 3]; the rest is padding
     that leaves the state untouched, so chunks of one length T compile once. Outputs
     have all T rows; rows from num_frames on are meaningless."""
@@ -184,9 +211,16 @@ def stream_padded(params, frames, num_frames: int, *, cfg: ModelConfig, options:
     return _scan(params, state, frames, cfg, options, is_frame)
 
 
-def stream_batch(params, frames, *, cfg: ModelConfig, options: StreamOptions = StreamOptions(),
-                 states: StreamState | None = None, capacity: int | None = None,
-                 devices=None) -> tuple[StreamState, FrameOutputs]:
+def stream_batch(
+    params: Params,
+    frames: ArrayLike,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    states: StreamState | None = None,
+    capacity: int | None = None,
+    devices=None,
+) -> tuple[StreamState, FrameOutputs]:
     """B independent streams at once, sharded over the devices along the batch axis.
 
     Each stream is exactly what `stream` computes for it alone (the batch axis is a

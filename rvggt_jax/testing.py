@@ -13,7 +13,7 @@ def small_config() -> ModelConfig:
     return PRESETS["small"][0]
 
 
-def small_model(seed: int = 0):
+def small_model(seed: int = 0) -> tuple[ModelConfig, dict]:
     """(config, random params) of the "small" preset."""
     cfg = small_config()
     return cfg, init_params(cfg, jax.random.PRNGKey(seed))

@@ -51,8 +51,9 @@ def test_nan_poses_never_corrupt_the_grid_or_crash(small_model):
     bad = jax.tree.map(lambda a: a, params)
     bad["camera_head"]["pose_branch"]["fc2"]["bias"] = params["camera_head"]["pose_branch"]["fc2"]["bias"] * np.nan
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
-    state, out = rvggt_jax.stream(bad, random_frames(12, 28, 28), cfg=cfg, options=options,
-                                  state=init_state(cfg, (28, 28), 4))
+    state, out = rvggt_jax.stream(
+        bad, random_frames(12, 28, 28), cfg=cfg, options=options, state=init_state(cfg, (28, 28), 4)
+    )
     assert np.isnan(np.asarray(out["pose_enc"])).all()
     mem = state.memory
     assert int(mem.num_poses) == 0 and not np.asarray(mem.has_pose).any()
@@ -65,8 +66,15 @@ def test_pose_aware_compression_runs_inside_the_stream(small_model):
     from rvggt_jax.spatial import SpatialConfig
 
     cfg, params = small_model
-    spatial = SpatialConfig(pose_aware=True, warmup=4, grid_update=8, compression_start=16,
-                            compression_interval=16, protect_recent=4, min_compressible=3)
+    spatial = SpatialConfig(
+        pose_aware=True,
+        warmup=4,
+        grid_update=8,
+        compression_start=16,
+        compression_interval=16,
+        protect_recent=4,
+        min_compressible=3,
+    )
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=6, anchor=1), spatial=spatial)
     state, out = rvggt_jax.stream(params, random_frames(24, 28, 28), cfg=cfg, options=options, capacity=24)
     tomb = np.asarray(state.tombstoned)

@@ -21,7 +21,7 @@ def _write_images(folder, n, size=(70, 56), seed=0):
     rng = np.random.default_rng(seed)
     base = rng.integers(0, 255, (size[1], size[0] + 4 * n, 3), dtype=np.uint8)
     for i in range(n):
-        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i:4 * i + size[0]])
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i : 4 * i + size[0]])
     return folder
 
 
@@ -32,17 +32,49 @@ def images(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def weights(reference_dir):
-    return ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"),
-            "--config", str(reference_dir / "tiny_config.json"), "--size", "70"]
+    return [
+        "--weights",
+        str(reference_dir / "tiny_checkpoint.safetensors"),
+        "--config",
+        str(reference_dir / "tiny_config.json"),
+        "--size",
+        "70",
+    ]
 
 
 def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path):
     out = tmp_path / "out"
-    assert main(["reconstruct", str(images), *weights, "--out", str(out), "--top-k", "3", "--capacity", "6",
-                 "--voxel", "0.05"]) == 0
-    for name in ("points.ply", "scene.glb", "cameras.json", "trajectory.txt", "retrieval.json", "run.json",
-                 "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "depth/000000.png",
-                 "depth/000007_conf.npy"):
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(images),
+                *weights,
+                "--out",
+                str(out),
+                "--top-k",
+                "3",
+                "--capacity",
+                "6",
+                "--voxel",
+                "0.05",
+            ]
+        )
+        == 0
+    )
+    for name in (
+        "points.ply",
+        "scene.glb",
+        "cameras.json",
+        "trajectory.txt",
+        "retrieval.json",
+        "run.json",
+        "colmap/cameras.txt",
+        "colmap/images.txt",
+        "colmap/points3D.txt",
+        "depth/000000.png",
+        "depth/000007_conf.npy",
+    ):
         assert (out / name).is_file(), name
     cams = json.loads((out / "cameras.json").read_text())["frames"]
     assert len(cams) == 8 and np.asarray(cams[0]["w2c"]).shape == (3, 4)
@@ -55,6 +87,7 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
     header = (out / "points.ply").read_bytes()[:200].decode(errors="ignore")
     assert "element vertex" in header
     import trimesh
+
     scene = trimesh.load(out / "scene.glb")
     assert len(scene.geometry) >= 2
     run = json.loads((out / "run.json").read_text())
@@ -70,8 +103,24 @@ def test_reconstruct_video_with_sampling(tmp_path, weights):
         writer.write(rng.integers(0, 255, (56, 70, 3), dtype=np.uint8))
     writer.release()
     out = tmp_path / "v"
-    assert main(["reconstruct", str(video), *weights, "--out", str(out), "--every", "3", "--max-frames", "3",
-                 "--capacity", "48"]) == 0
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(video),
+                *weights,
+                "--out",
+                str(out),
+                "--every",
+                "3",
+                "--max-frames",
+                "3",
+                "--capacity",
+                "48",
+            ]
+        )
+        == 0
+    )
     cams = json.loads((out / "cameras.json").read_text())["frames"]
     assert [c["name"] for c in cams] == ["clip_000000", "clip_000003", "clip_000006"]
 
@@ -88,8 +137,22 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
     common = [*weights, "--top-k", "2", "--capacity", "8"]
     assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "one")]) == 0
     state = tmp_path / "state.npz"
-    assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "a"), "--max-frames", "5",
-                 "--save-state", str(state)]) == 0
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(images),
+                *common,
+                "--out",
+                str(tmp_path / "a"),
+                "--max-frames",
+                "5",
+                "--save-state",
+                str(state),
+            ]
+        )
+        == 0
+    )
     assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "b"), "--resume", str(state)]) == 0
     one = json.loads((tmp_path / "one/cameras.json").read_text())["frames"]
     b = json.loads((tmp_path / "b/cameras.json").read_text())["frames"]
@@ -103,9 +166,11 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
     assert r1["selected"] == r2["selected"]
 
 
-@pytest.mark.parametrize("case", ["missing", "empty", "not_video", "bad_weights", "other_arch", "exists",
-                                  "top_k", "capacity", "hostile_resume"])
-def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir):
+@pytest.mark.parametrize(
+    "case",
+    ["missing", "empty", "not_video", "bad_weights", "other_arch", "exists", "top_k", "capacity", "hostile_resume"],
+)
+def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir, capsys):
     out = tmp_path / "o"
     args = ["reconstruct", str(images), *weights, "--out", str(out)]
     expect = None
@@ -137,7 +202,10 @@ def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, re
         (tmp_path / "s.npz").write_bytes(b"PK not really")
         args += ["--resume", str(tmp_path / "s.npz")]
         expect = "not a saved rvggt state"
-    code, stdout, stderr = rvggt(*args)
+    if case == "missing":  # one case through a real process: exit status, no traceback on stderr
+        code, _, stderr = rvggt(*args)
+    else:  # the rest in-process (same `main`; an uncaught exception would fail the test)
+        code, stderr = main(args), capsys.readouterr().err
     assert code == 2, stderr
     assert stderr.count("\n") == 1 and stderr.startswith("error:") and expect in stderr, stderr
     assert "Traceback" not in stderr

@@ -51,9 +51,19 @@ def test_manifest_maps_onto_full_preset(reference_dir):
         filled.setdefault(t.name, set()).add(t.index)
     assert skipped == 394 + 1  # the track head (porting brief 1.1) and the DINOv2 mask token
     for name, leaf in abstract.items():
-        expect = {None} if not any(name.startswith(p) for p in (
-            "aggregator/patch_embed/blocks/", "aggregator/frame_blocks/", "aggregator/global_blocks/",
-            "camera_head/trunk/")) else set(range(leaf.shape[0]))
+        expect = (
+            {None}
+            if not any(
+                name.startswith(p)
+                for p in (
+                    "aggregator/patch_embed/blocks/",
+                    "aggregator/frame_blocks/",
+                    "aggregator/global_blocks/",
+                    "camera_head/trunk/",
+                )
+            )
+            else set(range(leaf.shape[0]))
+        )
         assert filled.get(name) == expect, name
     n_params = sum(int(np.prod(a.shape)) for a in abstract.values())
     assert n_params == 1_190_596_120 - 1024  # all but the track head and the mask token
@@ -91,6 +101,7 @@ class _Evil:
 
     def __reduce__(self):
         import os
+
         return (os.system, (f"touch {self.marker}",))
 
 
@@ -109,8 +120,7 @@ def test_hostile_pickle_is_refused_without_side_effect(tmp_path):
     assert not marker.exists()
     # Through the real command: one clear line, exit code 2, nothing written.
     out = tmp_path / "out.safetensors"
-    r = subprocess.run([sys.executable, "-m", "weights_convert", str(evil), str(out)],
-                       capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "weights_convert", str(evil), str(out)], capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.startswith("error: refusing to load") and r.stderr.count("\n") == 1
     assert not marker.exists() and not out.exists()
@@ -119,8 +129,11 @@ def test_hostile_pickle_is_refused_without_side_effect(tmp_path):
 def test_non_checkpoint_files_give_clear_errors(tmp_path):
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"hello world, not a checkpoint")
-    r = subprocess.run([sys.executable, "-m", "weights_convert", str(junk), str(tmp_path / "o.safetensors")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "weights_convert", str(junk), str(tmp_path / "o.safetensors")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "neither a torch zip checkpoint nor a safetensors file" in r.stderr
     not_dict = tmp_path / "list.pth"
     _torch_like_zip(not_dict, [1, 2, 3])
@@ -138,8 +151,16 @@ def test_pth_and_safetensors_hold_the_same_tensors(reference_dir):
 
 def test_convert_cli_writes_atomically_and_refuses_overwrite(reference_dir, tmp_path):
     out = tmp_path / "tiny.safetensors"
-    cmd = [sys.executable, "-m", "weights_convert", str(reference_dir / "tiny_checkpoint.pth"), str(out),
-           "--config", str(reference_dir / "tiny_config.json"), "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "weights_convert",
+        str(reference_dir / "tiny_checkpoint.pth"),
+        str(out),
+        "--config",
+        str(reference_dir / "tiny_config.json"),
+        "--quiet",
+    ]
     assert subprocess.run(cmd, capture_output=True).returncode == 0
     assert out.is_file() and not list(tmp_path.glob("*.partial"))
     r = subprocess.run(cmd, capture_output=True, text=True)

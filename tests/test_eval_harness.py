@@ -64,20 +64,67 @@ def test_wrong_root_names_the_expected_layout(tmp_path):
 
 def _script(name, *args):
     """Runs `python -m experiments.NAME` as a user would (tests do not import experiments/)."""
-    r = subprocess.run([sys.executable, "-m", f"experiments.{name}", *map(str, args)], capture_output=True, text=True,
-                       cwd=REPO)
+    r = subprocess.run(
+        [sys.executable, "-m", f"experiments.{name}", *map(str, args)], capture_output=True, text=True, cwd=REPO
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     return r
 
 
+@pytest.mark.slow
 def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
     w = ["--weights", reference_dir / "tiny_checkpoint.safetensors", "--config", reference_dir / "tiny_config.json"]
-    _script("eval_recon", "--dataset", "7scenes", "--root", scene / "7scenes", *w, "--frames", "3",
-            "--policy", "segment", "window", "--top-k", "1", "--size", "56x70", "--out", tmp_path / "recon")
-    _script("eval_depth", "--dataset", "bonn", "--root", scene / "bonn", *w, "--frames", "4", "--top-k", "2",
-            "--size", "70", "--out", tmp_path / "depth")
-    old = _script("eval_pose", "--dataset", "tum", "--root", scene / "tum", *w, "--frames", "6", "--top-k", "2",
-                  "--width", "70", "--out", tmp_path / "pose")
+    _script(
+        "eval_recon",
+        "--dataset",
+        "7scenes",
+        "--root",
+        scene / "7scenes",
+        *w,
+        "--frames",
+        "3",
+        "--policy",
+        "segment",
+        "window",
+        "--top-k",
+        "1",
+        "--size",
+        "56x70",
+        "--out",
+        tmp_path / "recon",
+    )
+    _script(
+        "eval_depth",
+        "--dataset",
+        "bonn",
+        "--root",
+        scene / "bonn",
+        *w,
+        "--frames",
+        "4",
+        "--top-k",
+        "2",
+        "--size",
+        "70",
+        "--out",
+        tmp_path / "depth",
+    )
+    old = _script(
+        "eval_pose",
+        "--dataset",
+        "tum",
+        "--root",
+        scene / "tum",
+        *w,
+        "--frames",
+        "6",
+        "--top-k",
+        "2",
+        "--width",
+        "70",
+        "--out",
+        tmp_path / "pose",
+    )
     assert "--width is deprecated; use --size 70" in old.stderr
     recon = json.loads((tmp_path / "recon/results.json").read_text())["results"]
     assert set(recon) == {"segment", "window"}
@@ -95,8 +142,24 @@ def test_eval_options_keep_the_pose_reading():
     from rvggt_jax.eval.harness import parser
 
     ap = parser("x", ("tum",), [6], "518", "width")
-    args = ap.parse_args(["--dataset", "tum", "--root", "r", "--weights", "random", "--out", "o",
-                          "--pose-reading", "camera", "--pose-aware", "--policy", "window", "segment"])
+    args = ap.parse_args(
+        [
+            "--dataset",
+            "tum",
+            "--root",
+            "r",
+            "--weights",
+            "random",
+            "--out",
+            "o",
+            "--pose-reading",
+            "camera",
+            "--pose-aware",
+            "--policy",
+            "window",
+            "segment",
+        ]
+    )
     options = stream_options(args, "segment")
     assert options.spatial.pose_reading == "camera" and options.spatial.pose_aware
     assert options.retrieval.policy == "segment" and not options.bounded

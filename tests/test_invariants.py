@@ -8,11 +8,12 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.config import ModelConfig
-from rvggt_jax.stream import FIELDS, PREDICTIONS
 from rvggt_jax.state import init_state
+from rvggt_jax.stream import FIELDS, PREDICTIONS
 from rvggt_jax.testing import random_frames
 
 
+@pytest.mark.slow
 def test_jit_equals_eager(small_model):
     cfg, params = small_model
     frames = random_frames(3, 28, 42)
@@ -86,8 +87,12 @@ def test_full_size_model_and_state_shapes_without_allocation():
     assert n == 1_190_595_096
     state = jax.eval_shape(lambda: init_state(cfg, (392, 518), 49, jnp.bfloat16))
     assert state.k.shape == (24, 16, 64, 49, 1041) and state.v.shape == (24, 16, 49, 1041, 64)
-    out = jax.eval_shape(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg)[1], params, state,
-                         jax.ShapeDtypeStruct((392, 518, 3), jnp.float32))
+    out = jax.eval_shape(
+        lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg)[1],
+        params,
+        state,
+        jax.ShapeDtypeStruct((392, 518, 3), jnp.float32),
+    )
     assert out["world_points"].shape == (392, 518, 3) and out["pose_enc"].shape == (9,)
 
 

@@ -6,16 +6,23 @@ import json
 import numpy as np
 import pytest
 
-from rvggt_jax.parity import check_metrics
 from rvggt_jax.eval.depth_metrics import depth_metrics, pooled
 from rvggt_jax.eval.pose_metrics import pose_metrics, trajectory_metrics, tum_rows, umeyama_sim3
 from rvggt_jax.eval.recon_metrics import icp_point_to_point, lower_nanmedian, reconstruction_metrics
+from rvggt_jax.parity import check_metrics
 
 
-def test_official_metric_values(reference_dir):
+@pytest.fixture(scope="module")
+def official_rows(reference_dir):
+    """The metric checks on the official fixtures, computed once for this module."""
     inputs = dict(np.load(reference_dir / "metrics_inputs.npz"))
     expected = json.loads((reference_dir / "metrics_expected.json").read_text())
-    rows = check_metrics(inputs, expected)
+    return check_metrics(inputs, expected)
+
+
+@pytest.mark.slow
+def test_official_metric_values(official_rows):
+    rows = official_rows
     assert len(rows) == 3 * 9 + 3 * 9 + 2 * 3
     bad = [r for r in rows if not r[3]]
     assert not bad, bad
@@ -24,11 +31,20 @@ def test_official_metric_values(reference_dir):
     assert [r[0] for r in rows if "eps" in r[4]] == ["depth0.Log RMSE"]
 
 
-def test_metrics_command(reference_dir, capsys):
-    from rvggt_jax.parity import main
+def test_metrics_command(reference_dir, official_rows, capsys, monkeypatch):
+    """The command's plumbing (files, report, exit code) on the rows computed above."""
+    from rvggt_jax import parity
 
-    rc = main(["metrics", "--inputs", str(reference_dir / "metrics_inputs.npz"),
-               "--expected", str(reference_dir / "metrics_expected.json")])
+    monkeypatch.setattr(parity, "check_metrics", lambda inputs, expected: official_rows)
+    rc = parity.main(
+        [
+            "metrics",
+            "--inputs",
+            str(reference_dir / "metrics_inputs.npz"),
+            "--expected",
+            str(reference_dir / "metrics_expected.json"),
+        ]
+    )
     assert rc == 0 and "60 passed, 0 failed" in capsys.readouterr().out
 
 
@@ -88,8 +104,9 @@ def test_depth_scale_and_shift_alignment_improves_on_scale_only():
 
 
 def test_pooled_depth_average_weights_by_valid_pixels():
-    a = {"Abs Rel": 0.1, "valid_pixels": 100.0} | {k: 0.0 for k in ("Sq Rel", "RMSE", "Log RMSE", "δ < 1.",
-                                                                    "δ < 1.25", "δ < 1.25^2", "δ < 1.25^3")}
+    a = {"Abs Rel": 0.1, "valid_pixels": 100.0} | {
+        k: 0.0 for k in ("Sq Rel", "RMSE", "Log RMSE", "δ < 1.", "δ < 1.25", "δ < 1.25^2", "δ < 1.25^3")
+    }
     b = dict(a, **{"Abs Rel": 0.4, "valid_pixels": 300.0})
     assert pooled([a, b])["Abs Rel"] == pytest.approx(0.325)
 

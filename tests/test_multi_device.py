@@ -6,6 +6,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 import rvggt_jax
 from rvggt_jax.state import init_state
@@ -31,6 +32,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_batched_streams_sharded_over_4_devices_equal_single_streams():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env)
@@ -49,7 +51,7 @@ def test_one_compile_per_chunk_shape(small_model):
     compiled = _scan._cache_size()
     assert compiled <= before + 1
     for start in (3, 6):  # more chunks of the same shape, at later frame numbers
-        state, _ = rvggt_jax.stream(params, frames[start:start + 3], cfg=cfg, state=state)
+        state, _ = rvggt_jax.stream(params, frames[start : start + 3], cfg=cfg, state=state)
     state2 = init_state(cfg, (28, 28), 9)
     state2, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state2)  # a new stream reuses it too
     assert _scan._cache_size() == compiled

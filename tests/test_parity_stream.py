@@ -41,9 +41,19 @@ def test_parity_command(reference_dir, tmp_path):
     from rvggt_jax.parity import main
 
     out = tmp_path / "out.npz"
-    rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.pth"),
-               "--config", str(reference_dir / "tiny_config.json"),
-               "--frames", str(reference_dir / "tiny_stream_full.npz"), "--out", str(out)])
+    rc = main(
+        [
+            "stream",
+            "--checkpoint",
+            str(reference_dir / "tiny_checkpoint.pth"),
+            "--config",
+            str(reference_dir / "tiny_config.json"),
+            "--frames",
+            str(reference_dir / "tiny_stream_full.npz"),
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     got = np.load(out)
     assert set(got.files) == set(PREDICTIONS) | {"selected"}
@@ -58,7 +68,17 @@ def test_parity_command_fails_on_mismatch(reference_dir, tmp_path):
     ref["depth"] = ref["depth"] * 1.01
     bad = tmp_path / "bad.npz"
     np.savez(bad, **ref)
-    rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.safetensors"),
-               "--config", str(reference_dir / "tiny_config.json"),
-               "--frames", str(bad), "--out", str(tmp_path / "o.npz")])
+    rc = main(
+        [
+            "stream",
+            "--checkpoint",
+            str(reference_dir / "tiny_checkpoint.safetensors"),
+            "--config",
+            str(reference_dir / "tiny_config.json"),
+            "--frames",
+            str(bad),
+            "--out",
+            str(tmp_path / "o.npz"),
+        ]
+    )
     assert rc == 1

@@ -17,6 +17,7 @@ from rvggt_jax.testing import random_frames
 RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1, threshold="mean+0.3std")
 
 
+@pytest.mark.slow
 def test_official_selection_cases_exact(reference_dir):
     lines = (reference_dir / "selection_cases.jsonl").read_text().splitlines()
     cases = [json.loads(line) for line in lines]
@@ -63,11 +64,29 @@ def test_parity_stream_command_writes_selected(reference_dir, tmp_path):
     from rvggt_jax.parity import main
 
     out = tmp_path / "o.npz"
-    rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.pth"),
-               "--config", str(reference_dir / "tiny_config.json"),
-               "--frames", str(reference_dir / "tiny_stream_retrieve.npz"), "--out", str(out),
-               "--policy", "segment", "--top-k", "4", "--anchor", "1", "--threshold", "mean+0.3std",
-               "--capacity", "24"])
+    rc = main(
+        [
+            "stream",
+            "--checkpoint",
+            str(reference_dir / "tiny_checkpoint.pth"),
+            "--config",
+            str(reference_dir / "tiny_config.json"),
+            "--frames",
+            str(reference_dir / "tiny_stream_retrieve.npz"),
+            "--out",
+            str(out),
+            "--policy",
+            "segment",
+            "--top-k",
+            "4",
+            "--anchor",
+            "1",
+            "--threshold",
+            "mean+0.3std",
+            "--capacity",
+            "24",
+        ]
+    )
     assert rc == 0
     sel = np.load(out)["selected"]
     assert sel.dtype == np.int32 and sel.shape == (24, 5)
@@ -78,7 +97,7 @@ def _primitives(jaxpr, seen):
     for eqn in jaxpr.eqns:
         seen.add(eqn.primitive.name)
         for v in eqn.params.values():
-            for sub in (v if isinstance(v, (list, tuple)) else [v]):
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
                 if hasattr(sub, "jaxpr"):
                     _primitives(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr, seen)
                 elif hasattr(sub, "eqns"):
@@ -135,9 +154,17 @@ def _mask(cfg, scores, n_hist=None, deleted=()):
     n = len(scores)
     live = np.ones(n, bool)
     live[list(deleted)] = False
-    return np.nonzero(np.asarray(select_mask(cfg, jnp.asarray(scores, jnp.float32), jnp.asarray(live),
-                                             jnp.arange(n, dtype=jnp.int32),
-                                             jnp.int32(n if n_hist is None else n_hist))))[0].tolist()
+    return np.nonzero(
+        np.asarray(
+            select_mask(
+                cfg,
+                jnp.asarray(scores, jnp.float32),
+                jnp.asarray(live),
+                jnp.arange(n, dtype=jnp.int32),
+                jnp.int32(n if n_hist is None else n_hist),
+            )
+        )
+    )[0].tolist()
 
 
 def test_baseline_policies():
@@ -145,7 +172,8 @@ def test_baseline_policies():
     assert _mask(RetrievalConfig(policy="window", top_k=4, anchor=1), scores) == [0, 16, 17, 18, 19]
     assert _mask(RetrievalConfig(policy="uniform", top_k=4, anchor=1), scores) == [0, 1, 7, 13, 19]
     assert _mask(RetrievalConfig(policy="topk", top_k=3, anchor=1), scores) == [0] + sorted(
-        (np.argsort(-scores[1:])[:3] + 1).tolist())
+        (np.argsort(-scores[1:])[:3] + 1).tolist()
+    )
     assert _mask(RetrievalConfig(policy="full"), scores) == list(range(20))
     r1 = _mask(RetrievalConfig(policy="random", top_k=5, seed=1), scores)
     assert r1 == _mask(RetrievalConfig(policy="random", top_k=5, seed=1), scores) and len(r1) == 6

@@ -48,8 +48,12 @@ def test_non_finite_pose_joins_no_region_and_leaves_the_grid_alone():
     cfg = SpatialConfig(warmup=3, grid_update=100)
     mem = init_memory(6)
     stored = jnp.zeros((6,), bool)
-    poses = [_enc([0, 0, 0], [0, 0, 0, 1]), _enc([1, 0, 0], [0, 0, 0, 1]),
-             jnp.full((9,), jnp.nan), _enc([2, 1, 0], [0, 0, 0, 1])]
+    poses = [
+        _enc([0, 0, 0], [0, 0, 0, 1]),
+        _enc([1, 0, 0], [0, 0, 0, 1]),
+        jnp.full((9,), jnp.nan),
+        _enc([2, 1, 0], [0, 0, 0, 1]),
+    ]
     for slot, pose in enumerate(poses):
         stored = stored.at[slot].set(True)
         mem = record_pose(mem, cfg, slot, pose, stored)

@@ -7,10 +7,12 @@ from pathlib import Path
 from rvggt_jax.config import ModelConfig
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m weights_convert",
-                                 description="Convert the official StreamVGGT checkpoint (.pth or .safetensors) "
-                                             "to an rvggt_jax .safetensors file. torch is not needed.")
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m weights_convert",
+        description="Convert the official StreamVGGT checkpoint (.pth or .safetensors) "
+        "to an rvggt_jax .safetensors file. torch is not needed.",
+    )
     ap.add_argument("src", help="official checkpoint (checkpoints.pth or .safetensors)")
     ap.add_argument("dst", help="output .safetensors file")
     ap.add_argument("--config", help="model config JSON (only for non-standard model sizes)")

@@ -30,7 +30,7 @@ class ConversionError(ValueError):
     """The checkpoint does not match the model; the message lists both sides."""
 
 
-def read_checkpoint(path):
+def read_checkpoint(path: str | Path) -> TorchCheckpoint | SafetensorsFile:
     """Opens an official `.pth` / `.safetensors` (or our converted) file for lazy reading."""
     path = Path(path)
     if not path.is_file():
@@ -42,11 +42,10 @@ def read_checkpoint(path):
     try:
         return SafetensorsFile(path)
     except SafetensorsError:
-        raise ConversionError(
-            f"{path}: neither a torch zip checkpoint nor a safetensors file") from None
+        raise ConversionError(f"{path}: neither a torch zip checkpoint nor a safetensors file") from None
 
 
-def is_converted(source) -> bool:
+def is_converted(source: TorchCheckpoint | SafetensorsFile) -> bool:
     return isinstance(source, SafetensorsFile) and source.metadata.get("format") == FORMAT
 
 
@@ -55,7 +54,7 @@ def _count(keys, prefix):
     return len({int(m[1]) for k in keys if (m := pat.match(k))})
 
 
-def infer_config(source, config: ModelConfig | None = None) -> ModelConfig:
+def infer_config(source: TorchCheckpoint | SafetensorsFile, config: ModelConfig | None = None) -> ModelConfig:
     """The architecture implied by the tensor shapes.
 
     Head counts and the DPT layer indices are not visible in any shape. They take the
@@ -63,14 +62,21 @@ def infer_config(source, config: ModelConfig | None = None) -> ModelConfig:
     config must be given. A given config is checked against every shape-derived field.
     """
     keys = set(source.keys())
-    need = ["aggregator.camera_token", "aggregator.register_token", "aggregator.patch_embed.pos_embed",
-            "aggregator.patch_embed.patch_embed.proj.weight", "aggregator.frame_blocks.0.attn.q_norm.weight",
-            "depth_head.scratch.layer1_rn.weight"] + [f"depth_head.projects.{i}.weight" for i in range(4)]
+    need = [
+        "aggregator.camera_token",
+        "aggregator.register_token",
+        "aggregator.patch_embed.pos_embed",
+        "aggregator.patch_embed.patch_embed.proj.weight",
+        "aggregator.frame_blocks.0.attn.q_norm.weight",
+        "depth_head.scratch.layer1_rn.weight",
+    ] + [f"depth_head.projects.{i}.weight" for i in range(4)]
     missing = [k for k in need if k not in keys]
     if missing:
         raise ConversionError(
-            "not a StreamVGGT/VGGT checkpoint: missing " + ", ".join(missing[:6])
-            + (f" (+{len(missing) - 6} more)" if len(missing) > 6 else ""))
+            "not a StreamVGGT/VGGT checkpoint: missing "
+            + ", ".join(missing[:6])
+            + (f" (+{len(missing) - 6} more)" if len(missing) > 6 else "")
+        )
     shape = source.shape
     embed = shape("aggregator.camera_token")[-1]
     patch = shape("aggregator.patch_embed.patch_embed.proj.weight")[-1]
@@ -89,8 +95,9 @@ def infer_config(source, config: ModelConfig | None = None) -> ModelConfig:
         "num_register_tokens": shape("aggregator.register_token")[2],
     }
     if config is not None:
-        wrong = [f"{k}: config {getattr(config, k)} vs checkpoint {v}" for k, v in found.items()
-                 if getattr(config, k) != v]
+        wrong = [
+            f"{k}: config {getattr(config, k)} vs checkpoint {v}" for k, v in found.items() if getattr(config, k) != v
+        ]
         if wrong:
             raise ConversionError("the config does not match the checkpoint: " + "; ".join(wrong))
         return config
@@ -100,14 +107,16 @@ def infer_config(source, config: ModelConfig | None = None) -> ModelConfig:
     raise ConversionError(
         "the checkpoint is not the full-size StreamVGGT (found "
         + ", ".join(f"{k}={v}" for k, v in found.items())
-        + "); head counts and DPT layers are not visible in shapes: pass a config JSON")
+        + "); head counts and DPT layers are not visible in shapes: pass a config JSON"
+    )
 
 
-def plan(source, cfg: ModelConfig):
+def plan(source: TorchCheckpoint | SafetensorsFile, cfg: ModelConfig) -> tuple[dict, dict]:
     """Maps every checkpoint key onto the model, checking both sides strictly.
 
     Returns:
-      {target leaf name: [(checkpoint key, layer index or None, transform), ...]}
+      (sources, targets): sources = {model leaf name: [(checkpoint key, layer index or
+      None, transform), ...]}, targets = {model leaf name: shape}.
     Raises:
       ConversionError listing model leaves left unfilled ("-") and checkpoint keys
       left unused ("+"), shape and dtype mismatches.
@@ -145,7 +154,8 @@ def plan(source, cfg: ModelConfig):
         lines = [f"- {m}" for m in missing] + [f"+ {u}" for u in unused] + [f"! {p}" for p in problems]
         raise ConversionError(
             f"checkpoint does not match the model ({len(missing)} model leaves unfilled, "
-            f"{len(unused)} checkpoint keys unused, {len(problems)} mismatches):\n  " + "\n  ".join(lines))
+            f"{len(unused)} checkpoint keys unused, {len(problems)} mismatches):\n  " + "\n  ".join(lines)
+        )
     return dict(sources), targets
 
 
@@ -159,8 +169,14 @@ def _materialize(source, entries, shape):
     return out
 
 
-def load_official(path, config: ModelConfig | None = None):
-    """Reads an official checkpoint into (config, params as nested NumPy dict)."""
+def load_official(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConfig, dict]:
+    """(config, params as a nested NumPy dict) from an official `.pth` / `.safetensors`
+    checkpoint or one of our converted files.
+
+    `config` is needed only for official checkpoints of a non-standard size (head
+    counts and DPT layers are not visible in shapes); it is checked against every
+    shape of an official file and must equal a converted file's own config.
+    """
     source = read_checkpoint(path)
     if is_converted(source):
         return load_converted(source, config)
@@ -170,15 +186,16 @@ def load_official(path, config: ModelConfig | None = None):
     return cfg, unflatten(flat)
 
 
-def load_converted(source: SafetensorsFile, config: ModelConfig | None = None):
+def load_converted(source: SafetensorsFile, config: ModelConfig | None = None) -> tuple[ModelConfig, dict]:
     """Reads one of our own files: config from metadata, leaves checked against it; a
     given `config` must equal the file's own."""
     if source.metadata.get("version") != FORMAT_VERSION:
         raise ConversionError(f"{source.path}: unsupported {FORMAT} version {source.metadata.get('version')}")
     cfg = ModelConfig.from_dict(json.loads(source.metadata["config"]))
     if config is not None and config != cfg:
-        wrong = [f"{k}: given {v} vs file {cfg.to_dict()[k]}" for k, v in config.to_dict().items()
-                 if cfg.to_dict()[k] != v]
+        wrong = [
+            f"{k}: given {v} vs file {cfg.to_dict()[k]}" for k, v in config.to_dict().items() if cfg.to_dict()[k] != v
+        ]
         raise ConversionError(f"{source.path}: the given config differs from the file's own: " + "; ".join(wrong))
     targets = flatten(param_shapes(cfg))
     have = set(source.keys())
@@ -213,7 +230,9 @@ class _Progress:
         self.stream.flush()
 
 
-def convert_file(src, dst, config: ModelConfig | None = None, show_progress=True):
+def convert_file(
+    src: str | Path, dst: str | Path, config: ModelConfig | None = None, show_progress: bool = True
+) -> ModelConfig:
     """Converts an official checkpoint to our `.safetensors` (written atomically).
 
     Returns the config.
@@ -228,12 +247,17 @@ def convert_file(src, dst, config: ModelConfig | None = None, show_progress=True
     progress = _Progress(sum(sizes.values())) if show_progress else None
 
     def entry(name):
-        return (name, tuple(targets[name]), TARGET_DTYPE,
-                lambda: _materialize(source, sources[name], targets[name]))
+        return (name, tuple(targets[name]), TARGET_DTYPE, lambda: _materialize(source, sources[name], targets[name]))
 
     skipped = [k for k in source.keys() if target_of(k) is None and skip_reason(k)]
-    metadata = {"format": FORMAT, "version": FORMAT_VERSION, "config": json.dumps(cfg.to_dict()),
-                "source": Path(src).name, "skipped_keys": str(len(skipped))}
-    write_streaming(dst, [entry(n) for n in names], metadata,
-                    progress=(lambda n: progress(sizes[n])) if progress else None)
+    metadata = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "config": json.dumps(cfg.to_dict()),
+        "source": Path(src).name,
+        "skipped_keys": str(len(skipped)),
+    }
+    write_streaming(
+        dst, [entry(n) for n in names], metadata, progress=(lambda n: progress(sizes[n])) if progress else None
+    )
     return cfg

@@ -6,8 +6,8 @@ layer axis. Keys in SKIPPED are known and deliberately not loaded.
 """
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -32,10 +32,12 @@ CONV_T = Transform("convT_iohw_to_ihwo", lambda a: a.transpose(0, 2, 3, 1), lamb
 
 def drop_leading(n: int) -> Transform:
     """Removes n leading unit axes (the official tokens carry a batch/sequence axis)."""
+
     def shape(s):
         if any(d != 1 for d in s[:n]):
             return tuple(s)  # not unit axes: left as is so the shape check reports it
         return tuple(s[n:])
+
     return Transform(f"drop_leading_{n}", lambda a: a.reshape(shape(a.shape)), shape)
 
 
@@ -55,10 +57,15 @@ def _conv(torch_name, ours, bias=True, transform=CONV):
 
 # Inside one transformer block (the same for DINOv2, aggregator and camera trunk).
 BLOCK_RULES = (
-    _ln("norm1", "norm1") + _linear("attn.qkv", "attn/qkv") + _linear("attn.proj", "attn/proj")
-    + _ln("attn.q_norm", "attn/q_norm") + _ln("attn.k_norm", "attn/k_norm")
+    _ln("norm1", "norm1")
+    + _linear("attn.qkv", "attn/qkv")
+    + _linear("attn.proj", "attn/proj")
+    + _ln("attn.q_norm", "attn/q_norm")
+    + _ln("attn.k_norm", "attn/k_norm")
     + [("ls1.gamma", "ls1", IDENTITY), ("ls2.gamma", "ls2", IDENTITY)]
-    + _ln("norm2", "norm2") + _linear("mlp.fc1", "mlp/fc1") + _linear("mlp.fc2", "mlp/fc2")
+    + _ln("norm2", "norm2")
+    + _linear("mlp.fc1", "mlp/fc1")
+    + _linear("mlp.fc2", "mlp/fc2")
 )
 
 # torch prefix of a ModuleList of blocks -> our stacked subtree.
@@ -81,10 +88,11 @@ def _dpt_rules(head):
     for i in range(1, 5):
         rules += _conv(f"{s}.layer{i}_rn", f"{o}/layer{i}_rn", bias=False)
         rules += _conv(f"{s}.refinenet{i}.out_conv", f"{o}/refinenet{i}/out_conv")
-        for unit in ((1, 2) if i < 4 else (2,)):
+        for unit in (1, 2) if i < 4 else (2,):
             for c in (1, 2):
-                rules += _conv(f"{s}.refinenet{i}.resConfUnit{unit}.conv{c}",
-                               f"{o}/refinenet{i}/res_conf_unit{unit}/conv{c}")
+                rules += _conv(
+                    f"{s}.refinenet{i}.resConfUnit{unit}.conv{c}", f"{o}/refinenet{i}/res_conf_unit{unit}/conv{c}"
+                )
     rules += _conv(f"{s}.output_conv1", f"{o}/output_conv1")
     rules += _conv(f"{s}.output_conv2.0", f"{o}/output_conv2/0")
     rules += _conv(f"{s}.output_conv2.2", f"{o}/output_conv2/2")
@@ -108,7 +116,8 @@ SINGLE_RULES = (
     + _linear("camera_head.poseLN_modulation.1", "camera_head/pose_ln_modulation")
     + _linear("camera_head.pose_branch.fc1", "camera_head/pose_branch/fc1")
     + _linear("camera_head.pose_branch.fc2", "camera_head/pose_branch/fc2")
-    + _dpt_rules("depth_head") + _dpt_rules("point_head")
+    + _dpt_rules("depth_head")
+    + _dpt_rules("point_head")
 )
 
 # Known checkpoint keys that are not part of the model, with the reason.

@@ -22,9 +22,15 @@ class UnsafeCheckpointError(pickle.UnpicklingError):
 
 
 _STORAGE_DTYPES = {
-    "FloatStorage": np.dtype("<f4"), "DoubleStorage": np.dtype("<f8"), "HalfStorage": np.dtype("<f2"),
-    "BFloat16Storage": np.dtype("<u2"), "LongStorage": np.dtype("<i8"), "IntStorage": np.dtype("<i4"),
-    "ShortStorage": np.dtype("<i2"), "CharStorage": np.dtype("i1"), "ByteStorage": np.dtype("u1"),
+    "FloatStorage": np.dtype("<f4"),
+    "DoubleStorage": np.dtype("<f8"),
+    "HalfStorage": np.dtype("<f2"),
+    "BFloat16Storage": np.dtype("<u2"),
+    "LongStorage": np.dtype("<i8"),
+    "IntStorage": np.dtype("<i4"),
+    "ShortStorage": np.dtype("<i2"),
+    "CharStorage": np.dtype("i1"),
+    "ByteStorage": np.dtype("u1"),
     "BoolStorage": np.dtype("?"),
 }
 
@@ -55,8 +61,7 @@ class TensorRef:
         return self.storage.dtype_name.replace("Storage", "").lower()
 
 
-def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None,
-                       metadata=None):
+def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None, metadata=None):
     return TensorRef(storage, int(storage_offset), tuple(int(s) for s in size), tuple(int(s) for s in stride))
 
 
@@ -79,11 +84,11 @@ class _RestrictedUnpickler(pickle.Unpickler):
         except KeyError:
             raise UnsafeCheckpointError(
                 f"refusing to load: the checkpoint's pickle references {module}.{name}, "
-                "which a plain state dict never needs (a hostile or non-state-dict file)") from None
+                "which a plain state dict never needs (a hostile or non-state-dict file)"
+            ) from None
 
     def persistent_load(self, pid):
-        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
-                and isinstance(pid[1], _StorageType)):
+        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage" and isinstance(pid[1], _StorageType)):
             raise UnsafeCheckpointError(f"refusing to load: unexpected persistent id {pid!r:.80}")
         _, stype, key, _location, numel = pid
         return _Storage(str(key), stype.name, int(numel))
@@ -97,7 +102,9 @@ class TorchCheckpoint:
         try:
             self._zip = zipfile.ZipFile(self.path)
         except zipfile.BadZipFile:
-            raise ValueError(f"{path}: not a torch zip checkpoint (legacy, non-zip torch files are not supported)") from None
+            raise ValueError(
+                f"{path}: not a torch zip checkpoint (legacy, non-zip torch files are not supported)"
+            ) from None
         pkls = [n for n in self._zip.namelist() if n.endswith("/data.pkl") and n.count("/") == 1]
         if len(pkls) != 1:
             raise ValueError(f"{path}: not a torch checkpoint (no single <name>/data.pkl inside)")
@@ -128,13 +135,14 @@ class TorchCheckpoint:
         if buf.size < ref.storage.numel:
             raise ValueError(f"{self.path}: storage of {name!r} is truncated")
         if not ref.shape:
-            arr = buf[ref.offset:ref.offset + 1].reshape(())
+            arr = buf[ref.offset : ref.offset + 1].reshape(())
         else:
             need = ref.offset + 1 + sum((n - 1) * s for n, s in zip(ref.shape, ref.stride))
             if min(ref.shape) > 0 and need > buf.size:
                 raise ValueError(f"{self.path}: tensor {name!r} runs past its storage")
             arr = np.lib.stride_tricks.as_strided(
-                buf[ref.offset:], shape=ref.shape, strides=tuple(s * dt.itemsize for s in ref.stride))
+                buf[ref.offset :], shape=ref.shape, strides=tuple(s * dt.itemsize for s in ref.stride)
+            )
         arr = np.array(arr, copy=True)
         if ref.storage.dtype_name == "BFloat16Storage":
             arr = (arr.astype(np.uint32) << 16).view(np.float32)

@@ -3,6 +3,7 @@ name, then a rename), so an interrupted run never leaves a corrupt file."""
 
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -16,15 +17,17 @@ DEPTH_PNG_SCALE = 1000.0  # depth PNG value = round(depth * 1000), clipped to 65
 def ply_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
     """Binary little-endian PLY of points xyz float32 [N, 3] with colours rgb uint8 [N, 3]."""
     n = len(xyz)
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    ).encode()
     rec = np.empty(n, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
     rec["xyz"], rec["rgb"] = xyz, rgb
     return header + rec.tobytes()
 
 
-def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float):
+def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """One point per occupied voxel (the mean position and colour of its points)."""
     if voxel <= 0 or len(xyz) == 0:
         return xyz, rgb
@@ -41,6 +44,18 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float):
 POINT_RECORD = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
 
 
+def _random_subset(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted int64 [k]: a uniform random k-subset of range(n), in O(k) memory for k << n
+    (distinct draws with replacement, then a random k of them: every subset is equally
+    likely by symmetry); a permutation when n <= 2k, where O(n) is O(k) too."""
+    if n <= 2 * k:
+        return np.sort(rng.permutation(n)[:k])
+    idx = np.zeros((0,), np.int64)
+    while len(idx) < k:
+        idx = np.unique(np.concatenate([idx, rng.integers(0, n, size=k + k // 8 + 16)]))
+    return np.sort(rng.choice(idx, k, replace=False))
+
+
 class PointSpool:
     """Accumulates coloured points on disk chunk by chunk, so the whole video's points
     are never in memory; `sample` reads back at most a given number of them."""
@@ -49,7 +64,7 @@ class PointSpool:
         self._file = tempfile.NamedTemporaryFile(dir=folder, prefix=".points.", suffix=".spool", delete=False)
         self.count = 0
 
-    def add(self, xyz: np.ndarray, rgb: np.ndarray):
+    def add(self, xyz: np.ndarray, rgb: np.ndarray) -> None:
         """xyz float32 [N, 3], rgb uint8 [N, 3]."""
         rec = np.empty(len(xyz), dtype=POINT_RECORD)
         rec["xyz"], rec["rgb"] = xyz, rgb
@@ -57,19 +72,30 @@ class PointSpool:
         self._file.flush()
         self.count += len(xyz)
 
-    def sample(self, max_points: int, seed: int = 0):
+    def sample(self, max_points: int, seed: int = 0, block: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
         """(xyz float32 [M, 3], rgb uint8 [M, 3]) with M = min(count, max_points): every
-        point, or a uniform random subset without replacement (seeded), read from the
-        spool file without loading the rest. max_points 0 = every point."""
-        if self.count == 0:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        rec = np.memmap(self._file.name, dtype=POINT_RECORD, mode="r", shape=(self.count,))
-        if max_points and self.count > max_points:
-            rec = rec[np.sort(np.random.default_rng(seed).choice(self.count, max_points, replace=False))]
-        rec = np.array(rec)  # a copy of at most max_points records
+        point, or a uniform random subset without replacement (seeded). Memory is
+        O(max_points + block) whatever the count: the indices are drawn without a
+        permutation of all points and the spool is read a block at a time.
+        max_points 0 = every point."""
+        self._file.flush()
+        n = self.count
+        if max_points and n > max_points:
+            keep = _random_subset(n, max_points, np.random.default_rng(seed))
+        else:
+            keep = None
+        parts = []
+        with open(self._file.name, "rb") as f:
+            for start in range(0, n, block):
+                rec = np.fromfile(f, dtype=POINT_RECORD, count=min(block, n - start))
+                if keep is not None:
+                    lo, hi = np.searchsorted(keep, [start, start + len(rec)])
+                    rec = rec[keep[lo:hi] - start]
+                parts.append(rec)
+        rec = np.concatenate(parts) if parts else np.zeros((0,), POINT_RECORD)
         return rec["xyz"], rec["rgb"]
 
-    def close(self):
+    def close(self) -> None:
         self._file.close()
         if os.path.exists(self._file.name):
             os.unlink(self._file.name)
@@ -85,7 +111,7 @@ def depth_png_bytes(depth: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def tum_lines(frame_numbers, c2w: np.ndarray) -> str:
+def tum_lines(frame_numbers: Sequence[int], c2w: np.ndarray) -> str:
     """TUM trajectory: `timestamp tx ty tz qx qy qz qw` of camera-to-world poses [N, 3, 4],
     the timestamp being each pose's frame number in the stream."""
     lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = frame number)"]
@@ -96,7 +122,15 @@ def tum_lines(frame_numbers, c2w: np.ndarray) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_colmap(folder: Path, names, w2c: np.ndarray, intrinsics: np.ndarray, image_hw, xyz, rgb):
+def write_colmap(
+    folder: Path,
+    names: Sequence[str],
+    w2c: np.ndarray,
+    intrinsics: np.ndarray,
+    image_hw: tuple[int, int],
+    xyz: np.ndarray,
+    rgb: np.ndarray,
+) -> None:
     """COLMAP text model: one PINHOLE camera per image, images and points (no tracks)."""
     folder.mkdir(exist_ok=True)
     h, w = image_hw
@@ -106,20 +140,23 @@ def write_colmap(folder: Path, names, w2c: np.ndarray, intrinsics: np.ndarray, i
         cams.append(f"{i + 1} PINHOLE {w} {h} {k[0, 0]:.9g} {k[1, 1]:.9g} {k[0, 2]:.9g} {k[1, 2]:.9g}")
         q = rotation_to_quaternion_wxyz(m[:3, :3])
         t = m[:3, 3]
-        imgs.append(f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} "
-                    f"{i + 1} {name}.png")
+        imgs.append(
+            f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {i + 1} {name}.png"
+        )
         imgs.append("")
     atomic_write(folder / "cameras.txt", "\n".join(cams) + "\n")
     atomic_write(folder / "images.txt", "\n".join(imgs) + "\n")
     with atomic_open(folder / "points3D.txt") as f:
         f.write(b"# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
         for start in range(0, len(xyz), 65536):  # formatted a block at a time, never one string per point
-            ids = np.arange(start + 1, start + 1 + len(xyz[start:start + 65536]))
-            block = np.column_stack([ids, xyz[start:start + 65536].astype(np.float64), rgb[start:start + 65536]])
+            ids = np.arange(start + 1, start + 1 + len(xyz[start : start + 65536]))
+            block = np.column_stack([ids, xyz[start : start + 65536].astype(np.float64), rgb[start : start + 65536]])
             np.savetxt(f, block, fmt="%d %.7g %.7g %.7g %d %d %d 0")
 
 
-def frustum_mesh(c2w: np.ndarray, k: np.ndarray, image_hw, scale: float):
+def frustum_mesh(
+    c2w: np.ndarray, k: np.ndarray, image_hw: tuple[int, int], scale: float
+) -> tuple[np.ndarray, np.ndarray]:
     """A camera pyramid (apex at the centre, base at depth `scale`) as vertices/faces."""
     h, w = image_hw
     corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
@@ -130,7 +167,9 @@ def frustum_mesh(c2w: np.ndarray, k: np.ndarray, image_hw, scale: float):
     return world, faces
 
 
-def glb_bytes(xyz, rgb, c2w, intrinsics, image_hw) -> bytes:
+def glb_bytes(
+    xyz: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray, image_hw: tuple[int, int]
+) -> bytes:
     import trimesh
 
     scene = trimesh.Scene()
@@ -148,7 +187,14 @@ def glb_bytes(xyz, rgb, c2w, intrinsics, image_hw) -> bytes:
     return scene.export(file_type="glb")
 
 
-def preview_png_bytes(xyz, rgb, c2w, k, image_hw, size=(480, 640)) -> bytes:
+def preview_png_bytes(
+    xyz: np.ndarray,
+    rgb: np.ndarray,
+    c2w: np.ndarray,
+    k: np.ndarray,
+    image_hw: tuple[int, int],
+    size: tuple[int, int] = (480, 640),
+) -> bytes:
     """A quick look at the result: the points seen from behind the first camera,
     drawn with a z-buffer, with the camera centres as red dots."""
     import cv2

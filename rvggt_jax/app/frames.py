@@ -7,9 +7,9 @@ preprocessed as the official code does (`rvggt_jax.preprocess`).
 import glob as globlib
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 # FFmpeg inside OpenCV prints its own diagnostics on stderr (e.g. "moov atom not
 # found"); we report unreadable videos ourselves in one line.
@@ -24,6 +24,8 @@ from rvggt_jax.app import UserError
 from rvggt_jax.preprocess import TARGET_WIDTH, preprocess
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+
+
 def _read_image(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as img:
@@ -54,8 +56,14 @@ class FrameSource:
       target_width: model input width (518 for the official model).
     """
 
-    def __init__(self, spec: str, every: int = 1, fps: float | None = None, max_frames: int | None = None,
-                 target_width: int = TARGET_WIDTH):
+    def __init__(
+        self,
+        spec: str,
+        every: int = 1,
+        fps: float | None = None,
+        max_frames: int | None = None,
+        target_width: int = TARGET_WIDTH,
+    ):
         if every < 1:
             raise UserError(f"--every must be >= 1, got {every}")
         if fps is not None and fps <= 0:
@@ -97,8 +105,11 @@ class FrameSource:
             self._size = image.shape[:2]
         elif image.shape[:2] != self._size:
             if not self._warned:
-                print(f"warning: {name} is {image.shape[1]}x{image.shape[0]}, not "
-                      f"{self._size[1]}x{self._size[0]}; resizing frames of other sizes", file=sys.stderr)
+                print(
+                    f"warning: {name} is {image.shape[1]}x{image.shape[0]}, not "
+                    f"{self._size[1]}x{self._size[0]}; resizing frames of other sizes",
+                    file=sys.stderr,
+                )
                 self._warned = True
             image = cv2.resize(image, (self._size[1], self._size[0]), interpolation=cv2.INTER_AREA)
         return image

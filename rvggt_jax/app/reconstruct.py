@@ -12,6 +12,7 @@ import itertools
 import platform
 import sys
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import jax
@@ -32,13 +33,13 @@ DEFAULT_CAPACITY = 128
 @dataclasses.dataclass(frozen=True)
 class OutputSettings:
     """Attributes:
-      chunk: frames per jitted scan call.
-      conf_percentile: per frame, drop the points below this percentile of confidence.
-      voxel: voxel size for downsampling the point cloud (0 = off).
-      depth_maps: write depth/ (16-bit PNG + confidence .npy per frame).
-      max_points: at most this many points in points.ply / scene.glb / COLMAP (a uniform
-        random subset of all the kept points, seeded; 0 = no cap, memory then grows with
-        the video); the voxel downsampling runs on that subset.
+    chunk: frames per jitted scan call.
+    conf_percentile: per frame, drop the points below this percentile of confidence.
+    voxel: voxel size for downsampling the point cloud (0 = off).
+    depth_maps: write depth/ (16-bit PNG + confidence .npy per frame).
+    max_points: at most this many points in points.ply / scene.glb / COLMAP (a uniform
+      random subset of all the kept points, seeded; 0 = no cap, memory then grows with
+      the video); the voxel downsampling runs on that subset.
     """
 
     chunk: int = 8
@@ -55,7 +56,7 @@ class Progress:
         stream = stream or sys.stderr  # looked up per run, not bound at import
         self.stream, self.t0, self.tty = stream, time.perf_counter(), stream.isatty()
 
-    def update(self, frames, steady_fps):
+    def update(self, frames: int, steady_fps: float | None) -> None:
         used, _ = device_memory()
         dev = f" | device {used / 2**20:.0f} MiB" if used is not None else ""
         fps = f"{steady_fps:.2f} frames/s" if steady_fps else "compiling..."
@@ -63,16 +64,19 @@ class Progress:
         self.stream.write(("\r" + line + "   ") if self.tty else line + "\n")
         self.stream.flush()
 
-    def close(self):
+    def close(self) -> None:
         if self.tty:
             self.stream.write("\n")
 
 
 def _sampling(source) -> dict:
     """What decides which frames a source yields (a resume must see the same)."""
-    return {"input": str(Path(source.spec).resolve()) if hasattr(source, "spec") else getattr(source, "name", None),
-            "every": getattr(source, "every", 1), "fps": getattr(source, "fps", None),
-            "width": getattr(source, "width", None)}
+    return {
+        "input": str(Path(source.spec).resolve()) if hasattr(source, "spec") else getattr(source, "name", None),
+        "every": getattr(source, "every", 1),
+        "fps": getattr(source, "fps", None),
+        "width": getattr(source, "width", None),
+    }
 
 
 def _frames_after(frames, skip: int, meta: dict | None):
@@ -80,17 +84,32 @@ def _frames_after(frames, skip: int, meta: dict | None):
     saved state ended with, else the input or its sampling differs from the first run."""
     for frame in frames:
         if frame.index < skip:
-            if meta is not None and frame.index == skip - 1 and (
-                    frame.source_index != meta["last_source_index"] or frame.name != meta["last_name"]):
-                raise UserError(f"the input does not line up with the saved state: its frame {skip - 1} is "
-                                f"{frame.name!r}, the state's was {meta['last_name']!r}")
+            if (
+                meta is not None
+                and frame.index == skip - 1
+                and (frame.source_index != meta["last_source_index"] or frame.name != meta["last_name"])
+            ):
+                raise UserError(
+                    f"the input does not line up with the saved state: its frame {skip - 1} is "
+                    f"{frame.name!r}, the state's was {meta['last_name']!r}"
+                )
             continue
         yield frame
 
 
-def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOptions, capacity: int | None,
-                settings: OutputSettings = OutputSettings(), save_state_to: Path | None = None,
-                resume_from: Path | None = None, settings_record: dict | None = None, log=print) -> dict:
+def reconstruct(
+    source: Iterable,
+    cfg: rvggt_jax.ModelConfig,
+    params: dict,
+    out_dir: Path,
+    options: rvggt_jax.StreamOptions,
+    capacity: int | None,
+    settings: OutputSettings = OutputSettings(),
+    save_state_to: Path | None = None,
+    resume_from: Path | None = None,
+    settings_record: dict | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Runs the stream over `source` and writes every export into `out_dir`.
 
     capacity: history slots of a new stream (None: DEFAULT_CAPACITY); with `resume_from`
@@ -105,11 +124,15 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
     if resume_from is not None:
         state, meta = load_state(resume_from, cfg, {k: v for k, v in expect.items() if k != "sampling"})
         if meta.get("sampling") != expect["sampling"]:
-            raise UserError(f"{resume_from} was saved from another input or sampling "
-                            f"({meta.get('sampling')} vs {expect['sampling']})")
+            raise UserError(
+                f"{resume_from} was saved from another input or sampling "
+                f"({meta.get('sampling')} vs {expect['sampling']})"
+            )
         if capacity is not None and capacity != state.capacity:
-            raise UserError(f"the saved state has {state.capacity} slots; --capacity {capacity} cannot change it "
-                            "(leave --capacity out when resuming)")
+            raise UserError(
+                f"the saved state has {state.capacity} slots; --capacity {capacity} cannot change it "
+                "(leave --capacity out when resuming)"
+            )
         skip = int(state.num_frames)
         log(f"resuming after {skip} frames from {resume_from}")
     capacity = capacity or DEFAULT_CAPACITY
@@ -122,8 +145,10 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
         shapes = jax.eval_shape(lambda: init_state(cfg, image_hw, capacity, jnp.dtype(options.dtype)))
         nbytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(shapes))
         size = f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
-        log(f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {options.dtype}, "
-            f"{size} (set with --capacity)")
+        log(
+            f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {options.dtype}, "
+            f"{size} (set with --capacity)"
+        )
     depth_dir = out_dir / "depth"
     if settings.depth_maps:
         depth_dir.mkdir(exist_ok=True)
@@ -136,8 +161,17 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
     interrupted = False
     t_start = time.perf_counter()
     keep = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "selected", "selected_scores")
-    chunks = stream_chunks(params, itertools.chain([first], frames), cfg=cfg, options=options, state=state,
-                           capacity=capacity, chunk=settings.chunk, image_of=lambda f: f.image, keep=keep)
+    chunks = stream_chunks(
+        params,
+        itertools.chain([first], frames),
+        cfg=cfg,
+        options=options,
+        state=state,
+        capacity=capacity,
+        chunk=settings.chunk,
+        image_of=lambda f: f.image,
+        keep=keep,
+    )
     try:
         for result in chunks:
             out = result.outputs
@@ -155,8 +189,9 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
                 ok = np.isfinite(conf) & np.isfinite(out["world_points"][j]).all(-1)
                 if settings.conf_percentile > 0 and ok.any():
                     ok &= conf >= np.percentile(conf[ok], settings.conf_percentile)
-                spool.add(out["world_points"][j][ok].astype(np.float32),
-                          np.round(frame.image[ok] * 255).astype(np.uint8))
+                spool.add(
+                    out["world_points"][j][ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8)
+                )
                 if settings.depth_maps:
                     atomic_write(depth_dir / f"{frame.index:06d}.png", exports.depth_png_bytes(out["depth"][j, ..., 0]))
                     atomic_write(depth_dir / f"{frame.index:06d}_conf.npy", npy_bytes(out["depth_conf"][j]))
@@ -171,29 +206,56 @@ def reconstruct(source, cfg, params, out_dir: Path, options: rvggt_jax.StreamOpt
     try:
         if not names:
             raise UserError("no frames were finished")
-        record = _finalize(out_dir, names, np.stack(pose_enc), np.stack(selected), np.stack(scores), image_hw,
-                           spool, settings, skip)
+        record = _finalize(
+            out_dir, names, np.stack(pose_enc), np.stack(selected), np.stack(scores), image_hw, spool, settings, skip
+        )
     finally:
         spool.close()
     if save_state_to is not None:
-        save_state(save_state_to, last_state, {
-            **expect, "image_hw": list(image_hw), "capacity": last_state.capacity,
-            "kv_dtype": str(last_state.k.dtype), "frames": skip + len(names),
-            "last_source_index": last.source_index, "last_name": last.name})
+        save_state(
+            save_state_to,
+            last_state,
+            {
+                **expect,
+                "image_hw": list(image_hw),
+                "capacity": last_state.capacity,
+                "kv_dtype": str(last_state.k.dtype),
+                "frames": skip + len(names),
+                "last_source_index": last.source_index,
+                "last_name": last.name,
+            },
+        )
     _, peak_dev = device_memory()
-    record.update({
-        "interrupted": interrupted,
-        "settings": settings_record or {},
-        "stream": {"capacity": last_state.capacity, "dtype": options.dtype, "policy": options.retrieval.policy,
-                   "bounded": options.bounded},
-        "versions": {"rvggt_jax": rvggt_jax.__version__, "jax": jax.__version__, "python": platform.python_version()},
-        "device": str(jax.devices()[0]),
-        "timings": {"total_s": time.perf_counter() - t_start, "first_chunk_s_incl_compile": timings["first_chunk_s"],
-                    "steady_frames_per_s": (timings["steady_frames"] / timings["steady_s"]) if timings["steady_s"] else None},
-        "peak_memory": {"host_rss_mib": peak_host_rss_mib(),
-                        "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None},
-        "state_saved_to": str(save_state_to) if save_state_to else None,
-    })
+    record.update(
+        {
+            "interrupted": interrupted,
+            "settings": settings_record or {},
+            "stream": {
+                "capacity": last_state.capacity,
+                "dtype": options.dtype,
+                "policy": options.retrieval.policy,
+                "bounded": options.bounded,
+            },
+            "versions": {
+                "rvggt_jax": rvggt_jax.__version__,
+                "jax": jax.__version__,
+                "python": platform.python_version(),
+            },
+            "device": str(jax.devices()[0]),
+            "timings": {
+                "total_s": time.perf_counter() - t_start,
+                "first_chunk_s_incl_compile": timings["first_chunk_s"],
+                "steady_frames_per_s": (timings["steady_frames"] / timings["steady_s"])
+                if timings["steady_s"]
+                else None,
+            },
+            "peak_memory": {
+                "host_rss_mib": peak_host_rss_mib(),
+                "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None,
+            },
+            "state_saved_to": str(save_state_to) if save_state_to else None,
+        }
+    )
     write_json(out_dir / "run.json", record)
     return record
 
@@ -205,16 +267,39 @@ def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, setti
     c2w = np.asarray(camera_to_world(jnp.asarray(w2c)))
     k = np.asarray(intrinsics(jnp.asarray(pose_enc), image_hw))
     numbers = list(range(first_index, first_index + len(names)))
-    frames = [{"frame": f, "name": n, "image_size_hw": list(image_hw),
-               "w2c": w2c[i].tolist(), "c2w": c2w[i].tolist(), "intrinsics": k[i].tolist(),
-               "pose_enc": pose_enc[i].tolist()} for i, (f, n) in enumerate(zip(numbers, names))]
-    write_json(out_dir / "cameras.json", {"convention": "OpenCV (x right, y down, z forward); "
-                                          "w2c maps world to camera; world = camera of frame 0",
-                                          "frames": frames})
+    frames = [
+        {
+            "frame": f,
+            "name": n,
+            "image_size_hw": list(image_hw),
+            "w2c": w2c[i].tolist(),
+            "c2w": c2w[i].tolist(),
+            "intrinsics": k[i].tolist(),
+            "pose_enc": pose_enc[i].tolist(),
+        }
+        for i, (f, n) in enumerate(zip(numbers, names))
+    ]
+    write_json(
+        out_dir / "cameras.json",
+        {
+            "convention": "OpenCV (x right, y down, z forward); w2c maps world to camera; world = camera of frame 0",
+            "frames": frames,
+        },
+    )
     atomic_write(out_dir / "trajectory.txt", exports.tum_lines(numbers, c2w))
-    write_json(out_dir / "retrieval.json", {"frames": [
-        {"frame": f, "selected": [int(s) for s in row if s >= 0],
-         "scores": [float(v) for s, v in zip(row, sc) if s >= 0]} for f, row, sc in zip(numbers, selected, scores)]})
+    write_json(
+        out_dir / "retrieval.json",
+        {
+            "frames": [
+                {
+                    "frame": f,
+                    "selected": [int(s) for s in row if s >= 0],
+                    "scores": [float(v) for s, v in zip(row, sc) if s >= 0],
+                }
+                for f, row, sc in zip(numbers, selected, scores)
+            ]
+        },
+    )
     xyz, rgb = spool.sample(settings.max_points)
     sampled = len(xyz)
     xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
@@ -222,8 +307,16 @@ def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, setti
     exports.write_colmap(out_dir / "colmap", names, w2c, k, image_hw, xyz, rgb)
     atomic_write(out_dir / "scene.glb", exports.glb_bytes(xyz, rgb, c2w, k, image_hw))
     atomic_write(out_dir / "preview.png", exports.preview_png_bytes(xyz, rgb, c2w, k, image_hw))
-    return {"frames": len(names), "first_frame": first_index, "image_size_hw": list(image_hw), "points": int(len(xyz)),
-            "point_export": {"kept_points": spool.count, "max_points": settings.max_points,
-                             "thinning": "random subset" if sampled < spool.count else "none",
-                             "voxel": settings.voxel},
-            "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None}
+    return {
+        "frames": len(names),
+        "first_frame": first_index,
+        "image_size_hw": list(image_hw),
+        "points": int(len(xyz)),
+        "point_export": {
+            "kept_points": spool.count,
+            "max_points": settings.max_points,
+            "thinning": "random subset" if sampled < spool.count else "none",
+            "voxel": settings.voxel,
+        },
+        "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
+    }

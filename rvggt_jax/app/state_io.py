@@ -13,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.app import UserError
+from rvggt_jax.config import ModelConfig
 from rvggt_jax.files import atomic_write, npz_bytes
-from rvggt_jax.state import init_state
+from rvggt_jax.state import StreamState, init_state
 
 FORMAT = "rvggt_jax-state-1"
 
@@ -23,7 +24,7 @@ def _names(state):
     return [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(state)[0]]
 
 
-def save_state(path: Path, state, meta: dict):
+def save_state(path: Path, state: StreamState, meta: dict) -> None:
     arrays = {}
     for name, leaf in zip(_names(state), jax.tree.leaves(state)):
         a = np.asarray(leaf)
@@ -32,7 +33,7 @@ def save_state(path: Path, state, meta: dict):
     atomic_write(Path(path), npz_bytes(arrays))
 
 
-def load_state(path: Path, cfg, expect: dict):
+def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState, dict]:
     """Restores a state saved by `save_state`, checking it belongs to this run.
 
     `expect` holds the meta fields that must be equal (config, options, image size...).
@@ -47,8 +48,9 @@ def load_state(path: Path, cfg, expect: dict):
     for key, value in expect.items():
         if meta.get(key) != value:
             raise UserError(f"{path} was saved with another {key} ({meta.get(key)} vs {value})")
-    template = jax.eval_shape(lambda: init_state(cfg, tuple(meta["image_hw"]), meta["capacity"],
-                                                 jnp.dtype(meta["kv_dtype"])))
+    template = jax.eval_shape(
+        lambda: init_state(cfg, tuple(meta["image_hw"]), meta["capacity"], jnp.dtype(meta["kv_dtype"]))
+    )
     leaves = []
     for name, t in zip(_names(template), jax.tree.leaves(template)):
         if name not in data.files:

@@ -9,9 +9,9 @@ the task: recon (`pts3d` [H, W, 3] world points, `valid` [H, W], `c2w` [4, 4]), 
 
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -74,14 +74,16 @@ def _camera_matrix_of_crop(k, in_res, out_res, scaling=1.0, offset_factor=0.5):
 
 
 def _crop(image: Image.Image, depth, k, bbox):
-    l, t, r, b = (int(v) for v in bbox)
+    left, top, right, bottom = (int(v) for v in bbox)
     k = k.copy()
-    k[0, 2] -= l
-    k[1, 2] -= t
-    return image.crop((l, t, r, b)), depth[t:b, l:r], k
+    k[0, 2] -= left
+    k[1, 2] -= top
+    return image.crop((left, top, right, bottom)), depth[top:bottom, left:right], k
 
 
-def crop_resize(rgb: np.ndarray, depth: np.ndarray, k: np.ndarray, resolution=(518, 392)):
+def crop_resize(
+    rgb: np.ndarray, depth: np.ndarray, k: np.ndarray, resolution: tuple[int, int] = (518, 392)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The official `_crop_resize_if_necessary` for landscape frames: crop on the
     principal point, Lanczos rescale (nearest for depth) so that both sides cover the
     target, then a centred crop. Returns (rgb uint8 [H, W, 3], depth [H, W], K)."""
@@ -98,12 +100,12 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray, k: np.ndarray, resolution=(5
     depth = cv2.resize(depth, tuple(int(v) for v in out_res), fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     k = _camera_matrix_of_crop(k, in_res, out_res, scaling=scale)
     k2 = _camera_matrix_of_crop(k, image.size, res, offset_factor=0.5)
-    l, t = np.int32(np.round(k[:2, 2] - k2[:2, 2]))
-    image, depth, k = _crop(image, depth, k, (l, t, l + res[0], t + res[1]))
+    left, top = np.int32(np.round(k[:2, 2] - k2[:2, 2]))
+    image, depth, k = _crop(image, depth, k, (left, top, left + res[0], top + res[1]))
     return np.asarray(image), depth, k
 
 
-def unproject(depth, k, c2w):
+def unproject(depth: np.ndarray, k: np.ndarray, c2w: np.ndarray) -> np.ndarray:
     """World points [H, W, 3] and validity of a depth map (u, v integer pixel indices)."""
     h, w = depth.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
@@ -118,15 +120,24 @@ def _recon_frame(rgb, depth, k, c2w, resolution):
     rgb = cv2.resize(rgb, (depth.shape[1], depth.shape[0])) if rgb.shape[:2] != depth.shape else rgb
     img, depth, k = crop_resize(rgb, depth, k.astype(np.float32), resolution)
     pts, valid = unproject(depth, k, c2w)
-    return {"image": img.astype(np.float32) / 255.0, "pts3d": pts, "valid": valid, "c2w": c2w.astype(np.float32),
-            "intrinsics": k}
+    return {
+        "image": img.astype(np.float32) / 255.0,
+        "pts3d": pts,
+        "valid": valid,
+        "c2w": c2w.astype(np.float32),
+        "intrinsics": k,
+    }
 
 
-SEVEN_SCENES_LAYOUT = ("<root>/<scene>/TestSplit.txt and <root>/<scene>/seq-XX/frame-XXXXXX."
-                       "{color.png, depth.png (uint16 mm, 65535 invalid), pose.txt (4x4 c2w)}")
+SEVEN_SCENES_LAYOUT = (
+    "<root>/<scene>/TestSplit.txt and <root>/<scene>/seq-XX/frame-XXXXXX."
+    "{color.png, depth.png (uint16 mm, 65535 invalid), pose.txt (4x4 c2w)}"
+)
 
 
-def seven_scenes(root, max_frames=None, kf_every=2, resolution=(518, 392)):
+def seven_scenes(
+    root: str | Path, max_frames: int | None = None, kf_every: int = 2, resolution: tuple[int, int] = (518, 392)
+) -> list[Sequence]:
     """7-Scenes test split (18 sequences), every 2nd frame, fixed SimpleRecon intrinsics."""
     root = Path(root)
     _need(root, SEVEN_SCENES_LAYOUT)
@@ -162,8 +173,17 @@ def seven_scenes(root, max_frames=None, kf_every=2, resolution=(518, 392)):
     return seqs
 
 
-NRGBD_SCENES = ("breakfast_room", "complete_kitchen", "green_room", "grey_white_room", "kitchen",
-                "morning_apartment", "staircase", "thin_geometry", "whiteroom")
+NRGBD_SCENES = (
+    "breakfast_room",
+    "complete_kitchen",
+    "green_room",
+    "grey_white_room",
+    "kitchen",
+    "morning_apartment",
+    "staircase",
+    "thin_geometry",
+    "whiteroom",
+)
 NRGBD_LAYOUT = "<root>/<scene>/{images/img{i}.png, depth/depth{i}.png (uint16 mm), poses.txt (4x4 c2w, OpenGL)}"
 
 
@@ -171,7 +191,7 @@ def _nrgbd_poses(path):
     lines = [ln for ln in Path(path).read_text().splitlines() if ln.strip()]
     poses = []
     for b in range(0, len(lines) - 3, 4):
-        block = lines[b:b + 4]
+        block = lines[b : b + 4]
         if "nan" in block[0]:
             poses.append(np.eye(4, dtype=np.float32))  # official: invalid pose -> identity, frame kept
             continue
@@ -181,7 +201,9 @@ def _nrgbd_poses(path):
     return poses
 
 
-def nrgbd(root, max_frames=None, kf_every=2, resolution=(518, 392)):
+def nrgbd(
+    root: str | Path, max_frames: int | None = None, kf_every: int = 2, resolution: tuple[int, int] = (518, 392)
+) -> list[Sequence]:
     root = Path(root)
     _need(root, NRGBD_LAYOUT)
     k = np.array([[554.2562584220408, 0, 320], [0, 554.2562584220408, 240], [0, 0, 1]], np.float32)
@@ -192,7 +214,7 @@ def nrgbd(root, max_frames=None, kf_every=2, resolution=(518, 392)):
             continue
         _need(folder / "poses.txt", NRGBD_LAYOUT)
         n = len(os.listdir(folder / "images"))
-        ids = list(range(n))[::min(kf_every, max(n // 2, 1))][:max_frames]
+        ids = list(range(n))[:: min(kf_every, max(n // 2, 1))][:max_frames]
         poses = _nrgbd_poses(folder / "poses.txt")
 
         def load(i, folder=folder, ids=ids, poses=poses):
@@ -214,7 +236,7 @@ def nrgbd(root, max_frames=None, kf_every=2, resolution=(518, 392)):
 # Video depth (Bonn, KITTI, Sintel): `load_images_for_eval(size=518, crop=False)`
 
 
-def eval_resize(rgb: np.ndarray, long_side=518, patch=14) -> np.ndarray:
+def eval_resize(rgb: np.ndarray, long_side: int = 518, patch: int = 14) -> np.ndarray:
     """The official depth-eval input: long side to 518 (Lanczos down, bicubic up, Python
     round), then resized (not cropped) to multiples of 14. -> float32 [H, W, 3]."""
     img = Image.fromarray(rgb)
@@ -228,11 +250,13 @@ def eval_resize(rgb: np.ndarray, long_side=518, patch=14) -> np.ndarray:
 
 
 BONN_SEQUENCES = ("balloon2", "crowd2", "crowd3", "person_tracking2", "synchronous")
-BONN_LAYOUT = ("<root>/rgbd_bonn_dataset/rgbd_bonn_<seq>/{rgb_N/*.png, depth_N/*.png} (prepared), or the raw "
-               "{rgb/, depth/} folders (frames 30..30+N are used); depth PNG = metres x 5000")
+BONN_LAYOUT = (
+    "<root>/rgbd_bonn_dataset/rgbd_bonn_<seq>/{rgb_N/*.png, depth_N/*.png} (prepared), or the raw "
+    "{rgb/, depth/} folders (frames 30..30+N are used); depth PNG = metres x 5000"
+)
 
 
-def bonn(root, max_frames=500, long_side=518):
+def bonn(root: str | Path, max_frames: int | None = 500, long_side: int = 518) -> list[Sequence]:
     root = Path(root)
     base = root / "rgbd_bonn_dataset" if (root / "rgbd_bonn_dataset").is_dir() else root
     _need(base, BONN_LAYOUT)
@@ -248,7 +272,7 @@ def bonn(root, max_frames=500, long_side=518):
             _need(folder / "rgb", BONN_LAYOUT)
             rgbs, depths = sorted((folder / "rgb").iterdir()), sorted((folder / "depth").iterdir())
             count = max(0, min(len(rgbs) - 30, len(depths) - 30, max_frames))
-            rgbs, depths = rgbs[30:30 + count], depths[30:30 + count]
+            rgbs, depths = rgbs[30 : 30 + count], depths[30 : 30 + count]
 
         def load(i, rgbs=rgbs, depths=depths):
             d = cv2.imread(str(depths[i]), cv2.IMREAD_UNCHANGED)
@@ -264,11 +288,13 @@ def bonn(root, max_frames=500, long_side=518):
     return seqs
 
 
-KITTI_LAYOUT = ("<root>/depth_selection/val_selection_cropped/{image_gathered,groundtruth_depth_gathered}/<seq>/*.png "
-                "(GT uint16 / 256 m)")
+KITTI_LAYOUT = (
+    "<root>/depth_selection/val_selection_cropped/{image_gathered,groundtruth_depth_gathered}/<seq>/*.png "
+    "(GT uint16 / 256 m)"
+)
 
 
-def kitti(root, max_frames=None, long_side=518):
+def kitti(root: str | Path, max_frames: int | None = None, long_side: int = 518) -> list[Sequence]:
     root = Path(root)
     base = root / "depth_selection" / "val_selection_cropped"
     _need(base / "image_gathered", KITTI_LAYOUT)
@@ -287,12 +313,26 @@ def kitti(root, max_frames=None, long_side=518):
 
 
 SINTEL_LAYOUT = "<root>/training/{final/<seq>/*.png, depth/<seq>/*.dpt, camdata_left/<seq>/*.cam}"
-SINTEL_POSE_SEQUENCES = ("alley_2", "ambush_4", "ambush_5", "ambush_6", "cave_2", "cave_4", "market_2", "market_5",
-                         "market_6", "shaman_3", "sleeping_1", "sleeping_2", "temple_2", "temple_3")
+SINTEL_POSE_SEQUENCES = (
+    "alley_2",
+    "ambush_4",
+    "ambush_5",
+    "ambush_6",
+    "cave_2",
+    "cave_4",
+    "market_2",
+    "market_5",
+    "market_6",
+    "shaman_3",
+    "sleeping_1",
+    "sleeping_2",
+    "temple_2",
+    "temple_3",
+)
 _SINTEL_TAG = 202021.25
 
 
-def read_dpt(path):
+def read_dpt(path: str | Path) -> np.ndarray:
     with open(path, "rb") as f:
         tag = np.fromfile(f, np.float32, 1)[0]
         if tag != np.float32(_SINTEL_TAG):
@@ -301,7 +341,7 @@ def read_dpt(path):
         return np.fromfile(f, np.float32, w * h).reshape(h, w)
 
 
-def read_cam(path):
+def read_cam(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Sintel .cam -> (K [3, 3], w2c [3, 4])."""
     with open(path, "rb") as f:
         tag = np.fromfile(f, np.float32, 1)[0]
@@ -312,7 +352,7 @@ def read_cam(path):
     return k, w2c
 
 
-def sintel_depth(root, max_frames=None, long_side=518):
+def sintel_depth(root: str | Path, max_frames: int | None = None, long_side: int = 518) -> list[Sequence]:
     root = Path(root)
     _need(root / "training" / "final", SINTEL_LAYOUT)
     seqs = []
@@ -354,10 +394,11 @@ def _read_tum_file(path):
     return rows
 
 
-def associate(first_ts, second_ts, max_dt=0.02):
+def associate(first_ts: list[float], second_ts: list[float], max_dt: float = 0.02) -> list[tuple[int, int]]:
     """TUM's associate rule: pairs with |dt| < max_dt, greedily by |dt|, sorted by first."""
-    cands = sorted((abs(a - b), i, j) for i, a in enumerate(first_ts) for j, b in enumerate(second_ts)
-                   if abs(a - b) < max_dt)
+    cands = sorted(
+        (abs(a - b), i, j) for i, a in enumerate(first_ts) for j, b in enumerate(second_ts) if abs(a - b) < max_dt
+    )
     used_i, used_j, pairs = set(), set(), []
     for _, i, j in cands:
         if i not in used_i and j not in used_j:
@@ -367,11 +408,13 @@ def associate(first_ts, second_ts, max_dt=0.02):
     return sorted(pairs)
 
 
-TUM_LAYOUT = ("<root>/<seqdir>/{rgb_N/*.png, groundtruth_N.txt} (prepared), or the raw {rgb.txt, groundtruth.txt, rgb/} "
-              "(associated within 0.02 s, first N)")
+TUM_LAYOUT = (
+    "<root>/<seqdir>/{rgb_N/*.png, groundtruth_N.txt} (prepared), or the raw {rgb.txt, groundtruth.txt, rgb/} "
+    "(associated within 0.02 s, first N)"
+)
 
 
-def tum_dynamics(root, max_frames=90, width=518):
+def tum_dynamics(root: str | Path, max_frames: int | None = 90, width: int = 518) -> list[Sequence]:
     root = Path(root)
     _need(root, TUM_LAYOUT)
     seqs = []
@@ -381,8 +424,11 @@ def tum_dynamics(root, max_frames=90, width=518):
             images = sorted(prepared.glob("*.png"))
             gt = [r for r in _read_tum_file(folder / f"groundtruth_{max_frames}.txt")]
         elif (folder / "rgb.txt").is_file() and (folder / "groundtruth.txt").is_file():
-            rgb_rows = [ln.split() for ln in (folder / "rgb.txt").read_text().splitlines()
-                        if ln.strip() and not ln.startswith("#")]
+            rgb_rows = [
+                ln.split()
+                for ln in (folder / "rgb.txt").read_text().splitlines()
+                if ln.strip() and not ln.startswith("#")
+            ]
             gt_rows = [r for r in _read_tum_file(folder / "groundtruth.txt")]
             pairs = associate([float(r[0]) for r in rgb_rows], [r[0] for r in gt_rows])[:max_frames]
             images = [folder / rgb_rows[i][1] for i, _ in pairs]
@@ -400,7 +446,7 @@ def tum_dynamics(root, max_frames=90, width=518):
     return seqs
 
 
-def sintel_pose(root, max_frames=None, width=518):
+def sintel_pose(root: str | Path, max_frames: int | None = None, width: int = 518) -> list[Sequence]:
     root = Path(root)
     _need(root / "training" / "camdata_left", SINTEL_LAYOUT)
     seqs = []
@@ -428,7 +474,11 @@ def sintel_pose(root, max_frames=None, width=518):
 
 
 DATASETS = {
-    "7scenes": ("recon", seven_scenes), "nrgbd": ("recon", nrgbd),
-    "bonn": ("depth", bonn), "kitti": ("depth", kitti), "sintel-depth": ("depth", sintel_depth),
-    "tum": ("pose", tum_dynamics), "sintel-pose": ("pose", sintel_pose),
+    "7scenes": ("recon", seven_scenes),
+    "nrgbd": ("recon", nrgbd),
+    "bonn": ("depth", bonn),
+    "kitti": ("depth", kitti),
+    "sintel-depth": ("depth", sintel_depth),
+    "tum": ("pose", tum_dynamics),
+    "sintel-pose": ("pose", sintel_pose),
 }

@@ -15,7 +15,7 @@ import numpy as np
 METRIC_NAMES = ("Abs Rel", "Sq Rel", "RMSE", "Log RMSE", "δ < 1.", "δ < 1.25", "δ < 1.25^2", "δ < 1.25^3")
 
 
-def torch_float32_sum(x, vec: int = 8) -> np.float32:
+def torch_float32_sum(x: np.ndarray, vec: int = 8) -> np.float32:
     """A float32 sum in the order of torch's CPU reduction (`cascade_sum`: 4 interleaved
     vector accumulators of `vec` lanes, cascaded every 2^max(4, ceil(log2 n)/4) rows).
 
@@ -27,7 +27,7 @@ def torch_float32_sum(x, vec: int = 8) -> np.float32:
     x = np.asarray(x, np.float32).ravel()
     n, f32 = len(x), np.float32
     vec_numel = n // vec
-    vecs = x[:vec_numel * vec].reshape(vec_numel, vec)
+    vecs = x[: vec_numel * vec].reshape(vec_numel, vec)
     ilp, num_levels = 4, 4
     size_ilp = vec_numel // ilp
     level_power = max(4, (math.ceil(math.log2(size_ilp)) if size_ilp > 1 else 0) // num_levels)
@@ -36,7 +36,7 @@ def torch_float32_sum(x, vec: int = 8) -> np.float32:
     i = 0
     while i + level_step <= size_ilp:
         for _ in range(level_step):
-            acc[0] += vecs[i * ilp:(i + 1) * ilp]
+            acc[0] += vecs[i * ilp : (i + 1) * ilp]
             i += 1
         for j in range(1, num_levels):
             acc[j] += acc[j - 1]
@@ -44,7 +44,7 @@ def torch_float32_sum(x, vec: int = 8) -> np.float32:
             if i & (level_mask << (j * level_power)):
                 break
     while i < size_ilp:
-        acc[0] += vecs[i * ilp:(i + 1) * ilp]
+        acc[0] += vecs[i * ilp : (i + 1) * ilp]
         i += 1
     for j in range(1, num_levels):
         acc[0] += acc[j]
@@ -61,7 +61,7 @@ def torch_float32_sum(x, vec: int = 8) -> np.float32:
     return total
 
 
-def scale_irls(pred, gt, iters=10):
+def scale_irls(pred: np.ndarray, gt: np.ndarray, iters: int = 10) -> float:
     """The official L1 scale: mean ratio start, then reweighted least squares, with the
     official dtypes (float32 prediction products, float64 weights and sums)."""
     pred = np.asarray(pred, np.float32)
@@ -74,7 +74,9 @@ def scale_irls(pred, gt, iters=10):
     return max(s, 1e-3)
 
 
-def scale_shift_adam(pred, gt, lr=1e-4, max_iters=1000, tol=1e-6):
+def scale_shift_adam(
+    pred: np.ndarray, gt: np.ndarray, lr: float = 1e-4, max_iters: int = 1000, tol: float = 1e-6
+) -> tuple[float, float]:
     """min_{s,t} sum |s pred + t - gt| with Adam, as the official `absolute_value_scaling2`."""
     import jax
     import jax.numpy as jnp
@@ -105,7 +107,9 @@ def scale_shift_adam(pred, gt, lr=1e-4, max_iters=1000, tol=1e-6):
     return float(params[0]), float(params[1])
 
 
-def depth_metrics(pred, gt, max_depth=70.0, align="scale", post_clip_max=None):
+def depth_metrics(
+    pred: np.ndarray, gt: np.ndarray, max_depth: float = 70.0, align: str = "scale", post_clip_max: float | None = None
+) -> dict:
     """Metrics of one sequence.
 
     Args:
@@ -135,20 +139,21 @@ def depth_metrics(pred, gt, max_depth=70.0, align="scale", post_clip_max=None):
     diff = p.astype(np.float64) - g
     out = {
         "Abs Rel": float(np.mean(np.abs(diff) / g)),
-        "Sq Rel": float(np.mean(diff ** 2 / g)),
-        "RMSE": float(np.sqrt(np.mean(diff ** 2))),
+        "Sq Rel": float(np.mean(diff**2 / g)),
+        "RMSE": float(np.sqrt(np.mean(diff**2))),
     }
     p = np.maximum(p, np.float32(1e-5))
     out["Log RMSE"] = float(np.sqrt(np.mean((np.log(p).astype(np.float64) - np.log(g)) ** 2)))
     ratio = np.maximum(p / g, g / p)
-    for name, thr in (("δ < 1.", 1.0), ("δ < 1.25", 1.25), ("δ < 1.25^2", 1.25 ** 2), ("δ < 1.25^3", 1.25 ** 3)):
+    for name, thr in (("δ < 1.", 1.0), ("δ < 1.25", 1.25), ("δ < 1.25^2", 1.25**2), ("δ < 1.25^3", 1.25**3)):
         out[name] = float(np.mean(ratio < thr))
     out["valid_pixels"] = float(mask.sum())
     return out
 
 
-def pooled(per_sequence):
+def pooled(per_sequence: list[dict]) -> dict:
     """Across sequences: each metric averaged with weights = valid pixels (official)."""
     w = np.asarray([r["valid_pixels"] for r in per_sequence])
     return {k: float(np.average([r[k] for r in per_sequence], weights=w)) for k in METRIC_NAMES} | {
-        "valid_pixels": float(w.sum())}
+        "valid_pixels": float(w.sum())
+    }

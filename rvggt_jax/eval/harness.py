@@ -5,23 +5,30 @@ import argparse
 import json
 import platform
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias, stream_options
+from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.driver import stream_chunks
 from rvggt_jax.files import atomic_write
 
 
-def parser(description: str, datasets, default_frames, size_default: str, size_help: str) -> argparse.ArgumentParser:
+def parser(
+    description: str, datasets: Sequence[str], default_frames: list[int], size_default: str, size_help: str
+) -> argparse.ArgumentParser:
     """The shared command line of the eval_* scripts (their own flags are added after)."""
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--dataset", required=True, choices=datasets)
     ap.add_argument("--root", required=True, help="dataset root (see rvggt_jax/eval/datasets.py for the layout)")
-    ap.add_argument("--weights", required=True,
-                    help="converted or official checkpoint, or 'random' (seeded random weights of --config, "
-                         "default the full-size model: a smoke run, no accuracy meaning)")
+    ap.add_argument(
+        "--weights",
+        required=True,
+        help="converted or official checkpoint, or 'random' (seeded random weights of --config, "
+        "default the full-size model: a smoke run, no accuracy meaning)",
+    )
     ap.add_argument("--config", default=None, help="model config: a preset name or JSON (non-standard checkpoints)")
     ap.add_argument("--frames", type=int, nargs="+", default=default_frames, help="sequence lengths to evaluate")
     add_stream_arguments(ap, capacity=None, bounded=False, many_policies=True)
@@ -32,13 +39,15 @@ def parser(description: str, datasets, default_frames, size_default: str, size_h
     return ap
 
 
-def with_old_size_flag(ap: argparse.ArgumentParser, flag: str, to_size) -> argparse.ArgumentParser:
+def with_old_size_flag(
+    ap: argparse.ArgumentParser, flag: str, to_size: Callable[[str], str]
+) -> argparse.ArgumentParser:
     """Keeps a script's former frame-size flag working for one release."""
     deprecated_alias(ap, flag, to_size)
     return ap
 
 
-def load_model(args):
+def load_model(args: argparse.Namespace) -> tuple[ModelConfig, dict]:
     """(config, params) from --weights / --config ('random': seeded random weights)."""
     import jax
 
@@ -53,7 +62,15 @@ def load_model(args):
     return rvggt_jax.load(args.weights, cfg)
 
 
-def stream_sequence(params, cfg, options, sequence, capacity=None, chunk=16, keep=("pose_enc", "depth", "world_points")):
+def stream_sequence(
+    params: dict,
+    cfg: ModelConfig,
+    options: StreamOptions,
+    sequence: Iterable[dict],
+    capacity: int | None = None,
+    chunk: int = 16,
+    keep: Sequence[str] = ("pose_enc", "depth", "world_points"),
+) -> tuple[dict, list, np.ndarray]:
     """Streams one evaluation sequence and keeps what the metrics need.
 
     Args:
@@ -72,29 +89,50 @@ def stream_sequence(params, cfg, options, sequence, capacity=None, chunk=16, kee
         truth.append(frame)
         return image
 
-    parts = [r.outputs for r in stream_chunks(params, iter(sequence), cfg=cfg, options=options,
-                                              capacity=capacity or sequence.num_frames, chunk=chunk,
-                                              image_of=image_of, keep=(*keep, "selected"))]
+    parts = [
+        r.outputs
+        for r in stream_chunks(
+            params,
+            iter(sequence),
+            cfg=cfg,
+            options=options,
+            capacity=capacity or sequence.num_frames,
+            chunk=chunk,
+            image_of=image_of,
+            keep=(*keep, "selected"),
+        )
+    ]
     outputs = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     selected = outputs.pop("selected")
     return outputs, truth, selected
 
 
-def write_results(args, results, table_md):
+def write_results(args: argparse.Namespace, results: dict, table_md: str) -> None:
     import jax
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"args": dict(vars(args)), "device": str(jax.devices()[0]),
-              "jax": jax.__version__, "python": platform.python_version(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-              "results": results}
+    record = {
+        "args": dict(vars(args)),
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "results": results,
+    }
     atomic_write(out / "results.json", json.dumps(record, indent=1))
     atomic_write(out / "results.md", table_md)
     print(table_md)
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
 
 
-def markdown_table(title, row_names, lengths, columns, cell):
+def markdown_table(
+    title: str,
+    row_names: Sequence[str],
+    lengths: Sequence[int],
+    columns: Sequence[str],
+    cell: Callable[[str, int], str],
+) -> str:
     """Paper layout: one row per method, a column group per sequence length."""
     head = "| method | " + " | ".join(f"{n} frames: " + " / ".join(columns) for n in lengths) + " |"
     sep = "|---|" + "---|" * len(lengths)
@@ -102,7 +140,9 @@ def markdown_table(title, row_names, lengths, columns, cell):
     return f"## {title}\n\n" + "\n".join([head, sep, *rows]) + "\n"
 
 
-def run_grid(args, sequences_for, keep, evaluate, summarize):
+def run_grid(
+    args: argparse.Namespace, sequences_for: Callable, keep: Sequence[str], evaluate: Callable, summarize: Callable
+) -> dict:
     """Every policy x sequence length x sequence: stream, score, average.
 
     Args:
@@ -119,7 +159,7 @@ def run_grid(args, sequences_for, keep, evaluate, summarize):
         options = stream_options(args, policy)
         for n in args.frames:
             per_seq = {}
-            for seq in sequences_for(n)[:args.max_sequences]:
+            for seq in sequences_for(n)[: args.max_sequences]:
                 out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=keep)
                 scored = evaluate(out, truth)
                 if scored is None:

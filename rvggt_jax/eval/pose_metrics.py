@@ -15,16 +15,18 @@ import numpy as np
 from rvggt_jax.pose import rotation_to_quaternion_wxyz
 
 
-def quat_wxyz_to_matrix(q):
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
-def tum_rows(poses_4x4):
+def tum_rows(poses_4x4: np.ndarray) -> np.ndarray:
     """[N, 4, 4] camera-to-world -> [N, 7] rows (x, y, z, qw, qx, qy, qz), as c2w_to_tumpose."""
     rows = []
     for m in np.asarray(poses_4x4, np.float64):
@@ -42,7 +44,7 @@ def _se3(rows):
     return out
 
 
-def umeyama_sim3(src, dst):
+def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """(R, t, s) minimising |s R src + t - dst| over points [N, 3] (evo's umeyama_alignment)."""
     x, y = np.asarray(src, np.float64).T, np.asarray(dst, np.float64).T
     n = x.shape[1]
@@ -64,7 +66,7 @@ def _rotation_angle_deg(r):
     return np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
 
 
-def trajectory_metrics(est_rows, gt_rows):
+def trajectory_metrics(est_rows: np.ndarray, gt_rows: np.ndarray) -> dict:
     """ATE, RPE-trans, RPE-rot (degrees) of TUM rows [N, 7] (same length, associated)."""
     est, gt = _se3(est_rows), _se3(gt_rows)
     rot, t, s = umeyama_sim3(est[:, :3, 3], gt[:, :3, 3])
@@ -85,7 +87,9 @@ def trajectory_metrics(est_rows, gt_rows):
     return {"ate": ate, "rpe_trans": rmse(trans), "rpe_rot": rmse(angles), "sim3_scale": float(s)}
 
 
-def pose_metrics(pose_enc, gt_c2w, image_hw=(392, 518), reading="official"):
+def pose_metrics(
+    pose_enc: np.ndarray, gt_c2w: np.ndarray, image_hw: tuple[int, int] = (392, 518), reading: str = "official"
+) -> dict:
     """Metrics of one sequence from the model's pose encodings.
 
     Args:

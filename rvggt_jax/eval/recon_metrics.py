@@ -19,7 +19,7 @@ ICP_REL_RMSE = 1e-6
 NORMAL_KNN = 30
 
 
-def lower_nanmedian(x, axis=None):
+def lower_nanmedian(x: np.ndarray, axis: int | None = None) -> np.ndarray:
     """torch.nanmedian: the lower middle element of the non-NaN values."""
     x = np.asarray(x)
     if axis is None:
@@ -28,7 +28,9 @@ def lower_nanmedian(x, axis=None):
     return np.apply_along_axis(lower_nanmedian, axis, x)
 
 
-def align_to_first_camera(gt_world, c2w_first, pred, valid):
+def align_to_first_camera(
+    gt_world: np.ndarray, c2w_first: np.ndarray, pred: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The official shift + scale alignment (float32, as torch computes it).
 
     Args:
@@ -59,15 +61,15 @@ def align_to_first_camera(gt_world, c2w_first, pred, valid):
     return gt, pred
 
 
-def central_crop(a, half=CROP_HALF):
+def central_crop(a: np.ndarray, half: int = CROP_HALF) -> np.ndarray:
     """The central 2*half x 2*half window of [T, H, W, ...] maps (cx = W // 2, cy = H // 2),
     clipped to the map for inputs smaller than the official 518x392."""
     h, w = a.shape[1:3]
     cx, cy = w // 2, h // 2
-    return a[:, max(cy - half, 0):cy + half, max(cx - half, 0):cx + half]
+    return a[:, max(cy - half, 0) : cy + half, max(cx - half, 0) : cx + half]
 
 
-def masked_clouds(gt, pred, valid):
+def masked_clouds(gt: np.ndarray, pred: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The official point selection, per-coordinate finiteness filter included."""
     p = pred[valid > 0]
     g = gt[valid > 0]
@@ -89,7 +91,13 @@ def _kabsch(src, dst):
     return m
 
 
-def icp_point_to_point(source, target, threshold=ICP_THRESHOLD, init=None, tree=None):
+def icp_point_to_point(
+    source: np.ndarray,
+    target: np.ndarray,
+    threshold: float = ICP_THRESHOLD,
+    init: np.ndarray | None = None,
+    tree: cKDTree | None = None,
+) -> np.ndarray:
     """Open3D's `registration_icp` (point-to-point, no scaling, default criteria).
 
     Returns (4x4 transformation, fitness, inlier_rmse).
@@ -120,7 +128,7 @@ def icp_point_to_point(source, target, threshold=ICP_THRESHOLD, init=None, tree=
     return trans, fitness, rmse
 
 
-def estimate_normals(points, knn=NORMAL_KNN, tree=None):
+def estimate_normals(points: np.ndarray, knn: int = NORMAL_KNN, tree: cKDTree | None = None) -> np.ndarray:
     """[N, 3] unit normals: smallest-eigenvalue direction of each point's 30-NN covariance."""
     tree = tree or cKDTree(points)
     k = min(knn, len(points))
@@ -132,7 +140,14 @@ def estimate_normals(points, knn=NORMAL_KNN, tree=None):
     return vecs[:, :, 0]
 
 
-def accuracy_completion(pred, gt, pred_normals, gt_normals, gt_tree=None, pred_tree=None):
+def accuracy_completion(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    pred_normals: np.ndarray,
+    gt_normals: np.ndarray,
+    gt_tree: cKDTree | None = None,
+    pred_tree: cKDTree | None = None,
+) -> dict:
     """Accuracy (pred -> GT) and completion (GT -> pred): distances and |normal dots|."""
     gt_tree = gt_tree or cKDTree(gt)
     pred_tree = pred_tree or cKDTree(pred)
@@ -141,14 +156,18 @@ def accuracy_completion(pred, gt, pred_normals, gt_normals, gt_tree=None, pred_t
     nc1 = np.abs(np.sum(gt_normals[i_acc] * pred_normals, -1))
     nc2 = np.abs(np.sum(gt_normals * pred_normals[i_comp], -1))
     return {
-        "acc": float(np.mean(d_acc)), "acc_med": float(np.median(d_acc)),
-        "comp": float(np.mean(d_comp)), "comp_med": float(np.median(d_comp)),
-        "nc1": float(np.mean(nc1)), "nc1_med": float(np.median(nc1)),
-        "nc2": float(np.mean(nc2)), "nc2_med": float(np.median(nc2)),
+        "acc": float(np.mean(d_acc)),
+        "acc_med": float(np.median(d_acc)),
+        "comp": float(np.mean(d_comp)),
+        "comp_med": float(np.median(d_comp)),
+        "nc1": float(np.mean(nc1)),
+        "nc1_med": float(np.median(nc1)),
+        "nc2": float(np.mean(nc2)),
+        "nc2_med": float(np.median(nc2)),
     }
 
 
-def reconstruction_metrics(c2w, gt_world, valid, pred):
+def reconstruction_metrics(c2w: np.ndarray, gt_world: np.ndarray, valid: np.ndarray, pred: np.ndarray) -> dict:
     """All recon metrics for one sequence.
 
     Args:
@@ -170,10 +189,10 @@ def reconstruction_metrics(c2w, gt_world, valid, pred):
     trans, fitness, rmse = icp_point_to_point(p, g, tree=gt_tree)
     p = p @ trans[:3, :3].T + trans[:3, 3]
     pred_tree = cKDTree(p)
-    out = accuracy_completion(p, g, estimate_normals(p, tree=pred_tree), estimate_normals(g, tree=gt_tree),
-                              gt_tree, pred_tree)
+    out = accuracy_completion(
+        p, g, estimate_normals(p, tree=pred_tree), estimate_normals(g, tree=gt_tree), gt_tree, pred_tree
+    )
     out["nc"] = (out["nc1"] + out["nc2"]) / 2
     out["nc_med"] = (out["nc1_med"] + out["nc2_med"]) / 2
-    out.update({"icp_transformation": trans.tolist(), "icp_fitness": float(fitness),
-                "points": int(len(p))})
+    out.update({"icp_transformation": trans.tolist(), "icp_fitness": float(fitness), "points": int(len(p))})
     return out

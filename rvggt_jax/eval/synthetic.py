@@ -15,7 +15,7 @@ ROOM_MAX = np.array([2.0, 1.5, 4.0])
 K_7SCENES = np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]])
 
 
-def camera_path(n):
+def camera_path(n: int) -> np.ndarray:
     """[n, 4, 4] camera-to-world poses (OpenCV axes): a curved sideways pan with a yaw
     (not a straight line, so a Sim(3) alignment is well posed)."""
     poses = []
@@ -30,7 +30,9 @@ def camera_path(n):
     return np.stack(poses)
 
 
-def render(c2w, k=K_7SCENES, size=(480, 640)):
+def render(
+    c2w: np.ndarray, k: np.ndarray = K_7SCENES, size: tuple[int, int] = (480, 640)
+) -> tuple[np.ndarray, np.ndarray]:
     """(rgb uint8 [H, W, 3], z-depth float [H, W]) of the room from camera c2w."""
     h, w = size
     u, v = np.meshgrid(np.arange(w), np.arange(h))
@@ -52,7 +54,7 @@ def render(c2w, k=K_7SCENES, size=(480, 640)):
     return rgb, t
 
 
-def write_7scenes(root, n=6, scene="synthroom"):
+def write_7scenes(root: str | Path, n: int = 6, scene: str = "synthroom") -> None:
     """root/<scene>/{TestSplit.txt, seq-01/frame-XXXXXX.{color.png, depth.png, pose.txt}}."""
     folder = Path(root) / scene / "seq-01"
     folder.mkdir(parents=True, exist_ok=True)
@@ -65,7 +67,7 @@ def write_7scenes(root, n=6, scene="synthroom"):
     return Path(root)
 
 
-def write_bonn(root, n=4, seq="balloon2"):
+def write_bonn(root: str | Path, n: int = 4, seq: str = "balloon2") -> None:
     """root/rgbd_bonn_dataset/rgbd_bonn_<seq>/{rgb_n, depth_n}/*.png (depth x 5000)."""
     folder = Path(root) / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}"
     (folder / f"rgb_{n}").mkdir(parents=True, exist_ok=True)
@@ -77,7 +79,7 @@ def write_bonn(root, n=4, seq="balloon2"):
     return Path(root)
 
 
-def write_tum(root, n=6, seq="rgbd_dataset_freiburg3_synth"):
+def write_tum(root: str | Path, n: int = 6, seq: str = "rgbd_dataset_freiburg3_synth") -> None:
     """root/<seq>/{rgb.txt, groundtruth.txt, rgb/*.png} (raw TUM layout)."""
     from rvggt_jax.pose import rotation_to_quaternion_wxyz
 

@@ -18,12 +18,14 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
 
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn.dino import patch_tokens
 from rvggt_jax.nn.history_attention import History, attend_history
 from rvggt_jax.nn.rope import rope_tables, token_positions
+from rvggt_jax.params import Params
 
 AGG_LN_EPS = 1e-5
 
@@ -50,10 +52,10 @@ class FirstLayer:
 @flax.struct.dataclass
 class AggregatorOutput:
     """Attributes:
-      dpt_tokens: [4, P, 2C] frame ++ global tokens of the layers cfg.dpt_layers.
-      last_tokens: [P, 2C] frame ++ global tokens of the last layer (camera head input).
-      k_rows: [L, H, Dh, P] this frame's keys of every global layer (final form, kv layout).
-      v_rows: [L, H, P, Dh] this frame's values.
+    dpt_tokens: [4, P, 2C] frame ++ global tokens of the layers cfg.dpt_layers.
+    last_tokens: [P, 2C] frame ++ global tokens of the last layer (camera head input).
+    k_rows: [L, H, Dh, P] this frame's keys of every global layer (final form, kv layout).
+    v_rows: [L, H, P, Dh] this frame's values.
     """
 
     dpt_tokens: jax.Array
@@ -79,7 +81,9 @@ def _kv_rows(qkv: blk.AttentionInputs):
     return jnp.transpose(qkv.k, (1, 2, 0)), jnp.swapaxes(qkv.v, 0, 1)
 
 
-def first_layer(p, cfg: ModelConfig, image, *, is_first, dtype=jnp.float32) -> FirstLayer:
+def first_layer(
+    p: Params, cfg: ModelConfig, image: jax.Array, *, is_first: jax.Array | bool, dtype: DTypeLike = jnp.float32
+) -> FirstLayer:
     """Patch embedding, frame block 0 and global block 0's projections.
 
     Args:
@@ -103,7 +107,9 @@ def first_layer(p, cfg: ModelConfig, image, *, is_first, dtype=jnp.float32) -> F
     return FirstLayer(tokens=x, qkv=qkv, rope=rope, query_desc=query_desc, key_desc=key_desc)
 
 
-def finish(p, cfg: ModelConfig, first: FirstLayer, history: History, dtype=jnp.float32) -> AggregatorOutput:
+def finish(
+    p: Params, cfg: ModelConfig, first: FirstLayer, history: History, dtype: DTypeLike = jnp.float32
+) -> AggregatorOutput:
     """Global block 0 against `history`, then layers 1..L-1 (a `lax.scan`).
 
     Args:
@@ -137,8 +143,7 @@ def finish(p, cfg: ModelConfig, first: FirstLayer, history: History, dtype=jnp.f
 
     # The K/V buffers in `history` are only read inside the layer loop (a loop
     # invariant); the rows of all layers come out of it for the caller to write once.
-    (x, frame_out, inter), (k_rest, v_rest) = jax.lax.scan(
-        layer, (x, first.tokens, inter), jnp.arange(1, cfg.depth))
+    (x, frame_out, inter), (k_rest, v_rest) = jax.lax.scan(layer, (x, first.tokens, inter), jnp.arange(1, cfg.depth))
     k0, v0 = _kv_rows(first.qkv)
     kv_dtype = history.k.dtype
     return AggregatorOutput(

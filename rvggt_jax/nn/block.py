@@ -8,12 +8,16 @@ retrieval descriptors) and choose how the attention itself is computed (the glob
 blocks' history attention) before the block finishes.
 """
 
+from collections.abc import Sequence
+
 import flax.struct
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
 
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.rope import apply_rope
+from rvggt_jax.params import Params
 
 QK_NORM_EPS = 1e-5
 
@@ -37,7 +41,15 @@ class AttentionInputs:
     k_raw: jax.Array
 
 
-def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None) -> AttentionInputs:
+def attention_inputs(
+    x: jax.Array,
+    p: Params,
+    *,
+    num_heads: int,
+    ln_eps: float,
+    dtype: DTypeLike = jnp.float32,
+    rope: tuple[jax.Array, jax.Array] | None = None,
+) -> AttentionInputs:
     """Phase 1: LN1 and the q/k/v projections of the current tokens.
 
     Args:
@@ -62,7 +74,9 @@ def attention_inputs(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None) -
     return AttentionInputs(q=q, k=k, v=v, q_normed=q_normed, k_raw=k_raw)
 
 
-def attention_output(x, p, attended, *, ln_eps, dtype=jnp.float32):
+def attention_output(
+    x: jax.Array, p: Params, attended: jax.Array, *, ln_eps: float, dtype: DTypeLike = jnp.float32
+) -> jax.Array:
     """Phase 2: projection of the attended values, residuals and MLP.
 
     Args:
@@ -80,7 +94,16 @@ def attention_output(x, p, attended, *, ln_eps, dtype=jnp.float32):
     return x + p["ls2"].astype(jnp.float32) * layers.mlp(h, p["mlp"], dtype)
 
 
-def block(x, p, *, num_heads, ln_eps, dtype=jnp.float32, rope=None, history=()):
+def block(
+    x: jax.Array,
+    p: Params,
+    *,
+    num_heads: int,
+    ln_eps: float,
+    dtype: DTypeLike = jnp.float32,
+    rope: tuple[jax.Array, jax.Array] | None = None,
+    history: Sequence[tuple[jax.Array, jax.Array, jax.Array]] = (),
+) -> tuple[jax.Array, AttentionInputs]:
     """The whole block, attending to its own tokens plus optional cached parts.
 
     Args:

@@ -14,18 +14,21 @@ import jax.numpy as jnp
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import block
+from rvggt_jax.params import Params
 
 F32 = jnp.float32
 TRUNK_LN_EPS = 1e-5
 ADALN_EPS = 1e-6
 
 
-def activate_pose(raw):
+def activate_pose(raw: jax.Array) -> jax.Array:
     """[..., 9] raw encoding -> activated: T and quaternion linear, FoV ReLU."""
     return jnp.concatenate([raw[..., :7], jax.nn.relu(raw[..., 7:])], axis=-1)
 
 
-def camera_head(p, cfg: ModelConfig, camera_token, hist_k, hist_v, hist_mask):
+def camera_head(
+    p: Params, cfg: ModelConfig, camera_token: jax.Array, hist_k: jax.Array, hist_v: jax.Array, hist_mask: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Pose of the current frame.
 
     Args:
@@ -54,12 +57,13 @@ def camera_head(p, cfg: ModelConfig, camera_token, hist_k, hist_v, hist_mask):
         shift, scale, gate = jnp.split(mod, 3, axis=-1)
         y = gate * (layers.layer_norm(t, None, ADALN_EPS) * (1 + scale) + shift) + t
         for b in range(depth):
-            bp = jax.tree.map(lambda a: a[b], p["trunk"])
+            bp = jax.tree.map(lambda a, b=b: a[b], p["trunk"])
             # History = cached frames + this frame's earlier iterations; the block
             # appends the current iteration's own token itself.
             own = (jnp.transpose(own_k[b], (1, 2, 0)), jnp.swapaxes(own_v[b], 0, 1), iteration_ids < it)
-            y, aux = block(y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS,
-                           history=[(hist_k[b], hist_v[b], hist_mask), own])
+            y, aux = block(
+                y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, history=[(hist_k[b], hist_v[b], hist_mask), own]
+            )
             own_k = own_k.at[b, it].set(aux.k[0])
             own_v = own_v.at[b, it].set(aux.v[0])
         delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])

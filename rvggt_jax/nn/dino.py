@@ -2,15 +2,17 @@
 
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
 
 from rvggt_jax.config import IMAGE_MEAN, IMAGE_STD, ModelConfig
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import block
+from rvggt_jax.params import Params
 
 DINO_LN_EPS = 1e-6
 
 
-def position_embedding(p, cfg: ModelConfig, h, w):
+def position_embedding(p: Params, cfg: ModelConfig, h: int, w: int) -> jax.Array:
     """[1 + h*w, D] position embedding for an h x w patch grid.
 
     The pretrained G x G grid is used as is only for a square image with G x G patches;
@@ -26,7 +28,7 @@ def position_embedding(p, cfg: ModelConfig, h, w):
     return jnp.concatenate([pe[:1], grid.reshape(h * w, -1)], axis=0)
 
 
-def patch_tokens(p, cfg: ModelConfig, image, dtype=jnp.float32):
+def patch_tokens(p: Params, cfg: ModelConfig, image: jax.Array, dtype: DTypeLike = jnp.float32) -> jax.Array:
     """DINOv2 features of one image.
 
     Args:
@@ -44,8 +46,11 @@ def patch_tokens(p, cfg: ModelConfig, image, dtype=jnp.float32):
     # Patchify = conv k=s=patch: [h, p, w, p, 3] -> [h*w, p, p, 3].
     patches = x.reshape(h, ps, w, ps, 3).transpose(0, 2, 1, 3, 4).reshape(h * w, ps, ps, 3)
     tok = jnp.einsum(
-        "nabc,abcd->nd", patches.astype(dtype), p["proj"]["kernel"].astype(dtype),
-        precision=layers._precision(dtype), preferred_element_type=jnp.float32,
+        "nabc,abcd->nd",
+        patches.astype(dtype),
+        p["proj"]["kernel"].astype(dtype),
+        precision=layers._precision(dtype),
+        preferred_element_type=jnp.float32,
     ) + p["proj"]["bias"].astype(jnp.float32)
     x = jnp.concatenate([p["cls_token"].astype(jnp.float32)[None], tok], axis=0)
     x = x + position_embedding(p, cfg, h, w)
@@ -58,4 +63,4 @@ def patch_tokens(p, cfg: ModelConfig, image, dtype=jnp.float32):
 
     x, _ = jax.lax.scan(body, x, p["blocks"])
     x = layers.layer_norm(x, p["norm"], DINO_LN_EPS)
-    return x[1 + r:]
+    return x[1 + r :]

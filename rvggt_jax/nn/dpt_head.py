@@ -10,6 +10,7 @@ import numpy as np
 
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.nn import layers
+from rvggt_jax.params import Params
 
 DPT_LN_EPS = 1e-5
 POS_EMBED_RATIO = 0.1
@@ -18,14 +19,14 @@ POS_EMBED_RATIO = 0.1
 def _sincos(dim, pos):
     """[M, dim] sin/cos embedding of positions pos [M] (float64, as the official code)."""
     omega = np.arange(dim // 2, dtype=np.float64) / (dim / 2.0)
-    omega = 1.0 / 100.0 ** omega
+    omega = 1.0 / 100.0**omega
     out = pos.astype(np.float64)[:, None] * omega[None, :]
     return np.concatenate([np.sin(out), np.cos(out)], axis=1)
 
 
-def uv_pos_embed(h, w, channels, aspect_ratio):
+def uv_pos_embed(h: int, w: int, channels: int, aspect_ratio: float) -> np.ndarray:
     """[h, w, channels] float32 constant: the DPT sinusoidal uv embedding times 0.1."""
-    diag = (aspect_ratio ** 2 + 1.0) ** 0.5
+    diag = (aspect_ratio**2 + 1.0) ** 0.5
     span_x, span_y = aspect_ratio / diag, 1.0 / diag
     xs = np.linspace(-span_x * (w - 1) / w, span_x * (w - 1) / w, w, dtype=np.float32)
     ys = np.linspace(-span_y * (h - 1) / h, span_y * (h - 1) / h, h, dtype=np.float32)
@@ -58,7 +59,7 @@ def _fusion_block(x, skip, p, out_hw):
     return layers.conv2d(x, p["out_conv"])
 
 
-def dpt_head(p, cfg: ModelConfig, layer_tokens, image_hw):
+def dpt_head(p: Params, cfg: ModelConfig, layer_tokens: jax.Array, image_hw: tuple[int, int]) -> jax.Array:
     """Dense prediction for one frame.
 
     Args:
@@ -73,7 +74,7 @@ def dpt_head(p, cfg: ModelConfig, layer_tokens, image_hw):
     h, w = H // cfg.patch_size, W // cfg.patch_size
     feats = []
     for i in range(4):
-        x = layer_tokens[i, cfg.num_special_tokens:]  # [h*w, 2C]
+        x = layer_tokens[i, cfg.num_special_tokens :]  # [h*w, 2C]
         x = layers.layer_norm(x, p["norm"], DPT_LN_EPS).reshape(h, w, -1)
         x = layers.conv2d(x, p["projects"][str(i)])
         x = _add_pos_embed(x, image_hw)
@@ -95,16 +96,16 @@ def dpt_head(p, cfg: ModelConfig, layer_tokens, image_hw):
     return layers.conv2d(out, s["output_conv2"]["2"])
 
 
-def inverse_log(x):
+def inverse_log(x: jax.Array) -> jax.Array:
     """sign(x) * expm1(|x|)."""
     return jnp.sign(x) * jnp.expm1(jnp.abs(x))
 
 
-def depth_outputs(raw):
+def depth_outputs(raw: jax.Array) -> tuple[jax.Array, jax.Array]:
     """[H, W, 2] -> depth [H, W, 1] (exp), confidence [H, W] (1 + exp)."""
     return jnp.exp(raw[..., :1]), 1.0 + jnp.exp(raw[..., 1])
 
 
-def point_outputs(raw):
+def point_outputs(raw: jax.Array) -> tuple[jax.Array, jax.Array]:
     """[H, W, 4] -> world points [H, W, 3] (inv_log), confidence [H, W] (1 + exp)."""
     return inverse_log(raw[..., :3]), 1.0 + jnp.exp(raw[..., 3])

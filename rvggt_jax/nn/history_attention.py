@@ -9,6 +9,7 @@ thing differently (blocked, fused kernels) plug in here and nowhere else.
 import flax.struct
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
 
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import AttentionInputs
@@ -32,7 +33,7 @@ class History:
     valid: jax.Array
 
 
-def gather_layer(history: History, layer):
+def gather_layer(history: History, layer: int | jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The selected slots' K/V of one global layer: keys [H, Dh, N * P], values
     [H, N * P, Dh] and the key mask [N * P].
 
@@ -48,7 +49,9 @@ def gather_layer(history: History, layer):
     return k_hist, v_hist, jnp.repeat(history.valid, P)
 
 
-def attend_history(qkv: AttentionInputs, history: History, layer, dtype=jnp.float32):
+def attend_history(
+    qkv: AttentionInputs, history: History, layer: int | jax.Array, dtype: DTypeLike = jnp.float32
+) -> jax.Array:
     """[P, H, Dh] float32: softmax attention of the frame's queries over its own keys and
     the selected history of global layer `layer` (int32 []), normalised jointly.
 

@@ -8,10 +8,14 @@ under the official bf16 autocast.
 """
 
 import functools
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
+
+from rvggt_jax.params import Params
 
 F32 = jnp.float32
 _HIGHEST = jax.lax.Precision.HIGHEST
@@ -22,7 +26,7 @@ def _precision(dtype):
     return _HIGHEST if jnp.dtype(dtype) == jnp.float32 else None
 
 
-def layer_norm(x, p, eps):
+def layer_norm(x: jax.Array, p: Params | None, eps: float) -> jax.Array:
     """LayerNorm over the last axis. x: [..., D]; p: {"scale": [D], "bias": [D]} or None."""
     x = x.astype(F32)
     mean = jnp.mean(x, axis=-1, keepdims=True)
@@ -33,7 +37,7 @@ def layer_norm(x, p, eps):
     return y
 
 
-def linear(x, p, dtype=F32):
+def linear(x: jax.Array, p: Params, dtype: DTypeLike = F32) -> jax.Array:
     """x: [..., in]; p: {"kernel": [in, out], "bias": [out] (optional)} -> [..., out] f32."""
     y = jnp.matmul(
         x.astype(dtype),
@@ -46,17 +50,24 @@ def linear(x, p, dtype=F32):
     return y
 
 
-def gelu(x):
+def gelu(x: jax.Array) -> jax.Array:
     """Exact (erf) GELU, as torch nn.GELU(); the tanh approximation breaks parity."""
     return jax.nn.gelu(x, approximate=False)
 
 
-def mlp(x, p, dtype=F32):
+def mlp(x: jax.Array, p: Params, dtype: DTypeLike = F32) -> jax.Array:
     """fc1 -> GELU -> fc2. x: [..., D] -> [..., out]."""
     return linear(gelu(linear(x, p["fc1"], dtype)), p["fc2"], dtype)
 
 
-def attention(q, k, v, key_mask=None, dtype=F32, extra=()):
+def attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    key_mask: jax.Array | None = None,
+    dtype: DTypeLike = F32,
+    extra: Sequence[tuple[jax.Array, jax.Array, jax.Array]] = (),
+) -> jax.Array:
     """Softmax attention with a named layout, over the tokens' own keys plus optional
     cached parts, normalised jointly.
 
@@ -79,37 +90,46 @@ def attention(q, k, v, key_mask=None, dtype=F32, extra=()):
     scale = 1.0 / np.sqrt(q.shape[-1])
     prec = _precision(dtype)
     qh = jnp.swapaxes(q, 0, 1).astype(dtype)  # [H, Tq, Dh] (small)
-    parts = [(jnp.einsum("hqd,khd->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=F32),
-              jnp.swapaxes(v, 0, 1), key_mask)]
+    parts = [
+        (
+            jnp.einsum("hqd,khd->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=F32),
+            jnp.swapaxes(v, 0, 1),
+            key_mask,
+        )
+    ]
     for k_t, v_h, mask in extra:
         logits = jnp.einsum("hqd,hdk->hqk", qh, k_t.astype(dtype), precision=prec, preferred_element_type=F32)
         parts.append((logits, v_h, mask))
     # [H, Tq, K_i] logits; a joint max keeps the exponentials bounded.
-    parts = [(lg * scale if m is None else jnp.where(m[None, None, :], lg * scale, -jnp.inf), vv, m)
-             for lg, vv, m in parts]
+    parts = [
+        (lg * scale if m is None else jnp.where(m[None, None, :], lg * scale, -jnp.inf), vv, m) for lg, vv, m in parts
+    ]
     top = functools.reduce(jnp.maximum, [jnp.max(lg, axis=-1, keepdims=True) for lg, _, _ in parts])
     total, acc = 0.0, 0.0
     for lg, vv, _ in parts:
         w = jnp.exp(lg - top)
         total = total + jnp.sum(w, axis=-1, keepdims=True)
-        acc = acc + jnp.einsum("hqk,hkd->hqd", w.astype(dtype), vv.astype(dtype), precision=prec,
-                               preferred_element_type=F32)
+        acc = acc + jnp.einsum(
+            "hqk,hkd->hqd", w.astype(dtype), vv.astype(dtype), precision=prec, preferred_element_type=F32
+        )
     return jnp.swapaxes(acc / total, 0, 1)  # [Tq, H, Dh]
 
 
-def split_heads(x, num_heads):
+def split_heads(x: jax.Array, num_heads: int) -> jax.Array:
     """[T, H*Dh] -> [T, H, Dh]."""
     return x.reshape(x.shape[:-1] + (num_heads, x.shape[-1] // num_heads))
 
 
-def qkv_heads(x, p, num_heads, dtype=F32):
+def qkv_heads(
+    x: jax.Array, p: Params, num_heads: int, dtype: DTypeLike = F32
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The qkv projection of a block, split into heads. x: [T, D] -> 3 x [T, H, Dh]."""
     qkv = linear(x, p["qkv"], dtype)  # [T, 3D], torch order (3, H, Dh)
     q, k, v = jnp.split(qkv, 3, axis=-1)
     return split_heads(q, num_heads), split_heads(k, num_heads), split_heads(v, num_heads)
 
 
-def conv2d(x, p, stride=1, padding=0, dtype=F32):
+def conv2d(x: jax.Array, p: Params, stride: int = 1, padding: int = 0, dtype: DTypeLike = F32) -> jax.Array:
     """x: [H, W, Cin]; p: {"kernel": [kh, kw, Cin, Cout], "bias"?: [Cout]} -> [H', W', Cout]."""
     y = jax.lax.conv_general_dilated(
         x[None].astype(dtype),
@@ -125,7 +145,7 @@ def conv2d(x, p, stride=1, padding=0, dtype=F32):
     return y
 
 
-def conv_transpose_nonoverlap(x, p, dtype=F32):
+def conv_transpose_nonoverlap(x: jax.Array, p: Params, dtype: DTypeLike = F32) -> jax.Array:
     """ConvTranspose2d with kernel == stride and no padding (the DPT upsamplers).
 
     Each input pixel writes its own s x s output block, so the op is one einsum:
@@ -137,8 +157,11 @@ def conv_transpose_nonoverlap(x, p, dtype=F32):
     s = kernel.shape[1]
     h, w, _ = x.shape
     y = jnp.einsum(
-        "ijc,cabo->iajbo", x.astype(dtype), kernel.astype(dtype),
-        precision=_precision(dtype), preferred_element_type=F32,
+        "ijc,cabo->iajbo",
+        x.astype(dtype),
+        kernel.astype(dtype),
+        precision=_precision(dtype),
+        preferred_element_type=F32,
     )
     return y.reshape(h * s, w * s, kernel.shape[-1]) + p["bias"].astype(F32)
 
@@ -157,7 +180,7 @@ def _align_corners_matrix(n_in, n_out):
     return m
 
 
-def resize_bilinear_align_corners(x, out_hw):
+def resize_bilinear_align_corners(x: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
     """x: [h, w, C] -> [H, W, C], torch F.interpolate(bilinear, align_corners=True)."""
     h, w, _ = x.shape
     my = jnp.asarray(_align_corners_matrix(h, out_hw[0]))
