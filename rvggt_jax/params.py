@@ -33,6 +33,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rvggt_jax.config import MLP_RATIO, POSE_DIM, ModelConfig
 
@@ -165,23 +166,34 @@ def init_params(cfg: ModelConfig, key: jax.Array, dtype: jnp.dtype = jnp.float32
     """
     flat = flatten(param_shapes(cfg))
     keys = jax.random.split(key, len(flat))
+    # Traced (jit, eval_shape): plain jnp. Concrete: each draw is one compiled normal of a
+    # power-of-two length, finished in NumPy, so a model costs a few dozen small compiles
+    # instead of several per distinct leaf shape (which dominated the tests' start-up).
+    xp = jnp if isinstance(key, jax.core.Tracer) else np
+
+    def normal(k, shape):
+        if xp is jnp:
+            return jax.random.normal(k, shape, dtype)
+        n = int(np.prod(shape))
+        return np.asarray(jax.random.normal(k, (1 << max(n - 1, 0).bit_length(),), dtype))[:n].reshape(shape)
+
     out = {}
     for k, (name, shape) in zip(keys, sorted(flat.items())):
         leaf = name.rsplit("/", 1)[-1]
         if leaf == "scale":
-            v = jnp.ones(shape, dtype)
+            v = xp.ones(shape, dtype)
         elif leaf == "bias":
-            v = 0.02 * jax.random.normal(k, shape, dtype)
+            v = normal(k, shape) * xp.asarray(0.02, dtype)
         elif leaf in ("ls1", "ls2"):
-            v = jnp.full(shape, 0.5, dtype)
+            v = xp.full(shape, 0.5, dtype)
         elif leaf == "kernel":
             fan_in = 1
             for s in shape[-4:-1] if len(shape) >= 4 else shape[-2:-1]:
                 fan_in *= s
             if "resize_layers/0" in name or "resize_layers/1" in name:
                 fan_in = shape[-4]  # ConvTranspose [in, s, s, out]
-            v = jax.random.normal(k, shape, dtype) / jnp.sqrt(float(fan_in))
+            v = normal(k, shape) / xp.asarray(np.sqrt(float(fan_in)), dtype)
         else:  # tokens and embeddings
-            v = 0.5 * jax.random.normal(k, shape, dtype)
-        out[name] = v
+            v = normal(k, shape) * xp.asarray(0.5, dtype)
+        out[name] = jnp.asarray(v)
     return unflatten(out)
