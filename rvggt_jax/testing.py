@@ -1,5 +1,7 @@
 """Small random models and inputs shared by tests, benchmarks and the demo."""
 
+from pathlib import Path
+
 import jax
 import numpy as np
 
@@ -22,3 +24,15 @@ def small_model(seed: int = 0) -> tuple[ModelConfig, dict]:
 def random_frames(t: int, h: int, w: int, seed: int = 0) -> np.ndarray:
     """[t, h, w, 3] float32 uniform noise in [0, 1]."""
     return np.random.default_rng(seed).uniform(0, 1, (t, h, w, 3)).astype(np.float32)
+
+
+def write_images(folder: Path, n: int, size: tuple[int, int] = (70, 56), seed: int = 0) -> Path:
+    """n PNG frames of size (W, H): overlapping crops of one random texture, 4 px apart."""
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (size[1], size[0] + 4 * n, 3), dtype=np.uint8)
+    for i in range(n):
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i : 4 * i + size[0]])
+    return folder

@@ -53,3 +53,24 @@ def small_model():
     from rvggt_jax.testing import small_model
 
     return small_model()
+
+
+@pytest.fixture(scope="session")
+def images(tmp_path_factory):
+    """A folder of 8 overlapping 70x56 PNG crops of one random texture."""
+    from rvggt_jax.testing import write_images
+
+    return write_images(tmp_path_factory.mktemp("imgs"), 8)
+
+
+@pytest.fixture(scope="session")
+def weights(reference_dir):
+    """`rvggt reconstruct` flags of the fixtures' tiny model at 70-pixel-wide frames."""
+    return [
+        "--weights",
+        str(reference_dir / "tiny_checkpoint.safetensors"),
+        "--config",
+        str(reference_dir / "tiny_config.json"),
+        "--size",
+        "70",
+    ]

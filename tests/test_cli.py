@@ -9,37 +9,12 @@ import numpy as np
 import pytest
 
 from rvggt_jax.cli import main
+from rvggt_jax.testing import write_images
 
 
 def rvggt(*args):
     r = subprocess.run([sys.executable, "-m", "rvggt_jax.cli", *map(str, args)], capture_output=True, text=True)
     return r.returncode, r.stdout, r.stderr
-
-
-def _write_images(folder, n, size=(70, 56), seed=0):
-    folder.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    base = rng.integers(0, 255, (size[1], size[0] + 4 * n, 3), dtype=np.uint8)
-    for i in range(n):
-        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i : 4 * i + size[0]])
-    return folder
-
-
-@pytest.fixture(scope="module")
-def images(tmp_path_factory):
-    return _write_images(tmp_path_factory.mktemp("imgs"), 8)
-
-
-@pytest.fixture(scope="module")
-def weights(reference_dir):
-    return [
-        "--weights",
-        str(reference_dir / "tiny_checkpoint.safetensors"),
-        "--config",
-        str(reference_dir / "tiny_config.json"),
-        "--size",
-        "70",
-    ]
 
 
 def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path):
@@ -126,7 +101,7 @@ def test_reconstruct_video_with_sampling(tmp_path, weights):
 
 
 def test_glob_and_mixed_sizes_warn(tmp_path, weights):
-    folder = _write_images(tmp_path / "mix", 3)
+    folder = write_images(tmp_path / "mix", 3)
     cv2.imwrite(str(folder / "img_999.png"), np.zeros((98, 98, 3), np.uint8))  # square: 70x70 after preprocessing
     code, _, err = rvggt("reconstruct", str(folder / "*.png"), *weights, "--out", tmp_path / "o")
     assert code == 0, err

@@ -10,81 +10,21 @@ import pytest
 from rvggt_jax.cli import main
 
 
-@pytest.fixture(scope="module")
-def images(tmp_path_factory):
-    import cv2
-
-    folder = tmp_path_factory.mktemp("imgs")
-    rng = np.random.default_rng(0)
-    base = rng.integers(0, 255, (56, 70 + 4 * 8, 3), dtype=np.uint8)
-    for i in range(8):
-        cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i : 4 * i + 70])
-    return folder
-
-
-@pytest.fixture(scope="module")
-def weights(reference_dir):
-    return [
-        "--weights",
-        str(reference_dir / "tiny_checkpoint.safetensors"),
-        "--config",
-        str(reference_dir / "tiny_config.json"),
-        "--size",
-        "70",
-        "--top-k",
-        "2",
-    ]
+def rvggt(images, weights, out, *flags) -> int:
+    """`rvggt reconstruct IMAGES` in-process with the tiny model, budget 1 + 2."""
+    return main(["reconstruct", str(images), *weights, "--top-k", "2", "--out", str(out), *map(str, flags)])
 
 
 def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_path, capsys):
     s1, s2 = tmp_path / "s1.npz", tmp_path / "s2.npz"
-    assert (
-        main(
-            [
-                "reconstruct",
-                str(images),
-                *weights,
-                "--capacity",
-                "6",
-                "--max-frames",
-                "3",
-                "--out",
-                str(tmp_path / "a"),
-                "--save-state",
-                str(s1),
-            ]
-        )
-        == 0
-    )
+    assert rvggt(images, weights, tmp_path / "a", "--capacity", 6, "--max-frames", 3, "--save-state", s1) == 0
     # Another --capacity on resume is an error, not silently ignored.
-    assert (
-        main(
-            ["reconstruct", str(images), *weights, "--capacity", "8", "--resume", str(s1), "--out", str(tmp_path / "x")]
-        )
-        == 2
-    )
+    assert rvggt(images, weights, tmp_path / "x", "--capacity", 8, "--resume", s1) == 2
     assert "cannot change it" in capsys.readouterr().err
     # Resumed and saved again: the file records the state's 6 slots and resumes.
-    assert (
-        main(
-            [
-                "reconstruct",
-                str(images),
-                *weights,
-                "--resume",
-                str(s1),
-                "--max-frames",
-                "5",
-                "--out",
-                str(tmp_path / "b"),
-                "--save-state",
-                str(s2),
-            ]
-        )
-        == 0
-    )
+    assert rvggt(images, weights, tmp_path / "b", "--resume", s1, "--max-frames", 5, "--save-state", s2) == 0
     assert json.loads(str(np.load(s2)["__meta__"]))["capacity"] == 6
-    assert main(["reconstruct", str(images), *weights, "--resume", str(s2), "--out", str(tmp_path / "c")]) == 0
+    assert rvggt(images, weights, tmp_path / "c", "--resume", s2) == 0
     cams = json.loads((tmp_path / "c/cameras.json").read_text())["frames"]
     assert [c["frame"] for c in cams] == [5, 6, 7]
     stamps = [line.split()[0] for line in (tmp_path / "c/trajectory.txt").read_text().splitlines()[1:]]
@@ -94,31 +34,9 @@ def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_pat
 
 def test_resume_with_another_sampling_is_refused(images, weights, tmp_path, capsys):
     state = tmp_path / "s.npz"
-    assert (
-        main(
-            [
-                "reconstruct",
-                str(images),
-                *weights,
-                "--capacity",
-                "6",
-                "--max-frames",
-                "3",
-                "--out",
-                str(tmp_path / "a"),
-                "--save-state",
-                str(state),
-            ]
-        )
-        == 0
-    )
+    assert rvggt(images, weights, tmp_path / "a", "--capacity", 6, "--max-frames", 3, "--save-state", state) == 0
     capsys.readouterr()
-    assert (
-        main(
-            ["reconstruct", str(images), *weights, "--every", "2", "--resume", str(state), "--out", str(tmp_path / "b")]
-        )
-        == 2
-    )
+    assert rvggt(images, weights, tmp_path / "b", "--every", 2, "--resume", state) == 2
     assert "another input or sampling" in capsys.readouterr().err
     other = tmp_path / "other"
     other.mkdir()
@@ -129,33 +47,13 @@ def test_resume_with_another_sampling_is_refused(images, weights, tmp_path, caps
     arrays = dict(np.load(state))
     arrays["__meta__"] = np.asarray(json.dumps(meta))
     np.savez(tmp_path / "s2.npz", **arrays)
-    assert (
-        main(["reconstruct", str(other), *weights, "--resume", str(tmp_path / "s2.npz"), "--out", str(tmp_path / "c")])
-        == 2
-    )
+    assert rvggt(other, weights, tmp_path / "c", "--resume", tmp_path / "s2.npz") == 2
     assert "does not line up" in capsys.readouterr().err  # ...its frames are not the ones the state saw
 
 
 def test_point_export_is_capped(images, weights, tmp_path):
     out = tmp_path / "o"
-    assert (
-        main(
-            [
-                "reconstruct",
-                str(images),
-                *weights,
-                "--capacity",
-                "6",
-                "--conf",
-                "0",
-                "--max-points",
-                "500",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    assert rvggt(images, weights, out, "--capacity", 6, "--conf", 0, "--max-points", 500) == 0
     header = (out / "points.ply").read_bytes()[:300].decode(errors="ignore")
     assert "element vertex 500\n" in header
     run = json.loads((out / "run.json").read_text())
