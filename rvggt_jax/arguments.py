@@ -72,10 +72,10 @@ def add_stream_arguments(
     if many_policies:
         g.add_argument("--policy", nargs="+", default=[policy], choices=POLICIES, help=f"policies (default {policy})")
     else:
-        g.add_argument("--policy", default=policy, choices=POLICIES, help=f"history selection (default {policy})")
+        g.add_argument("--policy", default=policy, help=f"history selection: {', '.join(POLICIES)} (default {policy})")
     g.add_argument("--top-k", type=int, default=47, help="retrieved frames beyond the anchors (default 47)")
     g.add_argument("--anchor", type=int, default=1, help="anchor frames always attended (default 1)")
-    g.add_argument("--threshold", default="mean+0.3std", choices=tuple(THRESHOLDS), help="segment threshold")
+    g.add_argument("--threshold", default="mean+0.3std", help=f"segment threshold: {', '.join(THRESHOLDS)}")
     g.add_argument(
         "--capacity",
         type=int,
@@ -143,7 +143,10 @@ def stream_options(args: argparse.Namespace, policy: str | None = None, capacity
         raise UserError(f"--top-k must be >= 1, got {args.top_k}")
     if args.anchor < 0:
         raise UserError(f"--anchor must be >= 0, got {args.anchor}")
-    retrieval = RetrievalConfig(policy=policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
+    try:  # unknown names get one line, not argparse's usage block
+        retrieval = RetrievalConfig(policy=policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
+    except ValueError as e:
+        raise UserError(str(e)) from None
     if args.capacity is not None:
         if args.capacity < 1 or (policy != "full" and args.capacity < retrieval.budget):
             raise UserError(

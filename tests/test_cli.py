@@ -143,7 +143,19 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
 
 @pytest.mark.parametrize(
     "case",
-    ["missing", "empty", "not_video", "bad_weights", "other_arch", "exists", "top_k", "capacity", "hostile_resume"],
+    [
+        "missing",
+        "empty",
+        "not_video",
+        "bad_weights",
+        "other_arch",
+        "exists",
+        "top_k",
+        "capacity",
+        "hostile_resume",
+        "policy",
+        "size",
+    ],
 )
 def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir, capsys):
     out = tmp_path / "o"
@@ -173,6 +185,12 @@ def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, re
     elif case == "capacity":
         args += ["--capacity", "10"]
         expect = "below the budget"
+    elif case == "policy":
+        args += ["--policy", "nearest"]
+        expect = "policy must be one of"
+    elif case == "size":
+        args += ["--size", "56x"]
+        expect = "--size must be"
     elif case == "hostile_resume":
         (tmp_path / "s.npz").write_bytes(b"PK not really")
         args += ["--resume", str(tmp_path / "s.npz")]
