@@ -51,7 +51,7 @@ def estimate_flops(cfg, h, w, history_frames):
     return float(f)
 
 
-def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype, bounded=False):
+def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype, bounded=False, attention="auto"):
     """Per-chunk latency [(frames done, seconds per frame)], the outputs and the device peak."""
     import jax
 
@@ -60,7 +60,10 @@ def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype,
     from rvggt_jax.retrieval import RetrievalConfig
 
     options = rvggt_jax.StreamOptions(
-        dtype=dtype, retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor), bounded=bounded
+        dtype=dtype,
+        retrieval=RetrievalConfig(policy=policy, top_k=top_k, anchor=anchor),
+        bounded=bounded,
+        attention=attention,
     )
     whole = frames[: len(frames) - len(frames) % chunk]  # whole chunks only: every timing is a full chunk
     per_chunk, outs = [], []
@@ -176,6 +179,7 @@ def main(argv=None):
         "--bounded-capacity", type=int, default=64, help="also run with this many slots in bounded mode (0 = skip)"
     )
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    ap.add_argument("--attention", default="auto", choices=("auto", "xla", "blocked"), help="history attention backend")
     ap.add_argument("--official", default=None, help="path of a RetrieveVGGT checkout (optional)")
     ap.add_argument("--official-python", default=sys.executable, help="a Python with torch for the official code")
     ap.add_argument("--official-length", type=int, default=200)
@@ -238,7 +242,17 @@ def main(argv=None):
                 if policy == "full" and bounded and capacity < args.top_k + args.anchor:
                     continue
                 per_chunk, outs, peak = run_ours(
-                    cfg, params, frames, policy, args.top_k, args.anchor, args.chunk, capacity, args.dtype, bounded
+                    cfg,
+                    params,
+                    frames,
+                    policy,
+                    args.top_k,
+                    args.anchor,
+                    args.chunk,
+                    capacity,
+                    args.dtype,
+                    bounded,
+                    args.attention,
                 )
                 steady = latency_at(per_chunk, t_max)
                 lat = {str(t): 1e3 * latency_at(per_chunk, t) for t in args.lengths}
@@ -263,7 +277,17 @@ def main(argv=None):
                 # Same frames, same weights, and the same memory as the official code: every
                 # frame kept (capacity = n).
                 per_chunk, outs, _ = run_ours(
-                    cfg, params, frames[:n], policy, args.top_k, args.anchor, args.chunk, n, args.dtype
+                    cfg,
+                    params,
+                    frames[:n],
+                    policy,
+                    args.top_k,
+                    args.anchor,
+                    args.chunk,
+                    n,
+                    args.dtype,
+                    False,
+                    args.attention,
                 )
                 ours_ms = 1e3 * float(np.median([sec for _, sec in per_chunk[1:]][-max(1, n // (5 * args.chunk)) :]))
                 off = run_official(args, cfg_path, weights, frames[:n], policy, args.top_k, args.anchor, tmp)

@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from rvggt_jax.config import DTYPES, StreamOptions
+from rvggt_jax.config import ATTENTION, DTYPES, StreamOptions
 from rvggt_jax.errors import UserError
 from rvggt_jax.retrieval import POLICIES, THRESHOLDS, RetrievalConfig
 from rvggt_jax.spatial import SpatialConfig
@@ -121,6 +121,13 @@ def add_stream_arguments(
     g.add_argument(
         "--dtype", choices=("auto", *DTYPES), default=dtype, help="auto: bfloat16 on an accelerator, float32 on the CPU"
     )
+    g.add_argument(
+        "--attention",
+        choices=ATTENTION,
+        default="auto",
+        help="history attention: xla (materialised logits), blocked (online softmax, one history frame at a time); "
+        "auto = the measured best for the platform",
+    )
 
 
 def resolve_dtype(name: str) -> str:
@@ -156,5 +163,9 @@ def stream_options(args: argparse.Namespace, policy: str | None = None, capacity
         raise UserError("a bounded memory needs --capacity")
     spatial = SpatialConfig(pose_aware=args.pose_aware == "on", pose_reading=args.pose_reading)
     return StreamOptions(
-        dtype=resolve_dtype(args.dtype), retrieval=retrieval, spatial=spatial, bounded=bool(args.bounded)
+        dtype=resolve_dtype(args.dtype),
+        retrieval=retrieval,
+        spatial=spatial,
+        bounded=bool(args.bounded),
+        attention=getattr(args, "attention", "auto"),
     )

@@ -141,6 +141,8 @@ class ModelConfig:
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
+Attention = Literal["auto", "xla", "blocked"]
+ATTENTION: tuple[str, ...] = get_args(Attention)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,13 +161,19 @@ class StreamOptions:
       bounded: when every slot is live, make room (region thinning, else the oldest
         non-anchor frame of the most populated region) instead of failing: streams of
         any length in constant memory.
+      attention: the global blocks' history attention (`rvggt_jax.nn.history_attention`):
+        "xla" (reference, materialised logits), "blocked" (online softmax, one history
+        frame at a time) or "auto" (the measured best for the platform it runs on).
     """
 
     dtype: Dtype = "float32"
     retrieval: RetrievalConfig = RetrievalConfig()
     spatial: SpatialConfig = SpatialConfig()
     bounded: bool = False
+    attention: Attention = "auto"
 
     def __post_init__(self):
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if self.attention not in ATTENTION:
+            raise ValueError(f"attention must be one of {ATTENTION}, got {self.attention!r}")

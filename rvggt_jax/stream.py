@@ -26,6 +26,7 @@ from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.nn import aggregator
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
+from rvggt_jax.nn.history_attention import resolve_backend
 from rvggt_jax.params import Params
 from rvggt_jax.retrieval import relevance, select_history
 from rvggt_jax.state import FREE, FrameRecord, StreamState, init_state, make_room, next_slot, write_frame
@@ -104,7 +105,8 @@ def step(
     first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=state.num_frames == 0, dtype=dtype)
     scores = relevance(first.query_desc, state.key_desc)  # [C]
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
-    agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype)
+    backend = resolve_backend(options.attention)
+    agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype, backend)
 
     pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))
     depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg.dpt_tokens, (H, W)))

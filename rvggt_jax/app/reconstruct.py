@@ -24,6 +24,7 @@ from rvggt_jax.app import UserError, exports
 from rvggt_jax.app.state_io import load_state, save_state
 from rvggt_jax.driver import stream_chunks
 from rvggt_jax.files import atomic_write, npy_bytes, write_json
+from rvggt_jax.nn.history_attention import resolve_backend
 from rvggt_jax.resources import device_memory, host_rss_mib, peak_host_rss_mib
 from rvggt_jax.state import init_state
 
@@ -235,6 +236,7 @@ def reconstruct(
                 "dtype": options.dtype,
                 "policy": options.retrieval.policy,
                 "bounded": options.bounded,
+                "attention": resolve_backend(options.attention),
             },
             "versions": {
                 "rvggt_jax": rvggt_jax.__version__,

@@ -23,7 +23,7 @@ from jax.typing import DTypeLike
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn.dino import patch_tokens
-from rvggt_jax.nn.history_attention import History, attend_history
+from rvggt_jax.nn.history_attention import Backend, History, attend_history
 from rvggt_jax.nn.rope import rope_tables, token_positions
 from rvggt_jax.params import Params
 
@@ -108,7 +108,12 @@ def first_layer(
 
 
 def finish(
-    p: Params, cfg: ModelConfig, first: FirstLayer, history: History, dtype: DTypeLike = jnp.float32
+    p: Params,
+    cfg: ModelConfig,
+    first: FirstLayer,
+    history: History,
+    dtype: DTypeLike = jnp.float32,
+    backend: Backend = "xla",
 ) -> AggregatorOutput:
     """Global block 0 against `history`, then layers 1..L-1 (a `lax.scan`).
 
@@ -117,6 +122,7 @@ def finish(
       first: the output of `first_layer`.
       history: the cached K/V and the slots every global layer attends to.
       dtype: matmul dtype.
+      backend: how the history attention is computed (`history_attention.attend_history`).
     """
     # Layer -> row of the DPT intermediate buffer (4 = not kept; dropped on write).
     keep_row = np.full((cfg.depth,), 4, np.int32)
@@ -125,7 +131,7 @@ def finish(
     keep_row = jnp.asarray(keep_row)
 
     def global_block(layer, frame_out, qkv, gp, inter):
-        attended = attend_history(qkv, history, layer, dtype)
+        attended = attend_history(qkv, history, layer, dtype, backend)
         x = blk.attention_output(frame_out, gp, attended, ln_eps=AGG_LN_EPS, dtype=dtype)
         inter = inter.at[keep_row[layer]].set(jnp.concatenate([frame_out, x], -1), mode="drop")
         return x, inter

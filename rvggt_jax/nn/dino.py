@@ -49,7 +49,7 @@ def patch_tokens(p: Params, cfg: ModelConfig, image: jax.Array, dtype: DTypeLike
         "nabc,abcd->nd",
         patches.astype(dtype),
         p["proj"]["kernel"].astype(dtype),
-        precision=layers._precision(dtype),
+        precision=layers.matmul_precision(dtype),
         preferred_element_type=jnp.float32,
     ) + p["proj"]["bias"].astype(jnp.float32)
     x = jnp.concatenate([p["cls_token"].astype(jnp.float32)[None], tok], axis=0)

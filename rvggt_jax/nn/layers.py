@@ -21,7 +21,7 @@ F32 = jnp.float32
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
-def _precision(dtype):
+def matmul_precision(dtype):
     # float32 must really be float32 on accelerators (no TF32) for parity.
     return _HIGHEST if jnp.dtype(dtype) == jnp.float32 else None
 
@@ -42,7 +42,7 @@ def linear(x: jax.Array, p: Params, dtype: DTypeLike = F32) -> jax.Array:
     y = jnp.matmul(
         x.astype(dtype),
         p["kernel"].astype(dtype),
-        precision=_precision(dtype),
+        precision=matmul_precision(dtype),
         preferred_element_type=F32,
     )
     if "bias" in p:
@@ -88,7 +88,7 @@ def attention(
       [Tq, H, Dh] float32. At least one key must be valid (the own keys always are).
     """
     scale = 1.0 / np.sqrt(q.shape[-1])
-    prec = _precision(dtype)
+    prec = matmul_precision(dtype)
     qh = jnp.swapaxes(q, 0, 1).astype(dtype)  # [H, Tq, Dh] (small)
     parts = [
         (
@@ -137,7 +137,7 @@ def conv2d(x: jax.Array, p: Params, stride: int = 1, padding: int = 0, dtype: DT
         window_strides=(stride, stride),
         padding=((padding, padding), (padding, padding)),
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        precision=_precision(dtype),
+        precision=matmul_precision(dtype),
         preferred_element_type=F32,
     )[0]
     if "bias" in p:
@@ -160,7 +160,7 @@ def conv_transpose_nonoverlap(x: jax.Array, p: Params, dtype: DTypeLike = F32) -
         "ijc,cabo->iajbo",
         x.astype(dtype),
         kernel.astype(dtype),
-        precision=_precision(dtype),
+        precision=matmul_precision(dtype),
         preferred_element_type=F32,
     )
     return y.reshape(h * s, w * s, kernel.shape[-1]) + p["bias"].astype(F32)
