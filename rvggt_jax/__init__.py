@@ -2,15 +2,17 @@
 
 from rvggt_jax.checkpoint import load
 from rvggt_jax.config import ModelConfig, StreamOptions
+from rvggt_jax.driver import stream_chunks
 from rvggt_jax.params import init_params
 from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import CapacityError, step, stream, stream_batch
+from rvggt_jax.stream import CapacityError, FrameOutputs, step, stream, stream_batch
 
 __version__ = "0.1.0"
 
 __all__ = [
     "CapacityError",
+    "FrameOutputs",
     "ModelConfig",
     "camera_to_world",
     "extrinsics",
@@ -23,4 +25,5 @@ __all__ = [
     "step",
     "stream",
     "stream_batch",
+    "stream_chunks",
 ]
