@@ -4,7 +4,8 @@ only functions that write it.
 Its shapes depend only on the model config, the image size and the slot capacity C
 chosen when it is made, never on how many frames have been streamed. Every per-slot
 write (K/V rows, camera cache, frame number, descriptor, pose record, tombstones)
-happens in `write_frame`; `make_room` is the bounded mode's eviction.
+happens in `write_frame`; `make_room` is the bounded mode's eviction and `unless_padding`
+undoes a padding frame.
 """
 
 import flax.struct
@@ -205,4 +206,17 @@ def write_frame(
         cam_v=_write_slot(state.cam_v, slot, jnp.transpose(record.cam_v, (0, 2, 1, 3)), axis=2),  # [Lc, Hc, 4, Dc]
         num_frames=total,
         overflowed=state.overflowed | (slot >= state.capacity),
+    )
+
+
+def unless_padding(is_frame: jax.Array | bool, new: StreamState, before: StreamState) -> StreamState:
+    """`new`, or for a padding frame (is_frame False) the state `before` it: a padding
+    frame wrote no slot (its slot index was C), so only the small per-stream fields are
+    put back; the K/V and camera buffers are left out, as selecting them would copy them."""
+    small = ("frame_ids", "key_desc", "num_frames", "overflowed", "tombstoned", "memory")
+    return new.replace(
+        **{
+            name: jax.tree.map(lambda a, b: jnp.where(is_frame, a, b), getattr(new, name), getattr(before, name))
+            for name in small
+        }
     )

@@ -29,7 +29,16 @@ from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.nn.history_attention import resolve_backend
 from rvggt_jax.params import Params
 from rvggt_jax.retrieval import relevance, select_history
-from rvggt_jax.state import FREE, FrameRecord, StreamState, init_state, make_room, next_slot, write_frame
+from rvggt_jax.state import (
+    FREE,
+    FrameRecord,
+    StreamState,
+    init_state,
+    make_room,
+    next_slot,
+    unless_padding,
+    write_frame,
+)
 
 
 @flax.struct.dataclass
@@ -115,17 +124,7 @@ def step(
     record = FrameRecord(
         k_rows=agg.k_rows, v_rows=agg.v_rows, key_desc=first.key_desc, cam_k=cam_k, cam_v=cam_v, pose_enc=pose_enc
     )
-    new_state = write_frame(state, slot, record, options.spatial, anchor)
-    # A padding frame wrote no slot; its small per-stream fields are put back as they
-    # were (the large buffers are left out: selecting them would copy them).
-    new_state = new_state.replace(
-        **{
-            name: jax.tree.map(
-                lambda new, old: jnp.where(is_frame, new, old), getattr(new_state, name), getattr(before, name)
-            )
-            for name in ("frame_ids", "key_desc", "num_frames", "overflowed", "tombstoned", "memory")
-        }
-    )
+    new_state = unless_padding(is_frame, write_frame(state, slot, record, options.spatial, anchor), before)
     outputs = FrameOutputs(
         pose_enc=pose_enc,
         depth=depth,
