@@ -28,7 +28,9 @@ def _device_mib() -> float:
     return used / 2**20 if used is not None else float("nan")
 
 
-def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
+def run_setting(
+    name: str, cfg, params: dict, options, capacity: int, total: int, chunk: int, h: int, w: int
+) -> list[dict]:
     import itertools
 
     from rvggt_jax.driver import stream_chunks
@@ -56,7 +58,7 @@ def run_setting(name, cfg, params, options, capacity, total, chunk, h, w):
     return rows
 
 
-def plot(results, path):
+def plot(results: dict, path: Path) -> None:
     import cv2
 
     img = np.full((420, 640, 3), 255, np.uint8)
@@ -83,7 +85,7 @@ def plot(results, path):
     atomic_write(path, cv2.imencode(".png", img)[1].tobytes())
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=10000)
     ap.add_argument("--capacity", type=int, default=32)

@@ -34,7 +34,7 @@ from rvggt_jax.resources import host_rss_mib, peak_host_rss_mib
 REPO = Path(__file__).resolve().parents[1]
 
 
-def estimate_flops(cfg, h, w, history_frames):
+def estimate_flops(cfg, h: int, w: int, history_frames: int) -> float:
     """Multiply-add FLOPs (x2) of one streamed frame: matmuls and attention, heads excluded
     except the camera trunk (the DPT convs are added at the end)."""
     p = cfg.tokens_per_frame(h, w)
@@ -51,7 +51,19 @@ def estimate_flops(cfg, h, w, history_frames):
     return float(f)
 
 
-def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype, bounded=False, attention="auto"):
+def run_ours(
+    cfg,
+    params: dict,
+    frames: np.ndarray,
+    policy: str,
+    top_k: int,
+    anchor: int,
+    chunk: int,
+    capacity: int,
+    dtype: str,
+    bounded: bool = False,
+    attention: str = "auto",
+) -> tuple[list, dict, int | None]:
     """Per-chunk latency [(frames done, seconds per frame)], the outputs and the device peak."""
     import jax
 
@@ -84,12 +96,21 @@ def run_ours(cfg, params, frames, policy, top_k, anchor, chunk, capacity, dtype,
     return per_chunk, merged, dev.get("peak_bytes_in_use")
 
 
-def latency_at(per_chunk, t):
+def latency_at(per_chunk: list[tuple[int, float]], t: int) -> float:
     window = [s for end, s in per_chunk[1:] if 0.9 * t < end <= t] or [s for end, s in per_chunk[1:] if end <= t][-1:]
     return float(np.median(window)) if window else float("nan")
 
 
-def run_official(args, cfg_path, weights, frames, policy, top_k, anchor, workdir):
+def run_official(
+    args: argparse.Namespace,
+    cfg_path: Path,
+    weights: Path,
+    frames: np.ndarray,
+    policy: str,
+    top_k: int,
+    anchor: int,
+    workdir: str,
+) -> dict:
     fpath = Path(workdir) / f"frames_{policy}.npz"
     np.savez(fpath, frames=frames.transpose(0, 3, 1, 2))
     out = Path(workdir) / f"official_{policy}.npz"
@@ -118,7 +139,7 @@ def run_official(args, cfg_path, weights, frames, policy, top_k, anchor, workdir
     return dict(np.load(out))
 
 
-def plot(results, path):
+def plot(results: dict, path: Path) -> None:
     import cv2
 
     img = np.full((420, 640, 3), 255, np.uint8)
@@ -165,7 +186,7 @@ def plot(results, path):
     cv2.imwrite(str(path), img)
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="tiny")
     ap.add_argument("--size", default=None, help="HxW (default per config)")

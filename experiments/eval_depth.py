@@ -19,7 +19,7 @@ from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_si
 MAX_DEPTH = {"bonn": 70.0, "sintel-depth": 70.0, "kitti": 80.0}
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = parser(
         __doc__.splitlines()[0],
         ("bonn", "kitti", "sintel-depth"),
@@ -39,7 +39,7 @@ def main(argv=None):
     loader = datasets.DATASETS[args.dataset][1]
     clip = 70.0 if args.dataset == "sintel-depth" else None
 
-    def evaluate(out, truth):
+    def evaluate(out: dict, truth: list[dict]) -> tuple[dict, str] | None:
         gt = np.stack([t["depth"] for t in truth])
         pred = np.stack(
             [cv2.resize(d[..., 0], (gt.shape[2], gt.shape[1]), interpolation=cv2.INTER_CUBIC) for d in out["depth"]]

@@ -16,7 +16,7 @@ from rvggt_jax.arguments import parse_size
 from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = parser(
         __doc__.splitlines()[0],
         ("tum", "sintel-pose"),
@@ -36,7 +36,7 @@ def main(argv=None):
     loader = datasets.DATASETS[args.dataset][1]
     keys = ("ate", "rpe_trans", "rpe_rot")
 
-    def evaluate(out, truth):
+    def evaluate(out: dict, truth: list[dict]) -> tuple[dict, str] | None:
         try:
             m = pose_metrics(out["pose_enc"], np.stack([t["c2w"] for t in truth]), reading=args.reading)
         except (ValueError, np.linalg.LinAlgError):  # degenerate trajectories: the official run skips them too

@@ -18,7 +18,7 @@ from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_si
 KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc2", "nc1_med", "nc2_med", "nc", "nc_med")
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = parser(__doc__.splitlines()[0], ("7scenes", "nrgbd"), [200], "392x518", "model input HxW (official: 392x518)")
     with_old_size_flag(ap, "--resolution", lambda wxh: "x".join(reversed(wxh.lower().split("x"))))
     args = ap.parse_args(argv)
@@ -29,7 +29,7 @@ def main(argv=None):
     res = (width, height)  # the loaders take (W, H), as the official code
     loader = datasets.DATASETS[args.dataset][1]
 
-    def evaluate(out, truth):
+    def evaluate(out: dict, truth: list[dict]) -> tuple[dict, str] | None:
         m = reconstruction_metrics(
             np.stack([t["c2w"] for t in truth]),
             np.stack([t["pts3d"] for t in truth]),

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="full", help="a preset (full, mid, tiny, small) or a JSON path")
     ap.add_argument("--size", default="392x518")

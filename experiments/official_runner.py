@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-def import_official(checkout: Path):
+def import_official(checkout: Path) -> types.ModuleType:
     """Puts the checkout's `src/` on the path. The network imports two hub-only names
     (`huggingface_hub.PyTorchModelHubMixin`, `transformers.file_utils.ModelOutput`) that
     inference never uses; when those packages are absent, empty stand-ins are used."""
@@ -40,7 +40,7 @@ def import_official(checkout: Path):
     sys.path.insert(0, str(src))
 
 
-def build_model(cfg: dict):
+def build_model(cfg: dict):  # -> the official torch StreamVGGT module (torch is not imported here)
     """The official modules at our config (no track head)."""
     import torch.nn as nn
     from streamvggt.heads.camera_head import CameraHead
@@ -92,7 +92,7 @@ def build_model(cfg: dict):
     return model.eval()
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("mode", choices=("init", "run"))
     ap.add_argument("--checkout", required=True)
