@@ -1,0 +1,66 @@
+"""Temporary memory of one compiled stream step, read from XLA's memory analysis (no run).
+
+  python -m experiments.step_memory --config full --size 392x518 --capacity 64 --attention xla blocked
+
+Compiles `step` for abstract inputs of the given config (nothing is allocated: params and
+state are `jax.ShapeDtypeStruct`s) and prints, per attention backend, the bytes XLA plans
+for temporaries, arguments and outputs, next to the size of one materialised history-logit
+buffer [H, P, N * P] in float32.
+"""
+
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="full", help="a preset or a JSON path")
+    ap.add_argument("--size", default="392x518", help="frame HxW")
+    ap.add_argument("--capacity", type=int, default=64)
+    ap.add_argument("--top-k", type=int, default=47)
+    ap.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
+    ap.add_argument("--attention", nargs="+", default=["xla", "blocked"])
+    args = ap.parse_args(argv)
+    import rvggt_jax
+    from rvggt_jax.arguments import exact_size
+    from rvggt_jax.presets import resolve_config
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.state import init_state
+
+    cfg = resolve_config(args.config)
+    h, w = exact_size(args.size)
+    params = jax.eval_shape(lambda k: rvggt_jax.init_params(cfg, k), jax.random.PRNGKey(0))
+    state = jax.eval_shape(lambda: init_state(cfg, (h, w), args.capacity, jnp.dtype(args.dtype)))
+    image = jax.ShapeDtypeStruct((h, w, 3), jnp.float32)
+    p = cfg.tokens_per_frame(h, w)
+    n = min(args.top_k + 1, args.capacity)
+    logits = cfg.num_heads * p * n * p * 4
+    rows = []
+    for backend in args.attention:
+        options = rvggt_jax.StreamOptions(
+            dtype=args.dtype, retrieval=RetrievalConfig(top_k=args.top_k), bounded=True, attention=backend
+        )
+        fn = jax.jit(lambda pr, s, x, o=options: rvggt_jax.step(pr, s, x, cfg=cfg, options=o))
+        mem = fn.lower(params, state, image).compile().memory_analysis()
+        row = {
+            "attention": backend,
+            "temp_bytes": mem.temp_size_in_bytes,
+            "argument_bytes": mem.argument_size_in_bytes,
+            "output_bytes": mem.output_size_in_bytes,
+            "one_history_logit_buffer_bytes": logits,
+            "device": str(jax.devices()[0]),
+            "config": args.config,
+            "image_hw": [h, w],
+            "capacity": args.capacity,
+            "history_frames": n,
+            "dtype": args.dtype,
+        }
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+
+
+if __name__ == "__main__":
+    main()
