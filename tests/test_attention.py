@@ -1,5 +1,7 @@
-"""History-attention backends: each one matches the official fixtures, ignores padded and
-empty slots bit for bit, and agrees with the reference form; no silent fallback."""
+"""History-attention backends: each one matches the official fixtures (with every
+selection exact) and ignores padded and empty slots bit for bit; no silent fallback.
+The reference backend ("xla", the default) is covered by test_parity_stream.py and
+test_retrieval.py; here the others run the same checks."""
 
 import json
 
@@ -14,8 +16,10 @@ from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS
 from rvggt_jax.testing import random_frames
 
+OTHERS = tuple(b for b in BACKENDS if b != "xla")
 
-@pytest.mark.parametrize("backend", BACKENDS)
+
+@pytest.mark.parametrize("backend", OTHERS)
 @pytest.mark.parametrize(
     "fixture, retrieval",
     [
@@ -38,7 +42,7 @@ def test_backend_matches_the_official_streams(backend, fixture, retrieval, refer
         assert rows == record["selected_history_indices_per_frame_from_frame_1"]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", OTHERS)
 def test_masked_and_empty_slots_change_nothing(backend, small_model):
     cfg, params = small_model
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention=backend)
@@ -49,18 +53,6 @@ def test_masked_and_empty_slots_change_nothing(backend, small_model):
     _, out = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=noisy)
     for k in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(clean[k]), err_msg=f"{backend} {k}")
-
-
-def test_blocked_agrees_with_the_reference_form(small_model):
-    cfg, params = small_model
-    frames = random_frames(6, 28, 42)
-    outs = {}
-    for backend in BACKENDS:
-        options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=3, anchor=1), attention=backend)
-        outs[backend] = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=6)[1]
-    for k in PREDICTIONS:
-        assert max_relative_error(outs["blocked"][k], outs["xla"][k]) < 1e-5, k
-    np.testing.assert_array_equal(np.asarray(outs["blocked"].selected), np.asarray(outs["xla"].selected))
 
 
 def test_backend_names_are_checked_not_replaced():

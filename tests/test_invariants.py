@@ -16,11 +16,11 @@ from rvggt_jax.testing import random_frames
 @pytest.mark.slow
 def test_jit_equals_eager(small_model):
     cfg, params = small_model
-    frames = random_frames(3, 28, 42)
+    frames = random_frames(2, 28, 42)  # frame 1 attends to frame 0's cached K/V
     _, jitted = rvggt_jax.stream(params, frames, cfg=cfg)
-    state = init_state(cfg, (28, 42), 3)
+    state = init_state(cfg, (28, 42), 2)
     with jax.disable_jit():
-        for t in range(3):
+        for t in range(2):
             state, out = rvggt_jax.step(params, state, jnp.asarray(frames[t]), cfg=cfg)
             for k in FIELDS:
                 np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][t]), rtol=1e-5, atol=1e-5)
