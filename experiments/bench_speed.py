@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rvggt_jax.config import ATTENTION
 from rvggt_jax.resources import host_rss_mib, peak_host_rss_mib
 
 REPO = Path(__file__).resolve().parents[1]
@@ -200,7 +201,7 @@ def main(argv: list[str] | None = None) -> None:
         "--bounded-capacity", type=int, default=64, help="also run with this many slots in bounded mode (0 = skip)"
     )
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-    ap.add_argument("--attention", default="auto", choices=("auto", "xla", "blocked"), help="history attention backend")
+    ap.add_argument("--attention", default="auto", choices=ATTENTION, help="history attention backend")
     ap.add_argument("--official", default=None, help="path of a RetrieveVGGT checkout (optional)")
     ap.add_argument("--official-python", default=sys.executable, help="a Python with torch for the official code")
     ap.add_argument("--official-length", type=int, default=200)

@@ -4,10 +4,13 @@
   python -m experiments.gpu_checks --config tiny --frames 20 --out /tmp/g   # plumbing check on a CPU
 
 Full-size StreamVGGT with random weights (no checkpoint needed) at 518x392:
-1. speed: `--frames` frames of RetrieveVGGT (segment, budget 48) in bf16 through the jitted
-   scan, bounded memory of `--capacity` slots; steady-state ms/frame (median over chunks,
-   first chunk = compile apart), achieved TFLOP/s against the per-frame FLOP estimate;
-2. memory: device peak bytes and state bytes;
+1. speed, per history-attention backend the platform runs (`--attention`, default every
+   one: xla, blocked, cudnn, dpa): `--frames` frames of RetrieveVGGT (segment, budget 48)
+   in bf16 through the chunk driver, bounded memory of `--capacity` slots; steady-state
+   ms/frame (median over chunks, first chunk = compile apart), achieved TFLOP/s against
+   the per-frame FLOP estimate, and which backend won; a backend that fails is reported
+   with its error, never replaced by another;
+2. memory: device peak bytes (cumulative over the backends, in run order) and state bytes;
 3. the reconstruction harness on the synthetic scene (3 frames), proving it runs there.
 Prints one JSON summary and writes it to OUT/summary.json.
 """
@@ -18,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rvggt_jax.nn.history_attention import BACKENDS, resolve_backend
+
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -27,6 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--capacity", type=int, default=64)
     ap.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
+    ap.add_argument("--attention", nargs="+", default=list(BACKENDS), help="backends to time, in this order")
     ap.add_argument("--out", default="runs/gpu_checks")
     args = ap.parse_args(argv)
     import jax
@@ -44,40 +50,57 @@ def main(argv: list[str] | None = None) -> None:
     cfg = resolve_config(args.config)
     h, w = exact_size(args.size)
     params = jax.jit(lambda k: rvggt_jax.init_params(cfg, k))(jax.random.PRNGKey(0))
-    options = rvggt_jax.StreamOptions(
-        dtype=args.dtype, retrieval=RetrievalConfig(policy="segment", top_k=47, anchor=1), bounded=True
-    )
     frames = np.random.default_rng(0).uniform(0, 1, (args.chunk, h, w, 3)).astype(np.float32)
     video = [frames[i % args.chunk] for i in range(max(2, args.frames // args.chunk) * args.chunk)]
-    per_chunk, state = [], None
-    for r in stream_chunks(
-        params,
-        video,
-        cfg=cfg,
-        options=options,
-        capacity=args.capacity,
-        chunk=args.chunk,
-        keep=("depth",),
-        overlap=False,
-    ):
-        per_chunk.append(r.seconds / len(r))
-        state = r.state
-    steady = float(np.median(per_chunk[1:]))
     flops = estimate_flops(cfg, h, w, 48)
-    _, peak = device_memory()
+    runs, state = {}, None
+    for backend in args.attention:
+        options = rvggt_jax.StreamOptions(
+            dtype=args.dtype,
+            retrieval=RetrievalConfig(policy="segment", top_k=47, anchor=1),
+            bounded=True,
+            attention=backend,
+        )
+        try:
+            resolve_backend(backend, dtype=args.dtype)
+            per_chunk = []
+            for r in stream_chunks(
+                params,
+                video,
+                cfg=cfg,
+                options=options,
+                capacity=args.capacity,
+                chunk=args.chunk,
+                keep=("depth",),
+                overlap=False,
+            ):
+                per_chunk.append(r.seconds / len(r))
+                state = r.state
+        except Exception as e:  # noqa: BLE001 - reported per backend, the others still run
+            runs[backend] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+            print(backend, runs[backend], flush=True)
+            continue
+        steady = float(np.median(per_chunk[1:]))
+        _, peak = device_memory()
+        runs[backend] = {
+            "ms_per_frame": 1e3 * steady,
+            "first_chunk_s_incl_compile": per_chunk[0] * args.chunk,
+            "achieved_tflop_s": flops / steady / 1e12,
+            "device_peak_gib_so_far": peak / 2**30 if peak is not None else None,
+        }
+        print(backend, json.dumps(runs[backend]), flush=True)
+    timed = {b: r["ms_per_frame"] for b, r in runs.items() if "ms_per_frame" in r}
     summary = {
         "device": str(jax.devices()[0]),
         "config": args.config,
         "image_hw": [h, w],
         "dtype": args.dtype,
-        "frames": len(per_chunk) * args.chunk,
+        "frames": len(video),
         "capacity": args.capacity,
-        "ms_per_frame": 1e3 * steady,
-        "first_chunk_s_incl_compile": per_chunk[0] * args.chunk,
         "tflop_per_frame_estimate": flops / 1e12,
-        "achieved_tflop_s": flops / steady / 1e12,
-        "device_peak_gib": peak / 2**30 if peak is not None else None,
-        "state_mib": state.nbytes / 2**20,
+        "backends": runs,
+        "fastest": min(timed, key=timed.get) if timed else None,
+        "state_mib": state.nbytes / 2**20 if state is not None else None,
     }
     print(json.dumps(summary, indent=1), flush=True)
     from experiments import eval_recon

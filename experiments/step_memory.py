@@ -5,7 +5,9 @@
 Compiles `step` for abstract inputs of the given config (nothing is allocated: params and
 state are `jax.ShapeDtypeStruct`s) and prints, per attention backend, the bytes XLA plans
 for temporaries, arguments and outputs, next to the size of one materialised history-logit
-buffer [H, P, N * P] in float32.
+buffer [H, P, N * P] in float32, and the program's arrays shaped like such logits (a
+frame's P tokens by at least half the history's keys). The state is donated, as the
+chunk driver does, so its buffers are reused for the new state (aliased bytes).
 """
 
 import argparse
@@ -22,11 +24,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--capacity", type=int, default=64)
     ap.add_argument("--top-k", type=int, default=47)
     ap.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
-    ap.add_argument("--attention", nargs="+", default=["xla", "blocked"])
+    ap.add_argument("--attention", nargs="+", default=["xla", "blocked", "dpa"])
     args = ap.parse_args(argv)
     import rvggt_jax
     from rvggt_jax.arguments import exact_size
     from rvggt_jax.presets import resolve_config
+    from rvggt_jax.resources import buffers_spanning
     from rvggt_jax.retrieval import RetrievalConfig
     from rvggt_jax.state import init_state
 
@@ -43,13 +46,17 @@ def main(argv: list[str] | None = None) -> None:
         options = rvggt_jax.StreamOptions(
             dtype=args.dtype, retrieval=RetrievalConfig(top_k=args.top_k), bounded=True, attention=backend
         )
-        fn = jax.jit(lambda pr, s, x, o=options: rvggt_jax.step(pr, s, x, cfg=cfg, options=o))
-        mem = fn.lower(params, state, image).compile().memory_analysis()
+        fn = jax.jit(lambda pr, s, x, o=options: rvggt_jax.step(pr, s, x, cfg=cfg, options=o), donate_argnums=1)
+        compiled = fn.lower(params, state, image).compile()
+        mem = compiled.memory_analysis()
+        logit_like = buffers_spanning(compiled.as_text(), p, n * p // 2)
         row = {
             "attention": backend,
             "temp_bytes": mem.temp_size_in_bytes,
             "argument_bytes": mem.argument_size_in_bytes,
             "output_bytes": mem.output_size_in_bytes,
+            "aliased_bytes": mem.alias_size_in_bytes,
+            "logit_shaped_arrays": logit_like,
             "one_history_logit_buffer_bytes": logits,
             "device": str(jax.devices()[0]),
             "config": args.config,

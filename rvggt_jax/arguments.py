@@ -125,8 +125,8 @@ def add_stream_arguments(
         "--attention",
         choices=ATTENTION,
         default="auto",
-        help="history attention: xla (materialised logits), blocked (online softmax, one history frame at a time); "
-        "auto = the measured best for the platform",
+        help="history attention: xla (materialised logits), blocked (online softmax over blocks of frames), "
+        "cudnn (fused, NVIDIA GPU, bfloat16), dpa (the cudnn call on XLA); auto = the measured best for the platform",
     )
 
 

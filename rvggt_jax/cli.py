@@ -1,7 +1,7 @@
 """The `rvggt` command: reconstruct, convert, demo."""
 
 import argparse
-import shutil
+import math
 import sys
 from pathlib import Path
 
@@ -37,6 +37,11 @@ def _add_output_options(p):
         "0 = no cap, host memory then grows with the video)",
     )
     g.add_argument("--no-depth", action="store_true", help="do not write depth/")
+    g.add_argument(
+        "--no-colmap-images",
+        action="store_true",
+        help="do not write the input frames into colmap/images/ (the COLMAP model then names images it lacks)",
+    )
     g.add_argument("--save-state", default=None, help="write the stream state here at the end")
     g.add_argument("--resume", default=None, help="continue from a state saved with --save-state")
 
@@ -51,6 +56,8 @@ def _options(args):
         raise UserError(f"--conf is a percentile in [0, 100), got {args.conf}")
     if args.max_points < 0:
         raise UserError(f"--max-points must be >= 0, got {args.max_points}")
+    if not (math.isfinite(args.voxel) and args.voxel >= 0):
+        raise UserError(f"--voxel must be a size >= 0 (0 = off), got {args.voxel}")
     given = args.capacity
     if given is None and not args.resume:
         args.capacity = 128  # the default of a new stream (a resumed one keeps its state's)
@@ -62,19 +69,88 @@ def _options(args):
         args.capacity = given
 
 
-def _prepare_out(out: Path, overwrite: bool):
+# What a run writes inside the folders it owns (made by it): removable by --overwrite
+# even when the run was killed before its final run.json listed every file.
+OWN_PATTERNS = {"depth": ("[0-9]*.png", "[0-9]*_conf.npy"), "colmap": ("*.txt", "images/*.png")}
+
+
+def _written_by_rvggt(out: Path) -> tuple[list[Path], set[str]]:
+    """(the files an earlier run wrote, the top-level names it owns), from its run.json:
+    `written` (the finished run's list) plus, in the folders it recorded making (`owned`,
+    written at its start), the files named as a run names them. ([], {}) if the folder
+    holds no run.json of ours."""
+    import json
+
+    try:
+        record = json.loads((out / "run.json").read_text())
+        written, owned = record.get("written", []), record.get("owned", [])
+        if not all(isinstance(w, str) for w in [*written, *owned]):
+            return [], set()
+    except (OSError, ValueError, AttributeError):
+        return [], set()
+    files = [out / w for w in written]
+    for folder in owned:
+        for pattern in OWN_PATTERNS.get(folder, ()):
+            files += (out / folder).glob(pattern)
+    files.append(out / "run.json")
+    return files, {Path(w).parts[0] for w in written} | set(owned) | {"run.json"}
+
+
+def _prepare_out(out: Path, overwrite: bool, input_path: str | None = None):
+    """Checks `--out` before any compute: a folder (made if missing) that can be written,
+    not the input nor one of its parents; with --overwrite only the files a previous
+    rvggt run recorded in its run.json are removed, and a name we would write that is
+    not ours is refused (never a user's file deleted or mixed with ours)."""
     from rvggt_jax.app import UserError
 
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
+    if input_path is not None and Path(input_path).exists():
+        src, dst = Path(input_path).resolve(), out.resolve()
+        if dst == src or dst in src.parents or (src.is_dir() and src in dst.parents):
+            raise UserError(f"--out {out} must be outside the input {input_path}")
     if out.is_dir() and any(out.iterdir()):
         if not overwrite:
             raise UserError(f"output folder {out} exists and is not empty (pass --overwrite)")
-        for name in KNOWN_OUTPUTS:
-            (out / name).unlink(missing_ok=True)
-        for name in KNOWN_FOLDERS:
-            shutil.rmtree(out / name, ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
+        ours, owned = _written_by_rvggt(out)
+        for path in ours:
+            target = path.resolve()
+            if out.resolve() in target.parents and target.is_file():
+                target.unlink()
+        for name in ("colmap/images", *KNOWN_FOLDERS):  # our folders, now empty of our files
+            folder = out / name
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        clash = [n for n in (*KNOWN_OUTPUTS, *KNOWN_FOLDERS) if (out / n).exists() and n not in owned]
+        if clash:
+            raise UserError(
+                f"--out {out} holds {', '.join(clash)} that no earlier rvggt run recorded writing; "
+                "move it or choose another --out"
+            )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".rvggt-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"cannot write to --out {out}: {e.strerror or e}") from None
+
+
+def _check_state_path(path: str | None):
+    """--save-state must name a file in an existing, writable folder (checked before the compute)."""
+    import os
+
+    from rvggt_jax.app import UserError
+
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise UserError(f"--save-state {path} is a folder; give a file name")
+    if not target.parent.is_dir():
+        raise UserError(f"--save-state {path}: folder {target.parent} does not exist")
+    if not os.access(target.parent, os.W_OK):
+        raise UserError(f"--save-state {path}: folder {target.parent} is not writable")
 
 
 def _settings(args):
@@ -86,25 +162,33 @@ def _settings(args):
         voxel=args.voxel,
         depth_maps=not args.no_depth,
         max_points=args.max_points,
+        colmap_images=not getattr(args, "no_colmap_images", False),
     )
 
 
 def _load_weights(path, config_path):
     import rvggt_jax
     from rvggt_jax.app import UserError
+    from rvggt_jax.config import config_from_file
     from weights_convert.convert import ConversionError
     from weights_convert.torch_pickle import UnsafeCheckpointError
 
     try:
-        cfg = rvggt_jax.ModelConfig.from_json(config_path) if config_path else None
+        cfg = config_from_file(config_path) if config_path else None
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if not Path(path).is_file():
+        raise UserError(f"weights file {path} does not exist" + (" (it is a folder)" if Path(path).is_dir() else ""))
+    try:
         return rvggt_jax.load(path, cfg)
-    except FileNotFoundError:
-        raise UserError(f"weights file {path} does not exist") from None
     except (ConversionError, UnsafeCheckpointError) as e:
         first = str(e).splitlines()
-        raise UserError(f"{path}: " + first[0] + (f" (first: {first[1].strip()})" if len(first) > 1 else "")) from None
-    except (ValueError, OSError) as e:
-        raise UserError(f"cannot load weights {path}: {e}") from None
+        message = first[0] if first else type(e).__name__
+        message = message if message.startswith(str(path)) else f"{path}: {message}"
+        raise UserError(message + (f" (first: {first[1].strip()})" if len(first) > 1 else "")) from None
+    except Exception as e:  # noqa: BLE001 - any failure to parse a weights file is the file's problem
+        detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise UserError(f"cannot load weights {path}: {detail}") from None
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
@@ -122,8 +206,11 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         )
     source = FrameSource(args.input, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width)
     out = Path(args.out)
-    _prepare_out(out, args.overwrite)
+    _check_state_path(args.save_state)
+    if args.resume and not Path(args.resume).is_file():
+        raise UserError(f"--resume {args.resume} does not exist")
     cfg, params = _load_weights(args.weights, args.config)
+    _prepare_out(out, args.overwrite, args.input)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
     record = reconstruct(
@@ -182,10 +269,39 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    import time
+
+    from rvggt_jax.app import UserError
+
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        raise UserError("rvggt view needs viser: pip install 'rvggt-jax[view]'") from None
+    from rvggt_jax.app.viewer import serve
+
+    if args.max_points < 1:
+        raise UserError(f"--max-points must be >= 1, got {args.max_points}")
+    if not Path(args.out_dir).is_dir():
+        raise UserError(f"{args.out_dir} is not a folder")
+    scene = serve(Path(args.out_dir), args.host, args.port, args.max_points)
+    print(f"viewer: {scene.url}  ({len(scene.frames)} frames; Ctrl-C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        scene.close()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    import rvggt_jax
     from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
+    ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")
     r.add_argument("input", help="video file (anything OpenCV opens), image folder, or glob pattern")
@@ -193,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--config", default=None, help="model config JSON (only for non-standard checkpoints)")
     r.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     r.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
-    r.add_argument("--max-frames", type=int, default=None)
+    r.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames")
     add_size_argument(
         r,
         "518",
@@ -210,25 +326,50 @@ def main(argv: list[str] | None = None) -> int:
     _add_output_options(r)
     r.set_defaults(run=cmd_reconstruct)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")
-    d.add_argument("--out", default="demo_out")
-    d.add_argument("--overwrite", action="store_true")
-    d.add_argument("--frames", type=int, default=12)
+    d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    d.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo there")
+    d.add_argument("--frames", type=int, default=12, help="length of the synthetic sequence (default 12)")
     d.set_defaults(run=cmd_demo, chunk=4, conf=50.0, voxel=0.0, no_depth=False, max_points=5_000_000)
-    c = sub.add_parser("convert", help="convert the official checkpoint (same as python -m weights_convert)")
-    c.add_argument("rest", nargs=argparse.REMAINDER)
-    c.set_defaults(run=None)
-    args = ap.parse_args(argv)
-    if args.command == "convert":
-        from weights_convert.__main__ import main as convert_main
+    v = sub.add_parser("view", help="open an output folder of rvggt reconstruct in a web viewer (viser)")
+    v.add_argument("out_dir", help="a folder written by rvggt reconstruct or rvggt demo")
+    v.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1; 0.0.0.0 for all)")
+    v.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if taken)")
+    v.add_argument(
+        "--max-points",
+        type=int,
+        default=1_000_000,
+        help="points drawn at most (default 1,000,000: viser slows past that)",
+    )
+    v.set_defaults(run=cmd_view)
+    from weights_convert.__main__ import DESCRIPTION, add_arguments
+    from weights_convert.__main__ import main as convert_main
 
-        return convert_main(args.rest)
+    c = sub.add_parser(
+        "convert", help="convert the official checkpoint (same as python -m weights_convert)", description=DESCRIPTION
+    )
+    add_arguments(c)
+    c.set_defaults(run=lambda a: convert_main(args=a))
+    args = ap.parse_args(argv)
     from rvggt_jax.app import UserError
+    from rvggt_jax.stream import CapacityError
 
     try:
         return args.run(args)
-    except UserError as e:
+    except (UserError, CapacityError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\naborted (every file written is complete; see run.json if one was written)", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - device memory: one line, not a traceback
+        if "RESOURCE_EXHAUSTED" in str(e) or isinstance(e, MemoryError):
+            print(
+                "error: out of memory on the device or host; use a smaller --capacity or --size "
+                "(the stream memory estimate is printed at the start)",
+                file=sys.stderr,
+            )
+            return 2
+        raise
 
 
 if __name__ == "__main__":

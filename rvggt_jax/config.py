@@ -123,14 +123,19 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")
         kw = dict(d)
-        for key in ("dpt_out_channels", "dpt_layers"):
-            if key in kw:
-                kw[key] = tuple(int(v) for v in kw[key])
+        is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)  # noqa: E731
+        for key, value in kw.items():
+            if key in ("dpt_out_channels", "dpt_layers"):
+                if not (isinstance(value, list | tuple) and all(is_int(v) for v in value)):
+                    raise ValueError(f"config key {key} must be a list of 4 integers, got {value!r}")
+                kw[key] = tuple(value)
+            elif not is_int(value) or value <= 0 and key != "num_register_tokens" or value < 0:
+                raise ValueError(f"config key {key} must be a positive integer, got {value!r}")
         return cls(**kw)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "ModelConfig":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return config_from_file(path)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -141,7 +146,7 @@ class ModelConfig:
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
-Attention = Literal["auto", "xla", "blocked"]
+Attention = Literal["auto", "xla", "blocked", "cudnn", "dpa"]
 ATTENTION: tuple[str, ...] = get_args(Attention)
 
 
@@ -162,8 +167,9 @@ class StreamOptions:
         non-anchor frame of the most populated region) instead of failing: streams of
         any length in constant memory.
       attention: the global blocks' history attention (`rvggt_jax.nn.history_attention`):
-        "xla" (reference, materialised logits), "blocked" (online softmax, one history
-        frame at a time) or "auto" (the measured best for the platform it runs on).
+        "xla" (reference, materialised logits), "blocked" (online softmax over blocks of
+        history frames), "cudnn" (fused kernel, NVIDIA GPU, bfloat16), "dpa" (the cudnn
+        call on XLA) or "auto" (the measured best for the platform it runs on).
     """
 
     dtype: Dtype = "float32"
@@ -177,3 +183,21 @@ class StreamOptions:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
         if self.attention not in ATTENTION:
             raise ValueError(f"attention must be one of {ATTENTION}, got {self.attention!r}")
+
+
+def config_from_file(path: str | Path) -> ModelConfig:
+    """A `ModelConfig` from a JSON file; every problem is a one-line ValueError naming
+    the file (missing, not JSON, not an object, wrong keys or value types)."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"config file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"config file {path} is not readable JSON ({e})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"config file {path} must hold a JSON object, got {type(d).__name__}")
+    try:
+        return ModelConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"config file {path}: {e}") from None

@@ -7,7 +7,10 @@ checks) streams through `stream_chunks`. It
   so a video compiles once;
 - overlaps the device with the host: chunk k+1 is dispatched before chunk k's outputs
   are copied to the host and handed to the caller;
-- checks an unbounded stream's capacity without a device round trip per chunk.
+- checks an unbounded stream's capacity without a device round trip per chunk;
+- donates each chunk's state to the next chunk's call, so a state never lives twice;
+- stops between chunks when asked (`stop`), handing over the chunk in flight, so the
+  last state handed over always covers exactly the frames handed over.
 """
 
 import dataclasses
@@ -31,7 +34,8 @@ class ChunkResult:
     Attributes:
       items: the caller's items of the chunk's real frames, in order.
       outputs: host arrays [n, ...] of the requested `FrameOutputs` fields (padding removed).
-      state: the stream state after the chunk (on the device).
+      state: the stream state after the chunk (on the device). The next chunk's call
+        takes over its buffers, so only the last result's state stays usable.
       first_frame: frame number of items[0] in the stream.
       seconds: wall time from this chunk's dispatch (or the previous chunk's arrival,
         whichever is later) to its outputs' arrival on the host; the first chunk's
@@ -71,6 +75,7 @@ def stream_chunks(
     image_of: Callable[[Any], np.ndarray] = lambda item: item,
     keep: Sequence[str] = FIELDS,
     overlap: bool = True,
+    stop: Callable[[], bool] = lambda: False,
 ) -> Iterator[ChunkResult]:
     """Streams `items` through the model, yielding one `ChunkResult` per chunk.
 
@@ -85,6 +90,9 @@ def stream_chunks(
       keep: the output fields copied to the host.
       overlap: dispatch the next chunk before handing over this one (False: each chunk
         runs alone, for clean per-chunk timings).
+      stop: asked before each new chunk is read; True ends the stream there (the chunk
+        in flight is finished and handed over first).
+    The `state` passed in is consumed (donated to the first chunk's call).
     Raises:
       CapacityError: before dispatching a chunk an unbounded state cannot hold.
     """
@@ -98,7 +106,7 @@ def stream_chunks(
     batches = _batches(items, chunk)
     while True:
         try:  # reading and checking the next chunk; on any failure the chunk in flight is still handed over
-            batch = next(batches, None)
+            batch = None if stop() else next(batches, None)
             if batch is None:
                 break
             images, state, free_known = _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known)
@@ -108,7 +116,7 @@ def stream_chunks(
             raise
         first_frame, next_frame = next_frame, next_frame + len(batch)
         dispatched = time.perf_counter()
-        state, out = stream_padded(params, images, len(batch), cfg=cfg, options=options, state=state)
+        state, out = stream_padded(params, images, len(batch), cfg=cfg, options=options, state=state, donate=True)
         if pending is not None:
             result = _receive(pending, keep, ready_at)
             ready_at = time.perf_counter()
@@ -149,7 +157,7 @@ def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
 def _receive(pending, keep, ready_at) -> ChunkResult:
     batch, out, state, first_frame, dispatched = pending
     host = {name: np.asarray(getattr(out, name))[: len(batch)] for name in keep}
-    jax.block_until_ready(state)
+    jax.block_until_ready([a for a in jax.tree.leaves(state) if not a.is_deleted()])  # donated ones: taken over
     return ChunkResult(
         items=batch,
         outputs=host,

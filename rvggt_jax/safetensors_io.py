@@ -57,12 +57,25 @@ class SafetensorsFile:
                 raise SafetensorsError(f"{path}: not a safetensors file ({e})") from None
         if not isinstance(header, dict):
             raise SafetensorsError(f"{path}: not a safetensors file (header is not a dict)")
-        self.metadata = header.pop("__metadata__", None) or {}
+        metadata = header.pop("__metadata__", None) or {}
+        if not (isinstance(metadata, dict) and all(isinstance(v, str) for v in metadata.values())):
+            raise SafetensorsError(f"{path}: corrupt header (__metadata__ must map names to strings)")
+        self.metadata = metadata
         self._entries = header
         self._data_start = 8 + n
         self._size = size
+        is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)  # noqa: E731
         for name, e in header.items():
-            ok = isinstance(e, dict) and {"dtype", "shape", "data_offsets"} <= set(e)
+            ok = (
+                isinstance(e, dict)
+                and {"dtype", "shape", "data_offsets"} <= set(e)
+                and isinstance(e["dtype"], str)
+                and isinstance(e["shape"], list)
+                and all(is_int(d) and d >= 0 for d in e["shape"])
+                and isinstance(e["data_offsets"], list)
+                and len(e["data_offsets"]) == 2
+                and all(is_int(o) for o in e["data_offsets"])
+            )
             if ok:
                 a, b = e["data_offsets"]
                 ok = 0 <= a <= b and self._data_start + b <= size

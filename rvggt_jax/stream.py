@@ -14,8 +14,6 @@ read top to bottom:
 leaves the device inside it.
 """
 
-import functools
-
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -114,7 +112,7 @@ def step(
     first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=state.num_frames == 0, dtype=dtype)
     scores = relevance(first.query_desc, state.key_desc)  # [C]
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
-    backend = resolve_backend(options.attention)
+    backend = resolve_backend(options.attention, dtype=dtype)
     agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype, backend)
 
     pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))
@@ -137,8 +135,7 @@ def step(
     return new_state, outputs
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "options"))
-def _scan(params, state, frames, cfg, options, is_frame=None):
+def _scan_frames(params, state, frames, cfg, options, is_frame=None):
     """frames [T, H, W, 3]; is_frame bool [T] (None: all real frames)."""
     if is_frame is None:
         is_frame = jnp.ones(frames.shape[:1], bool)
@@ -148,6 +145,13 @@ def _scan(params, state, frames, cfg, options, is_frame=None):
         return step(params, state, image, cfg=cfg, options=options, is_frame=real)
 
     return jax.lax.scan(body, state, (frames, is_frame))
+
+
+_scan = jax.jit(_scan_frames, static_argnames=("cfg", "options"))
+# The same program with the input state's buffers reused for the output state, so a
+# state never lives twice during a call (a full-size state is several GB). The caller
+# must not touch the state it passed in afterwards (the chunk driver owns its states).
+_scan_donating = jax.jit(_scan_frames, static_argnames=("cfg", "options"), donate_argnames=("state",))
 
 
 def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> None:
@@ -190,26 +194,38 @@ def stream(
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be [T, H, W, 3], got {tuple(frames.shape)}")
     t, h, w, _ = frames.shape
-    if state is None:
+    own_state = state is None  # a state made here is donated; a caller's stays usable
+    if own_state:
         state = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
     check_fits(state, t, options)
-    return _scan(params, state, frames, cfg, options, jnp.ones((t,), bool))  # the chunk driver's program too
+    return (_scan_donating if own_state else _scan)(params, state, frames, cfg, options, jnp.ones((t,), bool))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "options"))
-def _scan_batch(params, states, frames, cfg, options):
-    return jax.vmap(lambda s, f: _scan.__wrapped__(params, s, f, cfg, options))(states, frames)
+def _scan_batch_frames(params, states, frames, cfg, options):
+    return jax.vmap(lambda s, f: _scan_frames(params, s, f, cfg, options))(states, frames)
+
+
+_scan_batch = jax.jit(_scan_batch_frames, static_argnames=("cfg", "options"))
+_scan_batch_donating = jax.jit(_scan_batch_frames, static_argnames=("cfg", "options"), donate_argnames=("states",))
 
 
 def stream_padded(
-    params: Params, frames: ArrayLike, num_frames: int, *, cfg: ModelConfig, options: StreamOptions, state: StreamState
+    params: Params,
+    frames: ArrayLike,
+    num_frames: int,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions,
+    state: StreamState,
+    donate: bool = False,
 ) -> tuple[StreamState, FrameOutputs]:
     """`stream` over the first `num_frames` of `frames` [T, H, W, 3]; the rest is padding
     that leaves the state untouched, so chunks of one length T compile once. Outputs
-    have all T rows; rows from num_frames on are meaningless."""
+    have all T rows; rows from num_frames on are meaningless. `donate`: the new state
+    takes over `state`'s buffers (`state` is unusable afterwards)."""
     frames = jnp.asarray(frames, jnp.float32)
     is_frame = jnp.arange(frames.shape[0]) < num_frames
-    return _scan(params, state, frames, cfg, options, is_frame)
+    return (_scan_donating if donate else _scan)(params, state, frames, cfg, options, is_frame)
 
 
 def stream_batch(
@@ -243,15 +259,23 @@ def stream_batch(
     if frames.ndim != 5 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be [B, T, H, W, 3], got {tuple(frames.shape)}")
     b, t, h, w, _ = frames.shape
-    if states is None:
-        one = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
-        states = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), one)
-    check_fits(states, t, options)
     devices = list(devices if devices is not None else jax.devices())
     n = max(d for d in range(1, len(devices) + 1) if b % d == 0)
     mesh = Mesh(np.asarray(devices[:n]), ("batch",))
     batched, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    own_states = states is None
+    if own_states:
+        # Made in place: each device fills only its own streams' states (no B copies
+        # on one device first), and the scan then takes them over (donated).
+        size = capacity if capacity is not None else t
+
+        def make():
+            one = init_state(cfg, (h, w), size, jnp.dtype(options.dtype))
+            return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), one)
+
+        states = jax.jit(make, out_shardings=batched)()
+    check_fits(states, t, options)
     frames = jax.device_put(frames, batched)
     states = jax.device_put(states, batched)
     params = jax.device_put(params, replicated)
-    return _scan_batch(params, states, frames, cfg, options)
+    return (_scan_batch_donating if own_states else _scan_batch)(params, states, frames, cfg, options)

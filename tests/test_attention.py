@@ -1,7 +1,8 @@
 """History-attention backends: each one matches the official fixtures (with every
 selection exact) and ignores padded and empty slots bit for bit; no silent fallback.
-The reference backend ("xla", the default) is covered by test_parity_stream.py and
-test_retrieval.py; here the others run the same checks."""
+The default ("auto" = "blocked" on the CPU) is covered by test_parity_stream.py and
+test_retrieval.py; here the others that run on the CPU run the same checks ("cudnn"
+needs a GPU: its exact call runs here as "dpa")."""
 
 import json
 
@@ -16,7 +17,8 @@ from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS
 from rvggt_jax.testing import random_frames
 
-OTHERS = tuple(b for b in BACKENDS if b != "xla")
+RUN_HERE = tuple(b for b in BACKENDS if b != "cudnn")
+OTHERS = tuple(b for b in RUN_HERE if b != resolve_backend("auto", "cpu"))
 
 
 @pytest.mark.parametrize("backend", OTHERS)
@@ -42,7 +44,7 @@ def test_backend_matches_the_official_streams(backend, fixture, retrieval, refer
         assert rows == record["selected_history_indices_per_frame_from_frame_1"]
 
 
-@pytest.mark.parametrize("backend", OTHERS)
+@pytest.mark.parametrize("backend", RUN_HERE)
 def test_masked_and_empty_slots_change_nothing(backend, small_model):
     cfg, params = small_model
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention=backend)
@@ -57,8 +59,61 @@ def test_masked_and_empty_slots_change_nothing(backend, small_model):
 
 def test_backend_names_are_checked_not_replaced():
     assert resolve_backend("auto", "cpu") in BACKENDS and resolve_backend("auto", "gpu") in BACKENDS
-    assert [resolve_backend(b) for b in BACKENDS] == list(BACKENDS)
+    assert [resolve_backend(b, "cpu") for b in RUN_HERE] == list(RUN_HERE)
+    assert resolve_backend("cudnn", "gpu", "bfloat16") == "cudnn"
+    with pytest.raises(ValueError, match="needs an NVIDIA GPU"):
+        resolve_backend("cudnn", "cpu", "bfloat16")
+    with pytest.raises(ValueError, match="bfloat16 only"):
+        resolve_backend("cudnn", "gpu", "float32")
     with pytest.raises(ValueError, match="attention"):
-        resolve_backend("cudnn")
+        resolve_backend("flash")
     with pytest.raises(ValueError, match="attention"):
         rvggt_jax.StreamOptions(attention="flash")
+
+
+@pytest.mark.parametrize("block", [1, 2, 3, 5])
+def test_blocked_matches_the_reference_for_any_block_size(block):
+    """Several blocks, a partial last one, padded entries pointing at garbage slots."""
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.nn import history_attention as ha
+    from rvggt_jax.nn.block import AttentionInputs
+
+    L, H, Dh, C, P, N = 2, 2, 8, 6, 7, 5
+    rng = np.random.default_rng(block)
+    normal = lambda *shape: jnp.asarray(rng.standard_normal(shape, np.float32))  # noqa: E731
+    q, k, v = normal(P, H, Dh), normal(P, H, Dh), normal(P, H, Dh)
+    qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+    for count in range(N + 1):
+        history = ha.History(
+            k=normal(L, H, Dh, C, P) * 3,
+            v=normal(L, H, C, P, Dh),
+            slots=jnp.asarray([4, 0, 2, 5, 1], jnp.int32),
+            valid=jnp.arange(N) < count,
+        )
+        ref = ha.attend_history(qkv, history, 1, backend="xla")
+        got = jax.jit(lambda h: ha._blocked(qkv, h, 1, jnp.float32, block))(history)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-6, atol=2e-6, err_msg=f"count {count}")
+
+
+@pytest.mark.parametrize("backend", RUN_HERE)
+def test_only_the_reference_materialises_history_logits(backend, small_model, monkeypatch):
+    """Structural (no run): the compiled step of "blocked" holds no [H, P, N * P]-shaped
+    array; the reference does (so the check can fail). "dpa" is XLA's own attention and
+    materialises them too (cuDNN's kernel, which that call stands for here, does not)."""
+    import jax
+
+    from rvggt_jax.nn import history_attention
+    from rvggt_jax.resources import buffers_spanning
+
+    cfg, params = small_model
+    # 4 of these 9-token frames a block, as 1 of the paper's 1041-token frames is.
+    monkeypatch.setattr(history_attention, "BLOCK_KEYS", 4 * cfg.tokens_per_frame(28, 28))
+    state = init_state(cfg, (28, 28), 40)
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=30, anchor=1), attention=backend)
+    fn = jax.jit(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options))
+    text = fn.lower(params, state, random_frames(1, 28, 28)[0]).compile().as_text()
+    tokens = cfg.tokens_per_frame(28, 28)
+    found = buffers_spanning(text, tokens, 31 * tokens // 2)
+    assert bool(found) == (backend in ("xla", "dpa")), (backend, found)

@@ -9,7 +9,7 @@ import rvggt_jax
 from rvggt_jax.driver import stream_all, stream_chunks
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import FIELDS, _scan, stream_padded
+from rvggt_jax.stream import FIELDS, _scan_donating, stream_padded
 from rvggt_jax.testing import random_frames
 
 OPTIONS = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
@@ -20,9 +20,9 @@ def test_chunks_equal_one_scan_and_compile_once(small_model):
     frames = random_frames(11, 28, 28)
     state1, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=OPTIONS, capacity=4)
     list(stream_chunks(params, frames[:4], cfg=cfg, options=OPTIONS, capacity=4, chunk=4))  # compile the chunk
-    compiled = _scan._cache_size()
+    compiled = _scan_donating._cache_size()
     results = list(stream_chunks(params, iter(frames), cfg=cfg, options=OPTIONS, capacity=4, chunk=4))
-    assert _scan._cache_size() == compiled  # 4 + 4 + 3 frames: the short last chunk is padded, no new compile
+    assert _scan_donating._cache_size() == compiled  # 4 + 4 + 3 frames: the short last chunk is padded, no new compile
     assert [(r.first_frame, len(r)) for r in results] == [(0, 4), (4, 4), (8, 3)]
     for k in FIELDS:
         np.testing.assert_array_equal(np.concatenate([r.outputs[k] for r in results]), np.asarray(whole[k]), err_msg=k)
@@ -59,3 +59,25 @@ def test_frames_of_another_size_are_refused(small_model):
         rvggt_jax.stream(params, random_frames(1, 42, 28), cfg=cfg, state=state)
     with pytest.raises(ValueError, match="does not match"):
         list(stream_chunks(params, random_frames(2, 42, 28), cfg=cfg, state=state))
+
+
+def test_the_driver_donates_each_state_and_stops_between_chunks(small_model):
+    """A state never lives twice: each chunk's call takes over the previous state's
+    buffers (so only the last result's state is alive), and `stop` ends the stream after
+    the chunk in flight, whose state then covers exactly the frames handed over."""
+    cfg, params = small_model
+    state = init_state(cfg, (28, 28), 4)
+    lowered = _scan_donating.lower(params, state, random_frames(3, 28, 28), cfg, OPTIONS, np.ones(3, bool))
+    assert lowered.compile().memory_analysis().alias_size_in_bytes >= state.nbytes
+    asked = []
+    results = []
+    for r in stream_chunks(
+        params, random_frames(9, 28, 28), cfg=cfg, options=OPTIONS, state=state, chunk=3, stop=lambda: len(asked) > 0
+    ):
+        results.append(r)
+        asked.append(r.first_frame)
+    # Asked to stop while chunk 1 (frames 3-5) was in flight: it is finished, 6-8 never run.
+    assert [(r.first_frame, len(r)) for r in results] == [(0, 3), (3, 3)]
+    assert all(leaf.is_deleted() for leaf in jax.tree.leaves(state))
+    assert all(leaf.is_deleted() for leaf in jax.tree.leaves(results[0].state))
+    assert int(results[-1].state.num_frames) == 6

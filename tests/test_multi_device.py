@@ -23,6 +23,9 @@ SCRIPT = textwrap.dedent("""
     frames = np.stack([random_frames(4, 28, 28, seed=s) for s in range(4)])
     states, out = rvggt_jax.stream_batch(params, frames, cfg=cfg, options=options)
     assert len(out["depth"].sharding.device_set) == 4, out["depth"].sharding
+    # The states were made in place, one stream per device, and stay that way.
+    assert {tuple(sh.data.shape) for sh in states.k.addressable_shards} == {(1,) + states.k.shape[1:]}
+    assert len({sh.device for sh in states.k.addressable_shards}) == 4
     for b in range(4):
         _, alone = rvggt_jax.stream(params, frames[b], cfg=cfg, options=options)
         for k in ("pose_enc", "depth", "world_points_conf", "selected"):

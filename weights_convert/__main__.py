@@ -4,21 +4,29 @@ import argparse
 import sys
 from pathlib import Path
 
-from rvggt_jax.config import ModelConfig
+from rvggt_jax.config import config_from_file
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m weights_convert",
-        description="Convert the official StreamVGGT checkpoint (.pth or .safetensors) "
-        "to an rvggt_jax .safetensors file. torch is not needed.",
-    )
+def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The converter's arguments (shared by `rvggt convert`)."""
     ap.add_argument("src", help="official checkpoint (checkpoints.pth or .safetensors)")
     ap.add_argument("dst", help="output .safetensors file")
     ap.add_argument("--config", help="model config JSON (only for non-standard model sizes)")
     ap.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = ap.parse_args(argv)
+    return ap
+
+
+DESCRIPTION = (
+    "Convert the official StreamVGGT checkpoint (.pth or .safetensors) to an rvggt_jax .safetensors file. "
+    "torch is not needed."
+)
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    if args is None:
+        ap = add_arguments(argparse.ArgumentParser(prog="python -m weights_convert", description=DESCRIPTION))
+        args = ap.parse_args(argv)
     from weights_convert.convert import ConversionError, convert_file
     from weights_convert.torch_pickle import UnsafeCheckpointError
 
@@ -26,13 +34,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if dst.exists() and not args.overwrite:
             raise ValueError(f"{dst} exists (pass --overwrite to replace it)")
-        cfg = ModelConfig.from_json(args.config) if args.config else None
+        cfg = config_from_file(args.config) if args.config else None
+        if not Path(args.src).is_file():
+            raise ValueError(f"checkpoint {args.src} does not exist")
         cfg = convert_file(args.src, dst, cfg, show_progress=not args.quiet)
     except ConversionError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (UnsafeCheckpointError, ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 - whatever a damaged file makes the reader raise: one line
+        print(f"error: cannot convert {args.src}: {type(e).__name__}: {e}".splitlines()[0], file=sys.stderr)
         return 2
     print(f"wrote {dst} (embed_dim {cfg.embed_dim}, depth {cfg.depth})")
     return 0

@@ -41,8 +41,9 @@ def read_checkpoint(path: str | Path) -> TorchCheckpoint | SafetensorsFile:
         return TorchCheckpoint(path)
     try:
         return SafetensorsFile(path)
-    except SafetensorsError:
-        raise ConversionError(f"{path}: neither a torch zip checkpoint nor a safetensors file") from None
+    except SafetensorsError as e:
+        detail = str(e).removeprefix(f"{path}: ")
+        raise ConversionError(f"{path}: neither a torch zip checkpoint nor a safetensors file ({detail})") from None
 
 
 def is_converted(source: TorchCheckpoint | SafetensorsFile) -> bool:
@@ -191,7 +192,12 @@ def load_converted(source: SafetensorsFile, config: ModelConfig | None = None) -
     given `config` must equal the file's own."""
     if source.metadata.get("version") != FORMAT_VERSION:
         raise ConversionError(f"{source.path}: unsupported {FORMAT} version {source.metadata.get('version')}")
-    cfg = ModelConfig.from_dict(json.loads(source.metadata["config"]))
+    try:
+        cfg = ModelConfig.from_dict(json.loads(source.metadata["config"]))
+    except KeyError:
+        raise ConversionError(f"{source.path}: converted file without its config metadata") from None
+    except (ValueError, TypeError) as e:
+        raise ConversionError(f"{source.path}: unreadable config metadata ({e})") from None
     if config is not None and config != cfg:
         wrong = [
             f"{k}: given {v} vs file {cfg.to_dict()[k]}" for k, v in config.to_dict().items() if cfg.to_dict()[k] != v
@@ -204,6 +210,11 @@ def load_converted(source: SafetensorsFile, config: ModelConfig | None = None) -
     if missing or extra or bad:
         lines = [f"- {m}" for m in missing] + [f"+ {e}" for e in extra] + [f"! shape {b}" for b in bad]
         raise ConversionError(f"{source.path}: file does not match its own config:\n  " + "\n  ".join(lines))
+    not_float = [n for n in targets if source.dtype_name(n) not in ("F32", "F16", "BF16", "F64")]
+    if not_float:
+        raise ConversionError(
+            f"{source.path}: parameter {not_float[0]} is stored as {source.dtype_name(not_float[0])}, not a float type"
+        )
     return cfg, unflatten({n: np.asarray(source.get(n), TARGET_DTYPE) for n in targets})
 
 

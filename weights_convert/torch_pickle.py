@@ -101,16 +101,20 @@ class TorchCheckpoint:
         self.path = Path(path)
         try:
             self._zip = zipfile.ZipFile(self.path)
-        except zipfile.BadZipFile:
-            raise ValueError(
-                f"{path}: not a torch zip checkpoint (legacy, non-zip torch files are not supported)"
-            ) from None
+        except zipfile.BadZipFile as e:
+            raise ValueError(f"{path}: not a readable torch zip checkpoint (truncated or damaged: {e})") from None
         pkls = [n for n in self._zip.namelist() if n.endswith("/data.pkl") and n.count("/") == 1]
         if len(pkls) != 1:
             raise ValueError(f"{path}: not a torch checkpoint (no single <name>/data.pkl inside)")
         self._prefix = pkls[0][: -len("data.pkl")]
-        with self._zip.open(pkls[0]) as f:
-            obj = _RestrictedUnpickler(f).load()
+        try:
+            with self._zip.open(pkls[0]) as f:
+                obj = _RestrictedUnpickler(f).load()
+        except UnsafeCheckpointError:
+            raise
+        except Exception as e:  # noqa: BLE001 - garbage, empty or damaged pickle bytes
+            detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ValueError(f"{path}: its data.pkl is not a readable pickle ({detail})") from None
         if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
             obj = obj["model"]  # a training checkpoint wrapping the state dict
         if not isinstance(obj, dict) or not all(isinstance(v, TensorRef) for v in obj.values()):
@@ -130,7 +134,10 @@ class TorchCheckpoint:
         """Reads one tensor as a contiguous NumPy array (bfloat16 widened to float32)."""
         ref = self.tensors[name]
         dt = _STORAGE_DTYPES[ref.storage.dtype_name]
-        raw = self._zip.read(f"{self._prefix}data/{ref.storage.key}")
+        try:
+            raw = self._zip.read(f"{self._prefix}data/{ref.storage.key}")
+        except (zipfile.BadZipFile, KeyError, OSError) as e:  # a CRC error, a missing storage
+            raise ValueError(f"{self.path}: cannot read the storage of {name!r} ({e})") from None
         buf = np.frombuffer(raw, dtype=dt)
         if buf.size < ref.storage.numel:
             raise ValueError(f"{self.path}: storage of {name!r} is truncated")

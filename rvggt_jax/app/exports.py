@@ -2,6 +2,7 @@
 name, then a rename), so an interrupted run never leaves a corrupt file."""
 
 import os
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -10,6 +11,8 @@ import numpy as np
 
 from rvggt_jax.files import atomic_open, atomic_write
 from rvggt_jax.pose import rotation_to_quaternion_wxyz
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 DEPTH_PNG_SCALE = 1000.0  # depth PNG value = round(depth * 1000), clipped to 65535
 
@@ -31,7 +34,13 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np
     """One point per occupied voxel (the mean position and colour of its points)."""
     if voxel <= 0 or len(xyz) == 0:
         return xyz, rgb
-    keys = np.floor(xyz / voxel).astype(np.int64)
+    cells = np.floor((xyz - xyz.min(axis=0)) / voxel)
+    if not np.all(cells < 2**40):  # finer than float32 resolves (or inf): downsampling would be noise
+        print(
+            f"warning: --voxel {voxel:g} is too fine for this cloud's extent; points not downsampled", file=sys.stderr
+        )
+        return xyz, rgb
+    keys = cells.astype(np.int64)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     mean_xyz = np.zeros((len(counts), 3))
@@ -61,7 +70,9 @@ class PointSpool:
     are never in memory; `sample` reads back at most a given number of them."""
 
     def __init__(self, folder: Path):
-        self._file = tempfile.NamedTemporaryFile(dir=folder, prefix=".points.", suffix=".spool", delete=False)
+        # An anonymous file (unlinked at once on POSIX) on the output's disk: a killed
+        # run leaves nothing behind for a rerun to trip on.
+        self._file = tempfile.TemporaryFile(dir=folder, prefix=".points.", suffix=".spool")
         self.count = 0
 
     def add(self, xyz: np.ndarray, rgb: np.ndarray) -> None:
@@ -85,20 +96,30 @@ class PointSpool:
         else:
             keep = None
         parts = []
-        with open(self._file.name, "rb") as f:
-            for start in range(0, n, block):
-                rec = np.fromfile(f, dtype=POINT_RECORD, count=min(block, n - start))
-                if keep is not None:
-                    lo, hi = np.searchsorted(keep, [start, start + len(rec)])
-                    rec = rec[keep[lo:hi] - start]
-                parts.append(rec)
+        f = self._file
+        f.seek(0)
+        for start in range(0, n, block):
+            rec = np.frombuffer(f.read(min(block, n - start) * POINT_RECORD.itemsize), dtype=POINT_RECORD)
+            if keep is not None:
+                lo, hi = np.searchsorted(keep, [start, start + len(rec)])
+                rec = rec[keep[lo:hi] - start]
+            parts.append(rec)
+        f.seek(0, os.SEEK_END)
         rec = np.concatenate(parts) if parts else np.zeros((0,), POINT_RECORD)
         return rec["xyz"], rec["rgb"]
 
     def close(self) -> None:
         self._file.close()
-        if os.path.exists(self._file.name):
-            os.unlink(self._file.name)
+
+
+def rgb_png_bytes(image: np.ndarray) -> bytes:
+    """PNG of a float [H, W, 3] image in [0, 1]."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)[..., ::-1])
+    if not ok:
+        raise OSError("PNG encoding failed")
+    return buf.tobytes()
 
 
 def depth_png_bytes(depth: np.ndarray) -> bytes:
@@ -131,19 +152,36 @@ def write_colmap(
     xyz: np.ndarray,
     rgb: np.ndarray,
 ) -> None:
-    """COLMAP text model: one PINHOLE camera per image, images and points (no tracks)."""
+    """COLMAP text model: one PINHOLE camera per image, images and points (no tracks).
+
+    `names` are the image file names inside colmap/images/ (`colmap_image_name`). A
+    camera with a non-finite pose or a focal length that is not finite and positive
+    (random weights make them) is left out, with a warning: COLMAP cannot read it.
+    Returns the number of cameras left out.
+    """
     folder.mkdir(exist_ok=True)
     h, w = image_hw
     cams = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[fx, fy, cx, cy]"]
     imgs = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# (second line per image: no 2D points)"]
+    skipped = []
     for i, (name, m, k) in enumerate(zip(names, w2c, intrinsics)):
-        cams.append(f"{i + 1} PINHOLE {w} {h} {k[0, 0]:.9g} {k[1, 1]:.9g} {k[0, 2]:.9g} {k[1, 2]:.9g}")
+        fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+        if not (np.isfinite(m).all() and np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+            skipped.append(name)
+            continue
+        cams.append(f"{i + 1} PINHOLE {w} {h} {fx:.9g} {fy:.9g} {cx:.9g} {cy:.9g}")
         q = rotation_to_quaternion_wxyz(m[:3, :3])
         t = m[:3, 3]
         imgs.append(
-            f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {i + 1} {name}.png"
+            f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {i + 1} {name}"
         )
         imgs.append("")
+    if skipped:
+        print(
+            f"warning: COLMAP model: left out {len(skipped)} camera(s) with non-finite or non-positive values "
+            f"(first: {skipped[0]})",
+            file=sys.stderr,
+        )
     atomic_write(folder / "cameras.txt", "\n".join(cams) + "\n")
     atomic_write(folder / "images.txt", "\n".join(imgs) + "\n")
     with atomic_open(folder / "points3D.txt") as f:
@@ -152,6 +190,15 @@ def write_colmap(
             ids = np.arange(start + 1, start + 1 + len(xyz[start : start + 65536]))
             block = np.column_stack([ids, xyz[start : start + 65536].astype(np.float64), rgb[start : start + 65536]])
             np.savetxt(f, block, fmt="%d %.7g %.7g %.7g %d %d %d 0")
+    return len(skipped)
+
+
+def colmap_image_name(frame_name: str) -> str:
+    """The file name of a frame's image in colmap/images/: the frame name with its image
+    suffix replaced by .png (never "x.png.png"); video frames get ".png" appended."""
+    path = Path(frame_name)
+    stem = path.stem if path.suffix.lower() in IMAGE_SUFFIXES else frame_name
+    return f"{stem}.png"
 
 
 def frustum_mesh(

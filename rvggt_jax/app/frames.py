@@ -5,6 +5,7 @@ preprocessed as the official code does (`rvggt_jax.preprocess`).
 """
 
 import glob as globlib
+import math
 import os
 import sys
 from collections.abc import Iterator
@@ -26,14 +27,42 @@ from rvggt_jax.preprocess import TARGET_WIDTH, preprocess
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
+# Larger images are refused before they are decoded (a 20000x20000 PNG would need
+# 1.2 GB as RGB and is resized to 518 pixels wide anyway).
+MAX_IMAGE_PIXELS = 100_000_000
+
+
+def _to_uint8_rgb(img: Image.Image) -> np.ndarray:
+    """[H, W, 3] uint8 of any PIL mode: 16- and 32-bit integer images are scaled from
+    their full range (PIL's own conversion would clip them to 255, reading white),
+    float images are taken as [0, 1]; alpha is composited on white as the official
+    loader does."""
+    if img.mode in ("I;16", "I;16B", "I;16L", "I;16N"):
+        gray = np.asarray(img, np.uint16).astype(np.float32) / 65535.0
+    elif img.mode == "I":
+        a = np.asarray(img, np.int64)
+        gray = a.astype(np.float32) / (65535.0 if a.max(initial=0) > 255 else 255.0)
+    elif img.mode == "F":
+        gray = np.asarray(img, np.float32)
+    else:
+        if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+            img = img.convert("RGBA")
+            bg = Image.new("RGBA", img.size, (255, 255, 255, 255))
+            img = Image.alpha_composite(bg, img)
+        return np.asarray(img.convert("RGB"))
+    gray = np.clip(np.nan_to_num(gray), 0.0, 1.0)
+    return np.repeat(np.round(gray * 255).astype(np.uint8)[..., None], 3, axis=-1)
+
+
 def _read_image(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as img:
-            if img.mode == "RGBA":  # composite on white, as the official loader
-                bg = Image.new("RGBA", img.size, (255, 255, 255, 255))
-                img = Image.alpha_composite(bg, img)
-            return np.asarray(img.convert("RGB"))
-    except (OSError, ValueError) as e:
+            if img.width * img.height > MAX_IMAGE_PIXELS:
+                raise UserError(
+                    f"image {path} is {img.width}x{img.height}, over the limit of {MAX_IMAGE_PIXELS:,} pixels"
+                )
+            return _to_uint8_rgb(img)
+    except (OSError, ValueError, Image.DecompressionBombError) as e:
         raise UserError(f"cannot read image {path}: {e}") from None
 
 
@@ -66,15 +95,15 @@ class FrameSource:
     ):
         if every < 1:
             raise UserError(f"--every must be >= 1, got {every}")
-        if fps is not None and fps <= 0:
-            raise UserError(f"--fps must be > 0, got {fps}")
+        if fps is not None and not (math.isfinite(fps) and fps > 0):
+            raise UserError(f"--fps must be a number > 0, got {fps}")
         if max_frames is not None and max_frames < 1:
             raise UserError(f"--max-frames must be >= 1, got {max_frames}")
         self.spec, self.every, self.fps, self.max_frames, self.width = spec, every, fps, max_frames, target_width
         path = Path(spec)
         self.files: list[Path] | None = None
         self.video: Path | None = None
-        if any(ch in spec for ch in "*?["):
+        if not path.exists() and any(ch in spec for ch in "*?["):  # an existing path wins over a glob
             self.files = sorted(Path(p) for p in globlib.glob(spec) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
             if not self.files:
                 raise UserError(f"no images match {spec!r}")
@@ -87,13 +116,30 @@ class FrameSource:
             cap = cv2.VideoCapture(str(path))
             ok = cap.isOpened() and cap.read()[0]
             self.native_fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+            self.frame_count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
             cap.release()
             if not ok:
                 raise UserError(f"OpenCV cannot open {path} as a video")
         else:
             raise UserError(f"input {spec!r} does not exist")
+        if fps is not None and self.video is None:
+            raise UserError("--fps applies to a video input; for images use --every")
         self._size: tuple[int, int] | None = None
         self._warned = False
+
+    @property
+    def expected_frames(self) -> int | None:
+        """How many frames the sampling should yield (for the progress line; a video's
+        count is the container's estimate), None if unknown."""
+        if self.files is not None:
+            n = -(-len(self.files) // self.every)
+        elif self.frame_count > 0:
+            n = -(-self.frame_count // self.every)
+            if self.fps and self.native_fps > 0:
+                n = max(1, int(self.frame_count * min(1.0, self.fps / self.native_fps)))
+        else:
+            return None
+        return min(n, self.max_frames) if self.max_frames else n
 
     @property
     def kind(self) -> str:

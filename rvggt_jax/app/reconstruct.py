@@ -10,7 +10,9 @@ cloud is read back from the spool with a cap on its size (`OutputSettings.max_po
 import dataclasses
 import itertools
 import platform
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -25,7 +27,7 @@ from rvggt_jax.app.state_io import load_state, save_state
 from rvggt_jax.driver import stream_chunks
 from rvggt_jax.files import atomic_write, npy_bytes, write_json
 from rvggt_jax.nn.history_attention import resolve_backend
-from rvggt_jax.resources import device_memory, host_rss_mib, peak_host_rss_mib
+from rvggt_jax.resources import device_memory, host_rss_mib, memory_limit_bytes, peak_host_rss_mib
 from rvggt_jax.state import init_state
 
 DEFAULT_CAPACITY = 128
@@ -41,6 +43,8 @@ class OutputSettings:
     max_points: at most this many points in points.ply / scene.glb / COLMAP (a uniform
       random subset of all the kept points, seeded; 0 = no cap, memory then grows with
       the video); the voxel downsampling runs on that subset.
+    colmap_images: write each input frame (at the model's size, which the cameras
+      describe) into colmap/images/, so COLMAP, nerfstudio or gsplat open the model as is.
     """
 
     chunk: int = 8
@@ -48,6 +52,7 @@ class OutputSettings:
     voxel: float = 0.0
     depth_maps: bool = True
     max_points: int = 5_000_000
+    colmap_images: bool = True
 
 
 class Progress:
@@ -57,11 +62,15 @@ class Progress:
         stream = stream or sys.stderr  # looked up per run, not bound at import
         self.stream, self.t0, self.tty = stream, time.perf_counter(), stream.isatty()
 
-    def update(self, frames: int, steady_fps: float | None) -> None:
+    def update(self, frames: int, steady_fps: float | None, total: int | None = None) -> None:
+        """frames done; steady-state frames/s (None while only the compiled first chunk
+        is done); total frames expected (None: unknown, e.g. a stream)."""
         used, _ = device_memory()
         dev = f" | device {used / 2**20:.0f} MiB" if used is not None else ""
         fps = f"{steady_fps:.2f} frames/s" if steady_fps else "compiling..."
-        line = f"frames {frames} | {fps} | host {host_rss_mib():.0f} MiB{dev}"
+        done = f"frames {frames}/{total}" if total else f"frames {frames}"
+        eta = f" | ETA {max(total - frames, 0) / steady_fps:.0f} s" if total and steady_fps else ""
+        line = f"{done} | {fps}{eta} | host {host_rss_mib():.0f} MiB{dev}"
         self.stream.write(("\r" + line + "   ") if self.tty else line + "\n")
         self.stream.flush()
 
@@ -115,9 +124,35 @@ def reconstruct(
 
     capacity: history slots of a new stream (None: DEFAULT_CAPACITY); with `resume_from`
     it must be None or the saved state's. Returns the run record (also written as
-    run.json). Ctrl-C stops after the last finished chunk; everything finished so far
-    is exported, and a saved state holds exactly the exported frames.
+    run.json). A first Ctrl-C (SIGINT) finishes the chunk in flight and stops there:
+    everything finished is exported and a saved state holds exactly the exported
+    frames. A second one aborts at once: the finished frames are still exported, but no
+    state is saved (the one matching them was handed to the aborted chunk).
     """
+    stop = _StopOnInterrupt(log)  # from the start: a Ctrl-C while loading or compiling is handled too
+    try:
+        return _run(
+            source,
+            cfg,
+            params,
+            Path(out_dir),
+            options,
+            capacity,
+            settings,
+            save_state_to,
+            resume_from,
+            settings_record,
+            log,
+            stop,
+        )
+    finally:
+        stop.restore()
+
+
+def _run(
+    source, cfg, params, out_dir, options, capacity, settings, save_state_to, resume_from, settings_record, log, stop
+):
+    """`reconstruct` with its interrupt handler `stop` installed."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     expect = {"config": cfg.to_dict(), "options": repr(options), "sampling": _sampling(source)}
@@ -146,18 +181,34 @@ def reconstruct(
         shapes = jax.eval_shape(lambda: init_state(cfg, image_hw, capacity, jnp.dtype(options.dtype)))
         nbytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(shapes))
         size = f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+        limit = memory_limit_bytes()
+        if limit is not None and 2 * nbytes > limit:  # the step holds the state and its update
+            raise UserError(
+                f"--capacity {capacity} needs {size} of stream memory at {image_hw[1]}x{image_hw[0]} "
+                f"(twice that while a frame runs), more than the {limit / 2**30:.1f} GiB here; "
+                "use a smaller --capacity or --bounded"
+            )
         log(
             f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {options.dtype}, "
             f"{size} (set with --capacity)"
         )
     depth_dir = out_dir / "depth"
+    colmap_images = out_dir / "colmap" / "images"
+    # The folders this run makes are recorded before anything goes in them, so a later
+    # --overwrite knows them as ours even if this run is killed.
+    owned = [name for name in ("depth", "colmap") if not (out_dir / name).exists()]
+    write_json(out_dir / "run.json", {"status": "running", "owned": owned, "written": []})
     if settings.depth_maps:
         depth_dir.mkdir(exist_ok=True)
+    if settings.colmap_images:
+        colmap_images.mkdir(parents=True, exist_ok=True)
+    written: list[str] = []  # every file this run writes, relative to out_dir (run.json's manifest)
 
     spool = exports.PointSpool(out_dir)
     names, pose_enc, selected, scores = [], [], [], []
     last, last_state = None, state
     progress = Progress()
+    total = getattr(source, "expected_frames", None)
     timings = {"first_chunk_s": None, "steady_s": 0.0, "steady_frames": 0}
     interrupted = False
     t_start = time.perf_counter()
@@ -172,7 +223,9 @@ def reconstruct(
         chunk=settings.chunk,
         image_of=lambda f: f.image,
         keep=keep,
+        stop=stop,
     )
+    aborted = False
     try:
         for result in chunks:
             out = result.outputs
@@ -194,25 +247,49 @@ def reconstruct(
                     out["world_points"][j][ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8)
                 )
                 if settings.depth_maps:
-                    atomic_write(depth_dir / f"{frame.index:06d}.png", exports.depth_png_bytes(out["depth"][j, ..., 0]))
+                    png = exports.depth_png_bytes(out["depth"][j, ..., 0])
+                    atomic_write(depth_dir / f"{frame.index:06d}.png", png)
                     atomic_write(depth_dir / f"{frame.index:06d}_conf.npy", npy_bytes(out["depth_conf"][j]))
+                    written += [f"depth/{frame.index:06d}.png", f"depth/{frame.index:06d}_conf.npy"]
+                if settings.colmap_images:  # the model's input frame, which the COLMAP cameras describe
+                    image_name = exports.colmap_image_name(frame.name)
+                    atomic_write(colmap_images / image_name, exports.rgb_png_bytes(frame.image))
+                    written.append(f"colmap/images/{image_name}")
             last, last_state = result.items[-1], result.state
             fps = timings["steady_frames"] / timings["steady_s"] if timings["steady_s"] else None
-            progress.update(len(names) + skip, fps)
+            progress.update(len(names) + skip, fps, total)
     except KeyboardInterrupt:
-        interrupted = True
-        log("\ninterrupted: exporting the frames finished so far")
+        aborted = True
+        log("\naborted: exporting the frames finished so far (no state is saved)")
     finally:
         progress.close()
+    interrupted = aborted or stop.requested
+    stop.exporting = True  # from here on a first Ctrl-C only says the export goes on
+    if stop.requested and not aborted and names:
+        log(f"stopped after frame {skip + len(names) - 1}: exporting")
     try:
         if not names:
+            if interrupted:  # stopped before any frame finished: nothing to export
+                record = {"status": "interrupted", "interrupted": True, "frames": 0, "owned": owned}
+                write_json(out_dir / "run.json", {**record, "written": ["run.json"]})
+                raise KeyboardInterrupt
             raise UserError("no frames were finished")
+        log(f"exporting {len(names)} frames, {spool.count:,} points kept ...")
         record = _finalize(
-            out_dir, names, np.stack(pose_enc), np.stack(selected), np.stack(scores), image_hw, spool, settings, skip
+            out_dir,
+            names,
+            np.stack(pose_enc),
+            np.stack(selected),
+            np.stack(scores),
+            image_hw,
+            spool,
+            settings,
+            skip,
         )
     finally:
         spool.close()
-    if save_state_to is not None:
+    saved_state = save_state_to is not None and not any(a.is_deleted() for a in jax.tree.leaves(last_state))
+    if saved_state:
         save_state(
             save_state_to,
             last_state,
@@ -230,13 +307,14 @@ def reconstruct(
     record.update(
         {
             "interrupted": interrupted,
+            "interrupted_after_frame": (skip + len(names) - 1) if interrupted else None,
             "settings": settings_record or {},
             "stream": {
                 "capacity": last_state.capacity,
                 "dtype": options.dtype,
                 "policy": options.retrieval.policy,
                 "bounded": options.bounded,
-                "attention": resolve_backend(options.attention),
+                "attention": resolve_backend(options.attention, dtype=options.dtype),
             },
             "versions": {
                 "rvggt_jax": rvggt_jax.__version__,
@@ -255,11 +333,47 @@ def reconstruct(
                 "host_rss_mib": peak_host_rss_mib(),
                 "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None,
             },
-            "state_saved_to": str(save_state_to) if save_state_to else None,
+            "state_saved_to": str(save_state_to) if saved_state else None,
         }
     )
+    record["written"] = sorted({*written, *record["written"], "run.json"})
+    record["owned"] = owned
+    record["status"] = "interrupted" if interrupted else "done"
     write_json(out_dir / "run.json", record)
     return record
+
+
+class _StopOnInterrupt:
+    """The first SIGINT asks the chunk driver to stop after the chunk in flight (called
+    as the driver's `stop`); a second raises KeyboardInterrupt. Installed only in the
+    main thread (signal handlers cannot be set elsewhere)."""
+
+    def __init__(self, log: Callable[[str], None]):
+        self.requested = False  # asked while frames were still streaming
+        self.exporting = False
+        self._asked_during_export = False
+        self._log = log
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested or self._asked_during_export:
+            raise KeyboardInterrupt
+        if self.exporting:
+            self._asked_during_export = True
+            self._log("\ninterrupt: the frames are all done; finishing the export (Ctrl-C again to abort)")
+            return
+        self.requested = True
+        self._log("\ninterrupt: finishing the chunk in flight, then exporting (Ctrl-C again to abort)")
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
 
 
 def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, settings, first_index):
@@ -306,7 +420,8 @@ def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, setti
     sampled = len(xyz)
     xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
     atomic_write(out_dir / "points.ply", exports.ply_bytes(xyz, rgb))
-    exports.write_colmap(out_dir / "colmap", names, w2c, k, image_hw, xyz, rgb)
+    image_names = [exports.colmap_image_name(n) for n in names]
+    skipped_cameras = exports.write_colmap(out_dir / "colmap", image_names, w2c, k, image_hw, xyz, rgb)
     atomic_write(out_dir / "scene.glb", exports.glb_bytes(xyz, rgb, c2w, k, image_hw))
     atomic_write(out_dir / "preview.png", exports.preview_png_bytes(xyz, rgb, c2w, k, image_hw))
     return {
@@ -321,4 +436,16 @@ def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, setti
             "voxel": settings.voxel,
         },
         "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
+        "colmap_cameras_left_out": skipped_cameras,
+        "written": [
+            "cameras.json",
+            "trajectory.txt",
+            "retrieval.json",
+            "points.ply",
+            "colmap/cameras.txt",
+            "colmap/images.txt",
+            "colmap/points3D.txt",
+            "scene.glb",
+            "preview.png",
+        ],
     }

@@ -39,23 +39,32 @@ def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState,
     `expect` holds the meta fields that must be equal (config, options, image size...).
     """
     try:
-        data = np.load(path)
+        data = np.load(path, allow_pickle=False)
         meta = json.loads(str(data["__meta__"]))
-    except (OSError, ValueError, KeyError) as e:
-        raise UserError(f"{path} is not a saved rvggt state ({e})") from None
-    if meta.get("format") != FORMAT:
+    except Exception as e:  # noqa: BLE001 - zero bytes, truncated zip, CRC, not an npz: all "not a state"
+        detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise UserError(f"{path} is not a saved rvggt state ({detail})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise UserError(f"{path} is not a saved rvggt state")
     for key, value in expect.items():
         if meta.get(key) != value:
             raise UserError(f"{path} was saved with another {key} ({meta.get(key)} vs {value})")
-    template = jax.eval_shape(
-        lambda: init_state(cfg, tuple(meta["image_hw"]), meta["capacity"], jnp.dtype(meta["kv_dtype"]))
-    )
+    try:
+        image_hw = tuple(int(v) for v in meta["image_hw"])
+        capacity = int(meta["capacity"])
+        if len(image_hw) != 2 or min(image_hw) <= 0 or capacity <= 0:
+            raise ValueError("image_hw or capacity out of range")
+        template = jax.eval_shape(lambda: init_state(cfg, image_hw, capacity, jnp.dtype(meta["kv_dtype"])))
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"{path}: unreadable state description ({e})") from None
     leaves = []
     for name, t in zip(_names(template), jax.tree.leaves(template)):
         if name not in data.files:
             raise UserError(f"{path}: missing state field {name}")
-        a = data[name]
+        try:
+            a = data[name]
+        except Exception as e:  # noqa: BLE001 - a damaged member of the archive
+            raise UserError(f"{path}: cannot read state field {name} ({e})") from None
         a = a.view(jnp.bfloat16) if t.dtype == jnp.bfloat16 else a.astype(t.dtype)
         if a.shape != t.shape:
             raise UserError(f"{path}: field {name} has shape {a.shape}, expected {t.shape}")

@@ -17,23 +17,39 @@ from jax.typing import DTypeLike
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import AttentionInputs
 
-Backend = Literal["xla", "blocked"]
+Backend = Literal["xla", "blocked", "cudnn", "dpa"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 
+# Keys per step of the blocked loop: enough work per iteration that the loop's overhead
+# vanishes, small enough that a block's logits [H, P, G * P] stay in cache. Measured on
+# the 2-core CPU (BENCHMARKS.md): 271-token frames fastest at 3 frames a block, 1041-token
+# frames at 1.
+BLOCK_KEYS = 1024
 
-def resolve_backend(name: str, platform: str | None = None) -> Backend:
-    """The backend `name` stands for; an explicit name is checked, never replaced.
 
-    "auto" is the measured best for the platform: "xla" everywhere so far. On the 2-core
-    CPU "blocked" was slower (BENCHMARKS.md: tiny config 7.5-12.2 vs 6.7-6.8 ms/frame,
-    mid at 196x266 362 vs 331 ms/frame): one history frame per loop step is too little
-    work per iteration there. No fused accelerator kernel exists yet.
+def frames_per_block(tokens_per_frame: int) -> int:
+    """History frames per step of the blocked loop (at least 1)."""
+    return max(1, BLOCK_KEYS // tokens_per_frame)
+
+
+def resolve_backend(name: str, platform: str | None = None, dtype: DTypeLike = jnp.float32) -> Backend:
+    """The backend `name` stands for on `platform` (default: JAX's default backend);
+    an explicit name is checked, never replaced, so nothing falls back silently.
+
+    "auto" is the measured best: "blocked" on the CPU (BENCHMARKS.md: 3x faster than
+    "xla" at 392x518 and never slower once a block holds about 1024 keys); "xla" on
+    accelerators until `experiments/gpu_checks.py` has measured the others there.
     """
+    platform = platform or jax.default_backend()
     if name == "auto":
-        del platform  # every platform resolves to the same backend until one measures better
-        return "xla"
+        return "blocked" if platform == "cpu" else "xla"
     if name not in BACKENDS:
         raise ValueError(f"attention must be auto or one of {BACKENDS}, got {name!r}")
+    if name == "cudnn":
+        if platform != "gpu":
+            raise ValueError(f"attention 'cudnn' needs an NVIDIA GPU; this run is on {platform}")
+        if jnp.dtype(dtype) == jnp.float32:
+            raise ValueError("attention 'cudnn' runs in bfloat16 only (use --dtype bfloat16)")
     return name
 
 
@@ -83,47 +99,99 @@ def attend_history(
 
     Backends (same result up to float summation order):
       "xla": the reference form; the history's logits [H, P, N * P] are materialised.
-      "blocked": online softmax over one history frame at a time (running max and sum),
-        a loop whose trip count is the number of valid selected frames: padded entries
-        and empty slots cost nothing, and no buffer grows with N.
+      "blocked": online softmax (running max and sum) over blocks of history frames, a
+        loop whose trip count covers only the valid selected frames: padded entries and
+        empty slots cost nothing, and no buffer grows with N.
+      "cudnn": `jax.nn.dot_product_attention` on cuDNN's fused kernel, the valid frames
+        compacted to the front and the rest cut off by `key_value_seq_lengths` (no mask
+        tensor); bfloat16 on NVIDIA GPUs.
+      "dpa": the same call as "cudnn" with `implementation="xla"`: runs anywhere, any
+        dtype; it checks the compaction and lengths where cuDNN is absent.
     """
     if backend == "xla":
         return layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=[gather_layer(history, layer)])
     if backend == "blocked":
         return _blocked(qkv, history, layer, dtype)
+    if backend == "cudnn":
+        return fused(qkv, history, layer, dtype, implementation="cudnn")
+    if backend == "dpa":
+        return fused(qkv, history, layer, dtype, implementation="xla")
     raise ValueError(f"unknown attention backend {backend!r}")
 
 
-def _blocked(qkv: AttentionInputs, history: History, layer, dtype) -> jax.Array:
+def _online_update(carry, logits, values, dtype):
+    """One block of the running softmax. carry: (max [H, P, 1], sum [H, P, 1],
+    weighted values [H, P, Dh]); logits [H, P, K] (scaled, -inf where masked); values [H, K, Dh]."""
+    top, total, acc = carry
+    new_top = jnp.maximum(top, jnp.max(logits, axis=-1, keepdims=True))
+    fix = jnp.exp(top - new_top)
+    w = jnp.exp(logits - new_top)
+    total = total * fix + jnp.sum(w, axis=-1, keepdims=True)
+    prec = layers.matmul_precision(dtype)
+    acc = acc * fix + jnp.einsum(
+        "hqk,hkd->hqd", w.astype(dtype), values.astype(dtype), precision=prec, preferred_element_type=jnp.float32
+    )
+    return new_top, total, acc
+
+
+def _blocked(qkv: AttentionInputs, history: History, layer, dtype, block: int | None = None) -> jax.Array:
+    """The "blocked" backend; `block` frames per loop step (default `frames_per_block`)."""
     L, H, Dh, C, P = history.k.shape
     prec = layers.matmul_precision(dtype)
     f32 = jnp.float32
     qh = jnp.swapaxes(qkv.q, 0, 1).astype(dtype)  # [H, P, Dh]
     scale = np.float32(1.0 / np.sqrt(Dh))
-    # The frame's own keys open the running softmax (they are always valid).
+    # The frame's own keys open the running softmax (they are always valid, so the
+    # running max is finite before any masked key is seen).
     logits = jnp.einsum("hqd,khd->hqk", qh, qkv.k.astype(dtype), precision=prec, preferred_element_type=f32) * scale
     top = jnp.max(logits, axis=-1, keepdims=True)  # [H, P, 1]
-    w = jnp.exp(logits - top)
-    total = jnp.sum(w, axis=-1, keepdims=True)
-    acc = jnp.einsum("hqk,khd->hqd", w.astype(dtype), qkv.v.astype(dtype), precision=prec, preferred_element_type=f32)
+    carry = _online_update(
+        (top, jnp.zeros_like(top), jnp.zeros(qh.shape, f32)), logits, jnp.swapaxes(qkv.v, 0, 1), dtype
+    )
     # `select_history` puts the valid entries first (ascending frame order), so the
-    # valid ones are exactly slots[:count].
+    # valid ones are exactly slots[:count]; blocks of g frames cover them, the last
+    # block's entries past the count are masked.
     count = jnp.sum(history.valid.astype(jnp.int32))
+    g = min(block or frames_per_block(P), history.slots.shape[0])
+    slots = jnp.concatenate([history.slots, jnp.zeros((g,), history.slots.dtype)])
+    # One block's rows in the flattened buffers (as in `gather_layer`): in the head-major
+    # layout g slots of one head are g contiguous [P] (or [P, Dh]) rows, so a block's
+    # keys [H, Dh, g * P] come out of one gather with no transpose.
+    k_base = (layer * H * Dh + jnp.arange(H * Dh))[:, None] * C  # [H*Dh, 1]
+    v_base = (layer * H + jnp.arange(H))[:, None] * C  # [H, 1]
+    k_flat, v_flat = history.k.reshape(-1, P), history.v.reshape(-1, P * Dh)
 
-    def frame(i, carry):
-        top, total, acc = carry
-        slot = history.slots[i]
-        k = jax.lax.dynamic_slice(history.k, (layer, 0, 0, slot, 0), (1, H, Dh, 1, P)).reshape(H, Dh, P)
-        v = jax.lax.dynamic_slice(history.v, (layer, 0, slot, 0, 0), (1, H, 1, P, Dh)).reshape(H, P, Dh)
+    def block(i, carry):
+        block_slots = jax.lax.dynamic_slice(slots, (i * g,), (g,))
+        k = jnp.take(k_flat, k_base + block_slots[None, :], axis=0, mode="clip").reshape(H, Dh, g * P)
+        v = jnp.take(v_flat, v_base + block_slots[None, :], axis=0, mode="clip").reshape(H, g * P, Dh)
         lg = jnp.einsum("hqd,hdk->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=f32) * scale
-        new_top = jnp.maximum(top, jnp.max(lg, axis=-1, keepdims=True))
-        fix = jnp.exp(top - new_top)
-        w = jnp.exp(lg - new_top)
-        total = total * fix + jnp.sum(w, axis=-1, keepdims=True)
-        acc = acc * fix + jnp.einsum(
-            "hqk,hkd->hqd", w.astype(dtype), v.astype(dtype), precision=prec, preferred_element_type=f32
-        )
-        return new_top, total, acc
+        real = jnp.repeat(i * g + jnp.arange(g) < count, P)  # [g * P]
+        return _online_update(carry, jnp.where(real[None, None, :], lg, -jnp.inf), v, dtype)
 
-    top, total, acc = jax.lax.fori_loop(0, count, frame, (top, total, acc))
+    top, total, acc = jax.lax.fori_loop(0, (count + g - 1) // g, block, carry)
     return jnp.swapaxes(acc / total, 0, 1)  # [P, H, Dh]
+
+
+def fused(
+    qkv: AttentionInputs, history: History, layer, dtype, implementation: Literal["cudnn", "xla"] = "cudnn"
+) -> jax.Array:
+    """The attention as one `jax.nn.dot_product_attention` call ([P, H, Dh] float32).
+
+    Keys are [own P, then the N selected frames' P each]; as the valid frames come first,
+    `key_value_seq_lengths` = P * (1 + valid frames) cuts off the padding with no mask.
+    `implementation="xla"` is the "dpa" backend (the same call without cuDNN).
+    """
+    k_hist, v_hist, _ = gather_layer(history, layer)  # [H, Dh, N*P], [H, N*P, Dh]
+    P = qkv.q.shape[0]
+    keys = jnp.concatenate([qkv.k.astype(dtype), jnp.transpose(k_hist, (2, 0, 1)).astype(dtype)])  # [P + N*P, H, Dh]
+    values = jnp.concatenate([qkv.v.astype(dtype), jnp.swapaxes(v_hist, 0, 1).astype(dtype)])
+    length = P * (1 + jnp.sum(history.valid.astype(jnp.int32)))
+    out = jax.nn.dot_product_attention(
+        qkv.q.astype(dtype)[None],
+        keys[None],
+        values[None],
+        key_value_seq_lengths=length[None],
+        implementation=implementation,
+    )
+    return out[0].astype(jnp.float32)

@@ -1,0 +1,170 @@
+"""Signals sent to a real `rvggt reconstruct` process at the compile, mid-stream and
+during the export, and SIGKILL mid-stream: the saved state and the exports cover the
+same frames, run.json says where it stopped, exit 130, no partial or hidden file, and a
+resume plus the rest of the video equals one uninterrupted run."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rvggt_jax.testing import write_images
+
+pytestmark = pytest.mark.slow
+
+FRAMES = 60
+
+
+@pytest.fixture(scope="module")
+def long_images(tmp_path_factory):
+    return write_images(tmp_path_factory.mktemp("long"), FRAMES)
+
+
+def _start(args):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, args)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def _run_until(proc, marker: str, then, timeout: float = 240.0) -> tuple[int, str]:
+    """Reads the process's output; the first line containing `marker` triggers `then(proc)`."""
+    lines, fired = [], threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if marker in line and not fired.is_set():
+                fired.set()
+                then(proc)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        code = proc.wait(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(timeout=10)
+    assert fired.is_set(), "".join(lines)[-3000:]
+    return code, "".join(lines)
+
+
+def _leftovers(out: Path) -> list[str]:
+    return [p.name for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(".partial")]
+
+
+def _frames(out: Path) -> list[int]:
+    return [f["frame"] for f in json.loads((out / "cameras.json").read_text())["frames"]]
+
+
+def _common(images, weights, out):
+    return [images, *weights, "--out", out, "--chunk", "2", "--top-k", "2", "--capacity", "8"]
+
+
+def test_sigint_mid_stream_saves_what_it_exports_and_resumes_exactly(long_images, weights, tmp_path):
+    out, state = tmp_path / "a", tmp_path / "s.npz"
+    proc = _start([*_common(long_images, weights, out), "--save-state", state])
+    code, log = _run_until(proc, "frames/s", lambda p: p.send_signal(signal.SIGINT))
+    assert code == 130, log[-3000:]
+    record = json.loads((out / "run.json").read_text())
+    frames = _frames(out)
+    assert record["interrupted"] and record["interrupted_after_frame"] == frames[-1]
+    assert 0 < len(frames) < FRAMES and frames == list(range(len(frames)))
+    assert len(list((out / "depth").glob("*.png"))) == len(frames)
+    meta = json.loads(str(np.load(state)["__meta__"]))
+    assert meta["frames"] == len(frames)  # the state holds exactly the exported frames
+    assert not _leftovers(out)
+    # The rest of the video from the state equals one uninterrupted run.
+    rest = tmp_path / "b"
+    done = subprocess.run(
+        [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, _common(long_images, weights, rest))]
+        + ["--resume", str(state)],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    whole = tmp_path / "whole"
+    one = subprocess.run(
+        [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, _common(long_images, weights, whole))],
+        capture_output=True,
+        text=True,
+    )
+    assert one.returncode == 0, one.stderr[-3000:]
+    assert _frames(rest) == list(range(len(frames), FRAMES))
+    pose = lambda o: [c["pose_enc"] for c in json.loads((o / "cameras.json").read_text())["frames"]]  # noqa: E731
+    np.testing.assert_array_equal(pose(out) + pose(rest), pose(whole))
+
+
+def test_sigint_before_the_first_chunk_stops_cleanly(long_images, weights, tmp_path):
+    """Ctrl-C as the stream starts (the memory line is printed right before the first
+    chunk is read and compiled): no frame runs, run.json says so, exit 130, no crash."""
+    out = tmp_path / "a"
+    proc = _start(_common(long_images, weights, out))
+    code, log = _run_until(proc, "stream memory", lambda p: p.send_signal(signal.SIGINT))
+    assert code == 130 and "Traceback" not in log, log[-3000:]
+    record = json.loads((out / "run.json").read_text())
+    assert record["interrupted"] and not _leftovers(out)
+    if record["frames"]:  # the signal raced the first chunk's dispatch: that chunk, and only it, ran
+        assert _frames(out) == [0, 1] and record["interrupted_after_frame"] == 1
+    else:
+        assert not (out / "cameras.json").exists()
+
+
+def test_sigint_during_the_first_compile_finishes_the_first_chunk(long_images, weights, tmp_path):
+    out = tmp_path / "a"
+    proc = _start([*_common(long_images, weights, out), "--chunk", "20"])
+    # The first chunk's compile takes a few seconds after the memory line: interrupt inside it.
+    code, log = _run_until(proc, "stream memory", lambda p: (time.sleep(1.5), p.send_signal(signal.SIGINT)))
+    assert code == 130 and "Traceback" not in log, log[-3000:]
+    assert _frames(out) == list(range(20)), log[-3000:]  # the chunk being compiled ran, nothing after it
+    assert json.loads((out / "run.json").read_text())["interrupted_after_frame"] == 19
+    assert not _leftovers(out)
+
+
+def test_sigint_during_the_export_lets_it_finish(long_images, weights, tmp_path):
+    out = tmp_path / "a"
+    proc = _start([*_common(long_images, weights, out), "--max-frames", "6"])
+    code, log = _run_until(proc, "exporting", lambda p: p.send_signal(signal.SIGINT))
+    assert code == 0, log[-3000:]
+    assert "finishing the export" in log and _frames(out) == list(range(6))
+    assert not json.loads((out / "run.json").read_text())["interrupted"]
+    assert not _leftovers(out)
+
+
+def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights, tmp_path):
+    out = tmp_path / "a"
+    proc = _start(_common(long_images, weights, out))
+
+    def twice(p):
+        p.send_signal(signal.SIGINT)
+        time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+
+    code, log = _run_until(proc, "frames/s", twice)
+    assert code == 130 and "Traceback" not in log, log[-3000:]
+    assert not _leftovers(out)
+    if (out / "cameras.json").exists():  # aborted during the stream: the finished frames were exported
+        assert len(list((out / "depth").glob("*.png"))) >= len(_frames(out))
+
+
+def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, weights, tmp_path):
+    out = tmp_path / "a"
+    proc = _start(_common(long_images, weights, out))
+    code, log = _run_until(proc, "frames/s", lambda p: p.send_signal(signal.SIGKILL))
+    assert code == -signal.SIGKILL
+    assert not _leftovers(out), _leftovers(out)  # no spool, no .partial
+    again = subprocess.run(
+        [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, _common(long_images, weights, out))]
+        + ["--overwrite", "--max-frames", "4"],
+        capture_output=True,
+        text=True,
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert _frames(out) == [0, 1, 2, 3] and not _leftovers(out)
