@@ -38,6 +38,17 @@ def _add_output_options(p):
     )
     g.add_argument("--no-depth", action="store_true", help="do not write depth/")
     g.add_argument(
+        "--points",
+        choices=("pointmap", "depth"),
+        default="pointmap",
+        help="world points from the point head (pointmap, default) or the depth head unprojected with the camera",
+    )
+    g.add_argument(
+        "--intrinsics",
+        default=None,
+        help="fx,fy,cx,cy in input pixels: unproject the depth with these (implies --points depth)",
+    )
+    g.add_argument(
         "--no-colmap-images",
         action="store_true",
         help="do not write the input frames into colmap/images/ (the COLMAP model then names images it lacks)",
@@ -56,6 +67,14 @@ def _options(args):
         raise UserError(f"--conf is a percentile in [0, 100), got {args.conf}")
     if args.max_points < 0:
         raise UserError(f"--max-points must be >= 0, got {args.max_points}")
+    if getattr(args, "intrinsics", None):
+        try:
+            values = tuple(float(v) for v in args.intrinsics.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[0] <= 0 or values[1] <= 0:
+            raise UserError(f"--intrinsics must be fx,fy,cx,cy (finite, fx and fy > 0), got {args.intrinsics!r}")
+        args.intrinsics_values, args.points = values, "depth"
     if not (math.isfinite(args.voxel) and args.voxel >= 0):
         raise UserError(f"--voxel must be a size >= 0 (0 = off), got {args.voxel}")
     given = args.capacity
@@ -163,6 +182,8 @@ def _settings(args):
         depth_maps=not args.no_depth,
         max_points=args.max_points,
         colmap_images=not getattr(args, "no_colmap_images", False),
+        points=getattr(args, "points", "pointmap"),
+        intrinsics=getattr(args, "intrinsics_values", None),
     )
 
 

@@ -69,3 +69,32 @@ def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
     q = np.asarray(q) / np.linalg.norm(q)
     return q if q[0] >= 0 else -q
+
+
+def unproject_depth(depth: np.ndarray, intrinsics_k: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """World points float32 [H, W, 3] of a depth map [H, W] (z along the optical axis)
+    seen by the pinhole camera K [3, 3] at camera-to-world c2w [3, 4] (OpenCV axes)."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = depth.astype(np.float64)
+    cam = np.stack(
+        [(u - intrinsics_k[0, 2]) / intrinsics_k[0, 0] * z, (v - intrinsics_k[1, 2]) / intrinsics_k[1, 1] * z, z], -1
+    )
+    return (cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]).astype(np.float32)
+
+
+def intrinsics_after_preprocess(
+    k_input: tuple[float, float, float, float], input_hw: tuple[int, int], model_hw: tuple[int, int]
+) -> np.ndarray:
+    """K [3, 3] in model pixels of intrinsics (fx, fy, cx, cy) given in input pixels,
+    through the official preprocessing (resize to the model width, centre crop of the
+    height); pixel centres map as (x + 0.5) * scale - 0.5."""
+    fx, fy, cx, cy = k_input
+    h, w = input_hw
+    model_h, model_w = model_hw
+    resized_h = round(h * (model_w / w) / 14) * 14
+    sx, sy = model_w / w, resized_h / h
+    top = (resized_h - model_h) // 2 if resized_h > model_h else 0
+    return np.array(
+        [[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy, (cy + 0.5) * sy - 0.5 - top], [0, 0, 1]], np.float64
+    )

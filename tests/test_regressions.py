@@ -119,3 +119,37 @@ def test_tiny_preset_is_the_fixture_config(reference_dir):
     from rvggt_jax.presets import PRESETS
 
     assert PRESETS["tiny"][0] == ModelConfig.from_json(reference_dir / "tiny_config.json")
+
+
+def test_points_from_depth_unproject_with_the_given_intrinsics(images, weights, tmp_path):
+    """--points depth / --intrinsics: the exported points are the depth maps unprojected
+    with the camera (the given intrinsics mapped through the preprocessing), recorded in
+    run.json; the preprocessing maps input pixel centres to model pixel centres."""
+    import json
+
+    import cv2
+
+    from rvggt_jax.cli import main
+    from rvggt_jax.pose import intrinsics_after_preprocess, unproject_depth
+
+    k = intrinsics_after_preprocess((100.0, 90.0, 69.5, 55.5), (112, 140), (56, 70))
+    np.testing.assert_allclose(k[[0, 1, 0, 1], [0, 1, 2, 2]], [50.0, 45.0, 34.5, 27.5])  # centre stays the centre
+    out = tmp_path / "o"
+    args = ["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "2", "--conf", "0"]
+    assert main([*args, "--intrinsics", "80,80,35,28", "--no-colmap-images"]) == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["points_from"] == "depth" and record["intrinsics_given"] == [80.0, 80.0, 35.0, 28.0]
+    # Frame 0's camera is the world frame: its depth unprojected with K gives the exported points.
+    depth = cv2.imread(str(out / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+    cam0 = json.loads((out / "cameras.json").read_text())["frames"][0]
+    src = cv2.imread(str(images / "img_000.png"))
+    k0 = intrinsics_after_preprocess((80.0, 80.0, 35.0, 28.0), src.shape[:2], depth.shape)
+    expect = unproject_depth(depth, k0, np.asarray(cam0["c2w"]))
+    import trimesh
+
+    got = np.asarray(trimesh.load(out / "points.ply").vertices)
+    near = np.min(np.linalg.norm(got[:200, None] - expect.reshape(-1, 3)[None], axis=-1), axis=1)
+    assert np.median(near) < 5e-3 * max(1.0, float(np.abs(expect).max()))  # frame 0's points are among them
+    bad = ["reconstruct", str(images), *weights, "--out", str(tmp_path / "bad"), "--intrinsics", "0,1,2,3"]
+    assert main(bad) == 2
+    assert not (tmp_path / "bad").exists()  # refused before anything was made

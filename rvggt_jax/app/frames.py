@@ -72,6 +72,7 @@ class Frame:
     source_index: int  # frame or file index in the input
     name: str
     image: np.ndarray  # float32 [H, W, 3] in [0, 1]
+    input_hw: tuple[int, int] | None = None  # the frame's size in the input, before preprocessing
 
 
 class FrameSource:
@@ -197,7 +198,7 @@ class FrameSource:
                 image = self._conform(preprocess(rgb, self.width), name)
             except ValueError as e:
                 raise UserError(f"{name}: {e}") from None
-            yield Frame(n, src_i, name, image)
+            yield Frame(n, src_i, name, image, tuple(rgb.shape[:2]))
             n += 1
 
 

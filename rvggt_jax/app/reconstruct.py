@@ -45,6 +45,11 @@ class OutputSettings:
       the video); the voxel downsampling runs on that subset.
     colmap_images: write each input frame (at the model's size, which the cameras
       describe) into colmap/images/, so COLMAP, nerfstudio or gsplat open the model as is.
+    points: where the exported world points come from: "pointmap" (the point head) or
+      "depth" (the depth head unprojected with the camera; VGGT reports this branch as
+      the more accurate one).
+    intrinsics: with points "depth", (fx, fy, cx, cy) in input pixels to unproject with
+      instead of the predicted camera's.
     """
 
     chunk: int = 8
@@ -53,6 +58,8 @@ class OutputSettings:
     depth_maps: bool = True
     max_points: int = 5_000_000
     colmap_images: bool = True
+    points: str = "pointmap"
+    intrinsics: tuple[float, float, float, float] | None = None
 
 
 class Progress:
@@ -239,13 +246,11 @@ def _run(
                 pose_enc.append(out["pose_enc"][j])
                 selected.append(out["selected"][j])
                 scores.append(out["selected_scores"][j])
-                conf = out["world_points_conf"][j]
-                ok = np.isfinite(conf) & np.isfinite(out["world_points"][j]).all(-1)
+                world, conf = _frame_points(out, j, frame, settings)
+                ok = np.isfinite(conf) & np.isfinite(world).all(-1)
                 if settings.conf_percentile > 0 and ok.any():
                     ok &= conf >= np.percentile(conf[ok], settings.conf_percentile)
-                spool.add(
-                    out["world_points"][j][ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8)
-                )
+                spool.add(world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8))
                 if settings.depth_maps:
                     png = exports.depth_png_bytes(out["depth"][j, ..., 0])
                     atomic_write(depth_dir / f"{frame.index:06d}.png", png)
@@ -343,6 +348,24 @@ def _run(
     return record
 
 
+def _frame_points(out: dict, j: int, frame, settings: "OutputSettings") -> tuple[np.ndarray, np.ndarray]:
+    """Frame j's world points [H, W, 3] and their confidence [H, W]: the point head's map
+    ("pointmap"), or the depth head's depth unprojected with the predicted camera, or with
+    the given intrinsics ("depth")."""
+    if settings.points == "pointmap":
+        return out["world_points"][j], out["world_points_conf"][j]
+    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics, intrinsics_after_preprocess, unproject_depth
+
+    pose = jnp.asarray(out["pose_enc"][j])
+    c2w = np.asarray(camera_to_world(extrinsics(pose)))
+    hw = frame.image.shape[:2]
+    if settings.intrinsics is not None:
+        k = intrinsics_after_preprocess(settings.intrinsics, frame.input_hw or hw, hw)
+    else:
+        k = np.asarray(intrinsics(pose, hw))
+    return unproject_depth(out["depth"][j, ..., 0], k, c2w), out["depth_conf"][j]
+
+
 class _StopOnInterrupt:
     """The first SIGINT asks the chunk driver to stop after the chunk in flight (called
     as the driver's `stop`); a second raises KeyboardInterrupt. Installed only in the
@@ -429,6 +452,8 @@ def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, setti
         "first_frame": first_index,
         "image_size_hw": list(image_hw),
         "points": int(len(xyz)),
+        "points_from": settings.points,
+        "intrinsics_given": list(settings.intrinsics) if settings.intrinsics else None,
         "point_export": {
             "kept_points": spool.count,
             "max_points": settings.max_points,

@@ -1,0 +1,270 @@
+"""`rvggt view OUT_DIR`: an output folder in a viser web viewer.
+
+Reads only what `rvggt reconstruct` writes: cameras.json (poses, intrinsics), depth/
+(16-bit depth PNGs and confidence .npy per frame) and colmap/images/ (the frames at the
+model's size) for the per-frame coloured points; points.ply where no depth maps were
+written. The scene shown is the frames up to the frame slider's value, the points above
+the confidence percentile of the slider, at most `max_points` points in all (a seeded
+subset, spread evenly over the frames): viser slows down past a few million points.
+
+The viewer can also be fed while a video streams (`rvggt reconstruct --view`): `Scene`
+accepts frames as they finish (`add_frame`), from the host side of the chunk driver.
+"""
+
+import dataclasses
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rvggt_jax.app import UserError
+
+DEPTH_PNG_SCALE = 1000.0
+
+
+@dataclasses.dataclass
+class ViewFrame:
+    """One frame's part of the scene.
+
+    Attributes:
+      points: float32 [n, 3] world points; colors: uint8 [n, 3]; conf: float32 [n].
+      c2w: float64 [3, 4] camera-to-world; fov_y: vertical field of view (radians);
+      aspect: width / height; thumbnail: uint8 [h, w, 3] (small) or None.
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    conf: np.ndarray
+    c2w: np.ndarray
+    fov_y: float
+    aspect: float
+    thumbnail: np.ndarray | None
+
+
+def unproject(depth: np.ndarray, intrinsics: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """World points [H, W, 3] of a depth map [H, W] seen by a pinhole camera (OpenCV axes)."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x = (u - intrinsics[0, 2]) / intrinsics[0, 0] * depth
+    y = (v - intrinsics[1, 2]) / intrinsics[1, 1] * depth
+    cam = np.stack([x, y, depth], -1)
+    return (cam @ c2w[:3, :3].T + c2w[:3, 3]).astype(np.float32)
+
+
+def _thumbnail(image: np.ndarray, width: int = 96) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+
+
+def _read_rgb(path: Path) -> np.ndarray | None:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if bgr is None else bgr[..., ::-1].copy()
+
+
+def frame_from_record(
+    camera: dict, depth: np.ndarray | None, conf: np.ndarray | None, image: np.ndarray | None, budget: int, seed: int
+) -> ViewFrame:
+    """A `ViewFrame` from a cameras.json entry, its depth [H, W] and confidence [H, W]
+    (None: no points) and its image [H, W, 3] uint8 (None: grey), keeping at most
+    `budget` of its points (a seeded random subset of the finite ones)."""
+    c2w = np.asarray(camera["c2w"], np.float64)
+    k = np.asarray(camera["intrinsics"], np.float64)
+    h, w = camera["image_size_hw"]
+    fy = k[1, 1]
+    fov_y = float(2 * np.arctan2(h / 2, fy)) if np.isfinite(fy) and fy > 0 else 1.0
+    points = np.zeros((0, 3), np.float32)
+    colors = np.zeros((0, 3), np.uint8)
+    confs = np.zeros((0,), np.float32)
+    if depth is not None and np.isfinite(c2w).all() and np.isfinite(k).all():
+        world = unproject(depth, k, c2w).reshape(-1, 3)
+        rgb = image.reshape(-1, 3) if image is not None and image.shape[:2] == depth.shape else None
+        c = conf.reshape(-1) if conf is not None else np.ones(depth.size, np.float32)
+        ok = np.flatnonzero((depth.reshape(-1) > 0) & np.isfinite(world).all(-1) & np.isfinite(c))
+        if len(ok) > budget:
+            ok = np.sort(np.random.default_rng(seed).choice(ok, budget, replace=False))
+        points, confs = world[ok], c[ok].astype(np.float32)
+        colors = rgb[ok] if rgb is not None else np.full((len(ok), 3), 160, np.uint8)
+    thumb = _thumbnail(image) if image is not None else None
+    return ViewFrame(points, colors, confs, c2w, fov_y, w / h, thumb)
+
+
+def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
+    """The frames of an output folder (see the module docstring)."""
+    import cv2
+
+    out_dir = Path(out_dir)
+    try:
+        cameras = json.loads((out_dir / "cameras.json").read_text())["frames"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise UserError(f"{out_dir} is not an rvggt output folder (no readable cameras.json)") from None
+    if not cameras:
+        raise UserError(f"{out_dir}/cameras.json lists no frames")
+    budget = max(1, max_points // len(cameras))
+    frames = []
+    for i, cam in enumerate(cameras):
+        stem = f"{cam['frame']:06d}"
+        depth_png = out_dir / "depth" / f"{stem}.png"
+        depth = conf = None
+        if depth_png.is_file():
+            raw = cv2.imread(str(depth_png), cv2.IMREAD_UNCHANGED)
+            depth = raw.astype(np.float32) / DEPTH_PNG_SCALE if raw is not None else None
+            conf_path = out_dir / "depth" / f"{stem}_conf.npy"
+            conf = np.load(conf_path) if conf_path.is_file() else None
+        from rvggt_jax.app.exports import colmap_image_name
+
+        image = _read_rgb(out_dir / "colmap" / "images" / colmap_image_name(cam["name"]))
+        frames.append(frame_from_record(cam, depth, conf, image, budget, seed=i))
+    if not any(len(f.points) for f in frames):  # written with --no-depth: the exported cloud, on frame 0
+        cloud = _read_ply(out_dir / "points.ply")
+        if cloud is not None:
+            xyz, rgb = cloud
+            if len(xyz) > max_points:
+                keep = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
+                xyz, rgb = xyz[keep], rgb[keep]
+            frames[0] = dataclasses.replace(frames[0], points=xyz, colors=rgb, conf=np.ones(len(xyz), np.float32))
+    return frames
+
+
+def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    if not path.is_file():
+        return None
+    import trimesh
+
+    cloud = trimesh.load(path)
+    xyz = np.asarray(cloud.vertices, np.float32)
+    colors = getattr(cloud, "colors", None)
+    rgb = np.asarray(colors)[:, :3].astype(np.uint8) if colors is not None and len(colors) else None
+    return xyz, rgb if rgb is not None else np.full((len(xyz), 3), 160, np.uint8)
+
+
+def _rotation_to_wxyz(r: np.ndarray) -> np.ndarray:
+    from rvggt_jax.pose import rotation_to_quaternion_wxyz
+
+    return np.asarray(rotation_to_quaternion_wxyz(r), np.float64)
+
+
+class Scene:
+    """A viser server showing frames, with the frame slider, play button, confidence
+    percentile, point size and point budget controls.
+
+    Args:
+      frames: the frames to show at the start (more can come with `add_frame`).
+      host, port: where the viewer listens.
+      max_points: at most this many points drawn (the budget is shared by the frames).
+    """
+
+    def __init__(self, frames: list[ViewFrame], host: str = "127.0.0.1", port: int = 8080, max_points: int = 1_000_000):
+        import viser
+
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.host, self.port = host, self.server.get_port()
+        self.frames: list[ViewFrame] = []
+        self.max_points = max_points
+        self._lock = threading.RLock()  # slider callbacks redraw while a frame is being added
+        gui = self.server.gui
+        self.frame_slider = gui.add_slider("frame", min=0, max=1, step=1, initial_value=0)
+        self.play = gui.add_checkbox("play", initial_value=False)
+        self.conf_slider = gui.add_slider("confidence percentile", min=0, max=99, step=1, initial_value=20)
+        self.size_slider = gui.add_slider("point size", min=0.001, max=0.05, step=0.001, initial_value=0.01)
+        self.show_cameras = gui.add_checkbox("cameras", initial_value=True)
+        self.status = gui.add_markdown("")
+        for control in (self.frame_slider, self.conf_slider, self.size_slider, self.show_cameras):
+            control.on_update(lambda _: self.redraw())
+        self._stop = threading.Event()
+        self._player = threading.Thread(target=self._play_loop, daemon=True)
+        self._player.start()
+        for frame in frames:
+            self.add_frame(frame, redraw=False)
+        self.frame_slider.value = max(0, len(self.frames) - 1)
+        self.redraw()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def add_frame(self, frame: ViewFrame, redraw: bool = True) -> None:
+        """Adds one finished frame; the slider follows it if it was at the last frame."""
+        with self._lock:
+            at_end = self.frame_slider.value >= len(self.frames) - 1
+            self.frames.append(frame)
+            self.frame_slider.max = max(1, len(self.frames) - 1)
+            if at_end:
+                self.frame_slider.value = len(self.frames) - 1
+        if redraw:
+            self.redraw()
+
+    def visible_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(xyz [n, 3], rgb [n, 3]) of the frames up to the slider, above the confidence
+        percentile, thinned to the point budget."""
+        upto = self.frames[: int(self.frame_slider.value) + 1]
+        xyz = np.concatenate([f.points for f in upto]) if upto else np.zeros((0, 3), np.float32)
+        rgb = np.concatenate([f.colors for f in upto]) if upto else np.zeros((0, 3), np.uint8)
+        conf = np.concatenate([f.conf for f in upto]) if upto else np.zeros((0,), np.float32)
+        if len(conf) and self.conf_slider.value > 0:
+            keep = conf >= np.percentile(conf, self.conf_slider.value)
+            xyz, rgb = xyz[keep], rgb[keep]
+        if len(xyz) > self.max_points:
+            keep = np.random.default_rng(0).choice(len(xyz), self.max_points, replace=False)
+            xyz, rgb = xyz[keep], rgb[keep]
+        return xyz, rgb
+
+    def redraw(self) -> None:
+        with self._lock:
+            xyz, rgb = self.visible_points()
+            scene = self.server.scene
+            scene.add_point_cloud("/points", points=xyz, colors=rgb, point_size=float(self.size_slider.value))
+            t = int(self.frame_slider.value)
+            scale = self._camera_scale()
+            for i, f in enumerate(self.frames):
+                name = f"/cameras/{i:06d}"
+                if i > t or not self.show_cameras.value or not np.isfinite(f.c2w).all():
+                    scene.remove_by_name(name)
+                    continue
+                scene.add_camera_frustum(
+                    name,
+                    fov=f.fov_y,
+                    aspect=f.aspect,
+                    scale=scale,
+                    wxyz=_rotation_to_wxyz(f.c2w[:3, :3]),
+                    position=f.c2w[:3, 3],
+                    image=f.thumbnail,
+                    color=(220, 60, 40) if i == t else (90, 90, 200),
+                )
+            centres = np.array([f.c2w[:3, 3] for f in self.frames[: t + 1] if np.isfinite(f.c2w).all()])
+            if len(centres) >= 2:
+                segments = np.stack([centres[:-1], centres[1:]], axis=1)
+                scene.add_line_segments(
+                    "/trajectory", points=segments, colors=(240, 160, 40), thickness=2.0, thickness_units="screen"
+                )
+            shown = f"{len(xyz):,} points shown (budget {self.max_points:,})"
+            self.status.content = f"frame {t} of {len(self.frames) - 1} | {shown}"
+
+    def _camera_scale(self) -> float:
+        centres = np.array([f.c2w[:3, 3] for f in self.frames if np.isfinite(f.c2w).all()])
+        if len(centres) < 2:
+            return 0.05
+        extent = float(np.linalg.norm(centres.max(0) - centres.min(0)))
+        return max(0.01, min(0.2, 0.05 * extent)) if np.isfinite(extent) and extent > 0 else 0.05
+
+    def _play_loop(self) -> None:
+        while not self._stop.is_set():
+            time.sleep(0.2)
+            if self.play.value and self.frames:
+                self.frame_slider.value = (int(self.frame_slider.value) + 1) % len(self.frames)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.server.stop()
+
+
+def serve(out_dir: Path, host: str, port: int, max_points: int) -> Scene:
+    """Loads `out_dir` and starts the viewer on it (returns at once; the server runs in
+    its own threads)."""
+    frames = load_output(out_dir, max_points)
+    return Scene(frames, host=host, port=port, max_points=max_points)

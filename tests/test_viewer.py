@@ -1,0 +1,176 @@
+"""`rvggt view` in a real headless browser: the demo's output is served, Chromium
+(Debian's package, driven over the DevTools protocol) opens it, the canvas shows the
+cloud, and moving the frame slider (keyboard on the slider, as a user would) changes
+what is drawn. Skipped only where Chromium is not installed, never under CI=true."""
+
+import asyncio
+import base64
+import json
+import os
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if CHROMIUM is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("chromium is not installed (.ci/run installs Debian's chromium)")
+        pytest.skip("chromium is not installed (apt install chromium)")
+    port = _free_port()
+    proc = subprocess.Popen(
+        [
+            CHROMIUM,
+            "--headless=new",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--use-angle=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--window-size=900,700",
+            f"--remote-debugging-port={port}",
+            "--user-data-dir=" + os.path.join(os.environ.get("TMPDIR", "/tmp"), f"rvggt-chromium-{port}"),
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 30
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=2) as r:
+                pages = [p for p in json.loads(r.read()) if p["type"] == "page"]
+            if pages:
+                break
+        except OSError:
+            pass
+        if time.time() > deadline:
+            proc.kill()
+            pytest.fail("chromium did not start")
+        time.sleep(0.3)
+    yield pages[0]["webSocketDebuggerUrl"]
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+class Page:
+    """A minimal DevTools-protocol client of one page."""
+
+    def __init__(self, ws):
+        self.ws, self.next_id = ws, 0
+
+    async def call(self, method: str, **params):
+        self.next_id += 1
+        await self.ws.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(await asyncio.wait_for(self.ws.recv(), timeout=60))
+            if msg.get("id") == self.next_id:
+                if "error" in msg:
+                    raise RuntimeError(msg["error"])
+                return msg.get("result", {})
+
+    async def screenshot(self) -> np.ndarray:
+        data = (await self.call("Page.captureScreenshot", format="png"))["data"]
+        return cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
+
+    async def js(self, expression: str):
+        return (await self.call("Runtime.evaluate", expression=expression, returnByValue=True))["result"].get("value")
+
+
+def _scene_pixels(shot: np.ndarray) -> np.ndarray:
+    """Pixels of the 3D canvas (left of viser's control panel) that differ from its background."""
+    h, w = shot.shape[:2]
+    canvas = shot[: h - 10, : int(w * 0.55)].astype(int)
+    background = np.median(canvas.reshape(-1, 3), axis=0)
+    return np.abs(canvas - background).sum(-1) > 60
+
+
+def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_path):
+    import websockets
+
+    demo = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "rvggt_jax.cli", "demo", "--out", str(demo)], capture_output=True)
+    assert r.returncode == 0, r.stderr.decode()[-2000:]
+    port = _free_port()
+    viewer = subprocess.Popen(
+        [sys.executable, "-m", "rvggt_jax.cli", "view", str(demo), "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        seen, ready = [], queue.Queue()
+
+        def read():  # viser prints its own banner first
+            for line in viewer.stdout:
+                seen.append(line)
+                if line.startswith("viewer: "):
+                    ready.put(line)
+
+        threading.Thread(target=read, daemon=True).start()
+        try:
+            url = ready.get(timeout=120).split()[1]
+        except queue.Empty:
+            pytest.fail("rvggt view printed no URL:\n" + "".join(seen)[-2000:])
+        assert url.startswith("http://127.0.0.1:")
+
+        async def drive():
+            async with websockets.connect(browser, max_size=2**26) as ws:
+                page = Page(ws)
+                await page.call("Page.enable")
+                await page.call("Page.navigate", url=url)
+                start, first = time.time(), None
+                while time.time() - start < 60:  # wait for the scene to arrive and render
+                    await asyncio.sleep(1.0)
+                    shot = await page.screenshot()
+                    if _scene_pixels(shot).sum() > 2000:
+                        await asyncio.sleep(2.0)
+                        first = await page.screenshot()
+                        break
+                assert first is not None, "the viewer never drew the scene"
+                # The frame slider is the first slider of the panel: focus its thumb and
+                # press Home (frame 0), as a keyboard user would.
+                focused = await page.js(
+                    "(() => { const s = document.querySelector('[role=slider]'); if (!s) return false; "
+                    "s.focus(); return true; })()"
+                )
+                assert focused, "no slider found in the viewer's panel"
+                for kind in ("rawKeyDown", "keyUp"):
+                    await page.call(
+                        "Input.dispatchKeyEvent", type=kind, key="Home", code="Home", windowsVirtualKeyCode=36
+                    )
+                await asyncio.sleep(3.0)
+                second = await page.screenshot()
+                return first, second
+
+        first, second = asyncio.run(drive())
+        cv2.imwrite(str(tmp_path / "viewer.png"), first)
+        drawn, after = _scene_pixels(first), _scene_pixels(second)
+        assert drawn.sum() > 2000  # the cloud (and cameras) are on the canvas
+        ys, xs = np.nonzero(drawn)
+        assert ys.std() > 10 and xs.std() > 10  # spread over the canvas, not a single blob of UI
+        changed = (np.abs(first.astype(int) - second.astype(int)).sum(-1) > 60)[: drawn.shape[0], : drawn.shape[1]]
+        assert changed.sum() > 500, changed.sum()  # frame 0 alone draws less than all frames
+        assert after.sum() < drawn.sum()
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=20)
