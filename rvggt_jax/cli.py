@@ -251,6 +251,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    import time
+
     import jax
 
     from rvggt_jax.app.frames import ArraySource
@@ -268,7 +270,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     _prepare_out(out, args.overwrite)
+    t0 = time.perf_counter()
+    print("building the tiny random model ...", flush=True)
     cfg, params = small_model()
+    print(
+        f"  {time.perf_counter() - t0:.1f} s; streaming {args.frames} frames (the first chunk compiles) ...", flush=True
+    )
     args.policy, args.top_k, args.anchor, args.threshold = "segment", 4, 1, "mean+0.3std"
     args.capacity, args.bounded, args.pose_aware, args.pose_reading, args.dtype = 8, True, "off", "reference", "float32"
     args.resume = None
@@ -285,8 +292,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     print(
         f"wrote {out}: {record['frames']} frames, {record['points']} points "
-        f"({record['timings']['total_s']:.1f} s on {jax.devices()[0]})"
+        f"({time.perf_counter() - t0:.1f} s in all on {jax.devices()[0]}, of which "
+        f"{record['timings']['total_s']:.1f} s streaming and export)"
     )
+    print(f"next: rvggt view {out}")
     return 0
 
 

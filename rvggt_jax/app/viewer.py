@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from rvggt_jax.app import UserError
-
-DEPTH_PNG_SCALE = 1000.0
+from rvggt_jax.app.exports import DEPTH_PNG_SCALE, colmap_image_name
+from rvggt_jax.pose import unproject_depth
 
 
 @dataclasses.dataclass
@@ -41,16 +41,6 @@ class ViewFrame:
     fov_y: float
     aspect: float
     thumbnail: np.ndarray | None
-
-
-def unproject(depth: np.ndarray, intrinsics: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """World points [H, W, 3] of a depth map [H, W] seen by a pinhole camera (OpenCV axes)."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    x = (u - intrinsics[0, 2]) / intrinsics[0, 0] * depth
-    y = (v - intrinsics[1, 2]) / intrinsics[1, 1] * depth
-    cam = np.stack([x, y, depth], -1)
-    return (cam @ c2w[:3, :3].T + c2w[:3, 3]).astype(np.float32)
 
 
 def _thumbnail(image: np.ndarray, width: int = 96) -> np.ndarray:
@@ -82,7 +72,7 @@ def frame_from_record(
     colors = np.zeros((0, 3), np.uint8)
     confs = np.zeros((0,), np.float32)
     if depth is not None and np.isfinite(c2w).all() and np.isfinite(k).all():
-        world = unproject(depth, k, c2w).reshape(-1, 3)
+        world = unproject_depth(depth, k, c2w).reshape(-1, 3)
         rgb = image.reshape(-1, 3) if image is not None and image.shape[:2] == depth.shape else None
         c = conf.reshape(-1) if conf is not None else np.ones(depth.size, np.float32)
         ok = np.flatnonzero((depth.reshape(-1) > 0) & np.isfinite(world).all(-1) & np.isfinite(c))
@@ -116,8 +106,6 @@ def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
             depth = raw.astype(np.float32) / DEPTH_PNG_SCALE if raw is not None else None
             conf_path = out_dir / "depth" / f"{stem}_conf.npy"
             conf = np.load(conf_path) if conf_path.is_file() else None
-        from rvggt_jax.app.exports import colmap_image_name
-
         image = _read_rgb(out_dir / "colmap" / "images" / colmap_image_name(cam["name"]))
         frames.append(frame_from_record(cam, depth, conf, image, budget, seed=i))
     if not any(len(f.points) for f in frames):  # written with --no-depth: the exported cloud, on frame 0
