@@ -214,7 +214,7 @@ def _load_weights(path, config_path):
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from rvggt_jax.app import UserError
-    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.frames import FrameSource, LiveSource, is_live
     from rvggt_jax.app.reconstruct import reconstruct
     from rvggt_jax.arguments import parse_size
 
@@ -225,7 +225,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             "rvggt reconstruct takes the model input width (--size W); the height follows the "
             "input's aspect ratio, as the official preprocessing does"
         )
-    source = FrameSource(args.input, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width)
+    if is_live(args.input):
+        source = LiveSource(args.input, target_width=width, max_frames=args.max_frames, duration=args.duration)
+    else:
+        if args.duration is not None:
+            raise UserError("--duration applies to a live source (a camera or a stream URL)")
+        source = FrameSource(args.input, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width)
     out = Path(args.out)
     _check_state_path(args.save_state)
     if args.resume and not Path(args.resume).is_file():
@@ -334,11 +339,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")
-    r.add_argument("input", help="video file (anything OpenCV opens), image folder, or glob pattern")
+    r.add_argument(
+        "input",
+        help="video file (anything OpenCV opens), image folder, glob pattern, or a live source: a camera index (0), "
+        "a device (/dev/video0) or a stream URL (rtsp://, http:// MJPEG, ...)",
+    )
     r.add_argument("--weights", required=True, help="converted .safetensors, or the official .pth/.safetensors")
     r.add_argument("--config", default=None, help="model config JSON (only for non-standard checkpoints)")
     r.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     r.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
+    r.add_argument(
+        "--duration", type=float, default=None, help="live sources: stop after this many seconds (or Ctrl-C)"
+    )
     r.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames")
     add_size_argument(
         r,

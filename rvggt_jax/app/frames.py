@@ -8,6 +8,8 @@ import glob as globlib
 import math
 import os
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +75,7 @@ class Frame:
     name: str
     image: np.ndarray  # float32 [H, W, 3] in [0, 1]
     input_hw: tuple[int, int] | None = None  # the frame's size in the input, before preprocessing
+    arrived: float | None = None  # live sources: time.perf_counter() when the frame was received
 
 
 class FrameSource:
@@ -213,3 +216,103 @@ class ArraySource:
     def __iter__(self) -> Iterator[Frame]:
         for i, img in enumerate(self.frames):
             yield Frame(i, i, f"{self.name}_{i:06d}", img)
+
+
+LIVE_PREFIXES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://")
+
+
+def is_live(spec: str) -> bool:
+    """A camera index ("0"), a video device (/dev/video0) or a network stream URL."""
+    return spec.isdigit() or spec.startswith("/dev/video") or spec.startswith(LIVE_PREFIXES)
+
+
+class LiveSource:
+    """Frames of a camera or network stream (anything OpenCV opens) as they arrive.
+
+    A reader thread keeps only the newest frame: each time the stream asks for a frame
+    it gets the newest one, and frames that arrived while it was busy are dropped and
+    counted (`dropped`, `received`), so the reconstruction follows the camera instead of
+    falling behind it. Ends at `max_frames` frames, after `duration` seconds, when the
+    source ends, or when the run is interrupted.
+    """
+
+    kind = "live"
+
+    def __init__(
+        self,
+        spec: str,
+        target_width: int = TARGET_WIDTH,
+        max_frames: int | None = None,
+        duration: float | None = None,
+        open_timeout: float = 15.0,
+    ):
+        if max_frames is not None and max_frames < 1:
+            raise UserError(f"--max-frames must be >= 1, got {max_frames}")
+        if duration is not None and not (math.isfinite(duration) and duration > 0):
+            raise UserError(f"--duration must be a number of seconds > 0, got {duration}")
+        self.spec, self.width, self.max_frames, self.duration = spec, target_width, max_frames, duration
+        self.every, self.fps = 1, None
+        self.received = self.dropped = 0
+        self._cap = cv2.VideoCapture(int(spec) if spec.isdigit() else spec)
+        if not self._cap.isOpened():
+            raise UserError(f"cannot open the live source {spec}")
+        self._latest: tuple[float, np.ndarray] | None = None
+        self._ended = False
+        self._closed = threading.Event()
+        self._cond = threading.Condition()
+        self._open_timeout = open_timeout
+        self._size: tuple[int, int] | None = None
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    @property
+    def expected_frames(self) -> int | None:
+        return self.max_frames
+
+    def _read(self) -> None:
+        while not self._closed.is_set():
+            ok, bgr = self._cap.read()
+            with self._cond:
+                if not ok:
+                    self._ended = True
+                    self._cond.notify_all()
+                    break
+                self.received += 1
+                if self._latest is not None:
+                    self.dropped += 1  # never taken: the stream was busy
+                self._latest = (time.perf_counter(), bgr)
+                self._cond.notify_all()
+        self._cap.release()
+
+    def _newest(self, timeout: float) -> tuple[float, np.ndarray] | None:
+        with self._cond:
+            self._cond.wait_for(lambda: self._latest is not None or self._ended, timeout=timeout)
+            item, self._latest = self._latest, None
+            return item
+
+    def __iter__(self) -> Iterator[Frame]:
+        start = time.perf_counter()
+        n = 0
+        try:
+            while self.max_frames is None or n < self.max_frames:
+                if self.duration is not None and time.perf_counter() - start >= self.duration:
+                    return
+                item = self._newest(self._open_timeout if n == 0 else 5.0)
+                if item is None:
+                    if n == 0 and not self._ended:
+                        raise UserError(f"the live source {self.spec} sent no frame in {self._open_timeout:.0f} s")
+                    return
+                arrived, bgr = item
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                image = preprocess(rgb, self.width)
+                if self._size is None:
+                    self._size = image.shape[:2]
+                elif image.shape[:2] != self._size:
+                    image = cv2.resize(image, (self._size[1], self._size[0]), interpolation=cv2.INTER_AREA)
+                yield Frame(n, n, f"live_{n:06d}", image, tuple(rgb.shape[:2]), arrived)
+                n += 1
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._closed.set()

@@ -69,7 +69,7 @@ class Progress:
         stream = stream or sys.stderr  # looked up per run, not bound at import
         self.stream, self.t0, self.tty = stream, time.perf_counter(), stream.isatty()
 
-    def update(self, frames: int, steady_fps: float | None, total: int | None = None) -> None:
+    def update(self, frames: int, steady_fps: float | None, total: int | None = None, extra: str = "") -> None:
         """frames done; steady-state frames/s (None while only the compiled first chunk
         is done); total frames expected (None: unknown, e.g. a stream)."""
         used, _ = device_memory()
@@ -77,7 +77,7 @@ class Progress:
         fps = f"{steady_fps:.2f} frames/s" if steady_fps else "compiling..."
         done = f"frames {frames}/{total}" if total else f"frames {frames}"
         eta = f" | ETA {max(total - frames, 0) / steady_fps:.0f} s" if total and steady_fps else ""
-        line = f"{done} | {fps}{eta} | host {host_rss_mib():.0f} MiB{dev}"
+        line = f"{done} | {fps}{eta}{extra} | host {host_rss_mib():.0f} MiB{dev}"
         self.stream.write(("\r" + line + "   ") if self.tty else line + "\n")
         self.stream.flush()
 
@@ -216,6 +216,7 @@ def _run(
     last, last_state = None, state
     progress = Progress()
     total = getattr(source, "expected_frames", None)
+    latencies: list[float] = []
     timings = {"first_chunk_s": None, "steady_s": 0.0, "steady_frames": 0}
     interrupted = False
     t_start = time.perf_counter()
@@ -262,7 +263,11 @@ def _run(
                     written.append(f"colmap/images/{image_name}")
             last, last_state = result.items[-1], result.state
             fps = timings["steady_frames"] / timings["steady_s"] if timings["steady_s"] else None
-            progress.update(len(names) + skip, fps, total)
+            live = ""
+            if result.items[-1].arrived is not None:  # live: arrival to outputs on the host
+                latencies.append(time.perf_counter() - result.items[-1].arrived)
+                live = f" | latency {1e3 * latencies[-1]:.0f} ms | dropped {source.dropped}/{source.received}"
+            progress.update(len(names) + skip, fps, total, live)
     except KeyboardInterrupt:
         aborted = True
         log("\naborted: exporting the frames finished so far (no state is saved)")
@@ -339,6 +344,14 @@ def _run(
                 "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None,
             },
             "state_saved_to": str(save_state_to) if saved_state else None,
+            "live": {
+                "received": source.received,
+                "dropped": source.dropped,
+                "drop_rate": source.dropped / source.received if source.received else None,
+                "median_latency_s": float(np.median(latencies)) if latencies else None,
+            }
+            if hasattr(source, "dropped")
+            else None,
         }
     )
     record["written"] = sorted({*written, *record["written"], "run.json"})
