@@ -239,20 +239,51 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     _prepare_out(out, args.overwrite, args.input)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
-    record = reconstruct(
-        source,
-        cfg,
-        params,
-        out,
-        options,
-        args.capacity,
-        _settings(args),
-        save_state_to=Path(args.save_state) if args.save_state else None,
-        resume_from=Path(args.resume) if args.resume else None,
-        settings_record={k: v for k, v in vars(args).items() if k != "run"},
-    )
-    print(f"wrote {out}: {record['frames']} frames, {record['points']} points")
+    scene = _start_view(args) if args.view else None
+    try:
+        record = reconstruct(
+            source,
+            cfg,
+            params,
+            out,
+            options,
+            args.capacity,
+            _settings(args),
+            save_state_to=Path(args.save_state) if args.save_state else None,
+            resume_from=Path(args.resume) if args.resume else None,
+            settings_record={k: v for k, v in vars(args).items() if k != "run"},
+            view=scene,
+        )
+        print(f"wrote {out}: {record['frames']} frames, {record['points']} points", flush=True)
+        if scene is not None:
+            _serve_until_interrupt(scene, f"the viewer stays up at {scene.url}; Ctrl-C to close it")
+    finally:
+        if scene is not None:
+            scene.close()
     return 130 if record["interrupted"] else 0
+
+
+def _start_view(args):
+    from rvggt_jax.app import UserError
+
+    try:
+        from rvggt_jax.app.viewer import Scene
+    except ImportError:
+        raise UserError("--view needs viser: pip install 'rvggt-jax[view]'") from None
+    scene = Scene([], host=args.view_host, port=args.view_port)
+    print(f"viewer: {scene.url} (frames appear as they finish)", flush=True)
+    return scene
+
+
+def _serve_until_interrupt(scene, message: str) -> None:
+    import time
+
+    print(message, flush=True)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -305,7 +336,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    import time
 
     from rvggt_jax.app import UserError
 
@@ -320,12 +350,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     if not Path(args.out_dir).is_dir():
         raise UserError(f"{args.out_dir} is not a folder")
     scene = serve(Path(args.out_dir), args.host, args.port, args.max_points)
-    print(f"viewer: {scene.url}  ({len(scene.frames)} frames; Ctrl-C to stop)", flush=True)
     try:
-        while True:
-            time.sleep(1)
-    except KeyboardInterrupt:
-        pass
+        _serve_until_interrupt(scene, f"viewer: {scene.url}  ({len(scene.frames)} frames; Ctrl-C to stop)")
     finally:
         scene.close()
     return 0
@@ -366,6 +392,10 @@ def main(argv: list[str] | None = None) -> int:
         "102 MB each at 518x392 in bf16; a resumed run keeps its state's)",
     )
     _add_output_options(r)
+    g = r.add_argument_group("viewer")
+    g.add_argument("--view", action="store_true", help="serve the viewer while the video streams (rvggt view's)")
+    g.add_argument("--view-port", type=int, default=8080, help="the viewer's port (default 8080)")
+    g.add_argument("--view-host", default="127.0.0.1", help="the viewer's interface (default 127.0.0.1)")
     r.set_defaults(run=cmd_reconstruct)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")

@@ -70,3 +70,39 @@ def test_unreachable_live_source_is_one_line(tmp_path, weights, capsys):
     code = main(["reconstruct", "http://127.0.0.1:9/none.mjpg", *weights, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("error:") and err.count("\n") == 1, err
+
+
+def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
+    """`--view`: every finished frame reaches the viewer during the run, chunk by chunk,
+    and the viewer answers over HTTP."""
+    import urllib.request
+
+    from rvggt_jax.app import viewer
+    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.reconstruct import OutputSettings, reconstruct
+    from rvggt_jax.checkpoint import load
+    from rvggt_jax.config import ModelConfig, StreamOptions
+
+    cfg, params = load(weights[1], ModelConfig.from_json(weights[3]))
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    scene = viewer.Scene([], port=port)
+    counts = []
+    original = scene.add_frame
+    scene.add_frame = lambda f, redraw=True: (original(f, redraw), counts.append(len(scene.frames)))
+    try:
+        options = StreamOptions()
+        source = FrameSource(str(images), target_width=70)
+        record = reconstruct(
+            source, cfg, params, tmp_path / "o", options, 8, OutputSettings(chunk=3), view=scene, log=lambda m: None
+        )
+        assert record["frames"] == 8 and counts == list(range(1, 9))
+        # Frames came with their points (random weights leave some cameras non-finite: no points then).
+        assert sum(len(f.points) > 0 for f in scene.frames) >= 1
+        with urllib.request.urlopen(scene.url, timeout=10) as r:
+            assert r.status == 200 and b"<html" in r.read(4096).lower()
+    finally:
+        scene.close()

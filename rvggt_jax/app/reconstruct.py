@@ -126,8 +126,12 @@ def reconstruct(
     resume_from: Path | None = None,
     settings_record: dict | None = None,
     log: Callable[[str], None] = print,
+    view=None,
 ) -> dict:
     """Runs the stream over `source` and writes every export into `out_dir`.
+
+    view: a `rvggt_jax.app.viewer.Scene` to feed each finished frame to (from the host
+    side of the chunk driver, so the device never waits for it), or None.
 
     capacity: history slots of a new stream (None: DEFAULT_CAPACITY); with `resume_from`
     it must be None or the saved state's. Returns the run record (also written as
@@ -151,13 +155,26 @@ def reconstruct(
             settings_record,
             log,
             stop,
+            view,
         )
     finally:
         stop.restore()
 
 
 def _run(
-    source, cfg, params, out_dir, options, capacity, settings, save_state_to, resume_from, settings_record, log, stop
+    source,
+    cfg,
+    params,
+    out_dir,
+    options,
+    capacity,
+    settings,
+    save_state_to,
+    resume_from,
+    settings_record,
+    log,
+    stop,
+    view,
 ):
     """`reconstruct` with its interrupt handler `stop` installed."""
     out_dir = Path(out_dir)
@@ -261,6 +278,8 @@ def _run(
                     image_name = exports.colmap_image_name(frame.name)
                     atomic_write(colmap_images / image_name, exports.rgb_png_bytes(frame.image))
                     written.append(f"colmap/images/{image_name}")
+            if view is not None:
+                _feed_view(view, result, skip)
             last, last_state = result.items[-1], result.state
             fps = timings["steady_frames"] / timings["steady_s"] if timings["steady_s"] else None
             live = ""
@@ -359,6 +378,28 @@ def _run(
     record["status"] = "interrupted" if interrupted else "done"
     write_json(out_dir / "run.json", record)
     return record
+
+
+def _feed_view(view, result, skip: int) -> None:
+    """Each frame of a finished chunk to the live viewer: its depth unprojected with its
+    predicted camera, coloured by the frame (the same reading `rvggt view` makes of the files)."""
+    from rvggt_jax.app.viewer import frame_from_record
+    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
+
+    out = result.outputs
+    budget = max(1, view.max_points // 256)  # a long live run keeps the viewer's budget for many frames
+    for j, frame in enumerate(result.items):
+        pose = jnp.asarray(out["pose_enc"][j])
+        hw = frame.image.shape[:2]
+        camera = {
+            "c2w": np.asarray(camera_to_world(extrinsics(pose))).tolist(),
+            "intrinsics": np.asarray(intrinsics(pose, hw)).tolist(),
+            "image_size_hw": list(hw),
+        }
+        image = np.round(frame.image * 255).astype(np.uint8)
+        view.add_frame(
+            frame_from_record(camera, out["depth"][j, ..., 0], out["depth_conf"][j], image, budget, skip + frame.index)
+        )
 
 
 def _frame_points(out: dict, j: int, frame, settings: "OutputSettings") -> tuple[np.ndarray, np.ndarray]:
