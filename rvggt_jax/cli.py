@@ -253,6 +253,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             resume_from=Path(args.resume) if args.resume else None,
             settings_record={k: v for k, v in vars(args).items() if k != "run"},
             view=scene,
+            rerun_to=Path(args.rerun) if args.rerun else None,
         )
         print(f"wrote {out}: {record['frames']} frames, {record['points']} points", flush=True)
         if scene is not None:
@@ -394,6 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     _add_output_options(r)
     g = r.add_argument_group("viewer")
     g.add_argument("--view", action="store_true", help="serve the viewer while the video streams (rvggt view's)")
+    g.add_argument(
+        "--rerun", default=None, help="also write a Rerun recording (FILE.rrd; pip install 'rvggt-jax[rerun]')"
+    )
     g.add_argument("--view-port", type=int, default=8080, help="the viewer's port (default 8080)")
     g.add_argument("--view-host", default="127.0.0.1", help="the viewer's interface (default 127.0.0.1)")
     r.set_defaults(run=cmd_reconstruct)

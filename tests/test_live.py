@@ -106,3 +106,30 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
             assert r.status == 200 and b"<html" in r.read(4096).lower()
     finally:
         scene.close()
+
+
+def test_rerun_recording_reads_back_with_every_frame(images, weights, tmp_path):
+    pytest.importorskip("rerun", reason="the rerun extra is not installed (pip install '.[rerun]')")
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "run.rrd"
+    out = tmp_path / "o"
+    assert (
+        main(["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "5", "--rerun", str(rrd)]) == 0
+    )
+    assert not list(tmp_path.glob(".*.partial"))
+    rows: dict[str, int] = {}
+    timelines = set()
+    for chunk in RrdReader(rrd).stream():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+        timelines |= set(chunk.timeline_names) if not chunk.is_static else set()
+    for entity in (
+        "/world/camera",
+        "/world/camera/image",
+        "/world/camera/image/rgb",
+        "/world/camera/image/depth",
+        "/world/camera/confidence",
+        "/world/points",
+    ):
+        assert rows.get(entity) == 5, (entity, rows)
+    assert "frame" in timelines

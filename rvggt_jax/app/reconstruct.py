@@ -127,11 +127,13 @@ def reconstruct(
     settings_record: dict | None = None,
     log: Callable[[str], None] = print,
     view=None,
+    rerun_to: Path | None = None,
 ) -> dict:
     """Runs the stream over `source` and writes every export into `out_dir`.
 
     view: a `rvggt_jax.app.viewer.Scene` to feed each finished frame to (from the host
     side of the chunk driver, so the device never waits for it), or None.
+    rerun_to: write a Rerun recording of every finished frame here (`app.rerun_log`).
 
     capacity: history slots of a new stream (None: DEFAULT_CAPACITY); with `resume_from`
     it must be None or the saved state's. Returns the run record (also written as
@@ -141,8 +143,14 @@ def reconstruct(
     state is saved (the one matching them was handed to the aborted chunk).
     """
     stop = _StopOnInterrupt(log)  # from the start: a Ctrl-C while loading or compiling is handled too
+    recording = None
+    ok = False
     try:
-        return _run(
+        if rerun_to is not None:
+            from rvggt_jax.app.rerun_log import RerunLog
+
+            recording = RerunLog(rerun_to)
+        record = _run(
             source,
             cfg,
             params,
@@ -156,8 +164,13 @@ def reconstruct(
             log,
             stop,
             view,
+            recording,
         )
+        ok = True
+        return record
     finally:
+        if recording is not None:
+            recording.close(keep=ok)
         stop.restore()
 
 
@@ -175,6 +188,7 @@ def _run(
     log,
     stop,
     view,
+    recording,
 ):
     """`reconstruct` with its interrupt handler `stop` installed."""
     out_dir = Path(out_dir)
@@ -269,6 +283,8 @@ def _run(
                 if settings.conf_percentile > 0 and ok.any():
                     ok &= conf >= np.percentile(conf[ok], settings.conf_percentile)
                 spool.add(world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8))
+                if recording is not None:
+                    _record_frame(recording, out, j, frame, skip, world[ok], frame.image[ok])
                 if settings.depth_maps:
                     png = exports.depth_png_bytes(out["depth"][j, ..., 0])
                     atomic_write(depth_dir / f"{frame.index:06d}.png", png)
@@ -378,6 +394,16 @@ def _run(
     record["status"] = "interrupted" if interrupted else "done"
     write_json(out_dir / "run.json", record)
     return record
+
+
+def _record_frame(recording, out: dict, j: int, frame, skip: int, points, colors) -> None:
+    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
+
+    pose = jnp.asarray(out["pose_enc"][j])
+    c2w = np.asarray(camera_to_world(extrinsics(pose)))
+    k = np.asarray(intrinsics(pose, frame.image.shape[:2]))
+    rgb = np.round(np.clip(colors, 0, 1) * 255).astype(np.uint8)
+    recording.frame(skip + frame.index, frame.image, out["depth"][j, ..., 0], out["depth_conf"][j], c2w, k, points, rgb)
 
 
 def _feed_view(view, result, skip: int) -> None:

@@ -1,0 +1,65 @@
+"""`--rerun FILE.rrd`: a Rerun recording of the stream on a "frame" timeline.
+
+Per frame: the input image, the depth and its confidence, the camera (pose as a
+transform of `world/camera`, pinhole intrinsics on `world/camera/image`) and the
+frame's points (at most `points_per_frame`, a seeded subset). The recording is written
+to a temporary name and renamed when the run ends, so an aborted run leaves no
+half-written .rrd (optional extra: `pip install 'rvggt-jax[rerun]'`).
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from rvggt_jax.app import UserError
+
+
+class RerunLog:
+    def __init__(self, path: Path, points_per_frame: int = 20_000):
+        try:
+            import rerun as rr
+        except ImportError:
+            raise UserError("--rerun needs the rerun SDK: pip install 'rvggt-jax[rerun]'") from None
+        self.rr, self.path, self.points_per_frame = rr, Path(path), points_per_frame
+        if not self.path.parent.is_dir():
+            raise UserError(f"--rerun {path}: folder {self.path.parent} does not exist")
+        self._partial = self.path.with_name(f".{self.path.name}.partial")
+        self.rec = rr.RecordingStream("rvggt")
+        self.rec.save(str(self._partial))
+        self.rec.log("world", rr.ViewCoordinates.RDF, static=True)  # OpenCV camera axes: x right, y down, z forward
+
+    def frame(
+        self,
+        number: int,
+        image: np.ndarray,
+        depth: np.ndarray,
+        conf: np.ndarray,
+        c2w: np.ndarray,
+        k: np.ndarray,
+        points: np.ndarray,
+        colors: np.ndarray,
+    ) -> None:
+        """One frame: image float [H, W, 3] in [0, 1], depth and conf [H, W], c2w [3, 4],
+        K [3, 3], points [n, 3] with colours uint8 [n, 3]."""
+        rr, rec = self.rr, self.rec
+        rec.set_time("frame", sequence=int(number))
+        h, w = depth.shape
+        rec.log("world/camera", rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]))
+        rec.log("world/camera/image", rr.Pinhole(image_from_camera=k, width=w, height=h))
+        rec.log("world/camera/image/rgb", rr.Image(np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)))
+        rec.log("world/camera/image/depth", rr.DepthImage(depth.astype(np.float32), meter=1.0))
+        rec.log("world/camera/confidence", rr.Image(conf.astype(np.float32)))
+        if len(points) > self.points_per_frame:
+            keep = np.random.default_rng(number).choice(len(points), self.points_per_frame, replace=False)
+            points, colors = points[keep], colors[keep]
+        rec.log("world/points", rr.Points3D(points, colors=colors))
+
+    def close(self, keep: bool = True) -> None:
+        """Finishes the file under its name (keep) or removes the partial one."""
+        self.rec.flush()
+        self.rec.disconnect()
+        if keep:
+            os.replace(self._partial, self.path)
+        else:
+            self._partial.unlink(missing_ok=True)
