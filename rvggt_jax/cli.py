@@ -329,11 +329,97 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     print(
         f"wrote {out}: {record['frames']} frames, {record['points']} points "
-        f"({time.perf_counter() - t0:.1f} s in all on {jax.devices()[0]}, of which "
+        f"({time.perf_counter() - t0:.1f} s in all on {jax.local_devices()[0]}, of which "
         f"{record['timings']['total_s']:.1f} s streaming and export)"
     )
     print(f"next: rvggt view {out}")
     return 0
+
+
+def _init_processes(args) -> tuple[int, int]:
+    """jax.distributed for `--coordinator/--num-processes/--process-id` (or `--cluster`:
+    detected from the launcher, e.g. SLURM); (process index, process count)."""
+    import jax
+
+    from rvggt_jax.app import UserError
+
+    given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if any(given) and not all(given):
+        raise UserError("--coordinator, --num-processes and --process-id go together")
+    if all(given) or args.cluster:
+        kwargs = {}
+        if all(given):
+            if not 0 <= args.process_id < args.num_processes:
+                raise UserError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+            kwargs = dict(
+                coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+            )
+        try:
+            jax.distributed.initialize(**kwargs, initialization_timeout=args.timeout)
+        except Exception as e:  # noqa: BLE001 - the runtime's own message, on one line
+            raise UserError(f"cannot join the other processes: {str(e).splitlines()[0]}") from None
+    return jax.process_index(), jax.process_count()
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.batch import list_inputs, merge, run_share
+    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.arguments import parse_size
+
+    if args.save_state or args.resume:
+        raise UserError("rvggt batch does not take --save-state/--resume (a re-run skips the finished inputs)")
+    process, count = _init_processes(args)  # before anything touches a JAX backend
+    inputs = list_inputs(args.inputs)
+    options = _options(args)
+    height, width = parse_size(args.size)
+    if height is not None:
+        raise UserError("rvggt batch takes the model input width (--size W)")
+    out_root = Path(args.out)
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot make --out {out_root}: {e.strerror or e}") from None
+    cfg, params = _load_weights(args.weights, args.config)  # once per process
+    settings = _settings(args)
+
+    def one(spec: str, out_dir: Path) -> dict:
+        source = FrameSource(spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width)
+        _prepare_out(out_dir, True, spec)  # our own files of an unfinished earlier try go; anyone else's stay
+        record = {k: v for k, v in vars(args).items() if k != "run"}
+        return reconstruct(
+            source, cfg, params, out_dir, options, args.capacity, settings, settings_record=record, log=lambda m: None
+        )
+
+    statuses = run_share(inputs, out_root, process, count, one)
+    if count > 1:
+        _barrier("rvggt-batch-shares-finished")
+    failed = any(s["status"] == "failed" for s in statuses)
+    if process == 0:
+        summary = merge(out_root, inputs, count)
+        print(
+            f"wrote {out_root / 'batch.json'}: {summary['done']} done, {summary['skipped']} skipped, "
+            f"{summary['failed']} failed of {len(inputs)} inputs over {count} process(es)",
+            flush=True,
+        )
+        failed = bool(summary["failed"])
+    if count > 1:
+        import jax
+
+        _barrier("rvggt-batch-written")
+        jax.distributed.shutdown()  # together, before either process exits
+    return 1 if failed else 0
+
+
+def _barrier(name: str, hours: float = 72.0) -> None:
+    """Waits for every process at the coordination service's barrier `name`. Shares can
+    take hours, so the wait is long; a process that dies is noticed by the service's
+    heartbeats and fails the barrier instead. (A device collective would do, but the
+    CPU's gloo gives up after 30 s of waiting.)"""
+    from jax._src import distributed
+
+    distributed.global_state.client.wait_at_barrier(name, int(hours * 3600 * 1000))
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -401,6 +487,26 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--view-port", type=int, default=8080, help="the viewer's port (default 8080)")
     g.add_argument("--view-host", default="127.0.0.1", help="the viewer's interface (default 127.0.0.1)")
     r.set_defaults(run=cmd_reconstruct)
+    b = sub.add_parser(
+        "batch",
+        help="reconstruct many inputs, one output folder each, over one or many processes (jax.distributed)",
+    )
+    b.add_argument("inputs", nargs="+", help="inputs, globs, or a .txt file listing one input per line")
+    b.add_argument("--weights", required=True, help="converted .safetensors, or the official .pth/.safetensors")
+    b.add_argument("--config", default=None, help="model config JSON (only for non-standard checkpoints)")
+    b.add_argument("--every", type=int, default=1, help="keep every k-th frame")
+    b.add_argument("--fps", type=float, default=None, help="sample videos at about this rate")
+    b.add_argument("--max-frames", type=int, default=None, help="at most this many frames of each input")
+    add_size_argument(b, "518", "model input width W (as rvggt reconstruct)")
+    add_stream_arguments(b, capacity=None, capacity_help="history slots of each stream (default 128)")
+    _add_output_options(b)
+    m = b.add_argument_group("processes (jax.distributed; one process per accelerator or host)")
+    m.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
+    m.add_argument("--num-processes", type=int, default=None, help="how many processes take part")
+    m.add_argument("--process-id", type=int, default=None, help="this process's index, 0 .. N-1")
+    m.add_argument("--cluster", action="store_true", help="take the three from the cluster launcher (SLURM, ...)")
+    m.add_argument("--timeout", type=int, default=300, help="seconds to wait for the other processes (default 300)")
+    b.set_defaults(run=cmd_batch)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     d.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo there")

@@ -26,7 +26,7 @@ def memory_limit_bytes() -> int | None:
 
     import jax
 
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     if stats.get("bytes_limit"):
         return int(stats["bytes_limit"])
     try:
@@ -40,7 +40,7 @@ def device_memory() -> tuple[int | None, int | None]:
     does not report them (the CPU)."""
     import jax
 
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     return stats.get("bytes_in_use"), stats.get("peak_bytes_in_use")
 
 

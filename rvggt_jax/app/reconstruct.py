@@ -366,7 +366,7 @@ def _run(
                 "jax": jax.__version__,
                 "python": platform.python_version(),
             },
-            "device": str(jax.devices()[0]),
+            "device": str(jax.local_devices()[0]),
             "timings": {
                 "total_s": time.perf_counter() - t_start,
                 "first_chunk_s_incl_compile": timings["first_chunk_s"],

@@ -1,0 +1,121 @@
+"""`rvggt batch`: many videos or folders, one output folder each, over N processes.
+
+The processes are JAX's multi-controller runtime (`jax.distributed.initialize`: given
+`--coordinator HOST:PORT --num-processes N --process-id I`, or detected from a cluster
+launcher such as SLURM); nothing here schedules work beyond a deterministic split:
+process i of N takes inputs i, i + N, i + 2N, ... of the sorted list. Each process loads
+the weights once and reconstructs its share; a failing input is recorded (one line: which
+input, why) and the batch goes on; an input whose output folder already holds a finished
+run.json is skipped, so a re-run resumes. Every process writes its statuses to
+OUT/.batch/process-I.json; after a barrier, process 0 writes OUT/batch.json.
+"""
+
+import glob as globlib
+import json
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from rvggt_jax.app import UserError
+from rvggt_jax.files import write_json
+
+
+def list_inputs(specs: list[str]) -> list[str]:
+    """The inputs named by `specs`: a .txt file lists one input per line (# comments),
+    a glob expands, anything else is one input; sorted, duplicates removed."""
+    found = []
+    for spec in specs:
+        path = Path(spec)
+        if path.is_file() and path.suffix == ".txt":
+            lines = [ln.strip() for ln in path.read_text().splitlines()]
+            found += [ln for ln in lines if ln and not ln.startswith("#")]
+        elif not path.exists() and any(c in spec for c in "*?["):
+            found += sorted(globlib.glob(spec))
+        else:
+            found.append(spec)
+    if not found:
+        raise UserError(f"no inputs in {' '.join(specs)}")
+    return sorted(dict.fromkeys(found))
+
+
+def output_name(spec: str) -> str:
+    """A folder name for an input: its file or folder name, made filesystem-safe."""
+    name = Path(spec.rstrip("/")).name or "input"
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+def share(inputs: list[str], process_id: int, num_processes: int) -> list[str]:
+    """This process's deterministic part of the sorted inputs."""
+    return inputs[process_id::num_processes]
+
+
+def finished(out_dir: Path) -> dict | None:
+    """The run record of a finished (not interrupted) run in `out_dir`, or None."""
+    try:
+        record = json.loads((out_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return record if record.get("status") == "done" else None
+
+
+def run_share(
+    inputs: list[str],
+    out_root: Path,
+    process_id: int,
+    num_processes: int,
+    reconstruct_one: Callable[[str, Path], dict],
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Reconstructs this process's share; returns one status per input of the share
+    (also written to out_root/.batch/process-I.json after each input)."""
+    names = [output_name(s) for s in inputs]
+    clashes = {n for n in names if names.count(n) > 1}
+    if clashes:
+        raise UserError(f"inputs with the same name would share an output folder: {sorted(clashes)}")
+    statuses = []
+    status_file = out_root / ".batch" / f"process-{process_id}.json"
+    status_file.parent.mkdir(parents=True, exist_ok=True)
+    for spec in share(inputs, process_id, num_processes):
+        out_dir = out_root / output_name(spec)
+        done = finished(out_dir)
+        t0 = time.perf_counter()
+        if done is not None:
+            status = {"input": spec, "status": "skipped (finished before)", "frames": done.get("frames")}
+        else:
+            try:
+                record = reconstruct_one(spec, out_dir)
+                status = {"input": spec, "status": "done", "frames": record["frames"]}
+            except UserError as e:
+                status = {"input": spec, "status": "failed", "error": str(e)}
+            except Exception as e:  # noqa: BLE001 - one bad input must not stop the batch
+                status = {"input": spec, "status": "failed", "error": f"{type(e).__name__}: {e}".splitlines()[0]}
+        status.update(output=str(out_dir), seconds=round(time.perf_counter() - t0, 3), process=process_id)
+        log(
+            f"[process {process_id}] {spec}: {status['status']}"
+            + (f" ({status['error']})" if "error" in status else "")
+        )
+        statuses.append(status)
+        write_json(status_file, {"process": process_id, "inputs": statuses})
+    return statuses
+
+
+def merge(out_root: Path, inputs: list[str], num_processes: int) -> dict:
+    """batch.json from every process's status file (process 0, after the barrier)."""
+    by_input = {}
+    for i in range(num_processes):
+        try:
+            part = json.loads((out_root / ".batch" / f"process-{i}.json").read_text())
+            by_input.update({s["input"]: s for s in part["inputs"]})
+        except (OSError, ValueError, KeyError):
+            pass
+    rows = [by_input.get(s, {"input": s, "status": "missing (its process did not report)"}) for s in inputs]
+    summary = {
+        "inputs": rows,
+        "done": sum(r["status"] == "done" for r in rows),
+        "skipped": sum(r["status"].startswith("skipped") for r in rows),
+        "failed": sum(r["status"] == "failed" for r in rows),
+        "processes": num_processes,
+    }
+    write_json(out_root / "batch.json", summary)
+    return summary

@@ -1,0 +1,135 @@
+"""`rvggt batch`: many inputs over one or two processes (jax.distributed on 127.0.0.1,
+both started and stopped by the test): a bad input is recorded and the rest go on, a
+re-run skips what finished, two processes give the single process's results, and a
+killed process leaves only complete outputs behind."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rvggt_jax.testing import write_images
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("batch_inputs")
+    good = [write_images(root / f"clip{i}", 4 + i, seed=i) for i in range(3)]
+    (root / "empty").mkdir()
+    return good, root / "empty"
+
+
+class _Run:
+    """A `rvggt batch` process whose output goes to a file (two processes writing to pipes
+    read one after the other could block each other at the barrier)."""
+
+    def __init__(self, args, log: Path):
+        self.log = log
+        self._f = open(log, "w")  # noqa: SIM115 - closed in communicate
+        cmd = [sys.executable, "-m", "rvggt_jax.cli", "batch", *map(str, args)]
+        self.proc = subprocess.Popen(cmd, stdout=self._f, stderr=subprocess.STDOUT)
+        self.pid = self.proc.pid
+
+    def communicate(self, timeout):
+        try:
+            self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self._f.close()
+        return (self.log.read_text(),)
+
+    @property
+    def returncode(self):
+        return self.proc.returncode
+
+    def wait(self, timeout):
+        return self.proc.wait(timeout=timeout)
+
+
+_count = iter(range(1000))
+
+
+def _batch(args):
+    return _Run(args, Path(os.environ.get("TMPDIR", "/tmp")) / f"rvggt-batch-{os.getpid()}-{next(_count)}.log")
+
+
+def _poses(out: Path) -> list:
+    return [c["pose_enc"] for c in json.loads((out / "cameras.json").read_text())["frames"]]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_path):
+    good, empty = inputs
+    common = [*weights, "--top-k", "2", "--capacity", "8", "--chunk", "2"]
+    one = tmp_path / "one"
+    p = _batch([*map(str, good), str(empty), *common, "--out", one])
+    log = p.communicate(timeout=600)[0]
+    assert p.returncode == 1, log  # one input failed
+    summary = json.loads((one / "batch.json").read_text())
+    assert (summary["done"], summary["failed"]) == (3, 1), summary
+    bad = next(r for r in summary["inputs"] if r["status"] == "failed")
+    assert bad["input"] == str(empty) and "holds no images" in bad["error"]
+    # A re-run skips the finished inputs.
+    p = _batch([*map(str, good), str(empty), *common, "--out", one])
+    p.communicate(timeout=600)
+    again = json.loads((one / "batch.json").read_text())
+    assert (again["skipped"], again["failed"]) == (3, 1), again
+
+    two = tmp_path / "two"
+    port = _free_port()
+    procs = [
+        _batch(
+            [*map(str, good), str(empty), *common, "--out", two]
+            + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i), "--timeout", "120"]
+        )
+        for i in range(2)
+    ]
+    logs = [pr.communicate(timeout=600)[0] for pr in procs]
+    assert [pr.returncode for pr in procs] == [1, 0] or [pr.returncode for pr in procs] == [1, 1], logs
+    assert (two / "batch.json").is_file(), logs
+    merged = json.loads((two / "batch.json").read_text())
+    assert merged["processes"] == 2 and (merged["done"], merged["failed"]) == (3, 1), merged
+    assert {r["process"] for r in merged["inputs"]} == {0, 1}  # the work was split
+    for clip in good:
+        np.testing.assert_array_equal(_poses(two / clip.name), _poses(one / clip.name))
+
+
+def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path):
+    good, _ = inputs
+    out = tmp_path / "o"
+    p = _batch([*map(str, good), *weights, "--chunk", "2", "--out", out])
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out / good[0].name / "run.json").exists():
+        time.sleep(0.05)
+    while time.time() < deadline:  # wait for the first input to finish, then kill mid-way
+        try:
+            if json.loads((out / good[0].name / "run.json").read_text()).get("status") == "done":
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(timeout=30)
+    for folder in out.iterdir():
+        assert not [f.name for f in folder.rglob("*") if f.name.endswith(".partial")], folder
+        record = json.loads((folder / "run.json").read_text()) if (folder / "run.json").exists() else {}
+        if record.get("status") == "done":  # a finished input: every file it lists is there, whole
+            for rel in record["written"]:
+                assert (folder / rel).is_file() and (folder / rel).stat().st_size > 0, rel
+    first = json.loads((out / good[0].name / "run.json").read_text())
+    assert first["status"] == "done"
