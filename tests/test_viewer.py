@@ -138,15 +138,16 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
                 page = Page(ws)
                 await page.call("Page.enable")
                 await page.call("Page.navigate", url=url)
-                start, first = time.time(), None
-                while time.time() - start < 60:  # wait for the scene to arrive and render
-                    await asyncio.sleep(1.0)
+                start, first, previous = time.time(), None, -1
+                while time.time() - start < 90:  # wait until the whole scene has arrived and rendered
+                    await asyncio.sleep(1.5)
                     shot = await page.screenshot()
-                    if _scene_pixels(shot).sum() > 2000:
-                        await asyncio.sleep(2.0)
-                        first = await page.screenshot()
+                    count = int(_scene_pixels(shot).sum())
+                    if count > 2000 and abs(count - previous) <= 0.01 * count:
+                        first = shot
                         break
-                assert first is not None, "the viewer never drew the scene"
+                    previous = count
+                assert first is not None, "the viewer never drew the whole scene"
                 # The frame slider is the first slider of the panel: focus its thumb and
                 # press Home (frame 0), as a keyboard user would.
                 focused = await page.js(
@@ -160,17 +161,19 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
                     )
                 await asyncio.sleep(3.0)
                 second = await page.screenshot()
-                return first, second
+                value = await page.js("document.querySelector('[role=slider]').getAttribute('aria-valuenow')")
+                return first, second, value
 
-        first, second = asyncio.run(drive())
+        first, second, value = asyncio.run(drive())
+        assert value == "0", value  # the key press moved the frame slider to frame 0
         cv2.imwrite(str(tmp_path / "viewer.png"), first)
         drawn, after = _scene_pixels(first), _scene_pixels(second)
         assert drawn.sum() > 2000  # the cloud (and cameras) are on the canvas
         ys, xs = np.nonzero(drawn)
         assert ys.std() > 10 and xs.std() > 10  # spread over the canvas, not a single blob of UI
         changed = (np.abs(first.astype(int) - second.astype(int)).sum(-1) > 60)[: drawn.shape[0], : drawn.shape[1]]
-        assert changed.sum() > 500, changed.sum()  # frame 0 alone draws less than all frames
-        assert after.sum() < drawn.sum()
+        assert changed.sum() > 500, changed.sum()  # frame 0 alone is drawn differently from all 12 frames
+        assert after.sum() < drawn.sum(), (after.sum(), drawn.sum())  # and with fewer points
     finally:
         viewer.terminate()
         viewer.wait(timeout=20)
