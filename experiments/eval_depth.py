@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from rvggt_jax.arguments import parse_size
-from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
+from rvggt_jax.eval.harness import markdown_table, parser, run_and_report, with_old_size_flag
 
 MAX_DEPTH = {"bonn": 70.0, "sintel-depth": 70.0, "kitti": 80.0}
 
@@ -47,17 +47,18 @@ def main(argv: list[str] | None = None) -> None:
         m = depth_metrics(pred, gt, MAX_DEPTH[args.dataset], args.align, clip)
         return m, f"AbsRel {m['Abs Rel']:.4f} d<1.25 {m['δ < 1.25']:.4f}"
 
-    results = run_grid(
-        args, lambda n: loader(args.root, max_frames=n, long_side=long_side), ("depth",), evaluate, pooled
+    def table(results: dict) -> str:
+        return markdown_table(
+            f"Video depth, {args.dataset}, {args.align} alignment (Abs Rel / δ<1.25)",
+            list(results),
+            args.frames,
+            ["Abs Rel", "δ<1.25"],
+            lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("Abs Rel", "δ < 1.25")),
+        )
+
+    run_and_report(
+        args, lambda n: loader(args.root, max_frames=n, long_side=long_side), ("depth",), evaluate, pooled, table
     )
-    table = markdown_table(
-        f"Video depth, {args.dataset}, {args.align} alignment (Abs Rel / δ<1.25)",
-        list(results),
-        args.frames,
-        ["Abs Rel", "δ<1.25"],
-        lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("Abs Rel", "δ < 1.25")),
-    )
-    write_results(args, results, table)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 from rvggt_jax.arguments import parse_size
-from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
+from rvggt_jax.eval.harness import markdown_table, parser, run_and_report, with_old_size_flag
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -43,21 +43,23 @@ def main(argv: list[str] | None = None) -> None:
             return None
         return {k: m[k] for k in keys}, f"ATE {m['ate']:.4f} RPE-t {m['rpe_trans']:.4f} RPE-r {m['rpe_rot']:.3f}"
 
-    results = run_grid(
+    def table(results: dict) -> str:
+        return markdown_table(
+            f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)",
+            list(results),
+            args.frames,
+            ["ATE", "RPE-t", "RPE-r"],
+            lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("ate", "rpe_trans", "rpe_rot")),
+        )
+
+    run_and_report(
         args,
         lambda n: loader(args.root, max_frames=n, width=width),
         ("pose_enc",),
         evaluate,
         lambda rows: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys},
+        table,
     )
-    table = markdown_table(
-        f"Camera pose, {args.dataset}, {args.reading} reading (ATE / RPE-t / RPE-r)",
-        list(results),
-        args.frames,
-        ["ATE", "RPE-t", "RPE-r"],
-        lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("ate", "rpe_trans", "rpe_rot")),
-    )
-    write_results(args, results, table)
 
 
 if __name__ == "__main__":

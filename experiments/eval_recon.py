@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 from rvggt_jax.arguments import exact_size
-from rvggt_jax.eval.harness import markdown_table, parser, run_grid, with_old_size_flag, write_results
+from rvggt_jax.eval.harness import markdown_table, parser, run_and_report, with_old_size_flag
 
 KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc2", "nc1_med", "nc2_med", "nc", "nc_med")
 
@@ -41,21 +41,23 @@ def main(argv: list[str] | None = None) -> None:
             f"Acc {m['acc']:.4f} Comp {m['comp']:.4f} NC {m['nc']:.4f}",
         )
 
-    results = run_grid(
+    def table(results: dict) -> str:
+        return markdown_table(
+            f"3D reconstruction, {args.dataset} (Acc / Comp / NC)",
+            list(results),
+            args.frames,
+            ["Acc", "Comp", "NC"],
+            lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("acc", "comp", "nc")),
+        )
+
+    run_and_report(
         args,
         lambda n: loader(args.root, max_frames=n, resolution=res),
         ("world_points",),
         evaluate,
         lambda rows: {k: float(np.mean([r[k] for r in rows])) for k in KEYS},
+        table,
     )
-    table = markdown_table(
-        f"3D reconstruction, {args.dataset} (Acc / Comp / NC)",
-        list(results),
-        args.frames,
-        ["Acc", "Comp", "NC"],
-        lambda r, n: " / ".join(f"{results[r][str(n)]['mean'][k]:.4f}" for k in ("acc", "comp", "nc")),
-    )
-    write_results(args, results, table)
 
 
 if __name__ == "__main__":

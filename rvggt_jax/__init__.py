@@ -3,10 +3,11 @@
 from rvggt_jax.checkpoint import load
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.driver import stream_chunks
+from rvggt_jax.many_streams import local_streams, stream_batch
 from rvggt_jax.params import init_params
 from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import CapacityError, FrameOutputs, step, stream, stream_batch
+from rvggt_jax.stream import CapacityError, FrameOutputs, step, stream
 
 __version__ = "0.1.0"
 
@@ -18,6 +19,7 @@ __all__ = [
     "extrinsics",
     "intrinsics",
     "load",
+    "local_streams",
     "StreamOptions",
     "StreamState",
     "init_params",

@@ -336,32 +336,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _init_processes(args) -> tuple[int, int]:
-    """jax.distributed for `--coordinator/--num-processes/--process-id` (or `--cluster`:
-    detected from the launcher, e.g. SLURM); (process index, process count)."""
-    import jax
-
-    from rvggt_jax.app import UserError
-
-    given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
-    if any(given) and not all(given):
-        raise UserError("--coordinator, --num-processes and --process-id go together")
-    if all(given) or args.cluster:
-        kwargs = {}
-        if all(given):
-            if not 0 <= args.process_id < args.num_processes:
-                raise UserError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
-            kwargs = dict(
-                coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
-            )
-        try:
-            jax.distributed.initialize(**kwargs, initialization_timeout=args.timeout)
-        except Exception as e:  # noqa: BLE001 - the runtime's own message, on one line
-            raise UserError(f"cannot join the other processes: {str(e).splitlines()[0]}") from None
-    return jax.process_index(), jax.process_count()
-
-
 def cmd_batch(args: argparse.Namespace) -> int:
+    from rvggt_jax import processes
     from rvggt_jax.app import UserError
     from rvggt_jax.app.batch import list_inputs, merge, run_share
     from rvggt_jax.app.frames import FrameSource
@@ -370,7 +346,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     if args.save_state or args.resume:
         raise UserError("rvggt batch does not take --save-state/--resume (a re-run skips the finished inputs)")
-    process, count = _init_processes(args)  # before anything touches a JAX backend
+    process, count = processes.join(args)  # before anything touches a JAX backend
     inputs = list_inputs(args.inputs)
     options = _options(args)
     height, width = parse_size(args.size)
@@ -393,8 +369,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         )
 
     statuses = run_share(inputs, out_root, process, count, one)
-    if count > 1:
-        _barrier("rvggt-batch-shares-finished")
+    processes.barrier("rvggt-batch-shares-finished")
     failed = any(s["status"] == "failed" for s in statuses)
     if process == 0:
         summary = merge(out_root, inputs, count)
@@ -404,22 +379,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
             flush=True,
         )
         failed = bool(summary["failed"])
-    if count > 1:
-        import jax
-
-        _barrier("rvggt-batch-written")
-        jax.distributed.shutdown()  # together, before either process exits
+    processes.leave()  # together, after batch.json, before either process exits
     return 1 if failed else 0
-
-
-def _barrier(name: str, hours: float = 72.0) -> None:
-    """Waits for every process at the coordination service's barrier `name`. Shares can
-    take hours, so the wait is long; a process that dies is noticed by the service's
-    heartbeats and fails the barrier instead. (A device collective would do, but the
-    CPU's gloo gives up after 30 s of waiting.)"""
-    from jax._src import distributed
-
-    distributed.global_state.client.wait_at_barrier(name, int(hours * 3600 * 1000))
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -446,6 +407,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     import rvggt_jax
+    from rvggt_jax import processes
     from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
@@ -500,12 +462,7 @@ def main(argv: list[str] | None = None) -> int:
     add_size_argument(b, "518", "model input width W (as rvggt reconstruct)")
     add_stream_arguments(b, capacity=None, capacity_help="history slots of each stream (default 128)")
     _add_output_options(b)
-    m = b.add_argument_group("processes (jax.distributed; one process per accelerator or host)")
-    m.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
-    m.add_argument("--num-processes", type=int, default=None, help="how many processes take part")
-    m.add_argument("--process-id", type=int, default=None, help="this process's index, 0 .. N-1")
-    m.add_argument("--cluster", action="store_true", help="take the three from the cluster launcher (SLURM, ...)")
-    m.add_argument("--timeout", type=int, default=300, help="seconds to wait for the other processes (default 300)")
+    processes.add_process_arguments(b)
     b.set_defaults(run=cmd_batch)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")

@@ -159,7 +159,8 @@ def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> N
     fit the state's free slots (one host read, before the scan)."""
     if options.bounded:
         return
-    free = int(jnp.min(jnp.sum(state.free, axis=-1)))
+    # This process's streams only: a state sharded over many hosts is read shard by shard.
+    free = min(int(jnp.min(jnp.sum(shard.data, axis=-1))) for shard in jnp.asarray(state.free).addressable_shards)
     if num_frames > free:
         raise CapacityError(
             f"{num_frames} frames do not fit: the state has {free} free of {state.capacity} slots "
@@ -201,14 +202,6 @@ def stream(
     return (_scan_donating if own_state else _scan)(params, state, frames, cfg, options, jnp.ones((t,), bool))
 
 
-def _scan_batch_frames(params, states, frames, cfg, options):
-    return jax.vmap(lambda s, f: _scan_frames(params, s, f, cfg, options))(states, frames)
-
-
-_scan_batch = jax.jit(_scan_batch_frames, static_argnames=("cfg", "options"))
-_scan_batch_donating = jax.jit(_scan_batch_frames, static_argnames=("cfg", "options"), donate_argnames=("states",))
-
-
 def stream_padded(
     params: Params,
     frames: ArrayLike,
@@ -226,56 +219,3 @@ def stream_padded(
     frames = jnp.asarray(frames, jnp.float32)
     is_frame = jnp.arange(frames.shape[0]) < num_frames
     return (_scan_donating if donate else _scan)(params, state, frames, cfg, options, is_frame)
-
-
-def stream_batch(
-    params: Params,
-    frames: ArrayLike,
-    *,
-    cfg: ModelConfig,
-    options: StreamOptions = StreamOptions(),
-    states: StreamState | None = None,
-    capacity: int | None = None,
-    devices=None,
-) -> tuple[StreamState, FrameOutputs]:
-    """B independent streams at once, sharded over the devices along the batch axis.
-
-    Each stream is exactly what `stream` computes for it alone (the batch axis is a
-    vmap; nothing mixes streams). The streams are split over a 1-D `jax.sharding.Mesh`
-    named "batch" of the largest number of the given devices that divides B; the
-    parameters are replicated.
-
-    Args:
-      frames: [B, T, H, W, 3] float in [0, 1].
-      states: a batched state (every leaf with a leading B axis), or None for new ones.
-      capacity: slots per new state (default T).
-      devices: devices to use (default all).
-    Returns:
-      (states, outputs) with a leading [B, T] on every output.
-    """
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    frames = jnp.asarray(frames, jnp.float32)
-    if frames.ndim != 5 or frames.shape[-1] != 3:
-        raise ValueError(f"frames must be [B, T, H, W, 3], got {tuple(frames.shape)}")
-    b, t, h, w, _ = frames.shape
-    devices = list(devices if devices is not None else jax.devices())
-    n = max(d for d in range(1, len(devices) + 1) if b % d == 0)
-    mesh = Mesh(np.asarray(devices[:n]), ("batch",))
-    batched, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
-    own_states = states is None
-    if own_states:
-        # Made in place: each device fills only its own streams' states (no B copies
-        # on one device first), and the scan then takes them over (donated).
-        size = capacity if capacity is not None else t
-
-        def make():
-            one = init_state(cfg, (h, w), size, jnp.dtype(options.dtype))
-            return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), one)
-
-        states = jax.jit(make, out_shardings=batched)()
-    check_fits(states, t, options)
-    frames = jax.device_put(frames, batched)
-    states = jax.device_put(states, batched)
-    params = jax.device_put(params, replicated)
-    return (_scan_batch_donating if own_states else _scan_batch)(params, states, frames, cfg, options)

@@ -6,14 +6,12 @@ killed process leaves only complete outputs behind."""
 import json
 import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from process_runs import Run, free_port, process_flags
 
 from rvggt_jax.testing import write_images
 
@@ -28,49 +26,16 @@ def inputs(tmp_path_factory):
     return good, root / "empty"
 
 
-class _Run:
-    """A `rvggt batch` process whose output goes to a file (two processes writing to pipes
-    read one after the other could block each other at the barrier)."""
-
-    def __init__(self, args, log: Path):
-        self.log = log
-        self._f = open(log, "w")  # noqa: SIM115 - closed in communicate
-        cmd = [sys.executable, "-m", "rvggt_jax.cli", "batch", *map(str, args)]
-        self.proc = subprocess.Popen(cmd, stdout=self._f, stderr=subprocess.STDOUT)
-        self.pid = self.proc.pid
-
-    def communicate(self, timeout):
-        try:
-            self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-            self._f.close()
-        return (self.log.read_text(),)
-
-    @property
-    def returncode(self):
-        return self.proc.returncode
-
-    def wait(self, timeout):
-        return self.proc.wait(timeout=timeout)
-
-
 _count = iter(range(1000))
 
 
 def _batch(args):
-    return _Run(args, Path(os.environ.get("TMPDIR", "/tmp")) / f"rvggt-batch-{os.getpid()}-{next(_count)}.log")
+    log = Path(os.environ.get("TMPDIR", "/tmp")) / f"rvggt-batch-{os.getpid()}-{next(_count)}.log"
+    return Run(["-m", "rvggt_jax.cli", "batch", *args], log)
 
 
 def _poses(out: Path) -> list:
     return [c["pose_enc"] for c in json.loads((out / "cameras.json").read_text())["frames"]]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_path):
@@ -91,12 +56,9 @@ def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_p
     assert (again["skipped"], again["failed"]) == (3, 1), again
 
     two = tmp_path / "two"
-    port = _free_port()
+    port = free_port()
     procs = [
-        _batch(
-            [*map(str, good), str(empty), *common, "--out", two]
-            + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i), "--timeout", "120"]
-        )
+        _batch([*map(str, good), str(empty), *common, "--out", two] + [*process_flags(port, 2, i), "--timeout", "120"])
         for i in range(2)
     ]
     logs = [pr.communicate(timeout=600)[0] for pr in procs]

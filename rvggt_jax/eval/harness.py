@@ -4,12 +4,14 @@ one sequence, the (policy x length x sequence) grid and the result files."""
 import argparse
 import json
 import platform
+import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from rvggt_jax import processes
 from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias, stream_options
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.driver import stream_chunks
@@ -36,6 +38,7 @@ def parser(
     ap.add_argument("--chunk", type=int, default=16, help="frames per compiled scan call")
     ap.add_argument("--max-sequences", type=int, default=None, help="only the first N sequences (smoke runs)")
     ap.add_argument("--out", required=True, help="output folder for results.json and results.md")
+    processes.add_process_arguments(ap)
     return ap
 
 
@@ -113,7 +116,8 @@ def write_results(args: argparse.Namespace, results: dict, table_md: str) -> Non
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     record = {
-        "args": dict(vars(args)),
+        "args": {k: v for k, v in vars(args).items() if k not in processes.PROCESS_FLAGS},
+        "processes": jax.process_count(),
         "device": str(jax.devices()[0]),
         "jax": jax.__version__,
         "python": platform.python_version(),
@@ -142,8 +146,14 @@ def markdown_table(
 
 def run_grid(
     args: argparse.Namespace, sequences_for: Callable, keep: Sequence[str], evaluate: Callable, summarize: Callable
-) -> dict:
+) -> dict | None:
     """Every policy x sequence length x sequence: stream, score, average.
+
+    The grid's cells are listed in one fixed order; as one of N processes (the
+    --coordinator/--num-processes/--process-id or --cluster flags), process i scores cells
+    i, i + N, ... and process 0 gathers every cell's score through files in OUT/.grid/.
+    Every score goes through JSON before it is averaged, alone or not, so the results are
+    the same bits whatever the number of processes.
 
     Args:
       sequences_for: n -> list of dataset sequences of at most n frames.
@@ -151,21 +161,76 @@ def run_grid(
       evaluate: (outputs, truth) -> (metrics dict, one-line summary), or None to skip.
       summarize: list of per-sequence metric dicts -> the mean dict.
     Returns:
-      {policy: {str(n): {"mean": ..., "sequences": {name: metrics}}}}
+      on process 0 {policy: {str(n): {"mean": ..., "sequences": {name: metrics}}}}, None
+      on the others.
     """
+    process, count = processes.join(args)  # before anything touches a JAX backend
+    cells = [
+        (policy, n, seq)
+        for policy in args.policy
+        for n in args.frames
+        for seq in sequences_for(n)[: args.max_sequences]
+    ]
     cfg, params = load_model(args)
-    results = {}
-    for policy in args.policy:
+    mine = {}
+    for policy, n, seq in cells[process::count]:
         options = stream_options(args, policy)
-        for n in args.frames:
-            per_seq = {}
-            for seq in sequences_for(n)[: args.max_sequences]:
-                out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=keep)
-                scored = evaluate(out, truth)
-                if scored is None:
-                    print(f"{policy} {n} {seq.name}: skipped", flush=True)
-                    continue
-                per_seq[seq.name], line = scored
-                print(f"{policy} {n} {seq.name}: {line}", flush=True)
-            results.setdefault(policy, {})[str(n)] = {"mean": summarize(list(per_seq.values())), "sequences": per_seq}
+        out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=keep)
+        scored = evaluate(out, truth)
+        mine[_cell_key(policy, n, seq.name)] = None if scored is None else json.loads(json.dumps(scored[0]))
+        print(f"{policy} {n} {seq.name}: {'skipped' if scored is None else scored[1]}", flush=True)
+    scores = _gather(mine, Path(args.out), process, count)
+    if scores is None:
+        return None
+    per_seq = {(policy, n): {} for policy in args.policy for n in args.frames}
+    for policy, n, seq in cells:
+        score = scores[_cell_key(policy, n, seq.name)]
+        if score is not None:
+            per_seq[policy, n][seq.name] = score
+    results = {}
+    for (policy, n), rows in per_seq.items():
+        results.setdefault(policy, {})[str(n)] = {"mean": summarize(list(rows.values())), "sequences": rows}
     return results
+
+
+def _cell_key(policy: str, n: int, name: str) -> str:
+    return json.dumps([policy, n, name])
+
+
+def _gather(mine: dict, out: Path, process: int, count: int) -> dict | None:
+    """Every process's cell scores on process 0 (None on the others)."""
+    if count == 1:
+        return mine
+    shared = out / ".grid"
+    shared.mkdir(parents=True, exist_ok=True)
+    atomic_write(shared / f"process-{process}.json", json.dumps(mine))
+    processes.barrier("rvggt-grid-scored")
+    if process != 0:
+        return None
+    scores = {}
+    for i in range(count):
+        scores.update(json.loads((shared / f"process-{i}.json").read_text()))
+    return scores
+
+
+def run_and_report(
+    args: argparse.Namespace,
+    sequences_for: Callable,
+    keep: Sequence[str],
+    evaluate: Callable,
+    summarize: Callable,
+    table: Callable[[dict], str],
+) -> None:
+    """`run_grid`, then results.json / results.md from process 0 (`table`: results -> the
+    paper-layout markdown), then every process leaves together."""
+    from rvggt_jax.errors import UserError
+    from rvggt_jax.eval.datasets import DatasetError
+
+    try:
+        results = run_grid(args, sequences_for, keep, evaluate, summarize)
+    except (UserError, DatasetError) as e:
+        raise SystemExit(f"error: {e}") from None
+    if results is not None:
+        write_results(args, results, table(results))
+        shutil.rmtree(Path(args.out) / ".grid", ignore_errors=True)
+    processes.leave()

@@ -1,0 +1,102 @@
+"""Two local processes (jax.distributed on 127.0.0.1, started and stopped by the test):
+an evaluation grid split over them gives the single process's results.json and table,
+and `stream_batch` over a two-host mesh gives every stream what it gives alone."""
+
+import json
+import os
+import textwrap
+from pathlib import Path
+
+import pytest
+from process_runs import Run, free_port, process_flags
+
+from rvggt_jax.eval import synthetic
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def _run_together(argvs: list[list], tmp_path: Path, env: dict | None = None, timeout: float = 600) -> list[str]:
+    runs = [Run(argv, tmp_path / f"process-{i}.log", env=env, cwd=REPO) for i, argv in enumerate(argvs)]
+    logs = [r.communicate(timeout)[0] for r in runs]
+    assert [r.returncode for r in runs] == [0] * len(runs), "\n---\n".join(log[-3000:] for log in logs)
+    return logs
+
+
+def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path):
+    root = tmp_path / "tum"
+    for name in ("rgbd_dataset_freiburg3_a", "rgbd_dataset_freiburg3_b"):
+        synthetic.write_tum(root, n=5, seq=name)
+    grid = [
+        "-m",
+        "experiments.eval_pose",
+        "--dataset",
+        "tum",
+        "--root",
+        root,
+        "--weights",
+        reference_dir / "tiny_checkpoint.safetensors",
+        "--config",
+        reference_dir / "tiny_config.json",
+        "--frames",
+        "5",
+        "--policy",
+        "segment",
+        "window",
+        "--top-k",
+        "2",
+        "--size",
+        "70",
+    ]
+    _run_together([[*grid, "--out", tmp_path / "one"]], tmp_path)
+    port = free_port()
+    logs = _run_together([[*grid, "--out", tmp_path / "two", *process_flags(port, 2, i)] for i in range(2)], tmp_path)
+    # 2 policies x 2 sequences: each process scored two cells of its own.
+    assert [log.count("rgbd_dataset_freiburg3_") for log in logs] == [2, 2], logs
+    one = json.loads((tmp_path / "one/results.json").read_text())
+    two = json.loads((tmp_path / "two/results.json").read_text())
+    assert two["results"] == one["results"]
+    assert (one["processes"], two["processes"]) == (1, 2)
+    assert two["args"] == one["args"] | {"out": str(tmp_path / "two")}
+    assert set(one["results"]["window"]["5"]["sequences"]) == {"rgbd_dataset_freiburg3_a", "rgbd_dataset_freiburg3_b"}
+    assert (tmp_path / "two/results.md").read_text() == (tmp_path / "one/results.md").read_text()
+    assert not (tmp_path / "two/.grid").exists()  # the gathering files are gone once the results are written
+
+
+HOST = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    jax.distributed.initialize(sys.argv[1], 2, int(sys.argv[2]), initialization_timeout=120)
+    import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.testing import random_frames, small_model
+    me = jax.process_index()
+    assert len(jax.devices()) == 4 and len(jax.local_devices()) == 2, jax.devices()
+    cfg, params = small_model()
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=1, anchor=1))
+    # This host's two streams: global streams 2 * me and 2 * me + 1.
+    frames = np.stack([random_frames(4, 28, 28, seed=10 + 2 * me + j) for j in range(2)])
+    states, first = rvggt_jax.stream_batch(params, frames[:, :2], cfg=cfg, options=options, capacity=4)
+    states, second = rvggt_jax.stream_batch(params, frames[:, 2:], cfg=cfg, options=options, states=states)
+    assert first["depth"].shape[0] == 4 and not first["depth"].is_fully_addressable  # one global batch
+    # Each device holds exactly one stream, and only this host's.
+    shards = states.k.addressable_shards
+    assert len(shards) == 2 and {sh.index[0].start for sh in shards} == {2 * me, 2 * me + 1}, shards
+    assert {tuple(sh.data.shape)[0] for sh in shards} == {1}
+    mine = [rvggt_jax.local_streams(o) for o in (first, second)]
+    for j in range(2):
+        _, alone = rvggt_jax.stream(params, frames[j], cfg=cfg, options=options)
+        for k in ("pose_enc", "depth", "world_points_conf", "selected"):
+            both = np.concatenate([mine[0][k][j], mine[1][k][j]])
+            np.testing.assert_allclose(both, np.asarray(alone[k]), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(mine[0]["depth"][0], mine[0]["depth"][1])  # the streams really differ
+    print("OK host", me, flush=True)
+    jax.distributed.shutdown()
+""")
+
+
+def test_stream_batch_over_two_hosts_equals_each_stream_alone(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    coordinator = f"127.0.0.1:{free_port()}"
+    logs = _run_together([["-c", HOST, coordinator, str(i)] for i in range(2)], tmp_path, env=env)
+    assert ["OK host 0" in logs[0], "OK host 1" in logs[1]] == [True, True], logs
