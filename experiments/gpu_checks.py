@@ -5,7 +5,8 @@
 
 Full-size StreamVGGT with random weights (no checkpoint needed) at 518x392:
 1. speed, per history-attention backend the platform runs (`--attention`, default every
-   one: xla, blocked, cudnn, dpa): `--frames` frames of RetrieveVGGT (segment, budget 48)
+   one but the slow interpret-mode checks: xla, blocked, cudnn, dpa, pallas, splash; the
+   platform refuses those it cannot run, in one line each): `--frames` frames of RetrieveVGGT (segment, budget 48)
    in bf16 through the chunk driver, bounded memory of `--capacity` slots; steady-state
    ms/frame (median over chunks, first chunk = compile apart), achieved TFLOP/s against
    the per-frame FLOP estimate, and which backend won; a backend that fails is reported
@@ -32,7 +33,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--capacity", type=int, default=64)
     ap.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
-    ap.add_argument("--attention", nargs="+", default=list(BACKENDS), help="backends to time, in this order")
+    ap.add_argument(
+        "--attention",
+        nargs="+",
+        default=[b for b in BACKENDS if not b.endswith("-interpret")],
+        help="backends to time, in this order",
+    )
     ap.add_argument("--out", default="runs/gpu_checks")
     args = ap.parse_args(argv)
     import jax

@@ -126,7 +126,10 @@ def add_stream_arguments(
         choices=ATTENTION,
         default="auto",
         help="history attention: xla (materialised logits), blocked (online softmax over blocks of frames), "
-        "cudnn (fused, NVIDIA GPU, bfloat16), dpa (the cudnn call on XLA); auto = the measured best for the platform",
+        "cudnn (fused, NVIDIA GPU, bfloat16), dpa (the cudnn call on XLA), "
+        "pallas (our Pallas/Triton kernel, NVIDIA GPU), splash (Pallas splash attention, TPU); "
+        "the two Pallas kernels as *-interpret run anywhere, slowly (checks); "
+        "auto = the measured best for the platform",
     )
 
 

@@ -146,7 +146,9 @@ class ModelConfig:
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
-Attention = Literal["auto", "xla", "blocked", "cudnn", "dpa"]
+Attention = Literal[
+    "auto", "xla", "blocked", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
+]
 ATTENTION: tuple[str, ...] = get_args(Attention)
 
 

@@ -2,7 +2,8 @@
 selection exact) and ignores padded and empty slots bit for bit; no silent fallback.
 The default ("auto" = "blocked" on the CPU) is covered by test_parity_stream.py and
 test_retrieval.py; here the others that run on the CPU run the same checks ("cudnn"
-needs a GPU: its exact call runs here as "dpa")."""
+needs a GPU: its exact call runs here as "dpa"; the Pallas kernels for GPU and TPU run
+here in interpret mode)."""
 
 import json
 
@@ -17,17 +18,22 @@ from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS
 from rvggt_jax.testing import random_frames
 
-RUN_HERE = tuple(b for b in BACKENDS if b != "cudnn")
+# The chip-only backends run here as their exact kernels in Pallas interpret mode
+# ("cudnn"'s call as "dpa").
+CHIP_ONLY = ("cudnn", "pallas", "splash")
+RUN_HERE = tuple(b for b in BACKENDS if b not in CHIP_ONLY)
 OTHERS = tuple(b for b in RUN_HERE if b != resolve_backend("auto", "cpu"))
 
 
-@pytest.mark.parametrize("backend", OTHERS)
+FULL = ("tiny_stream_full.npz", RetrievalConfig(policy="full"))
+RETRIEVE = ("tiny_stream_retrieve.npz", RetrievalConfig(policy="segment", top_k=4, anchor=1))
+
+
+# The interpret-mode kernels (slow) take the retrieval stream only: padded entries and
+# empty slots are covered by the next test.
 @pytest.mark.parametrize(
-    "fixture, retrieval",
-    [
-        ("tiny_stream_full.npz", RetrievalConfig(policy="full")),
-        ("tiny_stream_retrieve.npz", RetrievalConfig(policy="segment", top_k=4, anchor=1)),
-    ],
+    "backend, fixture, retrieval",
+    [(b, *case) for b in OTHERS for case in (FULL, RETRIEVE) if case is RETRIEVE or not b.endswith("-interpret")],
 )
 def test_backend_matches_the_official_streams(backend, fixture, retrieval, reference_dir, tiny_cfg, tiny_params):
     ref = np.load(reference_dir / fixture)
@@ -65,6 +71,11 @@ def test_backend_names_are_checked_not_replaced():
         resolve_backend("cudnn", "cpu", "bfloat16")
     with pytest.raises(ValueError, match="bfloat16 only"):
         resolve_backend("cudnn", "gpu", "float32")
+    assert resolve_backend("pallas", "gpu") == "pallas" and resolve_backend("splash", "tpu") == "splash"
+    with pytest.raises(ValueError, match="pallas-interpret"):
+        resolve_backend("pallas", "cpu")
+    with pytest.raises(ValueError, match="splash-interpret"):
+        resolve_backend("splash", "gpu")
     with pytest.raises(ValueError, match="attention"):
         resolve_backend("flash")
     with pytest.raises(ValueError, match="attention"):
@@ -97,7 +108,7 @@ def test_blocked_matches_the_reference_for_any_block_size(block):
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-6, atol=2e-6, err_msg=f"count {count}")
 
 
-@pytest.mark.parametrize("backend", RUN_HERE)
+@pytest.mark.parametrize("backend", [b for b in RUN_HERE if not b.endswith("-interpret")])
 def test_only_the_reference_materialises_history_logits(backend, small_model, monkeypatch):
     """Structural (no run): the compiled step of "blocked" holds no [H, P, N * P]-shaped
     array; the reference does (so the check can fail). "dpa" is XLA's own attention and

@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import DTypeLike
 
-from rvggt_jax.nn import layers
+from rvggt_jax.nn import attention_kernels, layers
 from rvggt_jax.nn.block import AttentionInputs
 
-Backend = Literal["xla", "blocked", "cudnn", "dpa"]
+Backend = Literal["xla", "blocked", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 
 # Keys per step of the blocked loop: enough work per iteration that the loop's overhead
@@ -50,6 +50,15 @@ def resolve_backend(name: str, platform: str | None = None, dtype: DTypeLike = j
             raise ValueError(f"attention 'cudnn' needs an NVIDIA GPU; this run is on {platform}")
         if jnp.dtype(dtype) == jnp.float32:
             raise ValueError("attention 'cudnn' runs in bfloat16 only (use --dtype bfloat16)")
+    if name == "pallas" and platform != "gpu":
+        raise ValueError(
+            f"attention 'pallas' is a Triton kernel for NVIDIA GPUs; this run is on {platform} "
+            "(pallas-interpret runs it anywhere, slowly)"
+        )
+    if name == "splash" and platform != "tpu":
+        raise ValueError(
+            f"attention 'splash' is a TPU kernel; this run is on {platform} (splash-interpret runs it anywhere, slowly)"
+        )
     return name
 
 
@@ -107,6 +116,11 @@ def attend_history(
         tensor); bfloat16 on NVIDIA GPUs.
       "dpa": the same call as "cudnn" with `implementation="xla"`: runs anywhere, any
         dtype; it checks the compaction and lengths where cuDNN is absent.
+      "pallas": our flash kernel (`attention_kernels.flash_gpu`, Pallas on Triton) over
+        the same compacted keys, a loop over only the real key blocks; NVIDIA GPUs.
+      "splash": JAX's splash-attention kernel with segment ids for the padded keys; TPUs.
+      "pallas-interpret", "splash-interpret": those two kernels in Pallas interpret
+        mode, on any platform (slow: for checks where the chip is absent).
     """
     if backend == "xla":
         return layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=[gather_layer(history, layer)])
@@ -116,6 +130,9 @@ def attend_history(
         return fused(qkv, history, layer, dtype, implementation="cudnn")
     if backend == "dpa":
         return fused(qkv, history, layer, dtype, implementation="xla")
+    if backend in ("pallas", "splash", "pallas-interpret", "splash-interpret"):
+        kernel = attention_kernels.flash_gpu if backend.startswith("pallas") else attention_kernels.splash_tpu
+        return _kernel(qkv, history, layer, dtype, kernel, interpret=backend.endswith("-interpret"))
     raise ValueError(f"unknown attention backend {backend!r}")
 
 
@@ -195,3 +212,16 @@ def fused(
         implementation=implementation,
     )
     return out[0].astype(jnp.float32)
+
+
+def _kernel(qkv: AttentionInputs, history: History, layer, dtype, kernel, interpret: bool) -> jax.Array:
+    """A Pallas kernel of `attention_kernels` ([P, H, Dh] float32) over the keys
+    [own P, then the N selected frames' P each] of which, the valid frames coming first,
+    the first P * (1 + valid frames) are real (as in `fused`)."""
+    k_hist, v_hist, _ = gather_layer(history, layer)  # [H, Dh, N*P], [H, N*P, Dh]
+    P, H, Dh = qkv.q.shape
+    q = (jnp.swapaxes(qkv.q, 0, 1) * np.float32(1.0 / np.sqrt(Dh))).astype(dtype)  # [H, P, Dh]
+    keys = jnp.concatenate([jnp.swapaxes(qkv.k, 0, 1), jnp.swapaxes(k_hist, 1, 2)], axis=1).astype(dtype)
+    values = jnp.concatenate([jnp.swapaxes(qkv.v, 0, 1), v_hist], axis=1).astype(dtype)
+    length = P * (1 + jnp.sum(history.valid.astype(jnp.int32)))
+    return jnp.swapaxes(kernel(q, keys, values, length, interpret=interpret), 0, 1)  # [P, H, Dh]
