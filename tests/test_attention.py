@@ -128,3 +128,29 @@ def test_only_the_reference_materialises_history_logits(backend, small_model, mo
     tokens = cfg.tokens_per_frame(28, 28)
     found = buffers_spanning(text, tokens, 31 * tokens // 2)
     assert bool(found) == (backend in ("xla", "dpa")), (backend, found)
+
+
+@pytest.mark.parametrize("kernel", ["flash_gpu", "splash_tpu"])
+def test_pallas_kernels_match_masked_softmax(kernel):
+    """The kernels alone (interpret mode): several query and key blocks, a real length
+    inside a block, and the padding past it holding large values that must not count."""
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.nn import attention_kernels
+
+    rng = np.random.default_rng(3)
+    h, lq, lk, dh = 2, 150, 400, 64
+    q = rng.normal(size=(h, lq, dh)).astype(np.float32) / 8
+    k = rng.normal(size=(h, lk, dh)).astype(np.float32)
+    v = rng.normal(size=(h, lk, dh)).astype(np.float32)
+    length = 293
+    k[:, length:] *= 50.0
+    v[:, length:] += 1000.0
+    logits = np.einsum("hqd,hkd->hqk", q, k[:, :length])
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    expected = np.einsum("hqk,hkd->hqd", w / w.sum(-1, keepdims=True), v[:, :length])
+    fn = jax.jit(lambda *a: getattr(attention_kernels, kernel)(*a, interpret=True))
+    out = np.asarray(fn(q, k, v, jnp.int32(length)))
+    assert out.shape == (h, lq, dh)
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)

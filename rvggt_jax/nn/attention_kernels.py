@@ -43,7 +43,7 @@ def _flash_kernel(length_ref, q_ref, k_ref, v_ref, o_ref, *, block_k: int):
         start = j * block_k
         k = k_ref[pl.ds(start, block_k), :]
         v = v_ref[pl.ds(start, block_k), :]
-        s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=f32)  # [bq, bk]
+        s = jnp.dot(q, k.T, preferred_element_type=f32)  # [bq, bk]
         real = start + jax.lax.broadcasted_iota(jnp.int32, (bq, block_k), 1) < length
         s = jnp.where(real, s, -jnp.inf)
         new_top = jnp.maximum(top, jnp.max(s, axis=1))
@@ -56,7 +56,8 @@ def _flash_kernel(length_ref, q_ref, k_ref, v_ref, o_ref, *, block_k: int):
     # The first block holds the frame's own keys, all real: the running max is finite
     # from the first step on, so exp(-inf - max) = 0 for every masked key.
     init = (jnp.full((bq,), -jnp.inf, f32), jnp.zeros((bq,), f32), jnp.zeros((bq, dh), f32))
-    _, total, acc = jax.lax.fori_loop(0, pl.cdiv(length, block_k), block, init)
+    # (A ceiling division in lax: Triton's lowering takes `lax.div` of traced integers.)
+    _, total, acc = jax.lax.fori_loop(0, jax.lax.div(length + block_k - 1, block_k), block, init)
     o_ref[...] = (acc / total[:, None]).astype(o_ref.dtype)
 
 
