@@ -8,10 +8,15 @@ for temporaries, arguments and outputs, next to the size of one materialised his
 buffer [H, P, N * P] in float32, and the program's arrays shaped like such logits (a
 frame's P tokens by at least half the history's keys). The state is donated, as the
 chunk driver does, so its buffers are reused for the new state (aliased bytes).
+`--largest N` also names the N largest temporaries (HLO values of XLA's buffer
+assignment, dumped for the compile), to say where the temporary bytes go.
 """
 
 import argparse
 import json
+import re
+import tempfile
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--top-k", type=int, default=47)
     ap.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
     ap.add_argument("--attention", nargs="+", default=["xla", "blocked", "dpa"])
+    ap.add_argument("--largest", type=int, default=0, help="name the N largest temporary arrays")
     args = ap.parse_args(argv)
     import rvggt_jax
     from rvggt_jax.arguments import exact_size
@@ -47,7 +53,10 @@ def main(argv: list[str] | None = None) -> None:
             dtype=args.dtype, retrieval=RetrievalConfig(top_k=args.top_k), bounded=True, attention=backend
         )
         fn = jax.jit(lambda pr, s, x, o=options: rvggt_jax.step(pr, s, x, cfg=cfg, options=o), donate_argnums=1)
-        compiled = fn.lower(params, state, image).compile()
+        dump = tempfile.TemporaryDirectory()
+        compiled = fn.lower(params, state, image).compile(
+            compiler_options={"xla_dump_to": dump.name} if args.largest else None
+        )
         mem = compiled.memory_analysis()
         logit_like = buffers_spanning(compiled.as_text(), p, n * p // 2)
         row = {
@@ -65,8 +74,29 @@ def main(argv: list[str] | None = None) -> None:
             "history_frames": n,
             "dtype": args.dtype,
         }
+        if args.largest:
+            row["largest_temporaries"] = largest_temporaries(Path(dump.name), args.largest)
+        dump.cleanup()
         print(json.dumps(row), flush=True)
         rows.append(row)
+
+
+VALUE = re.compile(r"^ value: <\d+ (\S+) @[^>]*> \(size=(\d+),offset=(\d+)\): (\S+)")
+
+
+def largest_temporaries(dump: Path, n: int) -> list[dict]:
+    """The n largest values of the main program's temporary allocations, from the
+    `*buffer-assignment.txt` XLA wrote into `dump` (largest module = the step)."""
+    files = sorted(dump.glob("*after_optimizations-buffer-assignment.txt"), key=lambda f: f.stat().st_size)
+    if not files:
+        return []
+    values, in_temp = [], False
+    for line in files[-1].read_text().splitlines():
+        if line.startswith("allocation "):
+            in_temp = "parameter" not in line and "output shape" not in line and "constant" not in line
+        elif in_temp and (m := VALUE.match(line)):
+            values.append({"name": m[1], "bytes": int(m[2]), "offset": int(m[3]), "shape": m[4]})
+    return sorted(values, key=lambda v: -v["bytes"])[:n]
 
 
 if __name__ == "__main__":

@@ -109,31 +109,12 @@ def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
         "--out",
         tmp_path / "depth",
     )
-    old = _script(
-        "eval_pose",
-        "--dataset",
-        "tum",
-        "--root",
-        scene / "tum",
-        *w,
-        "--frames",
-        "6",
-        "--top-k",
-        "2",
-        "--width",
-        "70",
-        "--out",
-        tmp_path / "pose",
-    )
-    assert "--width is deprecated; use --size 70" in old.stderr
     recon = json.loads((tmp_path / "recon/results.json").read_text())["results"]
     assert set(recon) == {"segment", "window"}
     assert np.isfinite(recon["segment"]["3"]["mean"]["acc"])
     depth = json.loads((tmp_path / "depth/results.json").read_text())["results"]["segment"]["4"]["mean"]
     assert 0 <= depth["δ < 1.25"] <= 1 and depth["valid_pixels"] == 4 * 480 * 640
-    pose = json.loads((tmp_path / "pose/results.json").read_text())["results"]["segment"]["6"]["mean"]
-    assert np.isfinite(pose["ate"]) and np.isfinite(pose["rpe_rot"])
-    assert "| segment |" in (tmp_path / "pose/results.md").read_text()
+    # eval_pose runs in test_processes.py (alone and over two processes).
 
 
 def test_eval_options_keep_the_pose_reading():

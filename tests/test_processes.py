@@ -7,6 +7,7 @@ import os
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 from process_runs import Run, free_port, process_flags
 
@@ -45,10 +46,11 @@ def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path):
         "window",
         "--top-k",
         "2",
-        "--size",
+        "--width",  # the former flag, kept for a release
         "70",
     ]
-    _run_together([[*grid, "--out", tmp_path / "one"]], tmp_path)
+    alone = _run_together([[*grid, "--out", tmp_path / "one"]], tmp_path)[0]
+    assert "--width is deprecated; use --size 70" in alone
     port = free_port()
     logs = _run_together([[*grid, "--out", tmp_path / "two", *process_flags(port, 2, i)] for i in range(2)], tmp_path)
     # 2 policies x 2 sequences: each process scored two cells of its own.
@@ -60,6 +62,8 @@ def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path):
     assert two["args"] == one["args"] | {"out": str(tmp_path / "two")}
     assert set(one["results"]["window"]["5"]["sequences"]) == {"rgbd_dataset_freiburg3_a", "rgbd_dataset_freiburg3_b"}
     assert (tmp_path / "two/results.md").read_text() == (tmp_path / "one/results.md").read_text()
+    assert "| segment |" in (tmp_path / "one/results.md").read_text()
+    assert all(np.isfinite(one["results"]["segment"]["5"]["mean"][k]) for k in ("ate", "rpe_trans", "rpe_rot"))
     assert not (tmp_path / "two/.grid").exists()  # the gathering files are gone once the results are written
 
 
