@@ -85,7 +85,6 @@ def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
         "3",
         "--policy",
         "segment",
-        "window",
         "--top-k",
         "1",
         "--size",
@@ -110,7 +109,7 @@ def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
         tmp_path / "depth",
     )
     recon = json.loads((tmp_path / "recon/results.json").read_text())["results"]
-    assert set(recon) == {"segment", "window"}
+    assert set(recon) == {"segment"}  # several policies in one grid: test_processes.py
     assert np.isfinite(recon["segment"]["3"]["mean"]["acc"])
     depth = json.loads((tmp_path / "depth/results.json").read_text())["results"]["segment"]["4"]["mean"]
     assert 0 <= depth["δ < 1.25"] <= 1 and depth["valid_pixels"] == 4 * 480 * 640

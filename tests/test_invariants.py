@@ -16,14 +16,15 @@ from rvggt_jax.testing import random_frames
 @pytest.mark.slow
 def test_jit_equals_eager(small_model):
     cfg, params = small_model
-    frames = random_frames(2, 28, 42)  # frame 1 attends to frame 0's cached K/V
+    frames = random_frames(2, 28, 42)
     _, jitted = rvggt_jax.stream(params, frames, cfg=cfg)
-    state = init_state(cfg, (28, 42), 2)
+    # Frame 0 jitted, then frame 1 op by op: it attends to frame 0's cached K/V (eager
+    # steps are slow: one is enough to run every op of a step with history).
+    state, _ = rvggt_jax.stream(params, frames[:1], cfg=cfg, state=init_state(cfg, (28, 42), 2))
     with jax.disable_jit():
-        for t in range(2):
-            state, out = rvggt_jax.step(params, state, jnp.asarray(frames[t]), cfg=cfg)
-            for k in FIELDS:
-                np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][t]), rtol=1e-5, atol=1e-5)
+        state, out = rvggt_jax.step(params, state, jnp.asarray(frames[1]), cfg=cfg)
+    for k in FIELDS:
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][1]), rtol=1e-5, atol=1e-5)
 
 
 def test_changing_one_patch_changes_other_tokens(small_model):

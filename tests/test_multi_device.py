@@ -1,46 +1,27 @@
-"""Batched streams sharded over devices (4 forced CPU devices), and compile counts."""
-
-import os
-import subprocess
-import sys
-import textwrap
+"""Batched streams in one process, and compile counts."""
 
 import numpy as np
-import pytest
 
 import rvggt_jax
+from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.testing import random_frames
 
-SCRIPT = textwrap.dedent("""
-    import jax, numpy as np
-    import rvggt_jax
-    from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.testing import small_model, random_frames
-    assert len(jax.devices()) == 4, jax.devices()
-    cfg, params = small_model()
+
+def test_batched_streams_equal_single_streams(small_model):
+    """One process, one device: B streams in one call, each equal to its stream alone.
+    (Sharding over several devices and hosts, and continuing from returned states:
+    tests/test_processes.py, two processes of two devices each.)"""
+    cfg, params = small_model
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=1, anchor=1))
-    frames = np.stack([random_frames(4, 28, 28, seed=s) for s in range(4)])
+    frames = np.stack([random_frames(4, 28, 28, seed=s) for s in range(2)])
     states, out = rvggt_jax.stream_batch(params, frames, cfg=cfg, options=options)
-    assert len(out["depth"].sharding.device_set) == 4, out["depth"].sharding
-    # The states were made in place, one stream per device, and stay that way.
-    assert {tuple(sh.data.shape) for sh in states.k.addressable_shards} == {(1,) + states.k.shape[1:]}
-    assert len({sh.device for sh in states.k.addressable_shards}) == 4
-    for b in range(4):
+    assert states.k.shape[0] == 2 and np.asarray(states.num_frames).tolist() == [4, 4]
+    for b in range(2):
         _, alone = rvggt_jax.stream(params, frames[b], cfg=cfg, options=options)
         for k in ("pose_enc", "depth", "world_points_conf", "selected"):
             np.testing.assert_allclose(np.asarray(out[k][b]), np.asarray(alone[k]), rtol=1e-5, atol=1e-5)
     assert not np.allclose(out["depth"][0], out["depth"][1])  # the streams really differ
-    print("OK", out["depth"].shape)
-""")
-
-
-@pytest.mark.slow
-def test_batched_streams_sharded_over_4_devices_equal_single_streams():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "OK (4, 4, 28, 28, 1)" in r.stdout
 
 
 def test_one_compile_per_chunk_shape(small_model):
