@@ -15,6 +15,7 @@ from jax.typing import DTypeLike
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn.history_attention import History
+from rvggt_jax.nn.layers import as_bits, from_bits
 from rvggt_jax.spatial import (
     SpatialConfig,
     SpatialMemory,
@@ -158,9 +159,10 @@ def _write_slot(buf, slot, rows, axis):
     c = buf.shape[axis]
     ok = slot < c
     slot = jnp.minimum(slot, c - 1)
-    old = jax.lax.dynamic_slice_in_dim(buf, slot, 1, axis=axis)
-    new = jnp.where(ok, jnp.expand_dims(rows.astype(buf.dtype), axis), old)
-    return jax.lax.dynamic_update_slice_in_dim(buf, new, slot, axis=axis)
+    bits = as_bits(buf)  # raw bits: no float32 copy of a bfloat16 cache on the CPU
+    old = jax.lax.dynamic_slice_in_dim(bits, slot, 1, axis=axis)
+    new = jnp.where(ok, jnp.expand_dims(as_bits(rows.astype(buf.dtype)), axis), old)
+    return from_bits(jax.lax.dynamic_update_slice_in_dim(bits, new, slot, axis=axis), buf.dtype)
 
 
 def next_slot(state: StreamState) -> jax.Array:

@@ -154,3 +154,22 @@ def test_pallas_kernels_match_masked_softmax(kernel):
     out = np.asarray(fn(q, k, v, jnp.int32(length)))
     assert out.shape == (h, lq, dh)
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
+    """Structural (no run): XLA's CPU backend has no bfloat16 gather or slot update, and
+    converted the whole K/V cache to float32 for them (13 GB at full size); the cache's
+    reads and writes now move raw bits, so no float32 array of the cache's size is left."""
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    cfg, params = small_model
+    state = init_state(cfg, (28, 28), 12, jnp.bfloat16)
+    options = rvggt_jax.StreamOptions(dtype="bfloat16", retrieval=RetrievalConfig(top_k=4, anchor=1))
+    fn = jax.jit(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options))
+    text = fn.lower(params, state, random_frames(1, 28, 28)[0]).compile().as_text()
+    sizes = {int(np.prod([int(d) for d in dims.split(",") if d])) for dims in re.findall(r"f32\[([\d,]*)\]", text)}
+    assert state.k.dtype == "bfloat16"
+    assert state.k.size not in sizes and state.v.size not in sizes

@@ -90,10 +90,15 @@ def gather_layer(history: History, layer: int | jax.Array) -> tuple[jax.Array, j
     L, H, Dh, C, P = history.k.shape
     n = history.slots.shape[0]
     k_rows = (layer * H * Dh + jnp.arange(H * Dh))[:, None] * C + history.slots[None, :]  # [H*Dh, N]
-    k_hist = jnp.take(history.k.reshape(-1, P), k_rows, axis=0, mode="clip").reshape(H, Dh, n * P)
+    k_hist = _take_rows(history.k.reshape(-1, P), k_rows).reshape(H, Dh, n * P)
     v_rows = (layer * H + jnp.arange(H))[:, None] * C + history.slots[None, :]  # [H, N]
-    v_hist = jnp.take(history.v.reshape(-1, P * Dh), v_rows, axis=0, mode="clip").reshape(H, n * P, Dh)
+    v_hist = _take_rows(history.v.reshape(-1, P * Dh), v_rows).reshape(H, n * P, Dh)
     return k_hist, v_hist, jnp.repeat(history.valid, P)
+
+
+def _take_rows(flat: jax.Array, rows: jax.Array) -> jax.Array:
+    """flat[rows] (rows clipped into range), moved as raw bits (`layers.as_bits`)."""
+    return layers.from_bits(jnp.take(layers.as_bits(flat), rows, axis=0, mode="clip"), flat.dtype)
 
 
 def attend_history(
@@ -180,8 +185,8 @@ def _blocked(qkv: AttentionInputs, history: History, layer, dtype, block: int | 
 
     def block(i, carry):
         block_slots = jax.lax.dynamic_slice(slots, (i * g,), (g,))
-        k = jnp.take(k_flat, k_base + block_slots[None, :], axis=0, mode="clip").reshape(H, Dh, g * P)
-        v = jnp.take(v_flat, v_base + block_slots[None, :], axis=0, mode="clip").reshape(H, g * P, Dh)
+        k = _take_rows(k_flat, k_base + block_slots[None, :]).reshape(H, Dh, g * P)
+        v = _take_rows(v_flat, v_base + block_slots[None, :]).reshape(H, g * P, Dh)
         lg = jnp.einsum("hqd,hdk->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=f32) * scale
         real = jnp.repeat(i * g + jnp.arange(g) < count, P)  # [g * P]
         return _online_update(carry, jnp.where(real[None, None, :], lg, -jnp.inf), v, dtype)

@@ -187,3 +187,24 @@ def resize_bilinear_align_corners(x: jax.Array, out_hw: tuple[int, int]) -> jax.
     mx = jnp.asarray(_align_corners_matrix(w, out_hw[1]))
     y = jnp.einsum("Yy,yxc->Yxc", my, x.astype(F32), precision=_HIGHEST)
     return jnp.einsum("Xx,Yxc->YXc", mx, y, precision=_HIGHEST)
+
+
+def as_bits(x: jax.Array) -> jax.Array:
+    """On the CPU, a 16-bit float array's raw bits (uint16, same shape); anything else
+    unchanged.
+
+    Pure data movement (gathers, slot writes) on the K/V caches goes through these:
+    XLA's CPU backend has no bfloat16 gather or dynamic-update-slice, so it converts the
+    whole operand to float32 first, which for the full-size bfloat16 cache is 13 GB of
+    temporaries (experiments/step_memory.py --largest); on integers it moves the bits as
+    they are (the same values). Accelerators gather bfloat16 natively: left alone there.
+    """
+    if x.dtype.itemsize != 2 or x.dtype == jnp.uint16 or jax.default_backend() != "cpu":
+        return x
+    return jax.lax.bitcast_convert_type(x, jnp.uint16)
+
+
+def from_bits(bits: jax.Array, dtype: DTypeLike) -> jax.Array:
+    """Inverse of `as_bits` for an array of `dtype`."""
+    dtype = jnp.dtype(dtype)
+    return jax.lax.bitcast_convert_type(bits, dtype) if bits.dtype != dtype else bits
