@@ -9,15 +9,15 @@ import jax
 import pytest
 
 jax.config.update("jax_platforms", "cpu")
-# The subprocesses that tests start (the CLI, the eval scripts, the demo) cache their
-# compiled programs on disk (in this checkout, so a fresh clone starts cold) and reuse
-# each other's. This process does not write there: jax 0.10's CPU executable
-# serialization aborted the whole run (`Fatal Python error: Aborted` in
-# `put_executable_and_time`) deterministically once ~150 tests had compiled in it, and
-# its own programs stay in its in-memory cache anyway.
+# Compiled programs are cached on disk (in this checkout, so a fresh clone starts cold),
+# so the subprocesses that tests start (the CLI, the eval scripts, the demo) reuse what
+# an earlier process compiled.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
