@@ -2,6 +2,7 @@
 that folder is missing the tests that need it skip, except under CI=true, where they
 fail (CI always has it)."""
 
+import gc
 import os
 from pathlib import Path
 
@@ -18,6 +19,19 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drops every compiled program at the end of each test module. Each loaded XLA:CPU
+    executable holds hundreds of memory mappings; kept for the whole suite they passed
+    the kernel's vm.max_map_count (65530) and the next compile or cache write aborted the
+    run (`Fatal Python error: Aborted`). Later modules reload what they share with
+    earlier ones from the on-disk cache."""
+    yield
+    jax.clear_caches()
+    gc.collect()
+
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
