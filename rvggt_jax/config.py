@@ -147,7 +147,7 @@ class ModelConfig:
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
 Attention = Literal[
-    "auto", "xla", "blocked", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
+    "auto", "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
 ]
 ATTENTION: tuple[str, ...] = get_args(Attention)
 
@@ -170,8 +170,10 @@ class StreamOptions:
         any length in constant memory.
       attention: the global blocks' history attention (`rvggt_jax.nn.history_attention`):
         "xla" (reference, materialised logits), "blocked" (online softmax over blocks of
-        history frames), "cudnn" (fused kernel, NVIDIA GPU, bfloat16), "dpa" (the cudnn
-        call on XLA) or "auto" (the measured best for the platform it runs on).
+        history frames), "cpu-flash" (the same as one C++ kernel, CPU, built on first
+        use), "cudnn" (fused kernel, NVIDIA GPU, bfloat16), "dpa" (the cudnn call on XLA),
+        "pallas" / "splash" (Pallas kernels, GPU / TPU) or "auto" (the measured best for
+        the platform it runs on).
     """
 
     dtype: Dtype = "float32"

@@ -19,12 +19,20 @@ from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import FrameOutputs, _scan_frames, check_fits
 
 
-def _scan_batch_frames(params, states, frames, cfg, options):
-    return jax.vmap(lambda s, f: _scan_frames(params, s, f, cfg, options))(states, frames)
+def _scan_batch_frames(params, states, frames, cfg, options, mesh):
+    """Each device scans its own streams (a vmap over them) inside a shard_map: no
+    partitioner has to reason about the step, whose custom calls (the cpu-flash kernel)
+    it could only run by gathering every stream onto every device."""
+    local = lambda p, s, f: jax.vmap(lambda s1, f1: _scan_frames(p, s1, f1, cfg, options))(s, f)  # noqa: E731
+    batch = PartitionSpec("batch")
+    return jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec(), batch, batch), out_specs=batch)(
+        params, states, frames
+    )
 
 
-_scan_batch = jax.jit(_scan_batch_frames, static_argnames=("cfg", "options"))
-_scan_batch_donating = jax.jit(_scan_batch_frames, static_argnames=("cfg", "options"), donate_argnames=("states",))
+_STATIC = ("cfg", "options", "mesh")
+_scan_batch = jax.jit(_scan_batch_frames, static_argnames=_STATIC)
+_scan_batch_donating = jax.jit(_scan_batch_frames, static_argnames=_STATIC, donate_argnames=("states",))
 
 
 def batch_mesh(local_streams: int, devices=None) -> Mesh:
@@ -101,7 +109,8 @@ def stream_batch(
     check_fits(states, t, options)
     states = jax.device_put(states, batched)
     params = jax.device_put(params, replicated)
-    return (_scan_batch_donating if own_states else _scan_batch)(params, states, frames, cfg, options)
+    scan = _scan_batch_donating if own_states else _scan_batch
+    return scan(params, states, frames, cfg=cfg, options=options, mesh=mesh)
 
 
 def local_streams(tree):

@@ -8,16 +8,20 @@ thing differently (blocked, fused kernels) plug in here and nowhere else.
 
 from typing import Literal, get_args
 
+import warnings
+
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.typing import DTypeLike
 
-from rvggt_jax.nn import attention_kernels, layers
+from rvggt_jax.nn import attention_kernels, cpu_flash, layers
 from rvggt_jax.nn.block import AttentionInputs
 
-Backend = Literal["xla", "blocked", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"]
+Backend = Literal[
+    "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
+]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 
 # Keys per step of the blocked loop: enough work per iteration that the loop's overhead
@@ -36,15 +40,28 @@ def resolve_backend(name: str, platform: str | None = None, dtype: DTypeLike = j
     """The backend `name` stands for on `platform` (default: JAX's default backend);
     an explicit name is checked, never replaced, so nothing falls back silently.
 
-    "auto" is the measured best: "blocked" on the CPU (BENCHMARKS.md: 3x faster than
-    "xla" at 392x518 and never slower once a block holds about 1024 keys); "xla" on
-    accelerators until `experiments/gpu_checks.py` has measured the others there.
+    "auto" is the measured best: on the CPU "cpu-flash" (BENCHMARKS.md: about 2x faster
+    than "blocked", which was 3x faster than "xla" at 392x518), or "blocked" with a
+    warning where that kernel cannot be built (no C++ compiler); "xla" on accelerators
+    until `experiments/gpu_checks.py` has measured the others there.
     """
     platform = platform or jax.default_backend()
     if name == "auto":
-        return "blocked" if platform == "cpu" else "xla"
+        if platform != "cpu":
+            return "xla"
+        why_not = cpu_flash.available()
+        if why_not:
+            warnings.warn(f"{why_not}: using attention 'blocked'", stacklevel=2)
+            return "blocked"
+        return "cpu-flash"
     if name not in BACKENDS:
         raise ValueError(f"attention must be auto or one of {BACKENDS}, got {name!r}")
+    if name == "cpu-flash":
+        if platform != "cpu":
+            raise ValueError(f"attention 'cpu-flash' is a CPU kernel; this run is on {platform}")
+        why_not = cpu_flash.available()
+        if why_not:
+            raise ValueError(why_not)
     if name == "cudnn":
         if platform != "gpu":
             raise ValueError(f"attention 'cudnn' needs an NVIDIA GPU; this run is on {platform}")
@@ -116,6 +133,9 @@ def attend_history(
       "blocked": online softmax (running max and sum) over blocks of history frames, a
         loop whose trip count covers only the valid selected frames: padded entries and
         empty slots cost nothing, and no buffer grows with N.
+      "cpu-flash": the same online softmax as one C++ custom call (`cpu_flash.cc`) that
+        reads the selected slots straight from the cache and keeps the logits in the
+        core's cache; CPUs. It computes in float32 whatever `dtype` is.
       "cudnn": `jax.nn.dot_product_attention` on cuDNN's fused kernel, the valid frames
         compacted to the front and the rest cut off by `key_value_seq_lengths` (no mask
         tensor); bfloat16 on NVIDIA GPUs.
@@ -131,6 +151,9 @@ def attend_history(
         return layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=[gather_layer(history, layer)])
     if backend == "blocked":
         return _blocked(qkv, history, layer, dtype)
+    if backend == "cpu-flash":
+        count = jnp.sum(history.valid.astype(jnp.int32))
+        return cpu_flash.history_attention(qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, count, layer)
     if backend == "cudnn":
         return fused(qkv, history, layer, dtype, implementation="cudnn")
     if backend == "dpa":
