@@ -6,9 +6,8 @@ to `attend_history`, which returns the attended values. Backends that compute th
 thing differently (blocked, fused kernels) plug in here and nowhere else.
 """
 
-from typing import Literal, get_args
-
 import warnings
+from typing import Literal, get_args
 
 import flax.struct
 import jax
