@@ -173,3 +173,81 @@ def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
     sizes = {int(np.prod([int(d) for d in dims.split(",") if d])) for dims in re.findall(r"f32\[([\d,]*)\]", text)}
     assert state.k.dtype == "bfloat16"
     assert state.k.size not in sizes and state.v.size not in sizes
+
+
+@pytest.mark.parametrize(
+    "dh, p, cache_dtype",
+    [
+        (8, 7, "float32"),  # tiny frames, Dh below one vector: everything packed
+        (24, 150, "float32"),  # Dh no multiple of 16: packed and zero-padded
+        (16, 300, "float32"),  # two whole chunks a frame read in place, 44-key tails packed together
+        (32, 130, "bfloat16"),  # a bfloat16 cache: converted while packing
+    ],
+)
+def test_cpu_flash_matches_the_reference(dh, p, cache_dtype):
+    """The C++ kernel alone against the "xla" form for every valid count (0 = the frame's
+    own keys only), padded entries pointing at slots full of large values, and under vmap."""
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.nn import cpu_flash
+    from rvggt_jax.nn import history_attention as ha
+    from rvggt_jax.nn.block import AttentionInputs
+
+    L, H, C, N = 2, 3, 6, 4
+    rng = np.random.default_rng(dh + p)
+    normal = lambda *shape: jnp.asarray(rng.standard_normal(shape, np.float32))  # noqa: E731
+    q, k, v = normal(p, H, dh) * 3, normal(p, H, dh), normal(p, H, dh)
+    qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+    k_cache = (normal(L, H, dh, C, p) * 2).astype(cache_dtype)
+    v_cache = normal(L, H, C, p, dh).astype(cache_dtype)
+    slots = jnp.asarray([4, 0, 5, 2], jnp.int32)  # slots 1 and 3 are never selected:
+    k_cache, v_cache = k_cache.at[:, :, :, 1].set(300.0), v_cache.at[:, :, 1].set(1e4)  # garbage there
+    kernel = jax.jit(cpu_flash.history_attention)
+    for count in range(N + 1):
+        history = ha.History(
+            k=k_cache.astype(jnp.float32),
+            v=v_cache.astype(jnp.float32),
+            slots=slots.at[count:].set(1),
+            valid=jnp.arange(N) < count,
+        )
+        ref = np.asarray(ha.attend_history(qkv, history, 1, backend="xla"))
+        got = np.asarray(kernel(q, k, v, k_cache, v_cache, history.slots, jnp.int32(count), 1))
+        np.testing.assert_allclose(got, ref, rtol=2e-5, atol=2e-5, err_msg=f"count {count}")
+    batched = jax.vmap(kernel, in_axes=(0, 0, 0, None, None, None, 0, None))
+    both = batched(
+        jnp.stack([q, -q]), jnp.stack([k, k]), jnp.stack([v, v]), k_cache, v_cache, slots, jnp.asarray([1, 3]), 0
+    )
+    for i, (sign, count) in enumerate([(1, 1), (-1, 3)]):
+        history = ha.History(
+            k=k_cache.astype(jnp.float32), v=v_cache.astype(jnp.float32), slots=slots, valid=jnp.arange(N) < count
+        )
+        flipped = AttentionInputs(q=sign * q, k=k, v=v, q_normed=q, k_raw=k)
+        ref = np.asarray(ha.attend_history(flipped, history, 0, backend="xla"))
+        np.testing.assert_allclose(np.asarray(both[i]), ref, rtol=2e-5, atol=2e-5)
+
+
+def test_cpu_flash_says_why_it_cannot_build(tmp_path, monkeypatch):
+    """No compiler, or one that fails: a one-line reason, no partial library left; "auto"
+    then runs "blocked" and says so, an explicit "cpu-flash" is refused."""
+    from rvggt_jax.nn import cpu_flash
+
+    monkeypatch.setenv("RVGGT_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(cpu_flash.BuildError, match="needs a C.. compiler"):
+        cpu_flash.build()
+    monkeypatch.setenv("CXX", "false")  # a compiler that fails
+    with pytest.raises(cpu_flash.BuildError, match=r"failed to compile \(false\)") as failed:
+        cpu_flash.build()
+    assert "\n" not in str(failed.value)
+    assert not [f for f in tmp_path.rglob("*") if f.is_file()]
+    monkeypatch.setattr(cpu_flash, "available", lambda: "attention 'cpu-flash' needs a C++ compiler")
+    with pytest.warns(UserWarning, match="using attention 'blocked'"):
+        assert resolve_backend("auto", "cpu") == "blocked"
+    with pytest.raises(ValueError, match="needs a C.. compiler"):
+        resolve_backend("cpu-flash", "cpu")
+
+
+def test_cpu_flash_is_refused_off_the_cpu():
+    with pytest.raises(ValueError, match="CPU kernel"):
+        resolve_backend("cpu-flash", "gpu")
