@@ -24,12 +24,12 @@ import numpy as np
 from rvggt_jax.arguments import parse_size
 from rvggt_jax.config import RetrievalConfig, StreamOptions
 from rvggt_jax.files import write_json
-from rvggt_jax.nn import aggregator, layers
+from rvggt_jax.nn import aggregator
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dino import patch_tokens
 from rvggt_jax.nn.dpt_head import dpt_head
-from rvggt_jax.nn.history_attention import BACKENDS, attend_history, resolve_backend
+from rvggt_jax.nn.history_attention import BACKENDS, attend_frame, attend_history, resolve_backend
 from rvggt_jax.params import init_params
 from rvggt_jax.presets import PRESETS, default_size, resolve_config
 from rvggt_jax.retrieval import relevance, select_history
@@ -79,6 +79,7 @@ def profile(cfg, params, hw, history: int, options: StreamOptions, reps: int) ->
     state = filled_state(cfg, hw, history, dtype)
     image = jnp.asarray(np.random.default_rng(1).random(hw + (3,), np.float32))
     agg_p = params["aggregator"]
+    frame_backend = resolve_backend(options.attention, dtype=dtype)  # the step's (frame blocks too)
     first = jax.jit(lambda p, im: aggregator.first_layer(p, cfg, im, is_first=False, dtype=dtype))(agg_p, image)
     scores = relevance(first.query_desc, state.key_desc)
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
@@ -95,7 +96,7 @@ def profile(cfg, params, hw, history: int, options: StreamOptions, reps: int) ->
         out = 0.0
         for i in range(depth):
             q = blk.attention_inputs(x, per_layer(fb, i), num_heads=nh, ln_eps=LN_EPS, dtype=dtype, rope=rope)
-            out = out + layers.attention(q.q, q.k, q.v, None, dtype)
+            out = out + attend_frame(q, dtype, frame_backend)
         return out
 
     def global_projections(gb, x):

@@ -109,10 +109,11 @@ def step(
         state = make_room(state, options.spatial, anchor)
     slot = jnp.where(is_frame, next_slot(state), state.capacity)  # a padding frame writes no slot
 
-    first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=state.num_frames == 0, dtype=dtype)
+    backend = resolve_backend(options.attention, dtype=dtype)
+    is_first = state.num_frames == 0
+    first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=is_first, dtype=dtype, backend=backend)
     scores = relevance(first.query_desc, state.key_desc)  # [C]
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
-    backend = resolve_backend(options.attention, dtype=dtype)
     agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype, backend)
 
     pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))

@@ -1,6 +1,6 @@
 """History-attention backends: each one matches the official fixtures (with every
 selection exact) and ignores padded and empty slots bit for bit; no silent fallback.
-The default ("auto" = "blocked" on the CPU) is covered by test_parity_stream.py and
+The default ("auto" = "cpu-flash" on the CPU) is covered by test_parity_stream.py and
 test_retrieval.py; here the others that run on the CPU run the same checks ("cudnn"
 needs a GPU: its exact call runs here as "dpa"; the Pallas kernels for GPU and TPU run
 here in interpret mode)."""

@@ -23,7 +23,7 @@ from jax.typing import DTypeLike
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn.dino import patch_tokens
-from rvggt_jax.nn.history_attention import Backend, History, attend_history
+from rvggt_jax.nn.history_attention import Backend, History, attend_frame, attend_history
 from rvggt_jax.nn.rope import rope_tables, token_positions
 from rvggt_jax.params import Params
 
@@ -70,9 +70,10 @@ def _layer_params(p, layer):
     return jax.tree.map(take, p["frame_blocks"]), jax.tree.map(take, p["global_blocks"])
 
 
-def _projections(cfg, x, fp, gp, rope, dtype):
+def _projections(cfg, x, fp, gp, rope, dtype, backend):
     """Frame block, then the global block's projections: (tokens [P, C], AttentionInputs)."""
-    x = blk.block(x, fp, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, dtype=dtype, rope=rope)[0]
+    qkv = blk.attention_inputs(x, fp, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, dtype=dtype, rope=rope)
+    x = blk.attention_output(x, fp, attend_frame(qkv, dtype, backend), ln_eps=AGG_LN_EPS, dtype=dtype)
     return x, blk.attention_inputs(x, gp, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, dtype=dtype, rope=rope)
 
 
@@ -82,7 +83,13 @@ def _kv_rows(qkv: blk.AttentionInputs):
 
 
 def first_layer(
-    p: Params, cfg: ModelConfig, image: jax.Array, *, is_first: jax.Array | bool, dtype: DTypeLike = jnp.float32
+    p: Params,
+    cfg: ModelConfig,
+    image: jax.Array,
+    *,
+    is_first: jax.Array | bool,
+    dtype: DTypeLike = jnp.float32,
+    backend: Backend = "xla",
 ) -> FirstLayer:
     """Patch embedding, frame block 0 and global block 0's projections.
 
@@ -91,6 +98,7 @@ def first_layer(
       image: [H, W, 3] float in [0, 1].
       is_first: bool [] True for frame 0 of the sequence (selects special-token copy 0).
       dtype: matmul dtype.
+      backend: the attention backend (`history_attention.attend_frame`: frame block 0).
     """
     H, W, _ = image.shape
     ns = cfg.num_special_tokens
@@ -100,7 +108,7 @@ def first_layer(
     x = jnp.concatenate([special.astype(jnp.float32), patches], axis=0)  # [P, C]
     rope = rope_tables(token_positions(H // cfg.patch_size, W // cfg.patch_size, ns), cfg.head_dim)
     fp, gp = _layer_params(p, 0)
-    x, qkv = _projections(cfg, x, fp, gp, rope, dtype)
+    x, qkv = _projections(cfg, x, fp, gp, rope, dtype, backend)
     # [H, Dh] patch-token means (special tokens excluded), float32.
     query_desc = qkv.q_normed[ns:].astype(jnp.float32).mean(axis=0)
     key_desc = qkv.k_raw[ns:].astype(jnp.float32).mean(axis=0)
@@ -122,7 +130,8 @@ def finish(
       first: the output of `first_layer`.
       history: the cached K/V and the slots every global layer attends to.
       dtype: matmul dtype.
-      backend: how the history attention is computed (`history_attention.attend_history`).
+      backend: how the attention is computed (`history_attention.attend_history`, and
+        `attend_frame` for frame blocks 1..L-1).
     """
     # Layer -> row of the DPT intermediate buffer (4 = not kept; dropped on write).
     keep_row = np.full((cfg.depth,), 4, np.int32)
@@ -143,7 +152,7 @@ def finish(
     def layer(carry, layer_idx):
         x, _, inter = carry
         fp, gp = _layer_params(p, layer_idx)
-        frame_out, qkv = _projections(cfg, x, fp, gp, first.rope, dtype)
+        frame_out, qkv = _projections(cfg, x, fp, gp, first.rope, dtype, backend)
         x, inter = global_block(layer_idx, frame_out, qkv, gp, inter)
         return (x, frame_out, inter), _kv_rows(qkv)
 

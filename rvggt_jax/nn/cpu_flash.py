@@ -124,3 +124,12 @@ def history_attention(
     count_layer = jnp.stack([jnp.asarray(count, jnp.int32), jnp.asarray(layer, jnp.int32)])
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(q.shape, f32), vmap_method="sequential")
     return call(q.astype(f32), k.astype(f32), v.astype(f32), k_cache, v_cache, slots.astype(jnp.int32), count_layer)
+
+
+def self_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """[P, H, Dh] float32: the queries' softmax attention over their own keys only (the
+    frame blocks); q, k, v [P, H, Dh]. The same kernel with an empty cache."""
+    P, H, Dh = q.shape
+    empty_k = jnp.zeros((1, H, Dh, 0, P), jnp.float32)
+    empty_v = jnp.zeros((1, H, 0, P, Dh), jnp.float32)
+    return history_attention(q, k, v, empty_k, empty_v, jnp.zeros((0,), jnp.int32), jnp.int32(0), 0)

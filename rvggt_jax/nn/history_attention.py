@@ -163,6 +163,19 @@ def attend_history(
     raise ValueError(f"unknown attention backend {backend!r}")
 
 
+def attend_frame(qkv: AttentionInputs, dtype: DTypeLike = jnp.float32, backend: Backend = "xla") -> jax.Array:
+    """[P, H, Dh] float32: a frame block's attention of the tokens over their own keys.
+
+    "cpu-flash" runs it as its kernel with no history (at 392x518 XLA's form writes and
+    reads [H, P, P] logits for each of the frame blocks); every other backend keeps the
+    reference form `layers.attention`, as the GPU and TPU backends only replace the
+    history attention.
+    """
+    if backend == "cpu-flash":
+        return cpu_flash.self_attention(qkv.q, qkv.k, qkv.v)
+    return layers.attention(qkv.q, qkv.k, qkv.v, None, dtype)
+
+
 def _online_update(carry, logits, values, dtype):
     """One block of the running softmax. carry: (max [H, P, 1], sum [H, P, 1],
     weighted values [H, P, Dh]); logits [H, P, K] (scaled, -inf where masked); values [H, K, Dh]."""
