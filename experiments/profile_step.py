@@ -135,7 +135,10 @@ def profile(cfg, params, hw, history: int, options: StreamOptions, reps: int) ->
 
     parts = {
         "DINOv2 patch embedding": timed(
-            jax.jit(lambda p, im: patch_tokens(p, cfg, im, dtype)), agg_p["patch_embed"], image, reps=reps
+            jax.jit(lambda p, im: patch_tokens(p, cfg, im, dtype, frame_backend)),
+            agg_p["patch_embed"],
+            image,
+            reps=reps,
         ),
         "frame attention (all layers)": timed(jax.jit(frame_attention), fblocks, x, reps=reps),
         "global projections (qkv, norms, RoPE)": timed(jax.jit(global_projections), gblocks, x, reps=reps),

@@ -98,11 +98,12 @@ def first_layer(
       image: [H, W, 3] float in [0, 1].
       is_first: bool [] True for frame 0 of the sequence (selects special-token copy 0).
       dtype: matmul dtype.
-      backend: the attention backend (`history_attention.attend_frame`: frame block 0).
+      backend: the attention backend (`history_attention.attend_frame`: DINOv2's blocks
+        and frame block 0).
     """
     H, W, _ = image.shape
     ns = cfg.num_special_tokens
-    patches = patch_tokens(p["patch_embed"], cfg, image, dtype)  # [h*w, C]
+    patches = patch_tokens(p["patch_embed"], cfg, image, dtype, backend)  # [h*w, C]
     copy = jnp.where(is_first, 0, 1)
     special = jnp.concatenate([p["camera_token"][copy], p["register_token"][copy]], axis=0)
     x = jnp.concatenate([special.astype(jnp.float32), patches], axis=0)  # [P, C]

@@ -8,7 +8,7 @@ retrieval descriptors) and choose how the attention itself is computed (the glob
 blocks' history attention) before the block finishes.
 """
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import flax.struct
 import jax
@@ -103,6 +103,7 @@ def block(
     dtype: DTypeLike = jnp.float32,
     rope: tuple[jax.Array, jax.Array] | None = None,
     history: Sequence[tuple[jax.Array, jax.Array, jax.Array]] = (),
+    attend: Callable[[AttentionInputs], jax.Array] | None = None,
 ) -> tuple[jax.Array, AttentionInputs]:
     """The whole block, attending to its own tokens plus optional cached parts.
 
@@ -110,9 +111,13 @@ def block(
       x: [T, D] tokens.
       history: sequence of cached parts (keys [H, Dh, K] in final form, values
         [H, K, Dh], mask [K] bool), see `layers.attention`.
+      attend: another computation of the attention over the own keys only (a backend of
+        `history_attention.attend_frame`: AttentionInputs -> [T, H, Dh]); with no history.
     Returns:
       (x_out [T, D], the block's `AttentionInputs`).
     """
     qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype, rope=rope)
-    attended = layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=history)
+    if attend is not None and history:
+        raise ValueError("a block with history attends through layers.attention")
+    attended = attend(qkv) if attend else layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=history)
     return attention_output(x, p, attended, ln_eps=ln_eps, dtype=dtype), qkv

@@ -7,6 +7,7 @@ from jax.typing import DTypeLike
 from rvggt_jax.config import IMAGE_MEAN, IMAGE_STD, ModelConfig
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import block
+from rvggt_jax.nn.history_attention import Backend, attend_frame
 from rvggt_jax.params import Params
 
 DINO_LN_EPS = 1e-6
@@ -28,7 +29,9 @@ def position_embedding(p: Params, cfg: ModelConfig, h: int, w: int) -> jax.Array
     return jnp.concatenate([pe[:1], grid.reshape(h * w, -1)], axis=0)
 
 
-def patch_tokens(p: Params, cfg: ModelConfig, image: jax.Array, dtype: DTypeLike = jnp.float32) -> jax.Array:
+def patch_tokens(
+    p: Params, cfg: ModelConfig, image: jax.Array, dtype: DTypeLike = jnp.float32, backend: Backend = "xla"
+) -> jax.Array:
     """DINOv2 features of one image.
 
     Args:
@@ -36,6 +39,7 @@ def patch_tokens(p: Params, cfg: ModelConfig, image: jax.Array, dtype: DTypeLike
       cfg: model config.
       image: [H, W, 3] float in [0, 1], H and W multiples of the patch size.
       dtype: matmul dtype.
+      backend: the attention backend (`history_attention.attend_frame`).
     Returns:
       [h*w, D] normalised patch tokens (DINO's cls/register outputs are discarded).
     """
@@ -58,7 +62,8 @@ def patch_tokens(p: Params, cfg: ModelConfig, image: jax.Array, dtype: DTypeLike
     x = jnp.concatenate([x[:1], p["register_tokens"].astype(jnp.float32), x[1:]], axis=0)
 
     def body(x, bp):
-        x, _ = block(x, bp, num_heads=cfg.vit_heads, ln_eps=DINO_LN_EPS, dtype=dtype)
+        attend = lambda qkv: attend_frame(qkv, dtype, backend)  # noqa: E731
+        x, _ = block(x, bp, num_heads=cfg.vit_heads, ln_eps=DINO_LN_EPS, dtype=dtype, attend=attend)
         return x, None
 
     x, _ = jax.lax.scan(body, x, p["blocks"])
