@@ -42,7 +42,8 @@ constexpr int RQ = 8;    // query rows are processed in multiples of RQ
 typedef float vf __attribute__((vector_size(64), aligned(4), may_alias));
 typedef int32_t vi __attribute__((vector_size(64), aligned(4), may_alias));
 
-inline vf splat(float x) { return vf{} + x; }
+// (Not `vf{} + x`: without -ffast-math that is an add of +0, kept as an instruction.)
+inline vf splat(float x) { return vf{x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
 inline vf load(const float* p) { return *reinterpret_cast<const vf*>(p); }
 inline void store(float* p, vf x) { *reinterpret_cast<vf*>(p) = x; }
 
