@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--attention",
         nargs="+",
-        default=[b for b in BACKENDS if not b.endswith("-interpret")],
+        default=[b for b in BACKENDS if not b.endswith("-interpret") and b != "cpu-flash"],
         help="backends to time, in this order",
     )
     ap.add_argument("--out", default="runs/gpu_checks")
