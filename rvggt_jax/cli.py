@@ -3,6 +3,7 @@
 import argparse
 import math
 import sys
+import warnings
 from pathlib import Path
 
 KNOWN_OUTPUTS = (
@@ -405,8 +406,15 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """The command line's form of a library warning: "warning: ..." on stderr, one line."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     import rvggt_jax
+
+    warnings.showwarning = _one_line_warning
     from rvggt_jax import processes
     from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias
 

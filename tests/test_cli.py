@@ -210,3 +210,21 @@ def test_demo_runs_without_download(tmp_path):
     code, stdout, _ = rvggt("demo", "--out", tmp_path / "demo", "--frames", "6")
     assert code == 0 and "RANDOM" in stdout
     assert (tmp_path / "demo" / "points.ply").is_file()
+
+
+def test_without_a_compiler_the_run_says_so_in_one_line_and_uses_blocked(images, weights, tmp_path):
+    """The default backend on the CPU is a C++ kernel built on first use: with no compiler
+    the run goes on with "blocked", says why in one warning line, and records it."""
+    import os
+
+    env = dict(os.environ, CXX=str(tmp_path / "no-compiler"), RVGGT_CACHE_DIR=str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    args = ["reconstruct", images, *weights, "--top-k", 2, "--capacity", 6, "--max-frames", 3, "--out", out]
+    r = subprocess.run(
+        [sys.executable, "-m", "rvggt_jax.cli", *map(str, args)], capture_output=True, text=True, env=env
+    )
+    assert r.returncode == 0, r.stderr
+    mentions = [line for line in r.stderr.splitlines() if "cpu-flash" in line]
+    assert mentions and all(m.startswith("warning: attention 'cpu-flash' needs a C++ compiler") for m in mentions)
+    assert "Traceback" not in r.stderr
+    assert json.loads((out / "run.json").read_text())["stream"]["attention"] == "blocked"
