@@ -5,12 +5,12 @@
 // of the first `count` selected cache slots], normalised by one softmax. XLA's CPU
 // backend has no fused attention: its loop of matmuls and exponentials writes each
 // logit block to memory and reads it back several times, which made attention two
-// thirds of a 392x518 frame (BENCHMARKS.md). Here a task is (head, tile of TQ queries);
-// it walks the key sequence in chunks of TK keys, packs each chunk contiguously (keys
-// transposed to [Dh, TK], values [TK, Dh], both zero-padded to a multiple of 16 lanes),
-// computes the chunk's logits in registers, updates the running max / sum and the
-// weighted values, and never touches a padded or unselected slot. Tasks run on XLA's
-// own intra-op thread pool.
+// thirds of a 392x518 frame (BENCHMARKS.md). Here a task is (head, group of queries); it
+// walks the key sequence once in chunks of TK keys (whole chunks of a float32 cache frame
+// read in place, the own frame and every frame's last P % TK keys packed together), and
+// for each tile of TQ queries computes the chunk's logits in registers, updates the
+// running max / sum (base 2) and the weighted values. It never touches a padded or
+// unselected slot. Tasks run on XLA's own intra-op thread pool.
 //
 // Built on first use by rvggt_jax/nn/cpu_flash.py (g++ -O3 -march=native); GCC vector
 // extensions give one source for AVX-512, AVX2 or NEON.
