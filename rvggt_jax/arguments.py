@@ -73,9 +73,18 @@ def add_stream_arguments(
         g.add_argument("--policy", nargs="+", default=[policy], choices=POLICIES, help=f"policies (default {policy})")
     else:
         g.add_argument("--policy", default=policy, help=f"history selection: {', '.join(POLICIES)} (default {policy})")
-    g.add_argument("--top-k", type=int, default=47, help="retrieved frames beyond the anchors (default 47)")
-    g.add_argument("--anchor", type=int, default=1, help="anchor frames always attended (default 1)")
-    g.add_argument("--threshold", default="mean+0.3std", help=f"segment threshold: {', '.join(THRESHOLDS)}")
+    paper = RetrievalConfig()  # the paper's reconstruction setting
+    g.add_argument(
+        "--top-k", type=int, default=paper.top_k, help=f"retrieved frames beyond the anchors (default {paper.top_k})"
+    )
+    g.add_argument(
+        "--anchor", type=int, default=paper.anchor, help=f"anchor frames always attended (default {paper.anchor})"
+    )
+    g.add_argument(
+        "--threshold",
+        default=paper.threshold,
+        help=f"segment threshold: {', '.join(THRESHOLDS)} (default {paper.threshold})",
+    )
     g.add_argument(
         "--capacity",
         type=int,
@@ -143,6 +152,12 @@ def resolve_dtype(name: str) -> str:
     return "float32" if jax.default_backend() == "cpu" else "bfloat16"
 
 
+def as_flag(message: str) -> str:
+    """A config field's message in the command line's words: "top_k must..." -> "--top-k must..."."""
+    field = message.split(" ", 1)[0]
+    return f"--{field.replace('_', '-')}{message[len(field) :]}" if field.isidentifier() else message
+
+
 def stream_options(args: argparse.Namespace, policy: str | None = None, capacity_known: bool = True) -> StreamOptions:
     """The `StreamOptions` of parsed arguments (`policy` overrides a multi-policy flag;
     `capacity_known` False: the capacity comes from a saved state, not the flags).
@@ -150,14 +165,10 @@ def stream_options(args: argparse.Namespace, policy: str | None = None, capacity
     Raises UserError with one line for options that cannot work together.
     """
     policy = policy or (args.policy[0] if isinstance(args.policy, list) else args.policy)
-    if args.top_k < 1:
-        raise UserError(f"--top-k must be >= 1, got {args.top_k}")
-    if args.anchor < 0:
-        raise UserError(f"--anchor must be >= 0, got {args.anchor}")
-    try:  # unknown names get one line, not argparse's usage block
+    try:  # RetrievalConfig checks its fields; its message names them as the flags do
         retrieval = RetrievalConfig(policy=policy, top_k=args.top_k, anchor=args.anchor, threshold=args.threshold)
     except ValueError as e:
-        raise UserError(str(e)) from None
+        raise UserError(as_flag(str(e))) from None
     if args.capacity is not None:
         if args.capacity < 1 or (policy != "full" and args.capacity < retrieval.budget):
             raise UserError(

@@ -6,35 +6,31 @@ import sys
 import warnings
 from pathlib import Path
 
-KNOWN_OUTPUTS = (
-    "points.ply",
-    "scene.glb",
-    "cameras.json",
-    "trajectory.txt",
-    "retrieval.json",
-    "run.json",
-    "preview.png",
-)
-KNOWN_FOLDERS = ("colmap", "depth")
+from rvggt_jax.app import output_folder
 
 
 def _add_output_options(p):
+    from rvggt_jax.config import DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS
+
     g = p.add_argument_group("outputs")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--overwrite", action="store_true", help="write into an existing output folder")
-    g.add_argument("--chunk", type=int, default=8, help="frames per compiled scan call (default 8)")
+    g.add_argument(
+        "--chunk", type=int, default=DEFAULT_CHUNK, help=f"frames per compiled scan call (default {DEFAULT_CHUNK})"
+    )
     g.add_argument(
         "--conf",
         type=float,
-        default=50.0,
-        help="per frame, keep the points above this confidence percentile (default 50; 0 keeps all)",
+        default=DEFAULT_CONF_PERCENTILE,
+        help=f"per frame, keep the points above this confidence percentile (default {DEFAULT_CONF_PERCENTILE:g}; "
+        "0 keeps all)",
     )
     g.add_argument("--voxel", type=float, default=0.0, help="voxel size for point downsampling (default off)")
     g.add_argument(
         "--max-points",
         type=int,
-        default=5_000_000,
-        help="cap of the exported point cloud: a random subset of the kept points (default 5,000,000; "
+        default=DEFAULT_MAX_POINTS,
+        help=f"cap of the exported point cloud: a random subset of the kept points (default {DEFAULT_MAX_POINTS:,}; "
         "0 = no cap, host memory then grows with the video)",
     )
     g.add_argument("--no-depth", action="store_true", help="do not write depth/")
@@ -91,115 +87,6 @@ def _options(args):
         raise UserError(str(e)) from None
     finally:
         args.capacity = given
-
-
-# What a run writes inside the folders it owns (made by it): removable by --overwrite
-# even when the run was killed before its final run.json listed every file.
-OWN_PATTERNS = {"depth": ("[0-9]*.png", "[0-9]*_conf.npy"), "colmap": ("*.txt", "images/*.png")}
-
-
-def _written_by_rvggt(out: Path) -> tuple[list[Path], set[str]]:
-    """(the files an earlier run wrote, the top-level names it owns), from its run.json:
-    `written` (the finished run's list) plus, in the folders it recorded making (`owned`,
-    written at its start), the files named as a run names them. ([], {}) if the folder
-    holds no run.json of ours."""
-    import json
-
-    try:
-        record = json.loads((out / "run.json").read_text())
-        written, owned = record.get("written", []), record.get("owned", [])
-        written = [*written, *record.get("previous", [])]  # an unfinished run's predecessor's, not yet removed
-        if not all(isinstance(w, str) for w in [*written, *owned]):
-            return [], set()
-    except (OSError, ValueError, AttributeError):
-        return [], set()
-    files = [out / w for w in written]
-    for folder in owned:
-        for pattern in OWN_PATTERNS.get(folder, ()):
-            files += (out / folder).glob(pattern)
-    files.append(out / "run.json")
-    return files, {Path(w).parts[0] for w in written} | set(owned) | {"run.json"}
-
-
-def _prepare_out(out: Path, overwrite: bool, input_path: str | None = None) -> list[Path]:
-    """Checks `--out` before any compute (under the run's lock, through its guard): a
-    folder that can be written, not the input nor one of its parents; a non-empty one
-    needs --overwrite, and then holds only files an earlier rvggt run recorded in its
-    run.json besides names we would never write (a name we write that no run of ours
-    wrote is refused). Nothing is removed here: the earlier run's files are returned, for
-    the new run to remove once its first chunk is done."""
-    import os
-    import tempfile
-
-    from rvggt_jax.app import UserError
-    from rvggt_jax.files import checked
-
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a folder")
-    if input_path is not None and Path(input_path).exists():
-        src, dst = Path(input_path).resolve(), out.resolve()
-        if dst == src or dst in src.parents or (src.is_dir() and src in dst.parents):
-            raise UserError(f"--out {out} must be outside the input {input_path}")
-    previous: list[Path] = []
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise UserError(f"output folder {out} exists and is not empty (pass --overwrite)")
-        ours, owned = _written_by_rvggt(out)
-        previous = [checked(path, "remove") for path in ours if path.is_file() or path.is_symlink()]
-        clash = [n for n in (*KNOWN_OUTPUTS, *KNOWN_FOLDERS) if os.path.lexists(out / n) and n not in owned]
-        if clash:
-            raise UserError(
-                f"--out {out} holds {', '.join(clash)} that no earlier rvggt run recorded writing; "
-                "move it or choose another --out"
-            )
-    try:  # a new file of a fresh name (O_EXCL): an existing file or link is never opened
-        checked(out / ".rvggt-write-test")
-        fd, probe = tempfile.mkstemp(dir=out, prefix=".rvggt-write-test.")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise UserError(f"cannot write to --out {out}: {e.strerror or e}") from None
-    return previous
-
-
-def _not_an_output_name(out: Path, *named) -> None:
-    """A file named for writing (--save-state, --rerun) may lie inside --out, but not on a
-    name the run writes itself (run.json, points.ply, depth/...): one would replace the other."""
-    import os
-
-    from rvggt_jax.app import UserError
-
-    root = Path(os.path.realpath(out))
-    for flag, path in named:
-        if path is None:
-            continue
-        real = Path(os.path.realpath(path))
-        if root in real.parents and real.relative_to(root).parts[0] in (*KNOWN_OUTPUTS, *KNOWN_FOLDERS, "run.json"):
-            raise UserError(f"{flag} {path} is one of the run's own outputs in --out; choose another name")
-
-
-def _owning(out: Path, inputs, targets=()):
-    """The run's output folder (`app.output_folder`): locked, guarding every write."""
-    from rvggt_jax.app.output_folder import OutputFolder
-
-    return OutputFolder(out, inputs=inputs, targets=targets).owning()
-
-
-def _check_state_path(path: str | None):
-    """--save-state must name a file in an existing, writable folder (checked before the compute)."""
-    import os
-
-    from rvggt_jax.app import UserError
-
-    if path is None:
-        return
-    target = Path(path)
-    if target.is_dir():
-        raise UserError(f"--save-state {path} is a folder; give a file name")
-    if not target.parent.is_dir():
-        raise UserError(f"--save-state {path}: folder {target.parent} does not exist")
-    if not os.access(target.parent, os.W_OK):
-        raise UserError(f"--save-state {path}: folder {target.parent} is not writable")
 
 
 def _settings(args):
@@ -269,16 +156,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             strict=args.strict,
         )
     out = Path(args.out)
-    _check_state_path(args.save_state)
+    output_folder.check_state_file(args.save_state)
     if args.resume and not Path(args.resume).is_file():
         raise UserError(f"--resume {args.resume} does not exist")
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
     inputs = [args.input, *(getattr(source, "files", None) or []), args.weights, args.config, args.resume]
-    _not_an_output_name(out, ("--save-state", args.save_state), ("--rerun", args.rerun))
-    with _owning(out, inputs, targets=[args.save_state, args.rerun]):
-        previous = _prepare_out(out, args.overwrite, args.input)
+    output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", args.rerun))
+    with output_folder.owning(out, inputs, targets=[args.save_state, args.rerun]):
+        previous = output_folder.prepare(out, args.overwrite, args.input)
         scene = _start_view(args) if args.view else None
         try:
             record = reconstruct(
@@ -356,8 +243,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         "Random weights give no meaningful geometry; this shows the whole pipeline and its outputs."
     )
     out = Path(args.out)
-    with _owning(out, inputs=[]):
-        previous = _prepare_out(out, args.overwrite)
+    with output_folder.owning(out, inputs=[]):
+        previous = output_folder.prepare(out, args.overwrite)
         t0 = time.perf_counter()
         print("building the tiny random model ...", flush=True)
         cfg, params = small_model()
@@ -428,8 +315,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
         record = {k: v for k, v in vars(args).items() if k != "run"}
         if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
             raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
-        with _owning(out_dir, [spec, *(getattr(source, "files", None) or []), args.weights, args.config]):
-            previous = _prepare_out(out_dir, True, spec)  # our own files of an unfinished earlier try go
+        with output_folder.owning(out_dir, [spec, *(getattr(source, "files", None) or []), args.weights, args.config]):
+            previous = output_folder.prepare(out_dir, True, spec)  # our own files of an unfinished earlier try go
             return reconstruct(
                 source,
                 cfg,
@@ -443,10 +330,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
                 previous=previous,
             )
 
-    from rvggt_jax.app.output_folder import OutputFolder
     from rvggt_jax.files import guarded_by
 
-    root_folder = OutputFolder(out_root, inputs=[*inputs, args.weights, args.config])  # batch.json, the statuses
+    root_folder = output_folder.OutputFolder(
+        out_root, inputs=[*inputs, args.weights, args.config]
+    )  # batch.json, the statuses
     with guarded_by(root_folder.check):
         statuses = run_share(inputs, out_root, process, count, one)
     processes.barrier("rvggt-batch-shares-finished")
@@ -504,18 +392,20 @@ def cmd_build_kernels(args: argparse.Namespace) -> int:
             raise UserError(str(e)) from None
         print(f"cpu-flash -march={march}: {build.isa} kernel at {build.path}")
     if args.measure:
-        from rvggt_jax.arguments import exact_size
+        from rvggt_jax.arguments import as_flag, exact_size
         from rvggt_jax.config import RetrievalConfig, StreamOptions
         from rvggt_jax.presets import PRESETS, default_size
         from rvggt_jax.stream import choose_attention
 
         if args.measure not in PRESETS:
             raise UserError(f"--measure must be one of {', '.join(PRESETS)}, got {args.measure!r}")
-        if args.top_k < 1:
-            raise UserError(f"--top-k must be >= 1, got {args.top_k}")
+        try:
+            retrieval = RetrievalConfig(top_k=args.top_k)
+        except ValueError as e:
+            raise UserError(as_flag(str(e))) from None
         cfg = PRESETS[args.measure][0]
         hw = default_size(args.measure) if args.size is None else exact_size(args.size)
-        options = StreamOptions(dtype=args.dtype, retrieval=RetrievalConfig(top_k=args.top_k))
+        options = StreamOptions(dtype=args.dtype, retrieval=retrieval)
         choice = choose_attention(options, cfg, hw, options.retrieval.budget)
         print(f"auto at {hw[1]}x{hw[0]}, {choice.shape.history} history frames: {choice.backend} ({choice.describe()})")
     return 0
@@ -527,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = _one_line_warning
     from rvggt_jax import processes
     from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias
-    from rvggt_jax.config import DEFAULT_CAPACITY
+    from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, DEFAULT_WIDTH
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
     ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
@@ -548,9 +438,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames")
     add_size_argument(
         r,
-        "518",
-        "model input width W (official preprocessing: 518; the height follows the "
-        "aspect ratio, rounded to a multiple of 14 and cropped to at most 518)",
+        str(DEFAULT_WIDTH),
+        f"model input width W, a multiple of 14 (default {DEFAULT_WIDTH}, the official preprocessing's; the "
+        f"height follows the aspect ratio, rounded to a multiple of 14 and cropped to at most {DEFAULT_WIDTH})",
     )
     deprecated_alias(r, "--width", str)
     add_stream_arguments(
@@ -578,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     b.add_argument("--fps", type=float, default=None, help="sample videos at about this rate")
     b.add_argument("--max-frames", type=int, default=None, help="at most this many frames of each input")
-    add_size_argument(b, "518", "model input width W (as rvggt reconstruct)")
+    add_size_argument(b, str(DEFAULT_WIDTH), "model input width W (as rvggt reconstruct)")
     add_stream_arguments(b, capacity=None, capacity_help=f"history slots of each stream (default {DEFAULT_CAPACITY})")
     _add_output_options(b)
     processes.add_process_arguments(b)
@@ -587,7 +477,14 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     d.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo there")
     d.add_argument("--frames", type=int, default=12, help="length of the synthetic sequence (default 12)")
-    d.set_defaults(run=cmd_demo, chunk=4, conf=50.0, voxel=0.0, no_depth=False, max_points=5_000_000)
+    d.set_defaults(
+        run=cmd_demo,
+        chunk=4,
+        conf=DEFAULT_CONF_PERCENTILE,
+        voxel=0.0,
+        no_depth=False,
+        max_points=DEFAULT_MAX_POINTS,
+    )
     v = sub.add_parser("view", help="open an output folder of rvggt reconstruct in a web viewer (viser)")
     v.add_argument("out_dir", help="a folder written by rvggt reconstruct or rvggt demo")
     v.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1; 0.0.0.0 for all)")

@@ -144,15 +144,26 @@ class ModelConfig:
         return d
 
 
-# History slots of a new stream when none are asked for (the tool's --capacity): about
-# 102 MB a slot at 518x392 in bfloat16, 204 MB in float32.
+# ---- the tool's defaults: the CLI's flags, their help strings, the library's
+# `OutputSettings` and the evaluation runner read them from here.
+# History slots of a new stream when none are asked for (--capacity): about 102 MB a
+# slot at 518x392 in bfloat16, 204 MB in float32.
 DEFAULT_CAPACITY = 128
+DEFAULT_CHUNK = 8  # frames per compiled scan call of `rvggt reconstruct` / `batch` (--chunk)
+EVAL_CHUNK = 16  # the evaluation runner's (long sequences, throughput only)
+DEFAULT_WIDTH = 518  # model input width (--size): the official preprocessing's
+DEFAULT_CONF_PERCENTILE = 50.0  # per frame, points kept above this confidence percentile (--conf)
+DEFAULT_MAX_POINTS = 5_000_000  # cap of the exported point cloud (--max-points)
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
-Attention = Literal[
-    "auto", "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
+# The history attention's backends (`rvggt_jax.nn.history_attention` computes each), and
+# the option that names one or "auto" (measured: `rvggt_jax.nn.attention_choice`).
+Backend = Literal[
+    "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
 ]
+BACKENDS: tuple[str, ...] = get_args(Backend)
+Attention = Literal["auto", Backend]
 ATTENTION: tuple[str, ...] = get_args(Attention)
 
 

@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from rvggt_jax.config import ModelConfig, StreamOptions
+from rvggt_jax.config import DEFAULT_CHUNK, ModelConfig, StreamOptions
 from rvggt_jax.params import Params
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import FIELDS, CapacityError, check_fits, stream_padded
@@ -71,7 +71,7 @@ def stream_chunks(
     options: StreamOptions = StreamOptions(),
     state: StreamState | None = None,
     capacity: int | None = None,
-    chunk: int = 8,
+    chunk: int = DEFAULT_CHUNK,
     image_of: Callable[[Any], np.ndarray] = lambda item: item,
     keep: Sequence[str] = FIELDS,
     overlap: bool = True,

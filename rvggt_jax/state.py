@@ -15,6 +15,7 @@ from jax.typing import DTypeLike
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn.history_attention import History
+from rvggt_jax.nn.kv_layout import K_SLOT_AXIS, V_SLOT_AXIS, KVLayout
 from rvggt_jax.nn.layers import as_bits, from_bits
 from rvggt_jax.spatial import (
     SpatialConfig,
@@ -34,9 +35,8 @@ class StreamState:
 
     Attributes:
       k: [L, H, Dh, C, P] per global layer, the cached keys of each slot in final form
-        (k-norm and RoPE applied), kv dtype. Head-major, slot axis after the head dim:
-        gathering slots yields the [H, Dh, N * P] operand of q @ k without a transpose.
-      v: [L, H, C, P, Dh] cached values, kv dtype (a gather is [H, N * P, Dh]).
+        (k-norm and RoPE applied), kv dtype; the layout is `rvggt_jax.nn.kv_layout`'s.
+      v: [L, H, C, P, Dh] cached values, kv dtype.
       frame_ids: int32 [C] frame number held by each slot, FREE (-1) if empty.
       key_desc: float32 [C, H, Dh] layer-0 key descriptor of each slot (patch mean of the
         raw key, before k-norm and RoPE).
@@ -131,12 +131,12 @@ def init_state(
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     cfg.check_image_size(*image_hw)
-    p = cfg.tokens_per_frame(*image_hw)
-    h, dh = cfg.num_heads, cfg.head_dim
+    layout = KVLayout(cfg.depth, cfg.num_heads, cfg.head_dim, capacity, cfg.tokens_per_frame(*image_hw))
+    k, v = layout.empty(kv_dtype)
     hc, dc, it = cfg.cam_heads, cfg.cam_head_dim, CAMERA_ITERATIONS
     return StreamState(
-        k=jnp.zeros((cfg.depth, h, dh, capacity, p), kv_dtype),
-        v=jnp.zeros((cfg.depth, h, capacity, p, dh), kv_dtype),
+        k=k,
+        v=v,
         frame_ids=jnp.full((capacity,), FREE, jnp.int32),
         key_desc=jnp.zeros((capacity, cfg.num_heads, cfg.head_dim), jnp.float32),
         cam_k=jnp.zeros((cfg.cam_trunk_depth, hc, dc, capacity, it), jnp.float32),
@@ -194,8 +194,8 @@ def write_frame(
     total = state.num_frames + 1
     tombstoned |= scheduled_compression(spatial, memory, (frame_ids != FREE) & ~tombstoned, frame_ids, total, anchor)
     return state.replace(
-        k=_write_slot(state.k, slot, record.k_rows, axis=3),  # k_rows [L, H, Dh, P]
-        v=_write_slot(state.v, slot, record.v_rows, axis=2),  # v_rows [L, H, P, Dh]
+        k=_write_slot(state.k, slot, record.k_rows, axis=K_SLOT_AXIS),  # k_rows [L, H, Dh, P]
+        v=_write_slot(state.v, slot, record.v_rows, axis=V_SLOT_AXIS),  # v_rows [L, H, P, Dh]
         frame_ids=frame_ids,
         tombstoned=tombstoned,
         memory=memory,

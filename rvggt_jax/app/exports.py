@@ -151,13 +151,13 @@ def write_colmap(
     image_hw: tuple[int, int],
     xyz: np.ndarray,
     rgb: np.ndarray,
-) -> None:
+) -> tuple[int, list[str]]:
     """COLMAP text model: one PINHOLE camera per image, images and points (no tracks).
 
     `names` are the image file names inside colmap/images/ (`colmap_image_name`). A
     camera with a non-finite pose or a focal length that is not finite and positive
     (random weights make them) is left out, with a warning: COLMAP cannot read it.
-    Returns the number of cameras left out.
+    Returns (the number of cameras left out, the file names written in `folder`).
     """
     make_dirs(folder)
     h, w = image_hw
@@ -190,7 +190,7 @@ def write_colmap(
             ids = np.arange(start + 1, start + 1 + len(xyz[start : start + 65536]))
             block = np.column_stack([ids, xyz[start : start + 65536].astype(np.float64), rgb[start : start + 65536]])
             np.savetxt(f, block, fmt="%d %.7g %.7g %.7g %d %d %d 0")
-    return len(skipped)
+    return len(skipped), ["cameras.txt", "images.txt", "points3D.txt"]
 
 
 def colmap_image_name(frame_name: str) -> str:

@@ -12,6 +12,10 @@ It enforces, by mechanism rather than case by case:
 - one run at a time per folder: an advisory `flock` on the folder itself, held for the
   whole run (the kernel releases it when the process dies, even by kill -9, so a stale
   lock never blocks a rerun, and no lock file is left behind).
+
+It also holds the contract between runs on one folder (`prepare`): the names a run
+writes, how a later `--overwrite` knows an earlier run's files (its run.json's `written`,
+`owned` and `previous`), and that nothing else is ever removed.
 """
 
 import contextlib
@@ -19,6 +23,7 @@ import fcntl
 import json
 import os
 import stat
+import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -135,3 +140,107 @@ class OutputFolder:
                 yield self
         finally:
             self.unlock()
+
+
+# ---- the contract between runs on one folder ------------------------------------
+RUN_FILES = (
+    "points.ply",
+    "scene.glb",
+    "cameras.json",
+    "trajectory.txt",
+    "retrieval.json",
+    "run.json",
+    "preview.png",
+)
+RUN_FOLDERS = ("colmap", "depth")
+
+
+# What a run writes inside the folders it owns (made by it): removable by --overwrite
+# even when the run was killed before its final run.json listed every file.
+OWN_PATTERNS = {"depth": ("[0-9]*.png", "[0-9]*_conf.npy"), "colmap": ("*.txt", "images/*.png")}
+
+
+def earlier_run_files(out: Path) -> tuple[list[Path], set[str]]:
+    """(the files an earlier run wrote, the top-level names it owns), from its run.json:
+    `written` (the finished run's list) plus, in the folders it recorded making (`owned`,
+    written at its start), the files named as a run names them. ([], {}) if the folder
+    holds no run.json of ours."""
+    try:
+        record = json.loads((out / "run.json").read_text())
+        written, owned = record.get("written", []), record.get("owned", [])
+        written = [*written, *record.get("previous", [])]  # an unfinished run's predecessor's, not yet removed
+        if not all(isinstance(w, str) for w in [*written, *owned]):
+            return [], set()
+    except (OSError, ValueError, AttributeError):
+        return [], set()
+    found = [out / w for w in written]
+    for folder in owned:
+        for pattern in OWN_PATTERNS.get(folder, ()):
+            found += (out / folder).glob(pattern)
+    found.append(out / "run.json")
+    return found, {Path(w).parts[0] for w in written} | set(owned) | {"run.json"}
+
+
+def prepare(out: Path, overwrite: bool, input_path: str | None = None) -> list[Path]:
+    """Checks `--out` before any compute (under the run's lock, through its guard): a
+    folder that can be written, not the input nor one of its parents; a non-empty one
+    needs --overwrite, and then holds only files an earlier rvggt run recorded in its
+    run.json besides names we would never write (a name we write that no run of ours
+    wrote is refused). Nothing is removed here: the earlier run's files are returned, for
+    the new run to remove once its first chunk is done."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+    if input_path is not None and Path(input_path).exists():
+        src, dst = Path(input_path).resolve(), out.resolve()
+        if dst == src or dst in src.parents or (src.is_dir() and src in dst.parents):
+            raise UserError(f"--out {out} must be outside the input {input_path}")
+    previous: list[Path] = []
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise UserError(f"output folder {out} exists and is not empty (pass --overwrite)")
+        ours, owned = earlier_run_files(out)
+        previous = [files.checked(path, "remove") for path in ours if path.is_file() or path.is_symlink()]
+        clash = [n for n in (*RUN_FILES, *RUN_FOLDERS) if os.path.lexists(out / n) and n not in owned]
+        if clash:
+            raise UserError(
+                f"--out {out} holds {', '.join(clash)} that no earlier rvggt run recorded writing; "
+                "move it or choose another --out"
+            )
+    try:  # a new file of a fresh name (O_EXCL): an existing file or link is never opened
+        files.checked(out / ".rvggt-write-test")
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".rvggt-write-test.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UserError(f"cannot write to --out {out}: {e.strerror or e}") from None
+    return previous
+
+
+def refuse_output_names(out: Path, *named) -> None:
+    """A file named for writing (--save-state, --rerun) may lie inside --out, but not on a
+    name the run writes itself (run.json, points.ply, depth/...): one would replace the other."""
+    root = Path(os.path.realpath(out))
+    for flag, path in named:
+        if path is None:
+            continue
+        real = Path(os.path.realpath(path))
+        if root in real.parents and real.relative_to(root).parts[0] in (*RUN_FILES, *RUN_FOLDERS):
+            raise UserError(f"{flag} {path} is one of the run's own outputs in --out; choose another name")
+
+
+def owning(out: Path, inputs, targets=()):
+    """The run's output folder: locked, guarding every write (a context manager)."""
+    return OutputFolder(out, inputs=inputs, targets=targets).owning()
+
+
+def check_state_file(path: str | None):
+    """--save-state must name a file in an existing, writable folder (checked before the compute)."""
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise UserError(f"--save-state {path} is a folder; give a file name")
+    if not target.parent.is_dir():
+        raise UserError(f"--save-state {path}: folder {target.parent} does not exist")
+    if not os.access(target.parent, os.W_OK):
+        raise UserError(f"--save-state {path}: folder {target.parent} is not writable")

@@ -1,10 +1,16 @@
 """`rvggt reconstruct`: frames in, point cloud, cameras and depth maps out.
 
-Frames are decoded lazily and streamed through the chunk driver (`rvggt_jax.driver`),
-which compiles once and overlaps the device with this module's host work; each
-finished chunk's depth maps are written and its points spooled to disk at once, so
-neither the stream nor the export grows with the input's length: the final point
-cloud is read back from the spool with a cap on its size (`OutputSettings.max_points`).
+One run, top to bottom (`reconstruct`):
+  1. `_start`: a resumed state checked against the input, the first frame read, the
+     stream's memory checked against the machine;
+  2. the attention backend chosen (measured once per machine and shape class);
+  3. `_stream`: the chunk driver (`rvggt_jax.driver`) streams the frames, overlapping
+     the device with this host work; every finished frame goes to each sink of
+     `app.sinks` (points spooled to disk, depth maps, COLMAP images, viewer, Rerun), so
+     neither the stream nor the export grows with the input's length;
+  4. `scene_files.write_scene`: cameras, trajectory, retrieval, the capped point cloud,
+     COLMAP, GLB, preview; then the saved state and run.json.
+Every way out of step 3 or 4 finishes run.json (`_record_failure`).
 """
 
 import dataclasses
@@ -23,14 +29,17 @@ import jax.numpy as jnp
 import numpy as np
 
 import rvggt_jax
-from rvggt_jax.app import InternalError, UserError, exports
+from rvggt_jax.app import InternalError, UserError, exports, sinks
+from rvggt_jax.app.scene_files import Streamed, write_scene
 from rvggt_jax.app.state_io import load_state, save_state
-from rvggt_jax.config import DEFAULT_CAPACITY
+from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS
 from rvggt_jax.driver import stream_chunks
-from rvggt_jax.files import atomic_write, make_dirs, npy_bytes, remove, write_json
+from rvggt_jax.files import make_dirs, remove, write_json
 from rvggt_jax.resources import device_memory, host_rss_mib, memory_limit_bytes, peak_host_rss_mib
-from rvggt_jax.state import init_state
+from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import CapacityError, choose_attention
+
+KEEP = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "selected", "selected_scores")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,14 +61,38 @@ class OutputSettings:
       instead of the predicted camera's.
     """
 
-    chunk: int = 8
-    conf_percentile: float = 50.0
+    chunk: int = DEFAULT_CHUNK
+    conf_percentile: float = DEFAULT_CONF_PERCENTILE
     voxel: float = 0.0
     depth_maps: bool = True
-    max_points: int = 5_000_000
+    max_points: int = DEFAULT_MAX_POINTS
     colmap_images: bool = True
     points: str = "pointmap"
     intrinsics: tuple[float, float, float, float] | None = None
+
+    @property
+    def point_choice(self) -> sinks.PointChoice:
+        return sinks.PointChoice(points=self.points, intrinsics=self.intrinsics, conf_percentile=self.conf_percentile)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """Everything one run is given (`reconstruct`'s arguments, documented there)."""
+
+    source: Iterable
+    cfg: rvggt_jax.ModelConfig
+    params: dict
+    out_dir: Path
+    options: rvggt_jax.StreamOptions
+    capacity: int | None
+    settings: OutputSettings
+    save_state_to: Path | None
+    resume_from: Path | None
+    settings_record: dict
+    log: Callable[[str], None]
+    view: object
+    rerun_to: Path | None
+    previous: tuple[Path, ...]
 
 
 class Progress:
@@ -84,6 +117,34 @@ class Progress:
     def close(self) -> None:
         if self.tty:
             self.stream.write("\n")
+
+
+def _sampling(source) -> dict:
+    """What decides which frames a source yields (a resume must see the same)."""
+    return {
+        "input": str(Path(source.spec).resolve()) if hasattr(source, "spec") else getattr(source, "name", None),
+        "every": getattr(source, "every", 1),
+        "fps": getattr(source, "fps", None),
+        "width": getattr(source, "width", None),
+    }
+
+
+def _frames_after(frames, skip: int, meta: dict | None):
+    """The source's frames from number `skip` on; the frame before must be the one the
+    saved state ended with, else the input or its sampling differs from the first run."""
+    for frame in frames:
+        if frame.index < skip:
+            if (
+                meta is not None
+                and frame.index == skip - 1
+                and (frame.source_index != meta["last_source_index"] or frame.name != meta["last_name"])
+            ):
+                raise UserError(
+                    f"the input does not line up with the saved state: its frame {skip - 1} is "
+                    f"{frame.name!r}, the state's was {meta['last_name']!r}"
+                )
+            continue
+        yield frame
 
 
 def _sampling(source) -> dict:
@@ -147,6 +208,22 @@ def reconstruct(
     frames. A second one aborts at once: the finished frames are still exported, but no
     state is saved (the one matching them was handed to the aborted chunk).
     """
+    run = Run(
+        source=source,
+        cfg=cfg,
+        params=params,
+        out_dir=Path(out_dir),
+        options=options,
+        capacity=capacity,
+        settings=settings,
+        save_state_to=save_state_to,
+        resume_from=resume_from,
+        settings_record=settings_record or {},
+        log=log,
+        view=view,
+        rerun_to=rerun_to,
+        previous=tuple(Path(p) for p in previous),
+    )
     stop = _StopOnInterrupt(log)  # from the start: a Ctrl-C while loading or compiling is handled too
     recording = None
     ok = False
@@ -155,23 +232,7 @@ def reconstruct(
             from rvggt_jax.app.rerun_log import RerunLog
 
             recording = RerunLog(rerun_to)
-        record = _run(
-            source,
-            cfg,
-            params,
-            Path(out_dir),
-            options,
-            capacity,
-            settings,
-            save_state_to,
-            resume_from,
-            settings_record,
-            log,
-            stop,
-            view,
-            recording,
-            [Path(p) for p in previous],
-        )
+        record = _run(run, stop, recording)
         ok = True
         return record
     finally:
@@ -180,203 +241,116 @@ def reconstruct(
         stop.restore()
 
 
-def _run(
-    source,
-    cfg,
-    params,
-    out_dir,
-    options,
-    capacity,
-    settings,
-    save_state_to,
-    resume_from,
-    settings_record,
-    log,
-    stop,
-    view,
-    recording,
-    previous,
-):
-    """`reconstruct` with its interrupt handler `stop` installed."""
-    out_dir = Path(out_dir)
-    make_dirs(out_dir)
-    expect = {"config": cfg.to_dict(), "options": repr(options), "sampling": _sampling(source)}
-    if save_state_to is not None or resume_from is not None:  # a state belongs to the weights that made it
+@dataclasses.dataclass
+class _Start:
+    """Where the stream starts: the state (None: a new one of `capacity` slots), the
+    frames already in it (`skip`), the frames to stream (`first` and the rest) and
+    what a saved state must match (`expect`)."""
+
+    state: StreamState | None
+    skip: int
+    frames: Iterable
+    image_hw: tuple[int, int]
+    capacity: int
+    expect: dict
+
+
+def _start(run: Run) -> _Start:
+    """A resumed state checked against this run, the first frame read, and a new
+    state's memory checked against the machine's."""
+    expect = {"config": run.cfg.to_dict(), "options": repr(run.options), "sampling": _sampling(run.source)}
+    if run.save_state_to is not None or run.resume_from is not None:  # a state belongs to the weights that made it
         from rvggt_jax.params import fingerprint
 
-        expect["weights"] = fingerprint(params)
+        expect["weights"] = fingerprint(run.params)
     state, skip, meta = None, 0, None
-    if resume_from is not None:
-        state, meta = load_state(resume_from, cfg, {k: v for k, v in expect.items() if k != "sampling"})
+    if run.resume_from is not None:
+        state, meta = load_state(run.resume_from, run.cfg, {k: v for k, v in expect.items() if k != "sampling"})
         if meta.get("sampling") != expect["sampling"]:
             raise UserError(
-                f"{resume_from} was saved from another input or sampling "
+                f"{run.resume_from} was saved from another input or sampling "
                 f"({meta.get('sampling')} vs {expect['sampling']})"
             )
-        if capacity is not None and capacity != state.capacity:
+        if run.capacity is not None and run.capacity != state.capacity:
             raise UserError(
-                f"the saved state has {state.capacity} slots; --capacity {capacity} cannot change it "
+                f"the saved state has {state.capacity} slots; --capacity {run.capacity} cannot change it "
                 "(leave --capacity out when resuming)"
             )
         skip = int(state.num_frames)
-        log(f"resuming after {skip} frames from {resume_from}")
-    capacity = capacity or DEFAULT_CAPACITY
-    frames = _frames_after(iter(source), skip, meta)
+        run.log(f"resuming after {skip} frames from {run.resume_from}")
+    capacity = state.capacity if state is not None else run.capacity or DEFAULT_CAPACITY
+    frames = _frames_after(iter(run.source), skip, meta)
     first = next(frames, None)
     if first is None:
         raise UserError("no frames to process" + (f" after the {skip} already in the state" if skip else ""))
     image_hw = tuple(first.image.shape[:2])
     if state is None:
-        shapes = jax.eval_shape(lambda: init_state(cfg, image_hw, capacity, jnp.dtype(options.dtype)))
-        nbytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(shapes))
-        size = f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
-        limit = memory_limit_bytes()
-        if limit is not None and 2 * nbytes > limit:  # the step holds the state and its update
-            raise UserError(
-                f"--capacity {capacity} needs {size} of stream memory at {image_hw[1]}x{image_hw[0]} "
-                f"(twice that while a frame runs), more than the {limit / 2**30:.1f} GiB here; "
-                "use a smaller --capacity, --size or --dtype bfloat16"
-            )
-        log(
-            f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {options.dtype}, "
-            f"{size} (set with --capacity)"
+        _check_memory(run, image_hw, capacity)
+    return _Start(state, skip, itertools.chain([first], frames), image_hw, capacity, expect)
+
+
+def _check_memory(run: Run, image_hw: tuple[int, int], capacity: int) -> None:
+    """A new state that cannot fit the memory this process may use is refused, in one line."""
+    nbytes = jax.eval_shape(lambda: init_state(run.cfg, image_hw, capacity, jnp.dtype(run.options.dtype))).nbytes
+    size = f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+    limit = memory_limit_bytes()
+    if limit is not None and 2 * nbytes > limit:  # the step holds the state and its update
+        raise UserError(
+            f"--capacity {capacity} needs {size} of stream memory at {image_hw[1]}x{image_hw[0]} "
+            f"(twice that while a frame runs), more than the {limit / 2**30:.1f} GiB here; "
+            "use a smaller --capacity, --size or --dtype bfloat16"
         )
+    run.log(
+        f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {run.options.dtype}, "
+        f"{size} (set with --capacity)"
+    )
+
+
+def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
+    """`reconstruct` with its interrupt handler `stop` installed."""
+    out_dir, settings = run.out_dir, run.settings
+    make_dirs(out_dir)
+    start = _start(run)
     try:  # before anything is written: an explicit backend that cannot run is refused here
-        choice = choose_attention(options, cfg, image_hw, state.capacity if state is not None else capacity)
+        choice = choose_attention(run.options, run.cfg, start.image_hw, start.capacity)
     except ValueError as e:
         raise UserError(str(e)) from None
-    options = dataclasses.replace(options, attention=choice.backend)
-    log(f"attention: {choice.backend} ({choice.describe()})")
-    depth_dir = out_dir / "depth"
-    colmap_images = out_dir / "colmap" / "images"
+    options = dataclasses.replace(run.options, attention=choice.backend)
+    run.log(f"attention: {choice.backend} ({choice.describe()})")
     # The folders this run makes are recorded before anything goes in them, so a later
     # --overwrite knows them as ours even if this run is killed.
     owned = [name for name in ("depth", "colmap") if not (out_dir / name).exists()]
-    written: list[str] = []  # every file this run writes, relative to out_dir (run.json's manifest)
-    names: list[str] = []
-    left = {"previous": [p.relative_to(out_dir).as_posix() for p in previous]}  # not yet removed
+    written = sinks.Written(out_dir)  # every file this run writes (run.json's manifest)
+    left = {"previous": [p.relative_to(out_dir).as_posix() for p in run.previous]}  # not yet removed
+    spool = None
+    frame_sinks: list[sinks.Sink] = []
     if settings.depth_maps:  # before run.json: a folder that cannot be made leaves the previous record
-        make_dirs(depth_dir)
+        frame_sinks.append(sinks.DepthSink(written))
     if settings.colmap_images:
-        make_dirs(colmap_images)
+        frame_sinks.append(sinks.ColmapImageSink(written))
     write_json(out_dir / "run.json", {"status": "running", "pid": os.getpid(), "owned": owned, "written": [], **left})
+    progress = {"frames": 0}
     try:  # from here every way out finishes run.json
         spool = exports.PointSpool(out_dir)
-        pose_enc, selected, scores = [], [], []
-        last, last_state = None, state
-        progress = Progress()
-        total = getattr(source, "expected_frames", None)
-        latencies: list[float] = []
-        timings = {"first_chunk_s": None, "steady_s": 0.0, "steady_frames": 0}
-        interrupted = False
+        frame_sinks.insert(0, sinks.PointSink(spool))
+        if run.view is not None:
+            frame_sinks.append(sinks.ViewerSink(run.view))
+        if recording is not None:
+            frame_sinks.append(sinks.RerunSink(recording))
         t_start = time.perf_counter()
-        keep = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "selected", "selected_scores")
-        chunks = stream_chunks(
-            params,
-            itertools.chain([first], frames),
-            cfg=cfg,
-            options=options,
-            state=state,
-            capacity=capacity,
-            chunk=settings.chunk,
-            image_of=lambda f: f.image,
-            keep=keep,
-            stop=stop,
-        )
-        aborted = False
-        try:
-            for result in chunks:
-                out = result.outputs
-                first_chunk = timings["first_chunk_s"] is None
-                if first_chunk:
-                    timings["first_chunk_s"] = result.seconds
-                else:
-                    timings["steady_s"] += result.seconds
-                    timings["steady_frames"] += len(result)
-                for j, frame in enumerate(result.items):
-                    names.append(frame.name)
-                    pose_enc.append(out["pose_enc"][j])
-                    selected.append(out["selected"][j])
-                    scores.append(out["selected_scores"][j])
-                    world, conf = _frame_points(out, j, frame, settings)
-                    ok = np.isfinite(conf) & np.isfinite(world).all(-1)
-                    if settings.conf_percentile > 0 and ok.any():
-                        ok &= conf >= np.percentile(conf[ok], settings.conf_percentile)
-                    spool.add(world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8))
-                    if recording is not None:
-                        _record_frame(recording, out, j, frame, skip, world[ok], frame.image[ok])
-                    if settings.depth_maps:
-                        png = exports.depth_png_bytes(out["depth"][j, ..., 0])
-                        atomic_write(depth_dir / f"{frame.index:06d}.png", png)
-                        atomic_write(depth_dir / f"{frame.index:06d}_conf.npy", npy_bytes(out["depth_conf"][j]))
-                        written += [f"depth/{frame.index:06d}.png", f"depth/{frame.index:06d}_conf.npy"]
-                    if settings.colmap_images:  # the model's input frame, which the COLMAP cameras describe
-                        image_name = exports.colmap_image_name(frame.name)
-                        atomic_write(colmap_images / image_name, exports.rgb_png_bytes(frame.image))
-                        written.append(f"colmap/images/{image_name}")
-                if first_chunk:  # the new run works and its first files are written: the old one's go
-                    _remove_previous(out_dir, previous, settings, left, written)
-                if view is not None:
-                    _feed_view(view, result, skip)
-                last, last_state = result.items[-1], result.state
-                fps = timings["steady_frames"] / timings["steady_s"] if timings["steady_s"] else None
-                live = ""
-                if result.items[-1].arrived is not None:  # live: arrival to outputs on the host
-                    latencies.append(time.perf_counter() - result.items[-1].arrived)
-                    live = f" | latency {1e3 * latencies[-1]:.0f} ms | dropped {source.dropped}/{source.received}"
-                progress.update(len(names) + skip, fps, total, live)
-        except KeyboardInterrupt:
-            aborted = True
-            log("\naborted: exporting the frames finished so far (no state is saved)")
-        finally:
-            progress.close()
-        interrupted = aborted or stop.requested
-        stop.exporting = True  # from here on a first Ctrl-C only says the export goes on
-        if stop.requested and not aborted and names:
-            log(f"stopped after frame {skip + len(names) - 1}: exporting")
-        try:
-            if not names:
-                if interrupted:  # stopped before any frame finished: nothing to export
-                    raise KeyboardInterrupt
-                raise UserError("no frames were finished")
-            log(f"exporting {len(names)} frames, {spool.count:,} points kept ...")
-            record = _finalize(
-                out_dir,
-                names,
-                np.stack(pose_enc),
-                np.stack(selected),
-                np.stack(scores),
-                image_hw,
-                spool,
-                settings,
-                skip,
-            )
-        finally:
-            spool.close()
-        saved_state = save_state_to is not None and not any(a.is_deleted() for a in jax.tree.leaves(last_state))
-        if saved_state:
-            save_state(
-                save_state_to,
-                last_state,
-                {
-                    **expect,
-                    "image_hw": list(image_hw),
-                    "capacity": last_state.capacity,
-                    "kv_dtype": str(last_state.k.dtype),
-                    "frames": skip + len(names),
-                    "last_source_index": last.source_index,
-                    "last_name": last.name,
-                },
-            )
+        streamed, last = _stream(run, start, options, frame_sinks, stop, written, left, progress)
+        run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
+        record = write_scene(streamed, spool, settings, written)
+        saved_state = _save_state(run, start, last, start.skip + len(streamed.names))
         _, peak_dev = device_memory()
         record.update(
             {
-                "interrupted": interrupted,
-                "interrupted_after_frame": (skip + len(names) - 1) if interrupted else None,
+                "interrupted": last.interrupted,
+                "interrupted_after_frame": streamed.numbers[-1] if last.interrupted else None,
                 "signal": stop.signal_name if stop.signum else None,
-                "settings": settings_record or {},
+                "settings": run.settings_record,
                 "stream": {
-                    "capacity": last_state.capacity,
+                    "capacity": last.state.capacity,
                     "dtype": options.dtype,
                     "policy": options.retrieval.policy,
                     "bounded": options.bounded,
@@ -389,37 +363,163 @@ def _run(
                     "python": platform.python_version(),
                 },
                 "device": str(jax.local_devices()[0]),
-                "timings": {
-                    "total_s": time.perf_counter() - t_start,
-                    "first_chunk_s_incl_compile": timings["first_chunk_s"],
-                    "steady_frames_per_s": (timings["steady_frames"] / timings["steady_s"])
-                    if timings["steady_s"]
-                    else None,
-                },
+                "timings": {"total_s": time.perf_counter() - t_start, **last.timings},
                 "peak_memory": {
                     "host_rss_mib": peak_host_rss_mib(),
                     "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None,
                 },
-                "state_saved_to": str(save_state_to) if saved_state else None,
-                "frames_expected": total,
-                "frames_decoded": getattr(source, "frames_decoded", None),
-                "live": {
-                    "received": source.received,
-                    "dropped": source.dropped,
-                    "drop_rate": source.dropped / source.received if source.received else None,
-                    "median_latency_s": float(np.median(latencies)) if latencies else None,
-                }
-                if hasattr(source, "dropped")
-                else None,
+                "state_saved_to": str(run.save_state_to) if saved_state else None,
+                "frames_expected": getattr(run.source, "expected_frames", None),
+                "frames_decoded": getattr(run.source, "frames_decoded", None),
+                "live": _live_record(run.source, last.latencies),
             }
         )
-        record["written"] = sorted({*written, *record["written"], "run.json"})
+        record["written"] = sorted({*written.names, "run.json"})
         record["owned"] = owned
-        record["status"] = "interrupted" if interrupted else "done"
+        record["status"] = "interrupted" if last.interrupted else "done"
         write_json(out_dir / "run.json", record)
         return record
     except BaseException as error:
-        raise _record_failure(out_dir, error, owned, written, left["previous"], len(names), skip, stop) from None
+        failure = _record_failure(
+            out_dir, error, owned, written.names, left["previous"], progress["frames"], start.skip, stop
+        )
+        raise failure from None
+    finally:
+        if spool is not None:
+            spool.close()
+
+
+@dataclasses.dataclass
+class _Last:
+    """How the stream ended: the last frame and the state after it, whether a signal
+    stopped it, the timings and the live latencies (s, per chunk)."""
+
+    frame: object
+    state: StreamState
+    interrupted: bool
+    timings: dict
+    latencies: list[float]
+
+
+def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> tuple[Streamed, _Last]:
+    """Streams every frame through the chunk driver and each finished frame through the
+    sinks; the earlier run's files go once the first chunk's are written."""
+    numbers, names, pose_enc, selected, scores, cameras = [], [], [], [], [], []
+    timings = {"first_chunk_s_incl_compile": None, "steady_frames_per_s": None}
+    steady_s, steady_frames = 0.0, 0
+    latencies: list[float] = []
+    last_frame, last_state = None, start.state
+    bar = Progress()
+    total = getattr(run.source, "expected_frames", None)
+    chunks = stream_chunks(
+        run.params,
+        start.frames,
+        cfg=run.cfg,
+        options=options,
+        state=start.state,
+        capacity=start.capacity,
+        chunk=run.settings.chunk,
+        image_of=lambda f: f.image,
+        keep=KEEP,
+        stop=stop,
+    )
+    aborted = False
+    try:
+        for result in chunks:
+            out = result.outputs
+            first_chunk = timings["first_chunk_s_incl_compile"] is None
+            if first_chunk:
+                timings["first_chunk_s_incl_compile"] = result.seconds
+            else:
+                steady_s, steady_frames = steady_s + result.seconds, steady_frames + len(result)
+            chunk_cams = sinks.chunk_cameras(out["pose_enc"], start.image_hw)
+            for j, frame in enumerate(result.items):
+                points, colors = sinks.frame_points(out, j, frame, chunk_cams, run.settings.point_choice)
+                finished = sinks.FinishedFrame(
+                    number=start.skip + frame.index,
+                    source=frame,
+                    depth=out["depth"][j, ..., 0],
+                    depth_conf=out["depth_conf"][j],
+                    w2c=chunk_cams.w2c[j],
+                    c2w=chunk_cams.c2w[j],
+                    k=chunk_cams.k[j],
+                    points=points,
+                    colors=colors,
+                )
+                for sink in frame_sinks:
+                    sink.add(finished)
+                numbers.append(finished.number)
+                names.append(frame.name)
+                progress["frames"] += 1
+            pose_enc.append(out["pose_enc"])
+            selected.append(out["selected"])
+            scores.append(out["selected_scores"])
+            cameras.append(chunk_cams)
+            if first_chunk:  # the new run works and its first files are written: the old one's go
+                _remove_previous(run.out_dir, list(run.previous), run.settings, left, written.names)
+            last_frame, last_state = result.items[-1], result.state
+            timings["steady_frames_per_s"] = steady_frames / steady_s if steady_s else None
+            live = ""
+            if result.items[-1].arrived is not None:  # live: arrival to outputs on the host
+                latencies.append(time.perf_counter() - result.items[-1].arrived)
+                live = f" | latency {1e3 * latencies[-1]:.0f} ms | dropped {run.source.dropped}/{run.source.received}"
+            bar.update(len(names) + start.skip, timings["steady_frames_per_s"], total, live)
+    except KeyboardInterrupt:
+        aborted = True
+        run.log("\naborted: exporting the frames finished so far (no state is saved)")
+    finally:
+        bar.close()
+    interrupted = aborted or stop.requested
+    stop.exporting = True  # from here on a first Ctrl-C only says the export goes on
+    if stop.requested and not aborted and names:
+        run.log(f"stopped after frame {numbers[-1]}: exporting")
+    if not names:
+        if interrupted:  # stopped before any frame finished: nothing to export
+            raise KeyboardInterrupt
+        raise UserError("no frames were finished")
+    streamed = Streamed(
+        numbers=numbers,
+        names=names,
+        image_hw=start.image_hw,
+        pose_enc=np.concatenate(pose_enc),
+        cameras=sinks.Cameras.concatenate(cameras),
+        selected=np.concatenate(selected),
+        scores=np.concatenate(scores),
+    )
+    return streamed, _Last(last_frame, last_state, interrupted, timings, latencies)
+
+
+def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
+    """--save-state: the state after the last exported frame, unless an abort handed it
+    to a chunk that never finished (then its buffers are gone and nothing is saved).
+    `frames`: how many the state holds (the saved state's and this run's)."""
+    if run.save_state_to is None or any(a.is_deleted() for a in jax.tree.leaves(last.state)):
+        return False
+    save_state(
+        run.save_state_to,
+        last.state,
+        {
+            **start.expect,
+            "image_hw": list(start.image_hw),
+            "capacity": last.state.capacity,
+            "kv_dtype": str(last.state.k.dtype),
+            "frames": frames,
+            "last_source_index": last.frame.source_index,
+            "last_name": last.frame.name,
+        },
+    )
+    return True
+
+
+def _live_record(source, latencies: list[float]) -> dict | None:
+    if not hasattr(source, "dropped"):
+        return None
+    return {
+        "received": source.received,
+        "dropped": source.dropped,
+        "drop_rate": source.dropped / source.received if source.received else None,
+        "median_latency_s": float(np.median(latencies)) if latencies else None,
+    }
 
 
 def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop) -> BaseException:
@@ -483,56 +583,6 @@ def _remove_previous(
             remove(folder)
 
 
-def _record_frame(recording, out: dict, j: int, frame, skip: int, points, colors) -> None:
-    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
-
-    pose = jnp.asarray(out["pose_enc"][j])
-    c2w = np.asarray(camera_to_world(extrinsics(pose)))
-    k = np.asarray(intrinsics(pose, frame.image.shape[:2]))
-    rgb = np.round(np.clip(colors, 0, 1) * 255).astype(np.uint8)
-    recording.frame(skip + frame.index, frame.image, out["depth"][j, ..., 0], out["depth_conf"][j], c2w, k, points, rgb)
-
-
-def _feed_view(view, result, skip: int) -> None:
-    """Each frame of a finished chunk to the live viewer: its depth unprojected with its
-    predicted camera, coloured by the frame (the same reading `rvggt view` makes of the files)."""
-    from rvggt_jax.app.viewer import frame_from_record
-    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
-
-    out = result.outputs
-    budget = max(1, view.max_points // 256)  # a long live run keeps the viewer's budget for many frames
-    for j, frame in enumerate(result.items):
-        pose = jnp.asarray(out["pose_enc"][j])
-        hw = frame.image.shape[:2]
-        camera = {
-            "c2w": np.asarray(camera_to_world(extrinsics(pose))).tolist(),
-            "intrinsics": np.asarray(intrinsics(pose, hw)).tolist(),
-            "image_size_hw": list(hw),
-        }
-        image = np.round(frame.image * 255).astype(np.uint8)
-        view.add_frame(
-            frame_from_record(camera, out["depth"][j, ..., 0], out["depth_conf"][j], image, budget, skip + frame.index)
-        )
-
-
-def _frame_points(out: dict, j: int, frame, settings: "OutputSettings") -> tuple[np.ndarray, np.ndarray]:
-    """Frame j's world points [H, W, 3] and their confidence [H, W]: the point head's map
-    ("pointmap"), or the depth head's depth unprojected with the predicted camera, or with
-    the given intrinsics ("depth")."""
-    if settings.points == "pointmap":
-        return out["world_points"][j], out["world_points_conf"][j]
-    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics, intrinsics_after_preprocess, unproject_depth
-
-    pose = jnp.asarray(out["pose_enc"][j])
-    c2w = np.asarray(camera_to_world(extrinsics(pose)))
-    hw = frame.image.shape[:2]
-    if settings.intrinsics is not None:
-        k = intrinsics_after_preprocess(settings.intrinsics, frame.input_hw or hw, hw)
-    else:
-        k = np.asarray(intrinsics(pose, hw))
-    return unproject_depth(out["depth"][j, ..., 0], k, c2w), out["depth_conf"][j]
-
-
 class _StopOnInterrupt:
     """The first SIGINT, SIGTERM or SIGHUP (Ctrl-C; what SLURM, `timeout`, `docker stop`
     and systemd send; a closed terminal) asks the chunk driver to stop after the chunk in
@@ -578,80 +628,3 @@ class _StopOnInterrupt:
         for s, previous in self._previous.items():
             signal.signal(s, previous)
         self._previous = {}
-
-
-def _finalize(out_dir, names, pose_enc, selected, scores, image_hw, spool, settings, first_index):
-    from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
-
-    w2c = np.asarray(extrinsics(jnp.asarray(pose_enc)))
-    c2w = np.asarray(camera_to_world(jnp.asarray(w2c)))
-    k = np.asarray(intrinsics(jnp.asarray(pose_enc), image_hw))
-    numbers = list(range(first_index, first_index + len(names)))
-    frames = [
-        {
-            "frame": f,
-            "name": n,
-            "image_size_hw": list(image_hw),
-            "w2c": w2c[i].tolist(),
-            "c2w": c2w[i].tolist(),
-            "intrinsics": k[i].tolist(),
-            "pose_enc": pose_enc[i].tolist(),
-        }
-        for i, (f, n) in enumerate(zip(numbers, names))
-    ]
-    write_json(
-        out_dir / "cameras.json",
-        {
-            "convention": "OpenCV (x right, y down, z forward); w2c maps world to camera; world = camera of frame 0",
-            "frames": frames,
-        },
-    )
-    atomic_write(out_dir / "trajectory.txt", exports.tum_lines(numbers, c2w))
-    write_json(
-        out_dir / "retrieval.json",
-        {
-            "frames": [
-                {
-                    "frame": f,
-                    "selected": [int(s) for s in row if s >= 0],
-                    "scores": [float(v) for s, v in zip(row, sc) if s >= 0],
-                }
-                for f, row, sc in zip(numbers, selected, scores)
-            ]
-        },
-    )
-    xyz, rgb = spool.sample(settings.max_points)
-    sampled = len(xyz)
-    xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
-    atomic_write(out_dir / "points.ply", exports.ply_bytes(xyz, rgb))
-    image_names = [exports.colmap_image_name(n) for n in names]
-    skipped_cameras = exports.write_colmap(out_dir / "colmap", image_names, w2c, k, image_hw, xyz, rgb)
-    atomic_write(out_dir / "scene.glb", exports.glb_bytes(xyz, rgb, c2w, k, image_hw))
-    atomic_write(out_dir / "preview.png", exports.preview_png_bytes(xyz, rgb, c2w, k, image_hw))
-    return {
-        "frames": len(names),
-        "first_frame": first_index,
-        "image_size_hw": list(image_hw),
-        "points": int(len(xyz)),
-        "points_from": settings.points,
-        "intrinsics_given": list(settings.intrinsics) if settings.intrinsics else None,
-        "point_export": {
-            "kept_points": spool.count,
-            "max_points": settings.max_points,
-            "thinning": "random subset" if sampled < spool.count else "none",
-            "voxel": settings.voxel,
-        },
-        "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
-        "colmap_cameras_left_out": skipped_cameras,
-        "written": [
-            "cameras.json",
-            "trajectory.txt",
-            "retrieval.json",
-            "points.ply",
-            "colmap/cameras.txt",
-            "colmap/images.txt",
-            "colmap/points3D.txt",
-            "scene.glb",
-            "preview.png",
-        ],
-    }

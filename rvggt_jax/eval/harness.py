@@ -13,8 +13,8 @@ import numpy as np
 
 from rvggt_jax import processes
 from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias, stream_options
-from rvggt_jax.config import ModelConfig, StreamOptions
-from rvggt_jax.driver import stream_chunks
+from rvggt_jax.config import EVAL_CHUNK, ModelConfig, StreamOptions
+from rvggt_jax.driver import stream_all
 from rvggt_jax.files import atomic_write
 
 
@@ -35,7 +35,9 @@ def parser(
     ap.add_argument("--frames", type=int, nargs="+", default=default_frames, help="sequence lengths to evaluate")
     add_stream_arguments(ap, capacity=None, bounded=False, many_policies=True)
     add_size_argument(ap, size_default, size_help)
-    ap.add_argument("--chunk", type=int, default=16, help="frames per compiled scan call")
+    ap.add_argument(
+        "--chunk", type=int, default=EVAL_CHUNK, help=f"frames per compiled scan call (default {EVAL_CHUNK})"
+    )
     ap.add_argument("--max-sequences", type=int, default=None, help="only the first N sequences (smoke runs)")
     ap.add_argument("--out", required=True, help="output folder for results.json and results.md")
     processes.add_process_arguments(ap)
@@ -71,7 +73,7 @@ def stream_sequence(
     options: StreamOptions,
     sequence: Iterable[dict],
     capacity: int | None = None,
-    chunk: int = 16,
+    chunk: int = EVAL_CHUNK,
     keep: Sequence[str] = ("pose_enc", "depth", "world_points"),
 ) -> tuple[dict, list, np.ndarray]:
     """Streams one evaluation sequence and keeps what the metrics need.
@@ -92,20 +94,16 @@ def stream_sequence(
         truth.append(frame)
         return image
 
-    parts = [
-        r.outputs
-        for r in stream_chunks(
-            params,
-            iter(sequence),
-            cfg=cfg,
-            options=options,
-            capacity=capacity or sequence.num_frames,
-            chunk=chunk,
-            image_of=image_of,
-            keep=(*keep, "selected"),
-        )
-    ]
-    outputs = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    _, outputs = stream_all(
+        params,
+        iter(sequence),
+        cfg=cfg,
+        options=options,
+        capacity=capacity or sequence.num_frames,
+        chunk=chunk,
+        image_of=image_of,
+        keep=(*keep, "selected"),
+    )
     selected = outputs.pop("selected")
     return outputs, truth, selected
 

@@ -24,6 +24,7 @@ from rvggt_jax.config import ModelConfig
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn.dino import patch_tokens
 from rvggt_jax.nn.history_attention import Backend, History, attend_frame, attend_history
+from rvggt_jax.nn.kv_layout import frame_rows
 from rvggt_jax.nn.rope import rope_tables, token_positions
 from rvggt_jax.params import Params
 
@@ -75,11 +76,6 @@ def _projections(cfg, x, fp, gp, rope, dtype, backend):
     qkv = blk.attention_inputs(x, fp, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, dtype=dtype, rope=rope)
     x = blk.attention_output(x, fp, attend_frame(qkv, dtype, backend), ln_eps=AGG_LN_EPS, dtype=dtype)
     return x, blk.attention_inputs(x, gp, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, dtype=dtype, rope=rope)
-
-
-def _kv_rows(qkv: blk.AttentionInputs):
-    """This layer's cache rows: keys [H, Dh, P], values [H, P, Dh]."""
-    return jnp.transpose(qkv.k, (1, 2, 0)), jnp.swapaxes(qkv.v, 0, 1)
 
 
 def first_layer(
@@ -158,12 +154,12 @@ def finish(
         fp, gp = _layer_params(p, layer_idx)
         frame_out, qkv = _projections(cfg, x, fp, gp, first.rope, dtype, backend)
         x, inter = global_block(layer_idx, frame_out, qkv, gp, inter)
-        return (x, frame_out, inter), _kv_rows(qkv)
+        return (x, frame_out, inter), frame_rows(qkv.k, qkv.v)
 
     # The K/V buffers in `history` are only read inside the layer loop (a loop
     # invariant); the rows of all layers come out of it for the caller to write once.
     (x, frame_out, inter), (k_rest, v_rest) = jax.lax.scan(layer, (x, first.tokens, inter), jnp.arange(1, cfg.depth))
-    k0, v0 = _kv_rows(first.qkv)
+    k0, v0 = frame_rows(first.qkv.k, first.qkv.v)
     kv_dtype = history.k.dtype
     return AggregatorOutput(
         dpt_tokens=inter if len(kept) == 4 else inter[np.asarray([kept.index(i) for i in cfg.dpt_layers])],

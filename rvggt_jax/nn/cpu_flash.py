@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import jaxlib
 
+from rvggt_jax.nn.kv_layout import KVLayout
+
 HERE = Path(__file__).parent
 SOURCES = (HERE / "cpu_flash.cc", HERE / "cpu_flash_kernel.h")
 MARCH_ENV = "RVGGT_CPU_FLASH_MARCH"
@@ -369,6 +371,9 @@ def history_attention(
       layer: int32 [] which layer of the caches.
       march: which prepared build to call (default: `default_march()`).
     """
+    layout = KVLayout.of(k_cache)
+    if v_cache.shape != layout.v_shape or q.shape != (layout.tokens, layout.heads, layout.head_dim):
+        raise ValueError(f"cpu-flash: q {q.shape} and caches {k_cache.shape}, {v_cache.shape} are not kv_layout's")
     target = prepared(march).target
     f32 = jnp.float32
     count_layer = jnp.stack([jnp.asarray(count, jnp.int32), jnp.asarray(layer, jnp.int32)])
@@ -380,6 +385,5 @@ def self_attention(q: jax.Array, k: jax.Array, v: jax.Array, march: str | None =
     """[P, H, Dh] float32: the queries' softmax attention over their own keys only (the
     frame blocks); q, k, v [P, H, Dh]. The same kernel with an empty cache."""
     P, H, Dh = q.shape
-    empty_k = jnp.zeros((1, H, Dh, 0, P), jnp.float32)
-    empty_v = jnp.zeros((1, H, 0, P, Dh), jnp.float32)
+    empty_k, empty_v = KVLayout(layers=1, heads=H, head_dim=Dh, slots=0, tokens=P).empty(jnp.float32)
     return history_attention(q, k, v, empty_k, empty_v, jnp.zeros((0,), jnp.int32), jnp.int32(0), 0, march)

@@ -6,7 +6,7 @@ to `attend_history`, which returns the attended values. Backends that compute th
 thing differently (blocked, fused kernels) plug in here and nowhere else.
 """
 
-from typing import Literal, get_args
+from typing import Literal
 
 import flax.struct
 import jax
@@ -14,13 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import DTypeLike
 
+from rvggt_jax.config import BACKENDS, Backend
 from rvggt_jax.nn import attention_kernels, cpu_flash, layers
 from rvggt_jax.nn.block import AttentionInputs
-
-Backend = Literal[
-    "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
-]
-BACKENDS: tuple[str, ...] = get_args(Backend)
+from rvggt_jax.nn.kv_layout import KVLayout
 
 # Keys per step of the blocked loop: enough work per iteration that the loop's overhead
 # vanishes, small enough that a block's logits [H, P, G * P] stay in cache. Measured on
@@ -73,7 +70,7 @@ class History:
 
     Attributes:
       k: [L, H, Dh, C, P] cached keys of every slot and global layer (final form:
-        k-norm and RoPE applied), head-major with the slot axis after the head dim.
+        k-norm and RoPE applied), in `kv_layout`'s layout.
       v: [L, H, C, P, Dh] cached values.
       slots: int32 [N] the slots to attend, chosen once per frame (ascending frame order).
       valid: bool [N] False for padding entries of `slots`, which contribute nothing.
@@ -92,12 +89,10 @@ def gather_layer(history: History, layer: int | jax.Array) -> tuple[jax.Array, j
     One gather per buffer straight from the flattened rows, so only the N selected
     frames of this layer are read (slicing the layer first would copy all C slots).
     """
-    L, H, Dh, C, P = history.k.shape
-    n = history.slots.shape[0]
-    k_rows = (layer * H * Dh + jnp.arange(H * Dh))[:, None] * C + history.slots[None, :]  # [H*Dh, N]
-    k_hist = _take_rows(history.k.reshape(-1, P), k_rows).reshape(H, Dh, n * P)
-    v_rows = (layer * H + jnp.arange(H))[:, None] * C + history.slots[None, :]  # [H, N]
-    v_hist = _take_rows(history.v.reshape(-1, P * Dh), v_rows).reshape(H, n * P, Dh)
+    layout = KVLayout.of(history.k)
+    H, Dh, P, n = layout.heads, layout.head_dim, layout.tokens, history.slots.shape[0]
+    k_hist = _take_rows(layout.flat_k(history.k), layout.k_rows(layer, history.slots)).reshape(H, Dh, n * P)
+    v_hist = _take_rows(layout.flat_v(history.v), layout.v_rows(layer, history.slots)).reshape(H, n * P, Dh)
     return k_hist, v_hist, jnp.repeat(history.valid, P)
 
 
@@ -182,7 +177,8 @@ def _online_update(carry, logits, values, dtype):
 
 def _blocked(qkv: AttentionInputs, history: History, layer, dtype, block: int | None = None) -> jax.Array:
     """The "blocked" backend; `block` frames per loop step (default `frames_per_block`)."""
-    L, H, Dh, C, P = history.k.shape
+    layout = KVLayout.of(history.k)
+    H, Dh, P = layout.heads, layout.head_dim, layout.tokens
     prec = layers.matmul_precision(dtype)
     f32 = jnp.float32
     qh = jnp.swapaxes(qkv.q, 0, 1).astype(dtype)  # [H, P, Dh]
@@ -200,17 +196,13 @@ def _blocked(qkv: AttentionInputs, history: History, layer, dtype, block: int | 
     count = jnp.sum(history.valid.astype(jnp.int32))
     g = min(block or frames_per_block(P), history.slots.shape[0])
     slots = jnp.concatenate([history.slots, jnp.zeros((g,), history.slots.dtype)])
-    # One block's rows in the flattened buffers (as in `gather_layer`): in the head-major
-    # layout g slots of one head are g contiguous [P] (or [P, Dh]) rows, so a block's
-    # keys [H, Dh, g * P] come out of one gather with no transpose.
-    k_base = (layer * H * Dh + jnp.arange(H * Dh))[:, None] * C  # [H*Dh, 1]
-    v_base = (layer * H + jnp.arange(H))[:, None] * C  # [H, 1]
-    k_flat, v_flat = history.k.reshape(-1, P), history.v.reshape(-1, P * Dh)
+    # One block's keys [H, Dh, g * P] and values come out of one gather each, as in `gather_layer`.
+    k_flat, v_flat = layout.flat_k(history.k), layout.flat_v(history.v)
 
     def block(i, carry):
         block_slots = jax.lax.dynamic_slice(slots, (i * g,), (g,))
-        k = _take_rows(k_flat, k_base + block_slots[None, :]).reshape(H, Dh, g * P)
-        v = _take_rows(v_flat, v_base + block_slots[None, :]).reshape(H, g * P, Dh)
+        k = _take_rows(k_flat, layout.k_rows(layer, block_slots)).reshape(H, Dh, g * P)
+        v = _take_rows(v_flat, layout.v_rows(layer, block_slots)).reshape(H, g * P, Dh)
         lg = jnp.einsum("hqd,hdk->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=f32) * scale
         real = jnp.repeat(i * g + jnp.arange(g) < count, P)  # [g * P]
         return _online_update(carry, jnp.where(real[None, None, :], lg, -jnp.inf), v, dtype)

@@ -1,0 +1,91 @@
+"""The files written once the stream has ended: cameras, trajectory, retrieval, the
+capped point cloud, the COLMAP model, the GLB scene and the preview."""
+
+import dataclasses
+
+import numpy as np
+
+from rvggt_jax.app import exports
+from rvggt_jax.app.sinks import Cameras, Written
+from rvggt_jax.files import write_json
+
+CAMERA_CONVENTION = "OpenCV (x right, y down, z forward); w2c maps world to camera; world = camera of frame 0"
+
+
+@dataclasses.dataclass(frozen=True)
+class Streamed:
+    """What the stream loop kept of every finished frame (n of them).
+
+    Attributes:
+      numbers: their frame numbers in the stream (int, n).
+      names: their names in the input (n).
+      image_hw: (H, W) the model's frame size.
+      pose_enc: float32 [n, 9]; cameras: their `Cameras` (converted once, per chunk).
+      selected: int32 [n, N] history frames attended (-1 padded); scores: float32 [n, N].
+    """
+
+    numbers: list[int]
+    names: list[str]
+    image_hw: tuple[int, int]
+    pose_enc: np.ndarray
+    cameras: Cameras
+    selected: np.ndarray
+    scores: np.ndarray
+
+
+def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
+    """Writes the scene files through `written` (the run's manifest) and returns their
+    part of the run record. `settings`: the run's `OutputSettings`."""
+    s, cams = streamed, streamed.cameras
+    frames = [
+        {
+            "frame": number,
+            "name": name,
+            "image_size_hw": list(s.image_hw),
+            "w2c": cams.w2c[i].tolist(),
+            "c2w": cams.c2w[i].tolist(),
+            "intrinsics": cams.k[i].tolist(),
+            "pose_enc": s.pose_enc[i].tolist(),
+        }
+        for i, (number, name) in enumerate(zip(s.numbers, s.names))
+    ]
+    write_json(written.out_dir / "cameras.json", {"convention": CAMERA_CONVENTION, "frames": frames})
+    written.names.append("cameras.json")
+    written.write("trajectory.txt", exports.tum_lines(s.numbers, cams.c2w))
+    retrieval = [
+        {
+            "frame": number,
+            "selected": [int(f) for f in row if f >= 0],
+            "scores": [float(v) for f, v in zip(row, scores) if f >= 0],
+        }
+        for number, row, scores in zip(s.numbers, s.selected, s.scores)
+    ]
+    write_json(written.out_dir / "retrieval.json", {"frames": retrieval})
+    written.names.append("retrieval.json")
+    xyz, rgb = spool.sample(settings.max_points)
+    sampled = len(xyz)
+    xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
+    written.write("points.ply", exports.ply_bytes(xyz, rgb))
+    image_names = [exports.colmap_image_name(n) for n in s.names]
+    skipped, colmap_files = exports.write_colmap(
+        written.out_dir / "colmap", image_names, cams.w2c, cams.k, s.image_hw, xyz, rgb
+    )
+    written.names += [f"colmap/{name}" for name in colmap_files]
+    written.write("scene.glb", exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
+    written.write("preview.png", exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
+    return {
+        "frames": len(s.names),
+        "first_frame": s.numbers[0],
+        "image_size_hw": list(s.image_hw),
+        "points": int(len(xyz)),
+        "points_from": settings.points,
+        "intrinsics_given": list(settings.intrinsics) if settings.intrinsics else None,
+        "point_export": {
+            "kept_points": spool.count,
+            "max_points": settings.max_points,
+            "thinning": "random subset" if sampled < spool.count else "none",
+            "voxel": settings.voxel,
+        },
+        "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
+        "colmap_cameras_left_out": skipped,
+    }

@@ -1,0 +1,181 @@
+"""Where each finished frame goes while the video streams: one interface, a list of sinks.
+
+The stream loop (`app.reconstruct`) turns every finished chunk into `FinishedFrame`s
+(cameras converted once, for the whole chunk: `chunk_cameras`) and hands each to every
+sink in turn: the point spool, the depth maps, the COLMAP images, the live viewer, the
+Rerun recording. A sink that writes files names them in the run's `Written` manifest,
+which run.json lists (so a later `--overwrite` knows them as this run's).
+"""
+
+import dataclasses
+from pathlib import Path
+from typing import Protocol
+
+import jax.numpy as jnp
+import numpy as np
+
+from rvggt_jax.app import exports
+from rvggt_jax.files import atomic_write, make_dirs, npy_bytes
+from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics, intrinsics_after_preprocess, unproject_depth
+
+
+@dataclasses.dataclass(frozen=True)
+class Cameras:
+    """Cameras of n frames (OpenCV axes; world = frame 0's camera).
+
+    Attributes:
+      w2c: float32 [n, 3, 4] world-to-camera [R | t].
+      c2w: float32 [n, 3, 4] camera-to-world.
+      k: float32 [n, 3, 3] the predicted pinhole intrinsics in model pixels.
+    """
+
+    w2c: np.ndarray
+    c2w: np.ndarray
+    k: np.ndarray
+
+    @staticmethod
+    def concatenate(parts: list["Cameras"]) -> "Cameras":
+        return Cameras(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Cameras)))
+
+
+def chunk_cameras(pose_enc: np.ndarray, image_hw: tuple[int, int]) -> Cameras:
+    """The cameras of a chunk's poses pose_enc [n, 9], converted once for all n frames."""
+    pose = jnp.asarray(pose_enc)
+    w2c = extrinsics(pose)
+    return Cameras(w2c=np.asarray(w2c), c2w=np.asarray(camera_to_world(w2c)), k=np.asarray(intrinsics(pose, image_hw)))
+
+
+@dataclasses.dataclass(frozen=True)
+class FinishedFrame:
+    """One frame as the sinks see it.
+
+    Attributes:
+      number: its frame number in the stream (a resumed run's continue the saved state's).
+      source: the source's `frames.Frame` (its image float32 [H, W, 3] in [0, 1], name, ...).
+      depth: float32 [H, W]; depth_conf: float32 [H, W].
+      w2c, c2w: float32 [3, 4]; k: float32 [3, 3] predicted intrinsics (model pixels).
+      points: float32 [M, 3] the frame's kept world points; colors: uint8 [M, 3].
+    """
+
+    number: int
+    source: object
+    depth: np.ndarray
+    depth_conf: np.ndarray
+    w2c: np.ndarray
+    c2w: np.ndarray
+    k: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class PointChoice:
+    """How a frame's exported points are made (`OutputSettings`' fields of the same names)."""
+
+    points: str = "pointmap"
+    intrinsics: tuple[float, float, float, float] | None = None
+    conf_percentile: float = 50.0
+
+
+def frame_points(
+    outputs: dict[str, np.ndarray], j: int, frame, cameras: Cameras, choice: PointChoice
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frame j's kept world points float32 [M, 3] and colours uint8 [M, 3]: the point
+    head's map ("pointmap") or the depth unprojected ("depth") with the predicted camera
+    or the given intrinsics, the finite ones above the frame's confidence percentile."""
+    if choice.points == "pointmap":
+        world, conf = outputs["world_points"][j], outputs["world_points_conf"][j]
+    else:
+        hw = frame.image.shape[:2]
+        k = cameras.k[j]
+        if choice.intrinsics is not None:
+            k = intrinsics_after_preprocess(choice.intrinsics, frame.input_hw or hw, hw)
+        world, conf = unproject_depth(outputs["depth"][j, ..., 0], k, cameras.c2w[j]), outputs["depth_conf"][j]
+    ok = np.isfinite(conf) & np.isfinite(world).all(-1)
+    if choice.conf_percentile > 0 and ok.any():
+        ok &= conf >= np.percentile(conf[ok], choice.conf_percentile)
+    return world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8)
+
+
+class Written:
+    """The run's manifest: every file it has written, relative to --out, in order."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir, self.names = out_dir, []
+
+    def write(self, relative: str, data: bytes | str) -> None:
+        atomic_write(self.out_dir / relative, data)
+        self.names.append(relative)
+
+
+class Sink(Protocol):
+    def add(self, frame: FinishedFrame) -> None: ...
+
+
+class PointSink:
+    """Spools each frame's points to disk (`exports.PointSpool`), for the capped cloud."""
+
+    def __init__(self, spool: exports.PointSpool):
+        self.spool = spool
+
+    def add(self, frame: FinishedFrame) -> None:
+        self.spool.add(frame.points, frame.colors)
+
+
+class DepthSink:
+    """depth/NNNNNN.png (16-bit, `exports.DEPTH_PNG_SCALE`) and NNNNNN_conf.npy per frame."""
+
+    FOLDER = "depth"
+
+    def __init__(self, written: Written):
+        self.written = written
+        make_dirs(written.out_dir / self.FOLDER)
+
+    def add(self, frame: FinishedFrame) -> None:
+        stem = f"{self.FOLDER}/{frame.source.index:06d}"
+        self.written.write(f"{stem}.png", exports.depth_png_bytes(frame.depth))
+        self.written.write(f"{stem}_conf.npy", npy_bytes(frame.depth_conf))
+
+
+class ColmapImageSink:
+    """colmap/images/: each model input frame, which the COLMAP cameras describe."""
+
+    FOLDER = "colmap/images"
+
+    def __init__(self, written: Written):
+        self.written = written
+        make_dirs(written.out_dir / self.FOLDER)
+
+    def add(self, frame: FinishedFrame) -> None:
+        name = exports.colmap_image_name(frame.source.name)
+        self.written.write(f"{self.FOLDER}/{name}", exports.rgb_png_bytes(frame.source.image))
+
+
+class ViewerSink:
+    """The live viewer (`viewer.Scene`): each frame's depth unprojected with its predicted
+    camera, coloured by the frame (the reading `rvggt view` makes of the files)."""
+
+    def __init__(self, scene):
+        from rvggt_jax.app.viewer import frame_from_record
+
+        self.scene, self._from_record = scene, frame_from_record
+        self.budget = max(1, scene.max_points // 256)  # a long live run keeps the viewer's budget for many frames
+
+    def add(self, frame: FinishedFrame) -> None:
+        hw = frame.source.image.shape[:2]
+        camera = {"c2w": frame.c2w.tolist(), "intrinsics": frame.k.tolist(), "image_size_hw": list(hw)}
+        image = np.round(frame.source.image * 255).astype(np.uint8)
+        self.scene.add_frame(self._from_record(camera, frame.depth, frame.depth_conf, image, self.budget, frame.number))
+
+
+class RerunSink:
+    """A Rerun recording (`rerun_log.RerunLog`) of every frame."""
+
+    def __init__(self, recording):
+        self.recording = recording
+
+    def add(self, frame: FinishedFrame) -> None:
+        rgb = np.clip(frame.colors, 0, 255).astype(np.uint8)
+        self.recording.frame(
+            frame.number, frame.source.image, frame.depth, frame.depth_conf, frame.c2w, frame.k, frame.points, rgb
+        )
