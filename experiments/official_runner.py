@@ -105,6 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--anchor", type=int, default=1)
     ap.add_argument("--threshold", default="mean+0.3std")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--dump-layers",
+        action="store_true",
+        help="run: also save every aggregator layer's tokens per frame (layer_tokens [T, L, P, 2C], for "
+        "python -m rvggt_jax.parity layers)",
+    )
     args = ap.parse_args(argv)
     import torch
 
@@ -128,6 +134,11 @@ def main(argv: list[str] | None = None) -> int:
             segment_threshold_mode=args.threshold,
         )
     frames = torch.from_numpy(np.load(args.frames)["frames"])
+    layers = []  # per frame: the aggregator's output list, L tensors [1, 1, P, 2C]
+    if args.dump_layers:
+        model.aggregator.register_forward_hook(
+            lambda module, inputs, output: layers.append(np.stack([t[0, -1].numpy() for t in output[0]]))
+        )
     stamps = []
     with torch.no_grad():
         t0 = time.perf_counter()
@@ -142,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         pose_enc=np.stack([r["camera_pose"][0].numpy() for r in ress]),
         depth=np.stack([r["depth"][0].numpy() for r in ress]),
         world_points=np.stack([r["pts3d_in_other_view"][0].numpy() for r in ress]),
+        **({"layer_tokens": np.stack(layers)} if args.dump_layers else {}),
     )
     return 0
 

@@ -9,8 +9,18 @@ reads `frames` ([T, 3, H, W] float32 in [0, 1]) from IN.npz, streams them, write
 five outputs (frame axis first) and `selected` (int32 [T, A+K]: the history frame
 numbers each frame attended to, ascending, -1 padded; [T, C] for policy full) to
 OUT.npz and, when IN.npz also holds the outputs, prints the max relative error of
-each (max |ours - ref| / max |ref|) and exits 1 if any exceeds 1e-4. Without
+each (max |ours - ref| / max |ref|) and the elementwise check's worst ratio
+(`ELEMENTWISE`), and exits 1 if either fails. Without
 --policy the stream is full-cache StreamVGGT.
+
+  python -m rvggt_jax.parity layers --checkpoint CKPT --config CONFIG.json \
+      --frames IN.npz --official LAYERS.npz [stream options as above]
+
+when a parity check fails: streams IN.npz keeping every aggregator layer's tokens and
+compares them, layer by layer, with the official model's (LAYERS.npz, written by
+`experiments/official_runner.py run --dump-layers`); prints each layer's max relative
+error and the first layer (and frame) above 1e-4, exit 1; if every layer matches, it
+checks the heads' outputs in LAYERS.npz, so the fault is located either way.
 
   python -m experiments.parity selection --cases FILE.jsonl
 
@@ -42,7 +52,23 @@ from numpy.typing import ArrayLike
 from rvggt_jax.errors import UserError
 from rvggt_jax.files import atomic_write, npz_bytes
 
-TOLERANCE = 1e-4
+TOLERANCE = 1e-4  # the fixtures README's: max |ours - ref| / max |ref| per output array
+
+# Beside it, elementwise: |ours - ref| <= atol + rtol * |ref| for every value (float32 on
+# CPU). The global check normalises by the largest value, so on a wide-range output it
+# cannot see an error on the small ones; this one can. Measured on the three stream
+# fixtures (56x70 full, 392x518 full, 56x70 retrieval): the largest |d| / |ref| is
+# 2.8e-6 on depth, 1.4e-6 on the confidences; pose_enc and world_points have values
+# near 0 (quaternion components, points near the camera plane), where |d| reaches
+# 4.4e-6 and 2.6e-6 beyond rtol 1e-5: an atol there, 5x to 8x above what is measured and
+# 28x (pose) to 2500x (points) below the global check's bound.
+ELEMENTWISE = {  # output: (rtol, atol)
+    "pose_enc": (2e-5, 2e-5),
+    "depth": (2e-5, 0.0),
+    "depth_conf": (2e-5, 0.0),
+    "world_points": (2e-5, 2e-5),
+    "world_points_conf": (2e-5, 0.0),
+}
 
 
 def max_relative_error(ours: ArrayLike, ref: ArrayLike) -> float:
@@ -50,6 +76,40 @@ def max_relative_error(ours: ArrayLike, ref: ArrayLike) -> float:
     if ours.shape != ref.shape:
         return float("inf")
     return float(np.max(np.abs(ours - ref)) / max(np.max(np.abs(ref)), 1e-30))
+
+
+def elementwise_excess(name: str, ours: ArrayLike, ref: ArrayLike) -> tuple[float, tuple[int, ...] | None]:
+    """(the worst ratio |ours - ref| / (atol + rtol |ref|) over the values of output
+    `name`, where above 1 fails; the index of that value). NaN where either is NaN
+    counts as a failure unless both are."""
+    rtol, atol = ELEMENTWISE[name]
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    if ours.shape != ref.shape:
+        return float("inf"), None
+    both_nan = np.isnan(ours) & np.isnan(ref)
+    ratio = np.abs(ours - ref) / np.maximum(atol + rtol * np.abs(ref), 1e-300)
+    ratio = np.where(both_nan, 0.0, np.nan_to_num(ratio, nan=np.inf))
+    worst = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    return float(ratio[worst]), tuple(int(i) for i in worst)
+
+
+def compare_outputs(ours: dict, ref, names) -> list[str]:
+    """The failures (one line each) of outputs `names` of `ours` against `ref` (any
+    mapping of arrays): the global check and the elementwise one."""
+    failures = []
+    for name in names:
+        err = max_relative_error(ours[name], ref[name])
+        if not err < TOLERANCE:
+            failures.append(f"{name}: max |d| / max |ref| {err:.3e} (tolerance {TOLERANCE:g})")
+        excess, where = elementwise_excess(name, ours[name], ref[name])
+        if not excess <= 1.0:
+            rtol, atol = ELEMENTWISE[name]
+            got = np.asarray(ours[name])[where] if where is not None else None
+            failures.append(
+                f"{name}: at {where} ours {got} vs ref {np.asarray(ref[name])[where] if where else None}, "
+                f"{excess:.2f}x over rtol {rtol:g} + atol {atol:g}"
+            )
+    return failures
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
@@ -80,10 +140,72 @@ def cmd_stream(args: argparse.Namespace) -> int:
     for k in PREDICTIONS:
         if k in data.files:
             err = max_relative_error(arrays[k], data[k])
-            ok = err <= TOLERANCE
+            excess, _ = elementwise_excess(k, arrays[k], data[k])
+            ok = err <= TOLERANCE and excess <= 1.0
             failed += not ok
-            print(f"{k:18s} max rel err {err:.3e}  {'ok' if ok else 'FAIL'}")
+            print(f"{k:18s} max rel err {err:.3e}  elementwise {excess:.2f} of its tolerance  {'ok' if ok else 'FAIL'}")
     return 1 if failed else 0
+
+
+def layer_tokens(params, frames, *, cfg, options) -> tuple[np.ndarray, dict]:
+    """Every aggregator layer's tokens float32 [T, L, P, 2C] of frames [T, H, W, 3] (one
+    jitted scan of `stream.step_with_layers`) and the stream's outputs {name: [T, ...]}."""
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.state import init_state
+    from rvggt_jax.stream import resolve_options, step_with_layers
+
+    frames = jnp.asarray(frames, jnp.float32)
+    t, h, w, _ = frames.shape
+    options = resolve_options(options, cfg, (h, w), t)
+
+    @jax.jit
+    def scan(params, state, frames):
+        def body(state, image):
+            state, out, layers = step_with_layers(params, state, image, cfg=cfg, options=options)
+            return state, (out, layers)
+
+        return jax.lax.scan(body, state, frames)[1]
+
+    out, layers = scan(params, init_state(cfg, (h, w), t, jnp.dtype(options.dtype)), frames)
+    return np.asarray(layers), {name: np.asarray(out[name]) for name in ("pose_enc", "depth", "world_points")}
+
+
+def first_departure(ours: np.ndarray, official: np.ndarray) -> tuple[list[float], int | None]:
+    """Per layer, max |ours - official| / max |official| over every frame and token of
+    layer tokens [T, L, P, 2C]; and the first layer above TOLERANCE (None if none is)."""
+    if ours.shape != official.shape:
+        raise ValueError(f"layer tokens of shape {ours.shape} vs the official {official.shape}")
+    errors = [max_relative_error(ours[:, i], official[:, i]) for i in range(ours.shape[1])]
+    first = next((i for i, e in enumerate(errors) if not e < TOLERANCE), None)
+    return errors, first
+
+
+def cmd_layers(args: argparse.Namespace) -> int:
+    import rvggt_jax
+    from rvggt_jax.arguments import stream_options
+
+    cfg = rvggt_jax.ModelConfig.from_json(args.config) if args.config else None
+    cfg, params = rvggt_jax.load(args.checkpoint, cfg)
+    frames = np.asarray(np.load(args.frames)["frames"], np.float32).transpose(0, 2, 3, 1)
+    official = np.load(args.official)
+    if "layer_tokens" not in official.files:
+        raise ValueError(f"{args.official} has no 'layer_tokens' (experiments/official_runner.py run --dump-layers)")
+    ours, outputs = layer_tokens(params, frames, cfg=cfg, options=stream_options(args))
+    errors, first = first_departure(ours, official["layer_tokens"])
+    for i, err in enumerate(errors):
+        print(f"layer {i:3d}  max rel err {err:.3e}  {'ok' if err < TOLERANCE else 'DEPARTS'}")
+    if first is not None:
+        frame_errors = [
+            max_relative_error(ours[t, first], official["layer_tokens"][t, first]) for t in range(len(ours))
+        ]
+        frame = next(t for t, e in enumerate(frame_errors) if not e < TOLERANCE)
+        print(f"first departs at layer {first} (frame {frame}): look at that layer's frame and global block")
+        return 1
+    heads = [n for n in outputs if n in official.files and not max_relative_error(outputs[n], official[n]) < TOLERANCE]
+    print("every layer matches" + (f"; the heads depart: {', '.join(heads)}" if heads else ", and the heads too"))
+    return 1 if heads else 0
 
 
 @functools.cache
@@ -298,6 +420,17 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--out", required=True, help="output npz")
     add_stream_arguments(s, capacity=None, bounded=False, dtype="float32", policy="full")
     s.set_defaults(run=cmd_stream)
+    ly = sub.add_parser("layers", help="which aggregator layer first departs from the official model")
+    ly.add_argument("--checkpoint", required=True, help=".pth, .safetensors or converted file")
+    ly.add_argument("--config", help="model config JSON (needed for non-standard official checkpoints)")
+    ly.add_argument("--frames", required=True, help="npz with 'frames' [T, 3, H, W]")
+    ly.add_argument(
+        "--official",
+        required=True,
+        help="npz with the official 'layer_tokens' [T, L, P, 2C] (experiments/official_runner.py run --dump-layers)",
+    )
+    add_stream_arguments(ly, capacity=None, bounded=False, dtype="float32", policy="full")
+    ly.set_defaults(run=cmd_layers)
     c = sub.add_parser("selection", help="check the selection policies against official cases")
     c.add_argument("--cases", required=True, help="selection_cases.jsonl")
     c.set_defaults(run=cmd_selection)

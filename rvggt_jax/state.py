@@ -8,6 +8,8 @@ happens in `write_frame`; `make_room` is the bounded mode's eviction and `unless
 undoes a padding frame.
 """
 
+import dataclasses
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -27,6 +29,9 @@ from rvggt_jax.spatial import (
 )
 
 FREE = -1  # frame number of an empty slot
+# Marks the per-slot buffers written only through `_write_slot` (a padding frame's slot
+# index C writes nothing there); every other field is put back after a padding frame.
+SLOT_BUFFER = "slot_buffer"
 
 
 @flax.struct.dataclass
@@ -51,12 +56,12 @@ class StreamState:
       image_hw: (H, W) static: the frame size the state was made for (its RoPE grid).
     """
 
-    k: jax.Array
-    v: jax.Array
+    k: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
+    v: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
     frame_ids: jax.Array
     key_desc: jax.Array
-    cam_k: jax.Array
-    cam_v: jax.Array
+    cam_k: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
+    cam_v: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
     num_frames: jax.Array
     overflowed: jax.Array
     tombstoned: jax.Array
@@ -209,9 +214,14 @@ def write_frame(
 
 def unless_padding(is_frame: jax.Array | bool, new: StreamState, before: StreamState) -> StreamState:
     """`new`, or for a padding frame (is_frame False) the state `before` it: a padding
-    frame wrote no slot (its slot index was C), so only the small per-stream fields are
-    put back; the K/V and camera buffers are left out, as selecting them would copy them."""
-    small = ("frame_ids", "key_desc", "num_frames", "overflowed", "tombstoned", "memory")
+    frame wrote no slot (its slot index was C), so every field but the slot buffers is
+    put back (a new field included, whatever it is); the K/V and camera buffers are
+    left out, as selecting them would copy them."""
+    small = [
+        f.name
+        for f in dataclasses.fields(StreamState)
+        if f.metadata.get("pytree_node", True) and not f.metadata.get(SLOT_BUFFER)
+    ]
     return new.replace(
         **{
             name: jax.tree.map(lambda a, b: jnp.where(is_frame, a, b), getattr(new, name), getattr(before, name))

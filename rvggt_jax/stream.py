@@ -117,7 +117,7 @@ def step(
     options: StreamOptions = StreamOptions(),
     is_frame: jax.Array | bool = True,
 ) -> tuple[StreamState, FrameOutputs]:
-    """One frame.
+    """One frame (`step_with_layers` without the layers).
 
     Args:
       params: model parameters (see `rvggt_jax.params`).
@@ -130,6 +130,26 @@ def step(
     Returns:
       (new_state, outputs).
     """
+    new_state, outputs, _ = _step(params, state, image, cfg, options, is_frame, every_layer=False)
+    return new_state, outputs
+
+
+def step_with_layers(
+    params: Params,
+    state: StreamState,
+    image: jax.Array,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    is_frame: jax.Array | bool = True,
+) -> tuple[StreamState, FrameOutputs, jax.Array]:
+    """`step`, and every aggregator layer's tokens float32 [L, P, 2C] (frame ++ global
+    tokens, the official aggregator's output list): the per-layer parity diagnostic's."""
+    return _step(params, state, image, cfg, options, is_frame, every_layer=True)
+
+
+def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
+    """`step`; with every_layer also the layer tokens [L, P, 2C] (else None)."""
     dtype = jnp.dtype(options.dtype)
     H, W, _ = image.shape
     if (H, W) != tuple(state.image_hw):
@@ -151,7 +171,7 @@ def step(
     first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=is_first, dtype=dtype, backend=backend)
     scores = relevance(first.query_desc, state.key_desc)  # [C]
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
-    agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype, backend)
+    agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype, backend, every_layer)
 
     pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))
     depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg.dpt_tokens, (H, W)))
@@ -170,11 +190,23 @@ def step(
         selected=jnp.where(valid, state.frame_ids[slots], FREE),
         selected_scores=jnp.where(valid, scores[slots], jnp.nan),
     )
-    return new_state, outputs
+    return new_state, outputs, agg.layer_tokens
+
+
+_traces = 0
+
+
+def scan_traces() -> int:
+    """How many times this process has traced the stream's scan: one per compiled
+    program (a new chunk length, frame size, capacity or option set), so a caller can
+    check that a long video compiled once."""
+    return _traces
 
 
 def _scan_frames(params, state, frames, cfg, options, is_frame=None):
     """frames [T, H, W, 3]; is_frame bool [T] (None: all real frames)."""
+    global _traces
+    _traces += 1  # runs at trace time only
     if is_frame is None:
         is_frame = jnp.ones(frames.shape[:1], bool)
 

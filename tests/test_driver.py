@@ -9,7 +9,7 @@ import rvggt_jax
 from rvggt_jax.driver import stream_all, stream_chunks
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import FIELDS, _scan_donating, resolve_options, stream_padded
+from rvggt_jax.stream import FIELDS, _scan_donating, resolve_options, scan_traces, stream_padded
 from rvggt_jax.testing import random_frames
 
 OPTIONS = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
@@ -20,9 +20,9 @@ def test_chunks_equal_one_scan_and_compile_once(small_model):
     frames = random_frames(11, 28, 28)
     state1, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=OPTIONS, capacity=4)
     list(stream_chunks(params, frames[:4], cfg=cfg, options=OPTIONS, capacity=4, chunk=4))  # compile the chunk
-    compiled = _scan_donating._cache_size()
+    traced = scan_traces()
     results = list(stream_chunks(params, iter(frames), cfg=cfg, options=OPTIONS, capacity=4, chunk=4))
-    assert _scan_donating._cache_size() == compiled  # 4 + 4 + 3 frames: the short last chunk is padded, no new compile
+    assert scan_traces() == traced  # 4 + 4 + 3 frames: the short last chunk is padded, no new trace
     assert [(r.first_frame, len(r)) for r in results] == [(0, 4), (4, 4), (8, 3)]
     for k in FIELDS:
         np.testing.assert_array_equal(np.concatenate([r.outputs[k] for r in results]), np.asarray(whole[k]), err_msg=k)

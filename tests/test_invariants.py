@@ -1,5 +1,5 @@
 """Properties that need no reference: jit == eager, attention mixes tokens, causality,
-fixed state shapes, capacity errors, full-size shapes without allocation."""
+slot filling, capacity errors, full-size shapes without allocation."""
 
 import jax
 import jax.numpy as jnp
@@ -59,12 +59,11 @@ def test_frame_outputs_do_not_depend_on_later_frames(small_model):
     assert not np.allclose(a["depth"][3], c["depth"][3])
 
 
-def test_capacity_is_fixed_and_overflow_is_an_error(small_model):
+def test_frames_take_the_first_free_slots_and_overflow_is_an_error(small_model):
     cfg, params = small_model
     frames = random_frames(3, 28, 28)
     state0 = init_state(cfg, (28, 28), 4)
     state, _ = rvggt_jax.stream(params, frames, cfg=cfg, state=state0)
-    assert jax.tree.map(lambda a: (a.shape, a.dtype), state) == jax.tree.map(lambda a: (a.shape, a.dtype), state0)
     assert int(state.num_frames) == 3
     np.testing.assert_array_equal(np.asarray(state.frame_ids), [0, 1, 2, -1])
     with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):

@@ -1,5 +1,6 @@
 """Batched streams in one process, and compile counts."""
 
+import jax
 import numpy as np
 
 import rvggt_jax
@@ -25,18 +26,19 @@ def test_batched_streams_equal_single_streams(small_model):
 
 
 def test_one_compile_per_chunk_shape(small_model):
-    from rvggt_jax.stream import _scan
+    from rvggt_jax.stream import scan_traces
 
     cfg, params = small_model
     frames = random_frames(9, 28, 28)
     state = init_state(cfg, (28, 28), 9)
-    before = _scan._cache_size()
+    jax.clear_caches()  # nothing traced yet in this process's memory: the first call must trace, once
+    before = scan_traces()
     state, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state)
-    compiled = _scan._cache_size()
-    assert compiled <= before + 1
+    compiled = scan_traces()
+    assert compiled == before + 1
     for start in (3, 6):  # more chunks of the same shape, at later frame numbers
         state, _ = rvggt_jax.stream(params, frames[start : start + 3], cfg=cfg, state=state)
     state2 = init_state(cfg, (28, 28), 9)
     state2, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state2)  # a new stream reuses it too
-    assert _scan._cache_size() == compiled
+    assert scan_traces() == compiled
     np.testing.assert_array_equal(np.asarray(state.frame_ids), np.arange(9))

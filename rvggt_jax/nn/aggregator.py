@@ -63,6 +63,7 @@ class AggregatorOutput:
     last_tokens: jax.Array
     k_rows: jax.Array
     v_rows: jax.Array
+    layer_tokens: jax.Array | None = None  # [L, P, 2C] every layer's, with `finish(every_layer=True)`
 
 
 def _layer_params(p, layer):
@@ -119,6 +120,7 @@ def finish(
     history: History,
     dtype: DTypeLike = jnp.float32,
     backend: Backend = "xla",
+    every_layer: bool = False,
 ) -> AggregatorOutput:
     """Global block 0 against `history`, then layers 1..L-1 (a `lax.scan`).
 
@@ -129,11 +131,13 @@ def finish(
       dtype: matmul dtype.
       backend: how the attention is computed (`history_attention.attend_history`, and
         `attend_frame` for frame blocks 1..L-1).
+      every_layer: also return every layer's tokens (`layer_tokens`, the official
+        aggregator's output list: a diagnostic, `rvggt_jax.parity` layers).
     """
     # The DPT heads read cfg.dpt_layers, where a layer may repeat ((0, 1, 1, 1)): each
     # distinct layer gets one row of the buffer (first appearance order), and the heads'
     # four rows are gathered from it at the end (no gather when the layers are distinct).
-    kept = list(dict.fromkeys(cfg.dpt_layers))
+    kept = list(range(cfg.depth)) if every_layer else list(dict.fromkeys(cfg.dpt_layers))
     keep_row = np.full((cfg.depth,), len(kept), np.int32)  # len(kept) = not kept; dropped on write
     for i, layer in enumerate(kept):
         keep_row[layer] = i
@@ -162,8 +166,11 @@ def finish(
     k0, v0 = frame_rows(first.qkv.k, first.qkv.v)
     kv_dtype = history.k.dtype
     return AggregatorOutput(
-        dpt_tokens=inter if len(kept) == 4 else inter[np.asarray([kept.index(i) for i in cfg.dpt_layers])],
+        dpt_tokens=inter
+        if kept == list(cfg.dpt_layers)
+        else inter[np.asarray([kept.index(i) for i in cfg.dpt_layers])],
         last_tokens=jnp.concatenate([frame_out, x], -1),
         k_rows=jnp.concatenate([k0[None], k_rest]).astype(kv_dtype),
         v_rows=jnp.concatenate([v0[None], v_rest]).astype(history.v.dtype),
+        layer_tokens=inter if every_layer else None,
     )

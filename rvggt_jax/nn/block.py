@@ -3,9 +3,11 @@
 x <- x + ls1 * proj(Attn(LN1(x)));  x <- x + ls2 * fc2(GELU(fc1(LN2(x)))).
 Aggregator blocks add per-head q/k LayerNorm (eps 1e-5) and 2D RoPE after it.
 
-The block is split in phases so that a caller can look at the projections (the
-retrieval descriptors) and choose how the attention itself is computed (the global
-blocks' history attention) before the block finishes.
+Three uses, three names: `self_block` (DINOv2: own tokens, a backend's attention),
+`cached_block` (the camera trunk: own tokens plus cached parts), and the two phases
+`attention_inputs` / `attention_output` that the aggregator calls around its own
+attention (it reads the projections for retrieval and attends to the stream's history
+in between).
 """
 
 from collections.abc import Callable, Sequence
@@ -94,30 +96,35 @@ def attention_output(
     return x + p["ls2"].astype(jnp.float32) * layers.mlp(h, p["mlp"], dtype)
 
 
-def block(
+def self_block(
     x: jax.Array,
     p: Params,
     *,
     num_heads: int,
     ln_eps: float,
+    attend: Callable[[AttentionInputs], jax.Array],
     dtype: DTypeLike = jnp.float32,
-    rope: tuple[jax.Array, jax.Array] | None = None,
-    history: Sequence[tuple[jax.Array, jax.Array, jax.Array]] = (),
-    attend: Callable[[AttentionInputs], jax.Array] | None = None,
-) -> tuple[jax.Array, AttentionInputs]:
-    """The whole block, attending to its own tokens plus optional cached parts.
+) -> jax.Array:
+    """[T, D]: the whole block over its own tokens x [T, D] only (DINOv2's blocks), the
+    attention computed by `attend` (a backend of `history_attention.attend_frame`:
+    AttentionInputs -> [T, H, Dh])."""
+    qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype)
+    return attention_output(x, p, attend(qkv), ln_eps=ln_eps, dtype=dtype)
 
-    Args:
-      x: [T, D] tokens.
-      history: sequence of cached parts (keys [H, Dh, K] in final form, values
-        [H, K, Dh], mask [K] bool), see `layers.attention`.
-      attend: another computation of the attention over the own keys only (a backend of
-        `history_attention.attend_frame`: AttentionInputs -> [T, H, Dh]); with no history.
-    Returns:
-      (x_out [T, D], the block's `AttentionInputs`).
-    """
-    qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype, rope=rope)
-    if attend is not None and history:
-        raise ValueError("a block with history attends through layers.attention")
-    attended = attend(qkv) if attend else layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=history)
+
+def cached_block(
+    x: jax.Array,
+    p: Params,
+    *,
+    num_heads: int,
+    ln_eps: float,
+    cached: Sequence[tuple[jax.Array, jax.Array, jax.Array]],
+    dtype: DTypeLike = jnp.float32,
+) -> tuple[jax.Array, AttentionInputs]:
+    """The whole block over its own tokens x [T, D] and cached parts (the camera trunk):
+    each part is keys [H, Dh, K] in final form, values [H, K, Dh] and a mask [K] bool
+    (`layers.attention`'s `extra`), normalised jointly with the own keys.
+    Returns (x_out [T, D], the block's `AttentionInputs`, whose k/v the caller caches)."""
+    qkv = attention_inputs(x, p, num_heads=num_heads, ln_eps=ln_eps, dtype=dtype)
+    attended = layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=cached)
     return attention_output(x, p, attended, ln_eps=ln_eps, dtype=dtype), qkv

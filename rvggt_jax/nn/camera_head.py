@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn import layers
-from rvggt_jax.nn.block import block
+from rvggt_jax.nn.block import cached_block
 from rvggt_jax.params import Params
 
 F32 = jnp.float32
@@ -61,8 +61,8 @@ def camera_head(
             # History = cached frames + this frame's earlier iterations; the block
             # appends the current iteration's own token itself.
             own = (jnp.transpose(own_k[b], (1, 2, 0)), jnp.swapaxes(own_v[b], 0, 1), iteration_ids < it)
-            y, aux = block(
-                y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, history=[(hist_k[b], hist_v[b], hist_mask), own]
+            y, aux = cached_block(
+                y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, cached=[(hist_k[b], hist_v[b], hist_mask), own]
             )
             own_k = own_k.at[b, it].set(aux.k[0])
             own_v = own_v.at[b, it].set(aux.v[0])

@@ -6,7 +6,7 @@ from jax.typing import DTypeLike
 
 from rvggt_jax.config import IMAGE_MEAN, IMAGE_STD, ModelConfig
 from rvggt_jax.nn import layers
-from rvggt_jax.nn.block import block
+from rvggt_jax.nn.block import self_block
 from rvggt_jax.nn.history_attention import Backend, attend_frame
 from rvggt_jax.params import Params
 
@@ -63,8 +63,7 @@ def patch_tokens(
 
     def body(x, bp):
         attend = lambda qkv: attend_frame(qkv, dtype, backend)  # noqa: E731
-        x, _ = block(x, bp, num_heads=cfg.vit_heads, ln_eps=DINO_LN_EPS, dtype=dtype, attend=attend)
-        return x, None
+        return self_block(x, bp, num_heads=cfg.vit_heads, ln_eps=DINO_LN_EPS, attend=attend, dtype=dtype), None
 
     x, _ = jax.lax.scan(body, x, p["blocks"])
     x = layers.layer_norm(x, p["norm"], DINO_LN_EPS)
