@@ -436,7 +436,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
             for j, frame in enumerate(result.items):
                 points, colors = sinks.frame_points(out, j, frame, chunk_cams, run.settings.point_choice)
                 finished = sinks.FinishedFrame(
-                    number=start.skip + frame.index,
+                    number=frame.index,  # the source numbers frames from the start of the input
                     source=frame,
                     depth=out["depth"][j, ..., 0],
                     depth_conf=out["depth_conf"][j],
