@@ -209,10 +209,10 @@ def test_a_second_run_on_a_folder_in_use_is_refused_with_the_holders_pid(world, 
 
 
 def test_a_full_disk_is_one_line_and_a_failed_run_json(world, capsys, monkeypatch):
-    from rvggt_jax.app import reconstruct as rec
+    from rvggt_jax.app import sinks
 
     calls = []
-    real = rec.atomic_write
+    real = sinks.atomic_write  # the per-frame files' writer
 
     def full_disk(path, data, *a, **k):
         calls.append(path)
@@ -220,7 +220,7 @@ def test_a_full_disk_is_one_line_and_a_failed_run_json(world, capsys, monkeypatc
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(path, data, *a, **k)
 
-    monkeypatch.setattr(rec, "atomic_write", full_disk)
+    monkeypatch.setattr(sinks, "atomic_write", full_disk)
     out = world / "out"
     before = {k: v for k, v in snapshot(world).items() if not k.startswith("out")}
     code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6")
@@ -364,6 +364,7 @@ def test_every_flag_an_error_message_names_exists():
     import io
 
     from experiments.eval_pose import main as eval_main
+    from experiments.official_runner import main as official_main
     from rvggt_jax.parity import main as parity_main
 
     def help_flags(run, argv) -> set[str]:
@@ -372,10 +373,10 @@ def test_every_flag_an_error_message_names_exists():
             run(argv)
         return set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", text.getvalue()))
 
-    known = help_flags(main, ["--help"]) | help_flags(eval_main, ["--help"])
+    known = help_flags(main, ["--help"]) | help_flags(eval_main, ["--help"]) | help_flags(official_main, ["--help"])
     for command in ["reconstruct", "batch", "demo", "view", "convert", "build-kernels"]:
         known |= help_flags(main, [command, "--help"])
-    for command in ["stream", "selection", "spatial", "metrics"]:
+    for command in ["stream", "layers", "selection", "spatial", "metrics"]:
         known |= help_flags(parity_main, [command, "--help"])
     root = Path(__file__).resolve().parents[1]
     cli = (root / "rvggt_jax" / "cli.py").read_text()

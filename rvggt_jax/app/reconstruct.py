@@ -446,11 +446,11 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                     points=points,
                     colors=colors,
                 )
+                progress["frames"] += 1  # streamed, whether or not its files can be written
                 for sink in frame_sinks:
                     sink.add(finished)
                 numbers.append(finished.number)
                 names.append(frame.name)
-                progress["frames"] += 1
             pose_enc.append(out["pose_enc"])
             selected.append(out["selected"])
             scores.append(out["selected_scores"])
