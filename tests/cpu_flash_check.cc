@@ -5,7 +5,7 @@
 // g++ and clang++, and for aarch64 NEON run under qemu-user).
 //
 //   cpu_flash_check              the full check; prints "N passed, M failed", exit 1 on a failure
-//   cpu_flash_check quick        fewer frame sizes (for emulated runs)
+//   cpu_flash_check quick        fewer head dims and frame sizes (emulated and sanitized runs)
 //   cpu_flash_check bench P H DH N THREADS REPS
 //                                milliseconds per call, float32 cache (tuning the blocks)
 
@@ -186,8 +186,13 @@ std::vector<int64_t> rows_to_check(int64_t P) {
 }
 
 int check(bool quick) {
-  const int64_t dims[] = {8, 16, 24, 32, 48, 64, 128};
-  const std::vector<int64_t> sizes = quick ? std::vector<int64_t>{1, 7, 129, 300} : std::vector<int64_t>{1, 7, 127, 128, 129, 300, 1041};
+  // quick (emulated or instrumented runs): head dims below one vector, not a multiple of
+  // the lanes, and the full model's; frame sizes of one token, below one tile, past the
+  // query tiles' edges, and two whole key chunks with a packed tail.
+  const std::vector<int64_t> dims =
+      quick ? std::vector<int64_t>{8, 24, 64} : std::vector<int64_t>{8, 16, 24, 32, 48, 64, 128};
+  const std::vector<int64_t> sizes =
+      quick ? std::vector<int64_t>{1, 7, 129, 300} : std::vector<int64_t>{1, 7, 127, 128, 129, 300, 1041};
   Pool one(1), several(3);
   int passed = 0, failed = 0;
   std::vector<float> out;

@@ -11,7 +11,7 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.nn.history_attention import BACKENDS, resolve_backend
-from rvggt_jax.parity import max_relative_error
+from rvggt_jax.parity import compare_outputs, max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS, resolve_options
@@ -23,42 +23,37 @@ CHIP_ONLY = ("cudnn", "pallas", "splash")
 RUN_HERE = tuple(b for b in BACKENDS if b not in CHIP_ONLY)
 
 
-FULL = ("tiny_stream_full.npz", RetrievalConfig(policy="full"))
-RETRIEVE = ("tiny_stream_retrieve.npz", RetrievalConfig(policy="segment", top_k=4, anchor=1))
-
-
-# The interpret-mode kernels (slow) take the retrieval stream only: padded entries and
-# empty slots are covered by the next test.
-@pytest.mark.parametrize(
-    "backend, fixture, retrieval",
-    [(b, *case) for b in RUN_HERE for case in (FULL, RETRIEVE) if case is RETRIEVE or not b.endswith("-interpret")],
-)
-def test_backend_matches_the_official_streams(backend, fixture, retrieval, reference_dir, tiny_cfg, tiny_params):
-    ref = np.load(reference_dir / fixture)
-    options = rvggt_jax.StreamOptions(retrieval=retrieval, attention=backend)
-    # Spare slots: in full mode the empty ones must cost and change nothing.
-    _, out = rvggt_jax.stream(
-        tiny_params, ref["frames"].transpose(0, 2, 3, 1), cfg=tiny_cfg, options=options, capacity=len(ref["frames"]) + 3
-    )
-    for name in PREDICTIONS:
-        assert max_relative_error(out[name], ref[name]) < 1e-4, (backend, name)
-    if retrieval.policy == "segment":
-        record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
-        rows = [[int(f) for f in row if f >= 0] for row in np.asarray(out.selected)[1:]]
-        assert rows == record["selected_history_indices_per_frame_from_frame_1"]
+RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1)  # the retrieval fixture's
+# The interpret-mode kernels are slow: they take the first 12 frames of the fixture
+# (streaming is causal, so a prefix is a fixture too): past frame 5 the budget of 5 is
+# reached and every frame retrieves.
+PREFIX = {b: 12 for b in RUN_HERE if b.endswith("-interpret")}
 
 
 @pytest.mark.parametrize("backend", RUN_HERE)
-def test_masked_and_empty_slots_change_nothing(backend, small_model):
-    cfg, params = small_model
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention=backend)
-    frames = random_frames(5, 28, 28)
-    state = init_state(cfg, (28, 28), 7)
-    _, clean = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=state)
+def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(
+    backend, reference_dir, tiny_cfg, tiny_params
+):
+    """The retrieval fixture through `backend`: every output within the parity
+    tolerances, every selection exact; then the same state with its empty slots (3
+    spare) and every cache entry no frame has written set to large values: the outputs
+    are the same bits (padded entries and empty slots contribute nothing). One compiled
+    program serves both runs. Policy "full" (every slot valid) is test_parity_stream's."""
+    ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
+    t = PREFIX.get(backend, len(ref["frames"]))
+    frames = ref["frames"][:t].transpose(0, 2, 3, 1)
+    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=backend)
+    state = init_state(tiny_cfg, frames.shape[1:3], t + 3)
+    _, out = rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options, state=state)
+    failures = compare_outputs(out, {name: ref[name][:t] for name in PREDICTIONS}, PREDICTIONS)
+    assert not failures, (backend, failures)
+    record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
+    rows = [[int(f) for f in row if f >= 0] for row in np.asarray(out.selected)[1:]]
+    assert rows == record["selected_history_indices_per_frame_from_frame_1"][: t - 1]
     noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
-    _, out = rvggt_jax.stream(params, frames, cfg=cfg, options=options, state=noisy)
-    for k in PREDICTIONS:
-        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(clean[k]), err_msg=f"{backend} {k}")
+    _, again = rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options, state=noisy)
+    for name in PREDICTIONS:
+        np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(out[name]), err_msg=f"{backend} {name}")
 
 
 def test_backend_names_are_checked_not_replaced():

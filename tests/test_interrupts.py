@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
 
 pytestmark = pytest.mark.slow
@@ -68,8 +69,19 @@ def _common(images, weights, out):
     return [images, *weights, "--out", out, "--chunk", "2", "--top-k", "2", "--capacity", "8"]
 
 
+@pytest.fixture(scope="module")
+def whole_run(long_images, weights, tmp_path_factory):
+    """One uninterrupted run of the whole video (in this process: only the runs that
+    receive a signal need a process of their own)."""
+    whole = tmp_path_factory.mktemp("whole") / "out"
+    assert main(["reconstruct", *map(str, _common(long_images, weights, whole))]) == 0
+    return whole
+
+
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
-def test_a_signal_mid_stream_saves_what_it_exports_and_resumes_exactly(signum, long_images, weights, tmp_path):
+def test_a_signal_mid_stream_saves_what_it_exports_and_resumes_exactly(
+    signum, long_images, weights, whole_run, tmp_path
+):
     """Ctrl-C, SIGTERM (SLURM, `timeout`, `docker stop`, systemd) and SIGHUP alike: the
     chunk in flight finishes, everything finished is exported, exit 128 + the signal."""
     out, state = tmp_path / "a", tmp_path / "s.npz"
@@ -87,23 +99,10 @@ def test_a_signal_mid_stream_saves_what_it_exports_and_resumes_exactly(signum, l
     assert not _leftovers(out)
     # The rest of the video from the state equals one uninterrupted run.
     rest = tmp_path / "b"
-    done = subprocess.run(
-        [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, _common(long_images, weights, rest))]
-        + ["--resume", str(state)],
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    whole = tmp_path / "whole"
-    one = subprocess.run(
-        [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, _common(long_images, weights, whole))],
-        capture_output=True,
-        text=True,
-    )
-    assert one.returncode == 0, one.stderr[-3000:]
+    assert main(["reconstruct", *map(str, _common(long_images, weights, rest)), "--resume", str(state)]) == 0
     assert _frames(rest) == list(range(len(frames), FRAMES))
     pose = lambda o: [c["pose_enc"] for c in json.loads((o / "cameras.json").read_text())["frames"]]  # noqa: E731
-    np.testing.assert_array_equal(pose(out) + pose(rest), pose(whole))
+    np.testing.assert_array_equal(pose(out) + pose(rest), pose(whole_run))
 
 
 def test_sigint_before_the_first_chunk_stops_cleanly(long_images, weights, tmp_path):
@@ -170,11 +169,5 @@ def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, wei
     code, log = _run_until(proc, "frames/s", lambda p: p.send_signal(signal.SIGKILL))
     assert code == -signal.SIGKILL
     assert not _leftovers(out), _leftovers(out)  # no spool, no .partial
-    again = subprocess.run(
-        [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, _common(long_images, weights, out))]
-        + ["--overwrite", "--max-frames", "4"],
-        capture_output=True,
-        text=True,
-    )
-    assert again.returncode == 0, again.stderr[-3000:]
+    assert main(["reconstruct", *map(str, _common(long_images, weights, out)), "--overwrite", "--max-frames", "4"]) == 0
     assert _frames(out) == [0, 1, 2, 3] and not _leftovers(out)
