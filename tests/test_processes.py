@@ -24,7 +24,7 @@ def _run_together(argvs: list[list], tmp_path: Path, env: dict | None = None, ti
     return logs
 
 
-def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path):
+def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path, capsys):
     root = tmp_path / "tum"
     for name in ("rgbd_dataset_freiburg3_a", "rgbd_dataset_freiburg3_b"):
         synthetic.write_tum(root, n=5, seq=name)
@@ -49,8 +49,10 @@ def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path):
         "--width",  # the former flag, kept for a release
         "70",
     ]
-    alone = _run_together([[*grid, "--out", tmp_path / "one"]], tmp_path)[0]
-    assert "--width is deprecated; use --size 70" in alone
+    from experiments.eval_pose import main as eval_main
+
+    eval_main([*map(str, grid[2:]), "--out", str(tmp_path / "one")])  # alone, in this process (its results below)
+    assert "--width is deprecated; use --size 70" in capsys.readouterr().err
     port = free_port()
     logs = _run_together([[*grid, "--out", tmp_path / "two", *process_flags(port, 2, i)] for i in range(2)], tmp_path)
     # 2 policies x 2 sequences: each process scored two cells of its own.
@@ -88,19 +90,31 @@ HOST = textwrap.dedent("""
     assert len(shards) == 2 and {sh.index[0].start for sh in shards} == {2 * me, 2 * me + 1}, shards
     assert {tuple(sh.data.shape)[0] for sh in shards} == {1}
     mine = [rvggt_jax.local_streams(o) for o in (first, second)]
+    alone = np.load(sys.argv[3])  # each stream alone, streamed by the test in its own process
     for j in range(2):
-        _, alone = rvggt_jax.stream(params, frames[j], cfg=cfg, options=options)
         for k in ("pose_enc", "depth", "world_points_conf", "selected"):
             both = np.concatenate([mine[0][k][j], mine[1][k][j]])
-            np.testing.assert_allclose(both, np.asarray(alone[k]), rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(both, alone[k][2 * me + j], rtol=1e-5, atol=1e-5)
     assert not np.allclose(mine[0]["depth"][0], mine[0]["depth"][1])  # the streams really differ
     print("OK host", me, flush=True)
     jax.distributed.shutdown()
 """)
 
 
-def test_stream_batch_over_two_hosts_equals_each_stream_alone(tmp_path):
+def test_stream_batch_over_two_hosts_equals_each_stream_alone(small_model, tmp_path):
+    import rvggt_jax
+    from rvggt_jax.retrieval import RetrievalConfig
+    from rvggt_jax.testing import random_frames
+
+    cfg, params = small_model
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=1, anchor=1))
+    alone = [
+        rvggt_jax.stream(params, random_frames(4, 28, 28, seed=10 + i), cfg=cfg, options=options)[1] for i in range(4)
+    ]
+    keys = ("pose_enc", "depth", "world_points_conf", "selected")
+    np.savez(tmp_path / "alone.npz", **{k: np.stack([np.asarray(a[k]) for a in alone]) for k in keys})
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     coordinator = f"127.0.0.1:{free_port()}"
-    logs = _run_together([["-c", HOST, coordinator, str(i)] for i in range(2)], tmp_path, env=env)
+    argv = [["-c", HOST, coordinator, str(i), tmp_path / "alone.npz"] for i in range(2)]
+    logs = _run_together(argv, tmp_path, env=env)
     assert ["OK host 0" in logs[0], "OK host 1" in logs[1]] == [True, True], logs
