@@ -1,13 +1,28 @@
 """Small random models and inputs shared by tests, benchmarks and the demo."""
 
+import dataclasses
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from rvggt_jax.config import ModelConfig
+from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.params import init_params
 from rvggt_jax.presets import PRESETS
+from rvggt_jax.retrieval import RetrievalConfig
+
+# The suite's canonical small stream: the small model at 28x28 with 4 slots, a budget
+# of 3 (anchor 1 + top_k 2), bounded, 4 frames a compiled call. Tests that use exactly
+# these share their compiled programs (through the persistent compilation cache, across
+# modules and processes), so the suite compiles a handful of programs, not one a test.
+SMALL_HW = (28, 28)
+SMALL_CAPACITY = 4
+SMALL_CHUNK = 4
+
+
+def small_options(**changes) -> StreamOptions:
+    """The canonical small stream's options (`changes` replace fields)."""
+    return dataclasses.replace(StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True), **changes)
 
 
 def small_config() -> ModelConfig:

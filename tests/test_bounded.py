@@ -6,19 +6,18 @@ import numpy as np
 import pytest
 
 import rvggt_jax
+from rvggt_jax.driver import stream_all
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
-from rvggt_jax.testing import random_frames
+from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
 
 
 def test_a_bounded_stream_of_10c_frames_keeps_c_live_slots_and_the_anchor(small_model):
     cfg, params = small_model
-    c = 4
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
+    c = SMALL_CAPACITY
     frames = random_frames(10 * c, 28, 28)
-    state = init_state(cfg, (28, 28), c)
-    at_c, out_c = rvggt_jax.stream(params, frames[:c], cfg=cfg, options=options, state=state)
-    at_10c, out = rvggt_jax.stream(params, frames[c:], cfg=cfg, options=options, state=at_c)
+    at_10c, everything = stream_all(params, frames, cfg=cfg, options=small_options(), capacity=c, chunk=SMALL_CHUNK)
+    out = {k: v[c:] for k, v in everything.items()}  # the frames that found the memory full
     assert int(at_10c.num_frames) == 10 * c
     ids = np.asarray(at_10c.frame_ids)
     assert 0 in ids and not np.asarray(at_10c.tombstoned)[list(ids).index(0)]  # the anchor survives
@@ -31,13 +30,12 @@ def test_a_bounded_stream_of_10c_frames_keeps_c_live_slots_and_the_anchor(small_
 
 def test_unbounded_overflow_is_an_error_bounded_is_not(small_model):
     cfg, params = small_model
-    frames = random_frames(6, 28, 28)
-    state = init_state(cfg, (28, 28), 3)
-    with pytest.raises(rvggt_jax.CapacityError):
-        rvggt_jax.stream(params, frames, cfg=cfg, state=state)
-    options = rvggt_jax.StreamOptions(bounded=True)
-    new, _ = rvggt_jax.stream(params, frames, cfg=cfg, state=state, options=options)
-    assert int(new.num_frames) == 6 and not bool(new.overflowed)
+    frames = random_frames(8, 28, 28)
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    with pytest.raises(rvggt_jax.CapacityError):  # refused before anything is compiled or run
+        rvggt_jax.stream(params, frames, cfg=cfg, state=state, options=small_options(bounded=False))
+    new, _ = stream_all(params, frames, cfg=cfg, state=state, options=small_options(), chunk=SMALL_CHUNK)
+    assert int(new.num_frames) == 8 and not bool(new.overflowed)
 
 
 def test_nan_poses_never_corrupt_the_grid_or_crash(small_model):
@@ -45,9 +43,8 @@ def test_nan_poses_never_corrupt_the_grid_or_crash(small_model):
     # A NaN bias in the pose branch makes every predicted pose NaN.
     bad = jax.tree.map(lambda a: a, params)
     bad["camera_head"]["pose_branch"]["fc2"]["bias"] = params["camera_head"]["pose_branch"]["fc2"]["bias"] * np.nan
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
-    state, out = rvggt_jax.stream(
-        bad, random_frames(12, 28, 28), cfg=cfg, options=options, state=init_state(cfg, (28, 28), 4)
+    state, out = stream_all(
+        bad, random_frames(12, 28, 28), cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY, chunk=SMALL_CHUNK
     )
     assert np.isnan(np.asarray(out["pose_enc"])).all()
     mem = state.memory

@@ -7,12 +7,11 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.driver import stream_all, stream_chunks
-from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import FIELDS, _scan_donating, resolve_options, scan_traces, stream_padded
-from rvggt_jax.testing import random_frames
+from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
 
-OPTIONS = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), bounded=True)
+OPTIONS = small_options()  # the canonical small stream (rvggt_jax.testing): programs shared with other tests
 
 
 def test_chunks_equal_one_scan_and_compile_once(small_model):
@@ -32,8 +31,8 @@ def test_chunks_equal_one_scan_and_compile_once(small_model):
 
 def test_padding_frames_leave_the_state_untouched(small_model):
     cfg, params = small_model
-    state = init_state(cfg, (28, 28), 3)
-    state, _ = rvggt_jax.stream(params, random_frames(3, 28, 28), cfg=cfg, options=OPTIONS, state=state)  # full
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    state, _ = rvggt_jax.stream(params, random_frames(4, 28, 28), cfg=cfg, options=OPTIONS, state=state)  # full
     padded, _ = stream_padded(params, random_frames(4, 28, 28, seed=5), 0, cfg=cfg, options=OPTIONS, state=state)
     for a, b in zip(jax.tree.leaves(padded), jax.tree.leaves(state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -41,14 +40,14 @@ def test_padding_frames_leave_the_state_untouched(small_model):
 
 def test_unbounded_overflow_is_refused_before_the_chunk_runs(small_model):
     cfg, params = small_model
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1))
+    options = small_options(bounded=False)
     done = []
     with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
-        for r in stream_chunks(params, random_frames(7, 28, 28), cfg=cfg, options=options, capacity=5, chunk=3):
+        for r in stream_chunks(params, random_frames(7, 28, 28), cfg=cfg, options=options, capacity=4, chunk=4):
             done.append(r.first_frame)
-    assert done == [0]  # frames 0-2 ran and were handed over; 3-5 would not fit and never ran
-    state, out = stream_all(params, random_frames(5, 28, 28), cfg=cfg, options=options, capacity=5, chunk=3)
-    assert out["depth"].shape[0] == 5 and np.asarray(state.frame_ids).tolist() == [0, 1, 2, 3, 4]
+    assert done == [0]  # frames 0-3 ran and were handed over; 4-6 would not fit and never ran
+    state, out = stream_all(params, random_frames(4, 28, 28), cfg=cfg, options=options, capacity=4, chunk=4)
+    assert out["depth"].shape[0] == 4 and np.asarray(state.frame_ids).tolist() == [0, 1, 2, 3]
 
 
 def test_frames_of_another_size_are_refused(small_model):
@@ -66,19 +65,20 @@ def test_the_driver_donates_each_state_and_stops_between_chunks(small_model):
     buffers (so only the last result's state is alive), and `stop` ends the stream after
     the chunk in flight, whose state then covers exactly the frames handed over."""
     cfg, params = small_model
-    state = init_state(cfg, (28, 28), 4)
-    options = resolve_options(OPTIONS, cfg, (28, 28), 4)
-    lowered = _scan_donating.lower(params, state, random_frames(3, 28, 28), cfg, options, np.ones(3, bool))
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    options = resolve_options(OPTIONS, cfg, SMALL_HW, SMALL_CAPACITY)
+    chunk = SMALL_CHUNK
+    lowered = _scan_donating.lower(params, state, random_frames(chunk, 28, 28), cfg, options, np.ones(chunk, bool))
     assert lowered.compile().memory_analysis().alias_size_in_bytes >= state.nbytes
     asked = []
     results = []
     for r in stream_chunks(
-        params, random_frames(9, 28, 28), cfg=cfg, options=OPTIONS, state=state, chunk=3, stop=lambda: len(asked) > 0
+        params, random_frames(12, 28, 28), cfg=cfg, options=OPTIONS, state=state, chunk=chunk, stop=lambda: asked
     ):
         results.append(r)
         asked.append(r.first_frame)
-    # Asked to stop while chunk 1 (frames 3-5) was in flight: it is finished, 6-8 never run.
-    assert [(r.first_frame, len(r)) for r in results] == [(0, 3), (3, 3)]
+    # Asked to stop while chunk 1 (frames 4-7) was in flight: it is finished, 8-11 never run.
+    assert [(r.first_frame, len(r)) for r in results] == [(0, 4), (4, 4)]
     assert all(leaf.is_deleted() for leaf in jax.tree.leaves(state))
     assert all(leaf.is_deleted() for leaf in jax.tree.leaves(results[0].state))
-    assert int(results[-1].state.num_frames) == 6
+    assert int(results[-1].state.num_frames) == 8

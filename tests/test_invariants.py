@@ -1,6 +1,8 @@
 """Properties that need no reference: jit == eager, attention mixes tokens, causality,
 slot filling, capacity errors, full-size shapes without allocation."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ import rvggt_jax
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import FIELDS, PREDICTIONS, resolve_options
-from rvggt_jax.testing import random_frames
+from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
 
 
 @pytest.mark.slow
@@ -44,18 +46,19 @@ def test_changing_one_patch_changes_other_tokens(small_model):
 def test_frame_outputs_do_not_depend_on_later_frames(small_model):
     cfg, params = small_model
     frames = random_frames(4, 28, 28)
-    _, a = rvggt_jax.stream(params, frames, cfg=cfg)
+    stream = functools.partial(rvggt_jax.stream, cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY)
+    _, a = stream(params, frames)
     frames2 = frames.copy()
     frames2[3] = random_frames(1, 28, 28, seed=9)[0]
     frames2[2] = frames2[2][::-1]
-    _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
+    _, b = stream(params, frames2)
     for k in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(a[k][:2]), np.asarray(b[k][:2]))
         assert not np.allclose(a[k][2:], b[k][2:])
     # ...and earlier frames do matter to later ones (history is attended).
     frames3 = frames.copy()
     frames3[0] = frames3[0][:, ::-1]
-    _, c = rvggt_jax.stream(params, frames3, cfg=cfg)
+    _, c = stream(params, frames3)
     assert not np.allclose(a["depth"][3], c["depth"][3])
 
 
@@ -73,10 +76,11 @@ def test_frames_take_the_first_free_slots_and_overflow_is_an_error(small_model):
 def test_streaming_in_two_calls_equals_one(small_model):
     cfg, params = small_model
     frames = random_frames(4, 28, 28)
-    _, whole = rvggt_jax.stream(params, frames, cfg=cfg)
-    state = init_state(cfg, (28, 28), 4)
-    state, a = rvggt_jax.stream(params, frames[:2], cfg=cfg, state=state)
-    state, b = rvggt_jax.stream(params, frames[2:], cfg=cfg, state=state)
+    options = small_options()
+    _, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    state, a = rvggt_jax.stream(params, frames[:2], cfg=cfg, options=options, state=state)
+    state, b = rvggt_jax.stream(params, frames[2:], cfg=cfg, options=options, state=state)
     for k in FIELDS:
         np.testing.assert_allclose(np.concatenate([a[k], b[k]]), whole[k], rtol=1e-6, atol=1e-6)
 

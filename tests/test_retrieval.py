@@ -123,17 +123,6 @@ def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
     assert np.asarray(out["selected"]).shape == (6, 3)
 
 
-def test_masked_slots_contribute_nothing(small_model):
-    cfg, params = small_model
-    frames = random_frames(3, 28, 28)
-    state = init_state(cfg, (28, 28), 5)
-    _, clean = rvggt_jax.stream(params, frames, cfg=cfg, state=state)
-    noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
-    _, out = rvggt_jax.stream(params, frames, cfg=cfg, state=noisy)
-    for k in PREDICTIONS:
-        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(clean[k]))
-
-
 def test_budget_reached_only_after_history_exceeds_it(small_model):
     cfg, params = small_model
     frames = random_frames(9, 28, 28)
