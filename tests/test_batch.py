@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from process_runs import Run, free_port, process_flags
 
+from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
 
 pytestmark = pytest.mark.slow
@@ -42,16 +43,14 @@ def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_p
     good, empty = inputs
     common = [*weights, "--top-k", "2", "--capacity", "8", "--chunk", "2"]
     one = tmp_path / "one"
-    p = _batch([*map(str, good), str(empty), *common, "--out", one])
-    log = p.communicate(timeout=600)[0]
-    assert p.returncode == 1, log  # one input failed
+    # One process: this one (only the two-process run needs processes of its own).
+    assert main(["batch", *map(str, good), str(empty), *common, "--out", str(one)]) == 1  # one input failed
     summary = json.loads((one / "batch.json").read_text())
     assert (summary["done"], summary["failed"]) == (3, 1), summary
     bad = next(r for r in summary["inputs"] if r["status"] == "failed")
     assert bad["input"] == str(empty) and "holds no images" in bad["error"]
     # A re-run skips the finished inputs.
-    p = _batch([*map(str, good), str(empty), *common, "--out", one])
-    p.communicate(timeout=600)
+    main(["batch", *map(str, good), str(empty), *common, "--out", str(one)])
     again = json.loads((one / "batch.json").read_text())
     assert (again["skipped"], again["failed"]) == (3, 1), again
 
