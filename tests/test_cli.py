@@ -100,10 +100,11 @@ def test_reconstruct_video_with_sampling(tmp_path, weights):
     assert [c["name"] for c in cams] == ["clip_000000", "clip_000003", "clip_000006"]
 
 
-def test_glob_and_mixed_sizes_warn(tmp_path, weights):
+def test_glob_and_mixed_sizes_warn(tmp_path, weights, capsys):
     folder = write_images(tmp_path / "mix", 3)
     cv2.imwrite(str(folder / "img_999.png"), np.zeros((98, 98, 3), np.uint8))  # square: 70x70 after preprocessing
-    code, _, err = rvggt("reconstruct", str(folder / "*.png"), *weights, "--out", tmp_path / "o")
+    code = main(["reconstruct", str(folder / "*.png"), *weights, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
     assert code == 0, err
     assert "warning" in err and "resizing" in err
 

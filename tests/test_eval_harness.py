@@ -1,8 +1,6 @@
 """The evaluation harness end to end on a synthetic scene with exact ground truth."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -63,12 +61,11 @@ def test_wrong_root_names_the_expected_layout(tmp_path):
 
 
 def _script(name, *args):
-    """Runs `python -m experiments.NAME` as a user would (tests do not import experiments/)."""
-    r = subprocess.run(
-        [sys.executable, "-m", f"experiments.{name}", *map(str, args)], capture_output=True, text=True, cwd=REPO
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    return r
+    """`python -m experiments.NAME ARGS`, in this process (its `main` is what the command
+    runs; eval_pose runs in real processes of its own in test_processes.py)."""
+    import importlib
+
+    importlib.import_module(f"experiments.{name}").main([*map(str, args)])
 
 
 @pytest.mark.slow
