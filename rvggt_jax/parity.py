@@ -46,6 +46,7 @@ import functools
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -147,28 +148,30 @@ def cmd_stream(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "options"))
+def _scan_with_layers(params, state, frames, cfg, options):
+    from rvggt_jax.stream import step_with_layers
+
+    def body(state, image):
+        state, out, layers = step_with_layers(params, state, image, cfg=cfg, options=options)
+        return state, (out, layers)
+
+    return jax.lax.scan(body, state, frames)[1]
+
+
 def layer_tokens(params, frames, *, cfg, options) -> tuple[np.ndarray, dict]:
     """Every aggregator layer's tokens float32 [T, L, P, 2C] of frames [T, H, W, 3] (one
     jitted scan of `stream.step_with_layers`) and the stream's outputs {name: [T, ...]}."""
-    import jax
     import jax.numpy as jnp
 
     from rvggt_jax.state import init_state
-    from rvggt_jax.stream import resolve_options, step_with_layers
+    from rvggt_jax.stream import resolve_options
 
     frames = jnp.asarray(frames, jnp.float32)
     t, h, w, _ = frames.shape
     options = resolve_options(options, cfg, (h, w), t)
-
-    @jax.jit
-    def scan(params, state, frames):
-        def body(state, image):
-            state, out, layers = step_with_layers(params, state, image, cfg=cfg, options=options)
-            return state, (out, layers)
-
-        return jax.lax.scan(body, state, frames)[1]
-
-    out, layers = scan(params, init_state(cfg, (h, w), t, jnp.dtype(options.dtype)), frames)
+    state = init_state(cfg, (h, w), t, jnp.dtype(options.dtype))
+    out, layers = _scan_with_layers(params, state, frames, cfg, options)
     return np.asarray(layers), {name: np.asarray(out[name]) for name in ("pose_enc", "depth", "world_points")}
 
 

@@ -22,17 +22,52 @@ FLAGS = ["-std=c++17", "-pthread", "-I", str(cpu_flash.HERE)]
 HASWELL = {"avx2", "fma", "bmi2", "f16c", "movbe"}  # what -march=haswell code needs
 
 
-def build_and_check(tmp_path: Path, compiler: str, flags: list[str], mode: str = "", runner: list[str] = ()) -> str:
-    binary = tmp_path / f"check-{Path(compiler).name}"
-    built = subprocess.run([compiler, *flags, *FLAGS, str(CHECK), "-o", str(binary)], capture_output=True, text=True)
-    assert built.returncode == 0, built.stderr[-2000:]
+X86 = [("native", "-march=native"), ("avx2", "-march=haswell"), ("sse2", "-march=x86-64")]
+needs_gxx = pytest.mark.skipif(not shutil.which("g++"), reason="g++ is not installed")
+
+
+def _builds() -> dict[str, tuple[str, list[str]]]:
+    """Every build of the check this machine can make: name -> (compiler, flags)."""
+    builds = {}
+    if shutil.which("g++"):
+        for isa, march in X86 if os.uname().machine == "x86_64" else [("native", "-march=native")]:
+            builds[isa] = ("g++", ["-O3", march])
+        march = "-march=haswell" if HASWELL <= cpu_flash.cpu_features() else "-march=native"
+        sanitize = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
+        builds["sanitized"] = ("g++", ["-O2", "-g", march, "-DRVGGT_VALUE_ACC=2", *sanitize])
+    if shutil.which("clang++"):
+        builds["clang"] = ("clang++", ["-O3", "-march=native"])
+    if shutil.which("aarch64-linux-gnu-g++") and shutil.which("qemu-aarch64"):
+        builds["neon"] = ("aarch64-linux-gnu-g++", ["-O3", "-march=armv8-a", "-static"])
+    return builds
+
+
+@pytest.fixture(scope="module")
+def check_binaries(tmp_path_factory):
+    """Every build of tests/cpu_flash_check.cc, compiled at once on every core (each
+    compile is one thread): name -> (binary, the compiler's stderr or None if it built)."""
+    import concurrent.futures
+
+    folder = tmp_path_factory.mktemp("cpu-flash-check")
+
+    def build(name, compiler, flags):
+        binary = folder / f"check-{name}"
+        built = subprocess.run(
+            [compiler, *flags, *FLAGS, str(CHECK), "-o", str(binary)], capture_output=True, text=True
+        )
+        return name, binary, None if built.returncode == 0 else built.stderr[-2000:]
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        done = pool.map(lambda item: build(item[0], *item[1]), _builds().items())
+        return {name: (binary, error) for name, binary, error in done}
+
+
+def run_check(check_binaries, name: str, mode: str = "", runner: list[str] = ()) -> str:
+    binary, error = check_binaries[name]
+    assert error is None, error
     done = subprocess.run([*runner, str(binary), *([mode] if mode else [])], capture_output=True, text=True)
     assert done.returncode == 0 and " 0 failed" in done.stdout, done.stdout[-3000:] + done.stderr[-3000:]
     return done.stdout.strip().splitlines()[-1]
-
-
-X86 = [("native", "-march=native"), ("avx2", "-march=haswell"), ("sse2", "-march=x86-64")]
-needs_gxx = pytest.mark.skipif(not shutil.which("g++"), reason="g++ is not installed")
 
 
 def native_isa() -> str:
@@ -45,10 +80,10 @@ def native_isa() -> str:
 @pytest.mark.slow
 @needs_gxx
 @pytest.mark.parametrize("isa, march", X86 if os.uname().machine == "x86_64" else [("native", "-march=native")])
-def test_kernel_for_each_isa_this_machine_runs(isa, march, tmp_path):
+def test_kernel_for_each_isa_this_machine_runs(isa, march, check_binaries):
     if isa == "avx2" and not HASWELL <= cpu_flash.cpu_features():
         pytest.skip("this CPU cannot run -march=haswell code")
-    last = build_and_check(tmp_path, "g++", ["-O3", march], mode="" if isa != "sse2" else "quick")
+    last = run_check(check_binaries, isa, mode="" if isa != "sse2" else "quick")
     lanes = {"avx512": 16, "avx2": 8, "neon": 4, "generic": 4}
     expected = native_isa() if isa == "native" else {"avx2": "avx2", "sse2": "generic"}[isa]
     assert last.startswith(f"isa {expected} lanes {lanes[expected]}"), last
@@ -56,18 +91,16 @@ def test_kernel_for_each_isa_this_machine_runs(isa, march, tmp_path):
 
 @pytest.mark.slow
 @needs_gxx
-def test_kernel_under_address_and_undefined_behaviour_sanitizers(tmp_path):
+def test_kernel_under_address_and_undefined_behaviour_sanitizers(check_binaries):
     """Built with two value accumulators, so every head dim runs the value block's column
     loop too (the default blocks cover whole rows up to Dh 128 at 16 lanes)."""
-    march = "-march=haswell" if HASWELL <= cpu_flash.cpu_features() else "-march=native"
-    flags = ["-O2", "-g", march, "-DRVGGT_VALUE_ACC=2", "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
-    build_and_check(tmp_path, "g++", flags, mode="quick")
+    run_check(check_binaries, "sanitized", mode="quick")
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not shutil.which("clang++"), reason="clang++ is not installed")
-def test_kernel_with_clang(tmp_path):
-    build_and_check(tmp_path, "clang++", ["-O3", "-march=native"], mode="quick")
+def test_kernel_with_clang(check_binaries):
+    run_check(check_binaries, "clang", mode="quick")
 
 
 @pytest.mark.slow
@@ -75,11 +108,9 @@ def test_kernel_with_clang(tmp_path):
     not (shutil.which("aarch64-linux-gnu-g++") and shutil.which("qemu-aarch64")),
     reason="needs Debian's g++-aarch64-linux-gnu and qemu-user",
 )
-def test_neon_kernel_under_qemu(tmp_path):
+def test_neon_kernel_under_qemu(check_binaries):
     """Correctness only: emulated time says nothing about a real ARM core."""
-    last = build_and_check(
-        tmp_path, "aarch64-linux-gnu-g++", ["-O3", "-march=armv8-a", "-static"], mode="quick", runner=["qemu-aarch64"]
-    )
+    last = run_check(check_binaries, "neon", mode="quick", runner=["qemu-aarch64"])
     assert last.startswith("isa neon lanes 4"), last
 
 
@@ -191,7 +222,7 @@ def test_processes_building_at_once_leave_one_library_and_no_partial_file(tmp_pa
         subprocess.Popen(
             [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-        for _ in range(3)
+        for _ in range(2)  # two racing first uses (each compile takes a core)
     ]
     outputs = [r.communicate(timeout=600) for r in runs]
     assert all(r.returncode == 0 for r in runs), [err[-500:] for _, err in outputs]
