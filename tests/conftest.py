@@ -80,9 +80,16 @@ def images(tmp_path_factory):
     return write_images(tmp_path_factory.mktemp("imgs"), 8)
 
 
+# The tool's canonical small run in the tests: a budget of 3 (anchor 1 + top-k 2) in 6
+# slots. Runs that use it share their compiled programs and attention "auto"'s measured
+# shape class; a test that needs other values names them after these (the last wins).
+CANONICAL_RUN = ["--top-k", "2", "--capacity", "6"]
+
+
 @pytest.fixture(scope="session")
 def weights(reference_dir):
-    """`rvggt reconstruct` flags of the fixtures' tiny model at 70-pixel-wide frames."""
+    """`rvggt reconstruct` flags of the fixtures' tiny model at 70-pixel-wide frames,
+    then the canonical run's stream flags."""
     return [
         "--weights",
         str(reference_dir / "tiny_checkpoint.safetensors"),
@@ -90,4 +97,5 @@ def weights(reference_dir):
         str(reference_dir / "tiny_config.json"),
         "--size",
         "70",
+        *CANONICAL_RUN,
     ]

@@ -184,7 +184,7 @@ def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, re
         args += ["--top-k", "0"]
         expect = "--top-k"
     elif case == "capacity":
-        args += ["--capacity", "10"]
+        args += ["--capacity", "2"]  # the canonical run's budget is 3
         expect = "below the budget"
     elif case == "policy":
         args += ["--policy", "nearest"]

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import CANONICAL_RUN
 
 from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
@@ -58,7 +59,7 @@ def flags(world: Path) -> list[str]:
 
 def rvggt(world, capsys, *args) -> tuple[int, list[str]]:
     """`rvggt reconstruct` in-process: (exit code, stderr's non-empty lines)."""
-    code = main(["reconstruct", str(world / "inputs" / "imgs"), *flags(world), "--size", "70", "--top-k", "2", *args])
+    code = main(["reconstruct", str(world / "inputs" / "imgs"), *flags(world), "--size", "70", *CANONICAL_RUN, *args])
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip() and not line.startswith("frames ")]
     return code, err
 
