@@ -10,8 +10,8 @@ and of static budget settings, and returns a bool [C] mask of the slots to atten
 `select_slots` turns that mask into a fixed-size [anchor + top_k] gather index.
 
 `segment` is the official Segment Sampling (`streaming/kv_repository.py`,
-`_segment_sampling`) step by step, quirks included (porting brief 3.5); `segment-paper`
-follows the paper's equations (brief section 7). Segments are runs in frame order over
+`_segment_sampling`) step by step, quirks included (checked case by case against the
+fixtures' `selection_cases.jsonl`); `segment-paper` follows the paper's equations. Segments are runs in frame order over
 the compact list of candidates (tombstoned frames are skipped, not gaps).
 """
 
@@ -196,7 +196,7 @@ def _official_segment_sampling(cs, valid, n_valid, k, top_k, threshold_w):
 
 
 def _paper_segment_sampling(cs, valid, n_valid, k, threshold_w):
-    """bool [M]: Segment Sampling as the paper's equations state it (brief section 7)."""
+    """bool [M]: Segment Sampling as the paper's equations state it."""
     m = cs.shape[0]
     pos = jnp.arange(m, dtype=jnp.int32)
     nf = jnp.maximum(n_valid, 1).astype(jnp.float32)

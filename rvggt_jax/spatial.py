@@ -1,5 +1,6 @@
 """Pose-aware spatial memory (RetrieveVGGT `KVRepository.update_pose` and periodic KV
-compression, porting brief 3.7-3.8) as static-shape state updates.
+compression; traced against the official code by the fixtures' `spatial_memory_trace.json`)
+as static-shape state updates.
 
 Every history slot carries its frame's position, viewing direction and grid cell
 [ix, iy, iz, dir_bin]; a region is a distinct cell. The grid is an automatic bounding-

@@ -49,7 +49,7 @@ def test_manifest_maps_onto_full_preset(reference_dir):
         want = abstract[t.name].shape if t.index is None else abstract[t.name].shape[1:]
         assert t.transform.shape(tuple(entry["shape"])) == want, key
         filled.setdefault(t.name, set()).add(t.index)
-    assert skipped == 394 + 1  # the track head (porting brief 1.1) and the DINOv2 mask token
+    assert skipped == 394 + 1  # the track head's tensors (no output of ours reads them) and the DINOv2 mask token
     for name, leaf in abstract.items():
         expect = (
             {None}

@@ -48,6 +48,11 @@ def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path, 
         "2",
         "--width",  # the former flag, kept for a release
         "70",
+        # One backend named for every process: "auto" is measured, and processes timing
+        # it at once under load may pick different ones (the same result up to float
+        # summation order, not the same bits).
+        "--attention",
+        "blocked",
     ]
     from experiments.eval_pose import main as eval_main
 

@@ -122,7 +122,7 @@ SINGLE_RULES = (
 
 # Known checkpoint keys that are not part of the model, with the reason.
 SKIPPED = {
-    r"^track_head\.": "track head: never run by the published evaluation (porting brief 2.10)",
+    r"^track_head\.": "track head: never run by the published evaluation (no output of ours reads it)",
     r"^aggregator\.patch_embed\.mask_token$": "DINOv2 mask token: training-only",
 }
 

@@ -6,7 +6,8 @@ the ground truth. RPE (delta 1 frame, all pairs): for consecutive frames, E =
 and of the rotation angle of E in degrees.
 
 `reading="official"` (default) treats the predicted world-to-camera extrinsics as
-camera-to-world poses, as the official code does (porting brief 4.13); `"corrected"`
+camera-to-world poses, as the official evaluation does (the fixtures README's pose
+metrics section); `"corrected"`
 inverts them first.
 """
 

@@ -4,7 +4,8 @@ Four refinement iterations; in each, the camera token is modulated by the embedd
 the current raw (pre-activation) pose estimate and passed through the trunk. In
 streaming mode every trunk block appends the current token's k/v to its cache in
 *every* iteration, so iteration r of frame t attends to the 4 iteration entries of
-every cached frame plus iterations 0..r of frame t itself (porting brief 2.8). This
+every cached frame plus iterations 0..r of frame t itself (the official `CameraHead`'s
+streaming path, `heads/camera_head.py`). This
 differs from the batch-causal path and is reproduced here on purpose.
 """
 

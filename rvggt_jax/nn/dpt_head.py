@@ -44,7 +44,7 @@ def _add_pos_embed(x, image_hw):
 
 def _residual_conv_unit(x, p):
     # The official activation is ReLU(inplace=True): its first call overwrites the
-    # input, so the skip connection adds relu(x), not x (porting brief 4.3).
+    # input, so the skip connection adds relu(x), not x (`heads/dpt_head.py`, ResidualConvUnit).
     x = jax.nn.relu(x)
     out = layers.conv2d(x, p["conv1"], padding=1)
     out = layers.conv2d(jax.nn.relu(out), p["conv2"], padding=1)

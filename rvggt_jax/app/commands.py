@@ -1,0 +1,357 @@
+"""The `rvggt` commands: what each subcommand does with its parsed arguments
+(`rvggt_jax.cli` parses them and dispatches here)."""
+
+import argparse
+import math
+from pathlib import Path
+
+from rvggt_jax.app import output_folder
+
+
+def _options(args):
+    from rvggt_jax.app import UserError
+    from rvggt_jax.arguments import stream_options
+    from rvggt_jax.config import DEFAULT_CAPACITY
+
+    if args.chunk < 1:
+        raise UserError(f"--chunk must be >= 1, got {args.chunk}")
+    if not 0 <= args.conf < 100:
+        raise UserError(f"--conf is a percentile in [0, 100), got {args.conf}")
+    if args.max_points < 0:
+        raise UserError(f"--max-points must be >= 0, got {args.max_points}")
+    if getattr(args, "intrinsics", None):
+        try:
+            values = tuple(float(v) for v in args.intrinsics.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[0] <= 0 or values[1] <= 0:
+            raise UserError(f"--intrinsics must be fx,fy,cx,cy (finite, fx and fy > 0), got {args.intrinsics!r}")
+        args.intrinsics_values, args.points = values, "depth"
+    if not (math.isfinite(args.voxel) and args.voxel >= 0):
+        raise UserError(f"--voxel must be a size >= 0 (0 = off), got {args.voxel}")
+    given = args.capacity
+    if given is None and not args.resume:
+        args.capacity = DEFAULT_CAPACITY  # a new stream's (a resumed one keeps its state's)
+    try:
+        return stream_options(args, capacity_known=args.capacity is not None)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    finally:
+        args.capacity = given
+
+
+def _settings(args):
+    from rvggt_jax.app.reconstruct import OutputSettings
+
+    return OutputSettings(
+        chunk=args.chunk,
+        conf_percentile=args.conf,
+        voxel=args.voxel,
+        depth_maps=not args.no_depth,
+        max_points=args.max_points,
+        colmap_images=not getattr(args, "no_colmap_images", False),
+        points=getattr(args, "points", "pointmap"),
+        intrinsics=getattr(args, "intrinsics_values", None),
+    )
+
+
+def _load_weights(path, config_path):
+    import rvggt_jax
+    from rvggt_jax.app import UserError
+    from rvggt_jax.config import config_from_file
+    from weights_convert.convert import ConversionError
+    from weights_convert.torch_pickle import UnsafeCheckpointError
+
+    try:
+        cfg = config_from_file(config_path) if config_path else None
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if not Path(path).is_file():
+        raise UserError(f"weights file {path} does not exist" + (" (it is a folder)" if Path(path).is_dir() else ""))
+    try:
+        return rvggt_jax.load(path, cfg)
+    except (ConversionError, UnsafeCheckpointError) as e:
+        first = str(e).splitlines()
+        message = first[0] if first else type(e).__name__
+        message = message if message.startswith(str(path)) else f"{path}: {message}"
+        raise UserError(message + (f" (first: {first[1].strip()})" if len(first) > 1 else "")) from None
+    except Exception as e:  # noqa: BLE001 - any failure to parse a weights file is the file's problem
+        detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise UserError(f"cannot load weights {path}: {detail}") from None
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.frames import FrameSource, LiveSource, is_live
+    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.arguments import parse_size
+
+    options = _options(args)
+    height, width = parse_size(args.size)
+    if height is not None:
+        raise UserError(
+            "rvggt reconstruct takes the model input width (--size W); the height follows the "
+            "input's aspect ratio, as the official preprocessing does"
+        )
+    if is_live(args.input):
+        source = LiveSource(args.input, target_width=width, max_frames=args.max_frames, duration=args.duration)
+    else:
+        if args.duration is not None:
+            raise UserError("--duration applies to a live source (a camera or a stream URL)")
+        source = FrameSource(
+            args.input,
+            every=args.every,
+            fps=args.fps,
+            max_frames=args.max_frames,
+            target_width=width,
+            strict=args.strict,
+        )
+    out = Path(args.out)
+    output_folder.check_state_file(args.save_state)
+    if args.resume and not Path(args.resume).is_file():
+        raise UserError(f"--resume {args.resume} does not exist")
+    cfg, params = _load_weights(args.weights, args.config)
+    if width % cfg.patch_size:
+        raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
+    inputs = [args.input, *(getattr(source, "files", None) or []), args.weights, args.config, args.resume]
+    output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", args.rerun))
+    with output_folder.owning(out, inputs, targets=[args.save_state, args.rerun]):
+        previous = output_folder.prepare(out, args.overwrite, args.input)
+        scene = _start_view(args) if args.view else None
+        try:
+            record = reconstruct(
+                source,
+                cfg,
+                params,
+                out,
+                options,
+                args.capacity,
+                _settings(args),
+                save_state_to=Path(args.save_state) if args.save_state else None,
+                resume_from=Path(args.resume) if args.resume else None,
+                settings_record={k: v for k, v in vars(args).items() if k != "run"},
+                view=scene,
+                rerun_to=Path(args.rerun) if args.rerun else None,
+                previous=previous,
+            )
+            print(f"wrote {out}: {record['frames']} frames, {record['points']} points", flush=True)
+            if scene is not None:
+                _serve_until_interrupt(scene, f"the viewer stays up at {scene.url}; Ctrl-C to close it")
+        finally:
+            if scene is not None:
+                scene.close()
+    return _exit_code(record)
+
+
+def _exit_code(record: dict) -> int:
+    """0, or 128 + the signal that interrupted the run (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP)."""
+    import signal
+
+    if not record["interrupted"]:
+        return 0
+    return 128 + int(getattr(signal, record.get("signal") or "SIGINT", signal.SIGINT))
+
+
+def _start_view(args):
+    from rvggt_jax.app import UserError
+
+    try:
+        from rvggt_jax.app.viewer import Scene
+    except ImportError:
+        raise UserError("--view needs viser: pip install 'rvggt-jax[view]'") from None
+    scene = Scene([], host=args.view_host, port=args.view_port)
+    print(f"viewer: {scene.url} (frames appear as they finish)", flush=True)
+    return scene
+
+
+def _serve_until_interrupt(scene, message: str) -> None:
+    import time
+
+    print(message, flush=True)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import time
+
+    import jax
+
+    from rvggt_jax.app.frames import ArraySource
+    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.demo import synthetic_sequence
+    from rvggt_jax.testing import small_model
+
+    if args.frames < 1:
+        from rvggt_jax.app import UserError
+
+        raise UserError("--frames must be >= 1")
+    print(
+        "rvggt demo: a procedurally rendered sequence through a tiny RANDOM model.\n"
+        "Random weights give no meaningful geometry; this shows the whole pipeline and its outputs."
+    )
+    out = Path(args.out)
+    with output_folder.owning(out, inputs=[]):
+        previous = output_folder.prepare(out, args.overwrite)
+        t0 = time.perf_counter()
+        print("building the tiny random model ...", flush=True)
+        cfg, params = small_model()
+        print(
+            f"  {time.perf_counter() - t0:.1f} s; streaming {args.frames} frames (the first chunk compiles) ...",
+            flush=True,
+        )
+        args.policy, args.top_k, args.anchor, args.threshold = "segment", 4, 1, "mean+0.3std"
+        args.capacity, args.bounded, args.pose_aware, args.pose_reading, args.dtype = (
+            8,
+            True,
+            "off",
+            "reference",
+            "float32",
+        )
+        args.resume = None
+        options = _options(args)
+        record = reconstruct(
+            ArraySource(synthetic_sequence(args.frames), "demo"),
+            cfg,
+            params,
+            out,
+            options,
+            args.capacity,
+            _settings(args),
+            settings_record={"demo": True, "frames": args.frames},
+            previous=previous,
+        )
+        print(
+            f"wrote {out}: {record['frames']} frames, {record['points']} points "
+            f"({time.perf_counter() - t0:.1f} s in all on {jax.local_devices()[0]}, of which "
+            f"{record['timings']['total_s']:.1f} s streaming and export)"
+        )
+    print(f"next: rvggt view {out}")
+    return 0
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    import os
+
+    from rvggt_jax import processes
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.batch import list_inputs, merge, run_share
+    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.arguments import parse_size
+
+    if args.save_state or args.resume:
+        raise UserError("rvggt batch does not take --save-state/--resume (a re-run skips the finished inputs)")
+    process, count = processes.join(args)  # before anything touches a JAX backend
+    inputs = list_inputs(args.inputs)
+    options = _options(args)
+    height, width = parse_size(args.size)
+    if height is not None:
+        raise UserError("rvggt batch takes the model input width (--size W)")
+    out_root = Path(args.out)
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot make --out {out_root}: {e.strerror or e}") from None
+    cfg, params = _load_weights(args.weights, args.config)  # once per process
+    settings = _settings(args)
+
+    def one(spec: str, out_dir: Path) -> dict:
+        source = FrameSource(
+            spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
+        )
+        record = {k: v for k, v in vars(args).items() if k != "run"}
+        if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
+            raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
+        with output_folder.owning(out_dir, [spec, *(getattr(source, "files", None) or []), args.weights, args.config]):
+            previous = output_folder.prepare(out_dir, True, spec)  # our own files of an unfinished earlier try go
+            return reconstruct(
+                source,
+                cfg,
+                params,
+                out_dir,
+                options,
+                args.capacity,
+                settings,
+                settings_record=record,
+                log=lambda m: None,
+                previous=previous,
+            )
+
+    from rvggt_jax.files import guarded_by
+
+    root_folder = output_folder.OutputFolder(
+        out_root, inputs=[*inputs, args.weights, args.config]
+    )  # batch.json, the statuses
+    with guarded_by(root_folder.check):
+        statuses = run_share(inputs, out_root, process, count, one)
+    processes.barrier("rvggt-batch-shares-finished")
+    failed = any(s["status"] == "failed" for s in statuses)
+    if process == 0:
+        with guarded_by(root_folder.check):
+            summary = merge(out_root, inputs, count)
+        print(
+            f"wrote {out_root / 'batch.json'}: {summary['done']} done, {summary['skipped']} skipped, "
+            f"{summary['failed']} failed of {len(inputs)} inputs over {count} process(es)",
+            flush=True,
+        )
+        failed = bool(summary["failed"])
+    processes.leave()  # together, after batch.json, before either process exits
+    return 1 if failed else 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+
+    from rvggt_jax.app import UserError
+
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        raise UserError("rvggt view needs viser: pip install 'rvggt-jax[view]'") from None
+    from rvggt_jax.app.viewer import serve
+
+    if args.max_points < 1:
+        raise UserError(f"--max-points must be >= 1, got {args.max_points}")
+    if not Path(args.out_dir).is_dir():
+        raise UserError(f"{args.out_dir} is not a folder")
+    scene = serve(Path(args.out_dir), args.host, args.port, args.max_points)
+    try:
+        _serve_until_interrupt(scene, f"viewer: {scene.url}  ({len(scene.frames)} frames; Ctrl-C to stop)")
+    finally:
+        scene.close()
+    return 0
+
+
+def cmd_build_kernels(args: argparse.Namespace) -> int:
+    """Builds (or finds cached) the cpu-flash kernel for each target and says where it is;
+    with --measure, times the CPU backends for that model's shapes and caches the choice."""
+    from rvggt_jax.app import UserError
+    from rvggt_jax.nn import cpu_flash
+
+    for march in args.march or [cpu_flash.default_march()]:
+        try:
+            build = cpu_flash.prepare(march)
+        except cpu_flash.BuildError as e:
+            raise UserError(str(e)) from None
+        print(f"cpu-flash -march={march}: {build.isa} kernel at {build.path}")
+    if args.measure:
+        from rvggt_jax.arguments import as_flag, exact_size
+        from rvggt_jax.config import RetrievalConfig, StreamOptions
+        from rvggt_jax.presets import PRESETS, default_size
+        from rvggt_jax.stream import choose_attention
+
+        if args.measure not in PRESETS:
+            raise UserError(f"--measure must be one of {', '.join(PRESETS)}, got {args.measure!r}")
+        try:
+            retrieval = RetrievalConfig(top_k=args.top_k)
+        except ValueError as e:
+            raise UserError(as_flag(str(e))) from None
+        cfg = PRESETS[args.measure][0]
+        hw = default_size(args.measure) if args.size is None else exact_size(args.size)
+        options = StreamOptions(dtype=args.dtype, retrieval=retrieval)
+        choice = choose_attention(options, cfg, hw, options.retrieval.budget)
+        print(f"auto at {hw[1]}x{hw[0]}, {choice.shape.history} history frames: {choice.backend} ({choice.describe()})")
+    return 0
