@@ -6,7 +6,6 @@ import sys
 
 import cv2
 import numpy as np
-import pytest
 
 from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
@@ -142,69 +141,7 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
     assert r1["selected"] == r2["selected"]
 
 
-@pytest.mark.parametrize(
-    "case",
-    [
-        "missing",
-        "empty",
-        "not_video",
-        "bad_weights",
-        "other_arch",
-        "exists",
-        "top_k",
-        "capacity",
-        "hostile_resume",
-        "policy",
-        "size",
-    ],
-)
-def test_bad_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir, capsys):
-    out = tmp_path / "o"
-    args = ["reconstruct", str(images), *weights, "--out", str(out)]
-    expect = None
-    if case == "missing":
-        args[1], expect = str(tmp_path / "nope.mp4"), "does not exist"
-    elif case == "empty":
-        (tmp_path / "empty").mkdir()
-        args[1], expect = str(tmp_path / "empty"), "holds no images"
-    elif case == "not_video":
-        (tmp_path / "x.mp4").write_bytes(b"not a video at all")
-        args[1], expect = str(tmp_path / "x.mp4"), "cannot open"
-    elif case == "bad_weights":
-        (tmp_path / "w.pth").write_text("garbage")
-        args[3], expect = str(tmp_path / "w.pth"), "neither a torch zip checkpoint"
-    elif case == "other_arch":
-        args = ["reconstruct", str(images), "--weights", str(reference_dir / "tiny_checkpoint.pth"), "--out", str(out)]
-        expect = "not the full-size StreamVGGT"
-    elif case == "exists":
-        out.mkdir()
-        (out / "keep.txt").write_text("x")
-        expect = "--overwrite"
-    elif case == "top_k":
-        args += ["--top-k", "0"]
-        expect = "--top-k"
-    elif case == "capacity":
-        args += ["--capacity", "2"]  # the canonical run's budget is 3
-        expect = "below the budget"
-    elif case == "policy":
-        args += ["--policy", "nearest"]
-        expect = "policy must be one of"
-    elif case == "size":
-        args += ["--size", "56x"]
-        expect = "--size must be"
-    elif case == "hostile_resume":
-        (tmp_path / "s.npz").write_bytes(b"PK not really")
-        args += ["--resume", str(tmp_path / "s.npz")]
-        expect = "not a saved rvggt state"
-    if case == "missing":  # one case through a real process: exit status, no traceback on stderr
-        code, _, stderr = rvggt(*args)
-    else:  # the rest in-process (same `main`; an uncaught exception would fail the test)
-        code, stderr = main(args), capsys.readouterr().err
-    assert code == 2, stderr
-    assert stderr.count("\n") == 1 and stderr.startswith("error:") and expect in stderr, stderr
-    assert "Traceback" not in stderr
-    if case == "exists":
-        assert (out / "keep.txt").read_text() == "x"
+# Bad input (one line, exit 2, nothing touched): tests/test_hostile_inputs.py, case by case.
 
 
 def test_demo_runs_without_download(tmp_path):

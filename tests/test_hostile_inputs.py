@@ -92,6 +92,10 @@ def _int_tensor_copy(path: Path, reference: Path) -> Path:
 CASES = {
     # weights
     "weights missing": lambda d, a, r: (a.weights(d / "nope.safetensors"), "does not exist"),
+    "weights of another architecture, no config": lambda d, a, r: (
+        a.weights(r / "tiny_checkpoint.pth"),
+        "not the full-size StreamVGGT",
+    ),
     "weights empty file": lambda d, a, r: (a.weights(_touch(d / "w.pth")), "neither a torch zip"),
     "weights garbage data.pkl": lambda d, a, r: (a.weights(_torch_zip(d / "w.pth", b"garbage")), "w.pth"),
     "weights empty data.pkl": lambda d, a, r: (a.weights(_torch_zip(d / "w.pth", b"")), "w.pth"),
@@ -152,9 +156,16 @@ CASES = {
     "input missing": lambda d, a, r: (a.input(d / "nope"), "does not exist"),
     "image too large": lambda d, a, r: (a.input(_huge_png(d / "big")), "pixels"),
     "image not an image": lambda d, a, r: (a.input(_write_dir(d / "bad", "x.png", b"not a png")), "cannot read image"),
+    "input an empty folder": lambda d, a, r: (a.input(_mkdir(d / "empty")), "holds no images"),
+    "input not a video": lambda d, a, r: (a.input(_write(d / "x.mp4", b"not a video at all")), "cannot open"),
     "out is the input": lambda d, a, r: (a.out(a.images), "outside the input"),
+    "out not empty": lambda d, a, r: (a.out(_write_dir(d / "full", "keep.txt", b"x")), "--overwrite"),
     "out inside a file": lambda d, a, r: (a.out(_touch(d / "file") / "o"), "--out"),
     # flags
+    "top-k zero": lambda d, a, r: (a.extra("--top-k", "0"), "--top-k"),
+    "capacity below the budget": lambda d, a, r: (a.extra("--capacity", "2"), "below the budget"),
+    "policy unknown": lambda d, a, r: (a.extra("--policy", "nearest"), "--policy must be one of"),
+    "size not HxW": lambda d, a, r: (a.extra("--size", "56x"), "--size must be"),
     "voxel nan": lambda d, a, r: (a.extra("--voxel", "nan"), "--voxel"),
     "voxel negative": lambda d, a, r: (a.extra("--voxel", "-1"), "--voxel"),
     "fps nan": lambda d, a, r: (a.extra("--fps", "nan"), "--fps"),
@@ -175,6 +186,11 @@ def _touch(path: Path) -> Path:
 def _write(path: Path, data) -> Path:
     path.write_bytes(data if isinstance(data, bytes) else data.encode())
     return path
+
+
+def _mkdir(folder: Path) -> Path:
+    folder.mkdir()
+    return folder
 
 
 def _write_dir(folder: Path, name: str, data: bytes) -> Path:

@@ -27,11 +27,14 @@ def test_official_selection_cases_exact(reference_dir):
     assert not wrong, f"{len(wrong)} cases differ, first {wrong[:5]}"
 
 
-def test_selection_command(reference_dir, capsys):
+def test_selection_command(reference_dir, tmp_path, capsys):
+    """The command's plumbing on 20 of the cases (all 586 are the test above's)."""
     from rvggt_jax.parity import main
 
-    assert main(["selection", "--cases", str(reference_dir / "selection_cases.jsonl")]) == 0
-    assert "586 passed, 0 failed" in capsys.readouterr().out
+    some = tmp_path / "some.jsonl"
+    some.write_text("\n".join((reference_dir / "selection_cases.jsonl").read_text().splitlines()[:20]) + "\n")
+    assert main(["selection", "--cases", str(some)]) == 0
+    assert "20 passed, 0 failed" in capsys.readouterr().out
 
 
 def test_selection_command_fails_on_wrong_answer(reference_dir, tmp_path, capsys):
