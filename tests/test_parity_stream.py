@@ -85,7 +85,8 @@ def test_layer_diagnostic_names_the_first_departing_layer_and_frame(reference_di
     cfg, params = rvggt_jax.load(reference_dir / "tiny_checkpoint.safetensors", tiny_cfg)
     frames = np.load(reference_dir / "tiny_stream_full.npz")["frames"][:4]
     np.savez(tmp_path / "frames.npz", frames=frames)
-    layers, outputs = layer_tokens(params, frames.transpose(0, 2, 3, 1), cfg=cfg, options=rvggt_jax.StreamOptions())
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="full"))  # the command's default: one program
+    layers, outputs = layer_tokens(params, frames.transpose(0, 2, 3, 1), cfg=cfg, options=options)
     assert layers.shape == (4, cfg.depth, cfg.tokens_per_frame(56, 70), 2 * cfg.embed_dim)
     # Keeping every layer changes nothing the step computes: its outputs bit for bit.
     np.testing.assert_array_equal(
