@@ -10,13 +10,17 @@ from rvggt_jax.app.commands import cmd_batch, cmd_build_kernels, cmd_demo, cmd_r
 
 
 def _add_output_options(p):
-    from rvggt_jax.config import DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS
+    from rvggt_jax.config import DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, LIVE_CHUNK
 
     g = p.add_argument_group("outputs")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--overwrite", action="store_true", help="write into an existing output folder")
     g.add_argument(
-        "--chunk", type=int, default=DEFAULT_CHUNK, help=f"frames per compiled scan call (default {DEFAULT_CHUNK})"
+        "--chunk",
+        type=int,
+        default=None,
+        help=f"frames per compiled scan call (default {DEFAULT_CHUNK} for files: throughput; {LIVE_CHUNK} for a live "
+        "source: each frame's outputs as soon as it is done)",
     )
     g.add_argument(
         "--conf",
@@ -43,12 +47,18 @@ def _add_output_options(p):
     g.add_argument(
         "--intrinsics",
         default=None,
-        help="fx,fy,cx,cy in input pixels: unproject the depth with these (implies --points depth)",
+        help="fx,fy,cx,cy in input pixels, the camera's known intrinsics: every export carries them (cameras.json, "
+        "COLMAP, transforms.json, GLB, viewer, Rerun) and the depth is unprojected with them (implies --points depth)",
     )
     g.add_argument(
         "--no-colmap-images",
         action="store_true",
         help="do not write the input frames into colmap/images/ (the COLMAP model then names images it lacks)",
+    )
+    g.add_argument(
+        "--colmap-text",
+        action="store_true",
+        help="write the COLMAP model (colmap/sparse/0/) as .txt files instead of COLMAP's binary .bin files",
     )
     g.add_argument("--save-state", default=None, help="write the stream state here at the end")
     g.add_argument(
@@ -97,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     add_stream_arguments(
         r,
         capacity=None,
-        capacity_help=f"history slots kept on the device (default {DEFAULT_CAPACITY}; about "
-        "102 MB each at 518x392 in bf16; a resumed run keeps its state's)",
+        capacity_help=f"history slots kept on the device (default: the most, up to {DEFAULT_CAPACITY}, whose state "
+        "fits half of the memory this process may use; about 102 MB each at 518x392 in bf16, 204 MB in float32; "
+        "a resumed run keeps its state's)",
     )
     _add_output_options(r)
     g = r.add_argument_group("viewer")
@@ -120,7 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--fps", type=float, default=None, help="sample videos at about this rate")
     b.add_argument("--max-frames", type=int, default=None, help="at most this many frames of each input")
     add_size_argument(b, str(DEFAULT_WIDTH), "model input width W (as rvggt reconstruct)")
-    add_stream_arguments(b, capacity=None, capacity_help=f"history slots of each stream (default {DEFAULT_CAPACITY})")
+    add_stream_arguments(
+        b,
+        capacity=None,
+        capacity_help=f"history slots of each stream (default: the most, up to {DEFAULT_CAPACITY}, that fit half "
+        "of the memory)",
+    )
     _add_output_options(b)
     processes.add_process_arguments(b)
     b.set_defaults(run=cmd_batch)

@@ -149,7 +149,8 @@ class ModelConfig:
 # History slots of a new stream when none are asked for (--capacity): about 102 MB a
 # slot at 518x392 in bfloat16, 204 MB in float32.
 DEFAULT_CAPACITY = 128
-DEFAULT_CHUNK = 8  # frames per compiled scan call of `rvggt reconstruct` / `batch` (--chunk)
+DEFAULT_CHUNK = 8  # frames per compiled scan call of `rvggt reconstruct` / `batch` on files (--chunk)
+LIVE_CHUNK = 1  # a live source's: each frame's outputs as soon as it is done (latency, not throughput)
 EVAL_CHUNK = 16  # the evaluation runner's (long sequences, throughput only)
 DEFAULT_WIDTH = 518  # model input width (--size): the official preprocessing's
 DEFAULT_CONF_PERCENTILE = 50.0  # per frame, points kept above this confidence percentile (--conf)

@@ -1,6 +1,7 @@
 """Memory readings for progress lines, run records and benchmarks."""
 
 import resource
+from pathlib import Path
 
 
 def host_rss_mib() -> float:
@@ -20,8 +21,10 @@ def peak_host_rss_mib() -> float:
 
 
 def memory_limit_bytes() -> int | None:
-    """What one stream can hold at most: the first device's memory limit where the
-    backend reports it (GPU, TPU), else the host's physical memory (the CPU backend)."""
+    """The memory this process may use for a stream: the first device's limit where the
+    backend reports it (GPU, TPU), else, on the CPU backend, the smallest of the host's
+    physical memory, the container's cgroup limit and the address-space rlimit (None if
+    none is known)."""
     import os
 
     import jax
@@ -29,10 +32,22 @@ def memory_limit_bytes() -> int | None:
     stats = jax.local_devices()[0].memory_stats() or {}
     if stats.get("bytes_limit"):
         return int(stats["bytes_limit"])
+    limits = []
     try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        limits.append(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):
-        return None
+        pass
+    for cgroup in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(cgroup).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit() and int(text) < 2**60:  # "max" or a huge number: no limit
+            limits.append(int(text))
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft not in (resource.RLIM_INFINITY, -1) and soft > 0:
+        limits.append(soft)
+    return min(limits) if limits else None
 
 
 def device_memory() -> tuple[int | None, int | None]:

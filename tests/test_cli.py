@@ -43,9 +43,10 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
         "trajectory.txt",
         "retrieval.json",
         "run.json",
-        "colmap/cameras.txt",
-        "colmap/images.txt",
-        "colmap/points3D.txt",
+        "colmap/sparse/0/cameras.bin",
+        "colmap/sparse/0/images.bin",
+        "colmap/sparse/0/points3D.bin",
+        "transforms.json",
         "depth/000000.png",
         "depth/000007_conf.npy",
     ):
@@ -172,3 +173,46 @@ def test_without_a_compiler_the_run_says_so_in_one_line_and_measures_the_others(
     assert stream["attention"] == choice["backend"] == min(choice["timings_ms"], key=choice["timings_ms"].get)
     assert "needs a C++ compiler" in choice["skipped"]["cpu-flash"]
     assert f"attention: {stream['attention']} (measured: " in r.stdout
+
+
+def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memory(
+    images, reference_dir, tmp_path, capsys, monkeypatch
+):
+    """No --capacity: the most slots (at most 128) whose state fits half of the memory the
+    process may use, printed and recorded; the smallest useful stream that does not fit
+    is one line naming real flags; a given --capacity is checked against the state
+    counted once (the driver donates it)."""
+    import jax
+    import jax.numpy as jnp
+
+    from rvggt_jax.app import reconstruct as rec
+    from rvggt_jax.config import ModelConfig
+    from rvggt_jax.state import init_state
+
+    cfg = ModelConfig.from_json(reference_dir / "tiny_config.json")
+    nbytes = lambda c: jax.eval_shape(lambda: init_state(cfg, (56, 70), c, jnp.float32)).nbytes  # noqa: E731
+    per_slot, fixed = nbytes(2) - nbytes(1), 2 * nbytes(1) - nbytes(2)
+    flags = ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"), "--config"]
+    flags += [str(reference_dir / "tiny_config.json"), "--size", "70", "--top-k", "2", "--max-frames", "3"]
+
+    def run(limit, *extra):
+        monkeypatch.setattr(rec, "memory_limit_bytes", lambda: limit)
+        out = tmp_path / f"o{len(list(tmp_path.iterdir()))}"
+        code = main(["reconstruct", str(images), *flags, *extra, "--out", str(out)])
+        return code, capsys.readouterr(), out
+
+    code, printed, out = run(2 * (fixed + 10 * per_slot) + per_slot // 2)  # half holds exactly 10 slots
+    assert code == 0, printed.err
+    stream = json.loads((out / "run.json").read_text())["stream"]
+    assert stream["capacity"] == 10 and stream["capacity_from"].startswith("fitted to half of the")
+    assert "stream memory: 10 history slots" in printed.out
+    code, _, out = run(2**50)
+    assert code == 0 and json.loads((out / "run.json").read_text())["stream"]["capacity"] == 128
+    code, printed, _ = run(2 * (fixed + 3 * per_slot))  # the budget of 3 fits, budget + 1 does not
+    assert code == 2 and printed.err.count("\n") == 1 and "the smallest stream (4 slots" in printed.err
+    assert "--size" in printed.err and "--dtype bfloat16" in printed.err
+    # Given: the state alone must fit (twice would be refused at 1.5x, once is not).
+    code, printed, _ = run(int(1.5 * nbytes(6)), "--capacity", "6")
+    assert code == 0, printed.err
+    code, printed, _ = run(nbytes(6) - 1, "--capacity", "6")
+    assert code == 2 and "--capacity 6 needs" in printed.err and "use a smaller --capacity" in printed.err

@@ -54,13 +54,14 @@ def mjpeg_server():
 
 def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights, tmp_path, capsys):
     out = tmp_path / "live"
-    code = main(["reconstruct", mjpeg_server, *weights, "--out", str(out), "--max-frames", "6", "--chunk", "2"])
+    code = main(["reconstruct", mjpeg_server, *weights, "--out", str(out), "--max-frames", "6"])
     err = capsys.readouterr().err
     assert code == 0, err
     record = json.loads((out / "run.json").read_text())
     assert record["frames"] == 6 and len(json.loads((out / "cameras.json").read_text())["frames"]) == 6
+    assert record["settings"]["chunk"] == 1  # a live source's default: latency, not throughput
     live = record["live"]
-    assert live["received"] >= 6 and 0 <= live["dropped"] <= live["received"]
+    assert live["received"] - live["dropped"] == record["frames"]  # every frame taken was exported
     assert live["median_latency_s"] is not None and live["median_latency_s"] > 0
     assert "latency" in err and "dropped" in err  # the progress line reports both
     assert live["dropped"] > 0  # a 30 frames/s camera outruns the first chunk's compile: frames were dropped
@@ -82,6 +83,7 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
     from rvggt_jax.app.reconstruct import OutputSettings, reconstruct
     from rvggt_jax.checkpoint import load
     from rvggt_jax.config import ModelConfig, StreamOptions
+    from rvggt_jax.retrieval import RetrievalConfig
 
     cfg, params = load(weights[1], ModelConfig.from_json(weights[3]))
     import socket
@@ -94,12 +96,16 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
     original = scene.add_frame
     scene.add_frame = lambda f, redraw=True: (original(f, redraw), counts.append(len(scene.frames)))
     try:
-        options = StreamOptions()
+        options = StreamOptions(retrieval=RetrievalConfig(top_k=2), bounded=True)  # the canonical run's
         source = FrameSource(str(images), target_width=70)
         record = reconstruct(
-            source, cfg, params, tmp_path / "o", options, 8, OutputSettings(chunk=3), view=scene, log=lambda m: None
+            source, cfg, params, tmp_path / "o", options, 6, OutputSettings(chunk=3), view=scene, log=lambda m: None
         )
         assert record["frames"] == 8 and counts == list(range(1, 9))
+        # The status names the frames shown (numbered from 0) and those it cannot draw.
+        hidden = sum(not np.isfinite(f.c2w).all() for f in scene.frames)
+        assert scene.status.content.startswith("frames 0-7 of 8")
+        assert (f"{hidden} without a finite camera, not drawn" in scene.status.content) == bool(hidden)
         # Frames came with their points (random weights leave some cameras non-finite: no points then).
         assert sum(len(f.points) > 0 for f in scene.frames) >= 1
         with urllib.request.urlopen(scene.url, timeout=10) as r:
@@ -118,6 +124,16 @@ def test_rerun_recording_reads_back_with_every_frame(images, weights, tmp_path):
         main(["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "5", "--rerun", str(rrd)]) == 0
     )
     assert not list(tmp_path.glob(".*.partial"))
+    assert json.loads((out / "run.json").read_text())["rerun_recording"] == str(rrd)
+    inside = out / "rec.rrd"  # inside --out: listed with the run's files, so --overwrite knows it as ours
+    assert (
+        main(
+            ["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "2", "--overwrite"]
+            + ["--rerun", str(inside)]
+        )
+        == 0
+    )
+    assert "rec.rrd" in json.loads((out / "run.json").read_text())["written"] and inside.is_file()
     rows: dict[str, int] = {}
     timelines = set()
     for chunk in RrdReader(rrd).stream():

@@ -53,14 +53,15 @@ def test_resume_with_another_sampling_is_refused(images, weights, tmp_path, caps
 
 def test_point_export_is_capped(images, weights, tmp_path):
     out = tmp_path / "o"
-    assert rvggt(images, weights, out, "--capacity", 6, "--conf", 0, "--max-points", 500, "--attention", "blocked") == 0
+    flags = ["--capacity", 6, "--conf", 0, "--max-points", 500, "--attention", "blocked", "--colmap-text"]
+    assert rvggt(images, weights, out, *flags) == 0
     header = (out / "points.ply").read_bytes()[:300].decode(errors="ignore")
     assert "element vertex 500\n" in header
     run = json.loads((out / "run.json").read_text())
     assert run["points"] == 500 and run["point_export"]["kept_points"] == 8 * 56 * 70
     assert run["point_export"]["thinning"] == "random subset"
     assert run["stream"]["attention"] == "blocked"  # the backend that ran, recorded
-    lines = (out / "colmap/points3D.txt").read_text().splitlines()
+    lines = (out / "colmap/sparse/0/points3D.txt").read_text().splitlines()
     assert len(lines) == 501 and lines[1].startswith("1 ") and lines[-1].startswith("500 ")
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import rvggt_jax
-from rvggt_jax.parity import max_relative_error, run_selection_cases
+from rvggt_jax.parity import max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig, select_mask
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS, _scan, resolve_options
@@ -18,23 +18,16 @@ RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1, threshold="mean+
 
 
 @pytest.mark.slow
-def test_official_selection_cases_exact(reference_dir):
-    lines = (reference_dir / "selection_cases.jsonl").read_text().splitlines()
-    cases = [json.loads(line) for line in lines]
-    assert len(cases) == 586
-    got = run_selection_cases(cases)
-    wrong = [i for i, (c, g) in enumerate(zip(cases, got)) if g != c["selected"]]
-    assert not wrong, f"{len(wrong)} cases differ, first {wrong[:5]}"
-
-
-def test_selection_command(reference_dir, tmp_path, capsys):
-    """The command's plumbing on 20 of the cases (all 586 are the test above's)."""
+def test_official_selection_cases_exact(reference_dir, capsys):
+    """All 586 official selections, exactly, through the parity command (its output names
+    the first failing cases: setting, got, want)."""
     from rvggt_jax.parity import main
 
-    some = tmp_path / "some.jsonl"
-    some.write_text("\n".join((reference_dir / "selection_cases.jsonl").read_text().splitlines()[:20]) + "\n")
-    assert main(["selection", "--cases", str(some)]) == 0
-    assert "20 passed, 0 failed" in capsys.readouterr().out
+    lines = (reference_dir / "selection_cases.jsonl").read_text().splitlines()
+    assert len(lines) == 586
+    code = main(["selection", "--cases", str(reference_dir / "selection_cases.jsonl")])
+    printed = capsys.readouterr().out
+    assert code == 0 and printed.splitlines()[-1] == "586 passed, 0 failed", printed
 
 
 def test_selection_command_fails_on_wrong_answer(reference_dir, tmp_path, capsys):

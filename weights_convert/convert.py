@@ -108,7 +108,8 @@ def infer_config(source: TorchCheckpoint | SafetensorsFile, config: ModelConfig 
     raise ConversionError(
         "the checkpoint is not the full-size StreamVGGT (found "
         + ", ".join(f"{k}={v}" for k, v in found.items())
-        + "); head counts and DPT layers are not visible in shapes: pass a config JSON"
+        + "); the DINOv2 and camera-head head counts and the DPT layers are not visible in shapes: "
+        "pass a config JSON (--config)"
     )
 
 

@@ -10,9 +10,12 @@ from rvggt_jax.app import output_folder
 
 def _options(args):
     from rvggt_jax.app import UserError
+    from rvggt_jax.app.frames import is_live
     from rvggt_jax.arguments import stream_options
-    from rvggt_jax.config import DEFAULT_CAPACITY
+    from rvggt_jax.config import DEFAULT_CHUNK, LIVE_CHUNK
 
+    if args.chunk is None:  # files: throughput; a live source: latency
+        args.chunk = LIVE_CHUNK if is_live(getattr(args, "input", "") or "") else DEFAULT_CHUNK
     if args.chunk < 1:
         raise UserError(f"--chunk must be >= 1, got {args.chunk}")
     if not 0 <= args.conf < 100:
@@ -29,15 +32,12 @@ def _options(args):
         args.intrinsics_values, args.points = values, "depth"
     if not (math.isfinite(args.voxel) and args.voxel >= 0):
         raise UserError(f"--voxel must be a size >= 0 (0 = off), got {args.voxel}")
-    given = args.capacity
-    if given is None and not args.resume:
-        args.capacity = DEFAULT_CAPACITY  # a new stream's (a resumed one keeps its state's)
+    # Without --capacity a new stream's is the most that fits the machine (app.reconstruct
+    # chooses it at the first frame's size), a resumed one keeps its state's.
     try:
         return stream_options(args, capacity_known=args.capacity is not None)
     except ValueError as e:
         raise UserError(str(e)) from None
-    finally:
-        args.capacity = given
 
 
 def _settings(args):
@@ -52,6 +52,7 @@ def _settings(args):
         colmap_images=not getattr(args, "no_colmap_images", False),
         points=getattr(args, "points", "pointmap"),
         intrinsics=getattr(args, "intrinsics_values", None),
+        colmap_text=getattr(args, "colmap_text", False),
     )
 
 
@@ -134,7 +135,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 rerun_to=Path(args.rerun) if args.rerun else None,
                 previous=previous,
             )
-            print(f"wrote {out}: {record['frames']} frames, {record['points']} points", flush=True)
+            seconds = record["timings"]["total_s"]
+            print(
+                f"wrote {out}: {record['frames']} frames, {record['points']} points in {seconds:.1f} s"
+                + ("" if args.view else f"; next: rvggt view {out}"),
+                flush=True,
+            )
             if scene is not None:
                 _serve_until_interrupt(scene, f"the viewer stays up at {scene.url}; Ctrl-C to close it")
         finally:

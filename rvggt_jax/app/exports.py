@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rvggt_jax.files import atomic_open, atomic_write, make_dirs
 from rvggt_jax.pose import rotation_to_quaternion_wxyz
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -141,56 +140,6 @@ def tum_lines(frame_numbers: Sequence[int], c2w: np.ndarray) -> str:
         t = m[:3, 3]
         lines.append(f"{i} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {x:.9g} {y:.9g} {z:.9g} {w:.9g}")
     return "\n".join(lines) + "\n"
-
-
-def write_colmap(
-    folder: Path,
-    names: Sequence[str],
-    w2c: np.ndarray,
-    intrinsics: np.ndarray,
-    image_hw: tuple[int, int],
-    xyz: np.ndarray,
-    rgb: np.ndarray,
-) -> tuple[int, list[str]]:
-    """COLMAP text model: one PINHOLE camera per image, images and points (no tracks).
-
-    `names` are the image file names inside colmap/images/ (`colmap_image_name`). A
-    camera with a non-finite pose or a focal length that is not finite and positive
-    (random weights make them) is left out, with a warning: COLMAP cannot read it.
-    Returns (the number of cameras left out, the file names written in `folder`).
-    """
-    make_dirs(folder)
-    h, w = image_hw
-    cams = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[fx, fy, cx, cy]"]
-    imgs = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# (second line per image: no 2D points)"]
-    skipped = []
-    for i, (name, m, k) in enumerate(zip(names, w2c, intrinsics)):
-        fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
-        if not (np.isfinite(m).all() and np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
-            skipped.append(name)
-            continue
-        cams.append(f"{i + 1} PINHOLE {w} {h} {fx:.9g} {fy:.9g} {cx:.9g} {cy:.9g}")
-        q = rotation_to_quaternion_wxyz(m[:3, :3])
-        t = m[:3, 3]
-        imgs.append(
-            f"{i + 1} {q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {t[0]:.9g} {t[1]:.9g} {t[2]:.9g} {i + 1} {name}"
-        )
-        imgs.append("")
-    if skipped:
-        print(
-            f"warning: COLMAP model: left out {len(skipped)} camera(s) with non-finite or non-positive values "
-            f"(first: {skipped[0]})",
-            file=sys.stderr,
-        )
-    atomic_write(folder / "cameras.txt", "\n".join(cams) + "\n")
-    atomic_write(folder / "images.txt", "\n".join(imgs) + "\n")
-    with atomic_open(folder / "points3D.txt") as f:
-        f.write(b"# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
-        for start in range(0, len(xyz), 65536):  # formatted a block at a time, never one string per point
-            ids = np.arange(start + 1, start + 1 + len(xyz[start : start + 65536]))
-            block = np.column_stack([ids, xyz[start : start + 65536].astype(np.float64), rgb[start : start + 65536]])
-            np.savetxt(f, block, fmt="%d %.7g %.7g %.7g %d %d %d 0")
-    return len(skipped), ["cameras.txt", "images.txt", "points3D.txt"]
 
 
 def colmap_image_name(frame_name: str) -> str:

@@ -228,6 +228,11 @@ class ArraySource:
     def __init__(self, frames: np.ndarray, name: str = "frame"):
         self.frames, self.name = frames, name
 
+    @property
+    def expected_frames(self) -> int:
+        """Known in advance: the progress line shows a total and an ETA."""
+        return len(self.frames)
+
     def __iter__(self) -> Iterator[Frame]:
         for i, img in enumerate(self.frames):
             yield Frame(i, i, f"{self.name}_{i:06d}", img)
@@ -297,6 +302,8 @@ class LiveSource:
         while not self._closed.is_set():
             ok, bgr = self._cap.read()
             with self._cond:
+                if self._closed.is_set():  # arrived after the run stopped asking: not counted
+                    break
                 if not ok:
                     self._ended = True
                     self._cond.notify_all()
@@ -339,4 +346,11 @@ class LiveSource:
             self.close()
 
     def close(self) -> None:
+        """Stops the reader; a frame that arrived but was never taken counts as dropped,
+        so `received - dropped` is exactly the frames this source yielded."""
         self._closed.set()
+        self._thread.join(timeout=2.0)
+        with self._cond:
+            if self._latest is not None:
+                self.dropped += 1
+                self._latest = None

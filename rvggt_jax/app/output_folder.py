@@ -151,13 +151,17 @@ RUN_FILES = (
     "retrieval.json",
     "run.json",
     "preview.png",
+    "transforms.json",
 )
 RUN_FOLDERS = ("colmap", "depth")
 
 
 # What a run writes inside the folders it owns (made by it): removable by --overwrite
 # even when the run was killed before its final run.json listed every file.
-OWN_PATTERNS = {"depth": ("[0-9]*.png", "[0-9]*_conf.npy"), "colmap": ("*.txt", "images/*.png")}
+OWN_PATTERNS = {
+    "depth": ("[0-9]*.png", "[0-9]*_conf.npy"),
+    "colmap": ("sparse/0/*.bin", "sparse/0/*.txt", "images/*.png", "*.txt"),  # *.txt: the layout before sparse/0
+}
 
 
 def earlier_run_files(out: Path) -> tuple[list[Path], set[str]]:

@@ -57,8 +57,10 @@ class OutputSettings:
     points: where the exported world points come from: "pointmap" (the point head) or
       "depth" (the depth head unprojected with the camera; VGGT reports this branch as
       the more accurate one).
-    intrinsics: with points "depth", (fx, fy, cx, cy) in input pixels to unproject with
-      instead of the predicted camera's.
+    intrinsics: (fx, fy, cx, cy) in input pixels, the camera's known intrinsics: mapped
+      through the preprocessing once, they replace the predicted ones in every export
+      (the unprojected points, cameras.json, COLMAP, transforms.json, GLB, viewer, Rerun).
+    colmap_text: write the COLMAP model as .txt files instead of COLMAP's binary ones.
     """
 
     chunk: int = DEFAULT_CHUNK
@@ -69,10 +71,11 @@ class OutputSettings:
     colmap_images: bool = True
     points: str = "pointmap"
     intrinsics: tuple[float, float, float, float] | None = None
+    colmap_text: bool = False
 
     @property
     def point_choice(self) -> sinks.PointChoice:
-        return sinks.PointChoice(points=self.points, intrinsics=self.intrinsics, conf_percentile=self.conf_percentile)
+        return sinks.PointChoice(points=self.points, conf_percentile=self.conf_percentile)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,7 +204,8 @@ def reconstruct(
     side of the chunk driver, so the device never waits for it), or None.
     rerun_to: write a Rerun recording of every finished frame here (`app.rerun_log`).
 
-    capacity: history slots of a new stream (None: DEFAULT_CAPACITY); with `resume_from`
+    capacity: history slots of a new stream (None: the most that fit half of the memory
+    this process may use, at most DEFAULT_CAPACITY: `_fit_capacity`); with `resume_from`
     it must be None or the saved state's. Returns the run record (also written as
     run.json). A first Ctrl-C (SIGINT) finishes the chunk in flight and stops there:
     everything finished is exported and a saved state holds exactly the exported
@@ -252,6 +256,7 @@ class _Start:
     frames: Iterable
     image_hw: tuple[int, int]
     capacity: int
+    capacity_from: str
     expect: dict
 
 
@@ -278,32 +283,64 @@ def _start(run: Run) -> _Start:
             )
         skip = int(state.num_frames)
         run.log(f"resuming after {skip} frames from {run.resume_from}")
-    capacity = state.capacity if state is not None else run.capacity or DEFAULT_CAPACITY
     frames = _frames_after(iter(run.source), skip, meta)
     first = next(frames, None)
     if first is None:
         raise UserError("no frames to process" + (f" after the {skip} already in the state" if skip else ""))
     image_hw = tuple(first.image.shape[:2])
-    if state is None:
-        _check_memory(run, image_hw, capacity)
-    return _Start(state, skip, itertools.chain([first], frames), image_hw, capacity, expect)
-
-
-def _check_memory(run: Run, image_hw: tuple[int, int], capacity: int) -> None:
-    """A new state that cannot fit the memory this process may use is refused, in one line."""
-    nbytes = jax.eval_shape(lambda: init_state(run.cfg, image_hw, capacity, jnp.dtype(run.options.dtype))).nbytes
-    size = f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
-    limit = memory_limit_bytes()
-    if limit is not None and 2 * nbytes > limit:  # the step holds the state and its update
-        raise UserError(
-            f"--capacity {capacity} needs {size} of stream memory at {image_hw[1]}x{image_hw[0]} "
-            f"(twice that while a frame runs), more than the {limit / 2**30:.1f} GiB here; "
-            "use a smaller --capacity, --size or --dtype bfloat16"
+    if state is not None:
+        capacity, how = state.capacity, "the resumed state's"
+    else:
+        capacity, how = _fit_capacity(run, image_hw)
+        run.log(
+            f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {run.options.dtype}, "
+            f"{_size(_state_bytes(run, image_hw, capacity))} ({how}; set with --capacity)"
         )
-    run.log(
-        f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {run.options.dtype}, "
-        f"{size} (set with --capacity)"
-    )
+    return _Start(state, skip, itertools.chain([first], frames), image_hw, capacity, how, expect)
+
+
+def _state_bytes(run: Run, image_hw: tuple[int, int], capacity: int) -> int:
+    """Bytes of a new state of `capacity` slots (shapes only: nothing is allocated)."""
+    return jax.eval_shape(lambda: init_state(run.cfg, image_hw, capacity, jnp.dtype(run.options.dtype))).nbytes
+
+
+def _size(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+
+
+def _fit_capacity(run: Run, image_hw: tuple[int, int]) -> tuple[int, str]:
+    """The new state's slots and how they were chosen ("given" or "fitted"), checked
+    against the memory this process may use (`resources.memory_limit_bytes`).
+
+    Given (--capacity): refused if the state alone exceeds that memory (it lives once:
+    the chunk driver donates each state to the next call). Not given: the most slots,
+    at most DEFAULT_CAPACITY, whose state fits half of it (the other half is the
+    network, its activations and the host's buffers), and at least the budget plus one
+    (the anchor, the retrieved frames, the frame being written); refused if even that
+    does not fit."""
+    hw = f"{image_hw[1]}x{image_hw[0]}"
+    limit = memory_limit_bytes()
+    if run.capacity is not None:
+        nbytes = _state_bytes(run, image_hw, run.capacity)
+        if limit is not None and nbytes > limit:
+            raise UserError(
+                f"--capacity {run.capacity} needs {_size(nbytes)} of stream memory at {hw}, more than the "
+                f"{_size(limit)} here; use a smaller --capacity, --size or --dtype bfloat16"
+            )
+        return run.capacity, "given"
+    smallest = run.options.retrieval.budget + 1
+    if limit is None:
+        return DEFAULT_CAPACITY, "default (the machine's memory is unknown)"
+    one, two = _state_bytes(run, image_hw, 1), _state_bytes(run, image_hw, 2)
+    per_slot, fixed = two - one, 2 * one - two
+    fits = int((limit / 2 - fixed) // per_slot)
+    if fits < smallest:
+        raise UserError(
+            f"the smallest stream ({smallest} slots: the budget of {smallest - 1} frames and the one being written) "
+            f"needs {_size(fixed + smallest * per_slot)} at {hw}, more than half of the {_size(limit)} here; "
+            "use a smaller --size, --top-k or --dtype bfloat16"
+        )
+    return min(DEFAULT_CAPACITY, fits), f"fitted to half of the {_size(limit)} here (at most {DEFAULT_CAPACITY})"
 
 
 def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
@@ -351,6 +388,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                 "settings": run.settings_record,
                 "stream": {
                     "capacity": last.state.capacity,
+                    "capacity_from": start.capacity_from,
                     "dtype": options.dtype,
                     "policy": options.retrieval.policy,
                     "bounded": options.bounded,
@@ -374,6 +412,9 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                 "live": _live_record(run.source, last.latencies),
             }
         )
+        record["rerun_recording"] = str(run.rerun_to) if run.rerun_to is not None else None
+        if run.rerun_to is not None and _inside(run.rerun_to, out_dir):  # renamed into place as the run returns
+            written.names.append(Path(os.path.realpath(run.rerun_to)).relative_to(os.path.realpath(out_dir)).as_posix())
         record["written"] = sorted({*written.names, "run.json"})
         record["owned"] = owned
         record["status"] = "interrupted" if last.interrupted else "done"
@@ -432,7 +473,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 timings["first_chunk_s_incl_compile"] = result.seconds
             else:
                 steady_s, steady_frames = steady_s + result.seconds, steady_frames + len(result)
-            chunk_cams = sinks.chunk_cameras(out["pose_enc"], start.image_hw)
+            chunk_cams = sinks.chunk_cameras(out["pose_enc"], result.items, run.settings.intrinsics)
             for j, frame in enumerate(result.items):
                 points, colors = sinks.frame_points(out, j, frame, chunk_cams, run.settings.point_choice)
                 finished = sinks.FinishedFrame(
@@ -509,6 +550,11 @@ def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
         },
     )
     return True
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    real, root = Path(os.path.realpath(path)), Path(os.path.realpath(folder))
+    return root in real.parents
 
 
 def _live_record(source, latencies: list[float]) -> dict | None:

@@ -1,11 +1,12 @@
 """The files written once the stream has ended: cameras, trajectory, retrieval, the
-capped point cloud, the COLMAP model, the GLB scene and the preview."""
+capped point cloud, the COLMAP model and nerfstudio's transforms.json (`scene_model`),
+the GLB scene and the preview."""
 
 import dataclasses
 
 import numpy as np
 
-from rvggt_jax.app import exports
+from rvggt_jax.app import exports, scene_model
 from rvggt_jax.app.sinks import Cameras, Written
 from rvggt_jax.files import write_json
 
@@ -49,7 +50,10 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         }
         for i, (number, name) in enumerate(zip(s.numbers, s.names))
     ]
-    write_json(written.out_dir / "cameras.json", {"convention": CAMERA_CONVENTION, "frames": frames})
+    intrinsics = "given" if settings.intrinsics else "predicted"
+    write_json(
+        written.out_dir / "cameras.json", {"convention": CAMERA_CONVENTION, "intrinsics": intrinsics, "frames": frames}
+    )
     written.names.append("cameras.json")
     written.write("trajectory.txt", exports.tum_lines(s.numbers, cams.c2w))
     retrieval = [
@@ -66,11 +70,12 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     sampled = len(xyz)
     xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
     written.write("points.ply", exports.ply_bytes(xyz, rgb))
-    image_names = [exports.colmap_image_name(n) for n in s.names]
-    skipped, colmap_files = exports.write_colmap(
-        written.out_dir / "colmap", image_names, cams.w2c, cams.k, s.image_hw, xyz, rgb
-    )
-    written.names += [f"colmap/{name}" for name in colmap_files]
+    views = [
+        scene_model.View(exports.colmap_image_name(n), cams.w2c[i], cams.k[i], s.image_hw)
+        for i, n in enumerate(s.names)
+    ]
+    written.names += scene_model.write_colmap(written.out_dir, views, xyz, rgb, text=settings.colmap_text)
+    written.write("transforms.json", scene_model.transforms_json(views))
     written.write("scene.glb", exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     written.write("preview.png", exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     return {
@@ -79,6 +84,7 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         "image_size_hw": list(s.image_hw),
         "points": int(len(xyz)),
         "points_from": settings.points,
+        "intrinsics": intrinsics,
         "intrinsics_given": list(settings.intrinsics) if settings.intrinsics else None,
         "point_export": {
             "kept_points": spool.count,
@@ -87,5 +93,6 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
             "voxel": settings.voxel,
         },
         "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
-        "colmap_cameras_left_out": skipped,
+        "colmap_cameras_left_out": sum(not v.usable for v in views),
+        "colmap_model": scene_model.SPARSE + (" (text)" if settings.colmap_text else " (binary)"),
     }

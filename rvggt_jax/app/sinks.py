@@ -26,7 +26,8 @@ class Cameras:
     Attributes:
       w2c: float32 [n, 3, 4] world-to-camera [R | t].
       c2w: float32 [n, 3, 4] camera-to-world.
-      k: float32 [n, 3, 3] the predicted pinhole intrinsics in model pixels.
+      k: [n, 3, 3] the pinhole intrinsics in model pixels: predicted (float32), or given
+        (float64, mapped exactly).
     """
 
     w2c: np.ndarray
@@ -38,11 +39,18 @@ class Cameras:
         return Cameras(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Cameras)))
 
 
-def chunk_cameras(pose_enc: np.ndarray, image_hw: tuple[int, int]) -> Cameras:
-    """The cameras of a chunk's poses pose_enc [n, 9], converted once for all n frames."""
+def chunk_cameras(pose_enc: np.ndarray, frames, given: tuple[float, float, float, float] | None = None) -> Cameras:
+    """The cameras of a chunk's frames and their poses pose_enc [n, 9], converted once for
+    all n frames: the predicted intrinsics, or the `given` (fx, fy, cx, cy) in input
+    pixels mapped through each frame's preprocessing (its input size to the model's)."""
+    hw = tuple(frames[0].image.shape[:2])
     pose = jnp.asarray(pose_enc)
     w2c = extrinsics(pose)
-    return Cameras(w2c=np.asarray(w2c), c2w=np.asarray(camera_to_world(w2c)), k=np.asarray(intrinsics(pose, image_hw)))
+    if given is None:
+        k = np.asarray(intrinsics(pose, hw))
+    else:
+        k = np.stack([intrinsics_after_preprocess(given, f.input_hw or hw, hw) for f in frames])  # float64, exact
+    return Cameras(w2c=np.asarray(w2c), c2w=np.asarray(camera_to_world(w2c)), k=k)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +61,7 @@ class FinishedFrame:
       number: its frame number in the stream (a resumed run's continue the saved state's).
       source: the source's `frames.Frame` (its image float32 [H, W, 3] in [0, 1], name, ...).
       depth: float32 [H, W]; depth_conf: float32 [H, W].
-      w2c, c2w: float32 [3, 4]; k: float32 [3, 3] predicted intrinsics (model pixels).
+      w2c, c2w: float32 [3, 4]; k: float32 [3, 3] its intrinsics (model pixels).
       points: float32 [M, 3] the frame's kept world points; colors: uint8 [M, 3].
     """
 
@@ -73,7 +81,6 @@ class PointChoice:
     """How a frame's exported points are made (`OutputSettings`' fields of the same names)."""
 
     points: str = "pointmap"
-    intrinsics: tuple[float, float, float, float] | None = None
     conf_percentile: float = 50.0
 
 
@@ -81,16 +88,14 @@ def frame_points(
     outputs: dict[str, np.ndarray], j: int, frame, cameras: Cameras, choice: PointChoice
 ) -> tuple[np.ndarray, np.ndarray]:
     """Frame j's kept world points float32 [M, 3] and colours uint8 [M, 3]: the point
-    head's map ("pointmap") or the depth unprojected ("depth") with the predicted camera
-    or the given intrinsics, the finite ones above the frame's confidence percentile."""
+    head's map ("pointmap") or the depth unprojected ("depth") with the frame's camera
+    (its intrinsics the given ones where given: `chunk_cameras`), the finite ones above
+    the frame's confidence percentile."""
     if choice.points == "pointmap":
         world, conf = outputs["world_points"][j], outputs["world_points_conf"][j]
     else:
-        hw = frame.image.shape[:2]
-        k = cameras.k[j]
-        if choice.intrinsics is not None:
-            k = intrinsics_after_preprocess(choice.intrinsics, frame.input_hw or hw, hw)
-        world, conf = unproject_depth(outputs["depth"][j, ..., 0], k, cameras.c2w[j]), outputs["depth_conf"][j]
+        world = unproject_depth(outputs["depth"][j, ..., 0], cameras.k[j], cameras.c2w[j])
+        conf = outputs["depth_conf"][j]
     ok = np.isfinite(conf) & np.isfinite(world).all(-1)
     if choice.conf_percentile > 0 and ok.any():
         ok &= conf >= np.percentile(conf[ok], choice.conf_percentile)

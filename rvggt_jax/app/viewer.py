@@ -248,7 +248,9 @@ class Scene:
                     "/trajectory", points=segments, colors=(240, 160, 40), thickness=2.0, thickness_units="screen"
                 )
             shown = f"{len(xyz):,} points shown (budget {self.max_points:,})"
-            self.status.content = f"frame {t} of {len(self.frames) - 1} | {shown}"
+            hidden = sum(1 for f in self.frames[: t + 1] if not np.isfinite(f.c2w).all())
+            undrawn = f" | {hidden} without a finite camera, not drawn" if hidden else ""
+            self.status.content = f"frames 0-{t} of {len(self.frames)}{undrawn} | {shown}"
 
     def _camera_scale(self) -> float:
         centres = np.array([f.c2w[:3, 3] for f in self.frames if np.isfinite(f.c2w).all()])
