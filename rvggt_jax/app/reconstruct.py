@@ -379,6 +379,8 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
         saved_state = _save_state(run, start, last, start.skip + len(streamed.names))
+        if hasattr(run.source, "dropped"):  # a live source stopped early: its counts are final once it is closed
+            run.source.close()
         _, peak_dev = device_memory()
         record.update(
             {
