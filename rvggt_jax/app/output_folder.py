@@ -248,3 +248,20 @@ def check_state_file(path: str | None):
         raise UserError(f"--save-state {path}: folder {target.parent} does not exist")
     if not os.access(target.parent, os.W_OK):
         raise UserError(f"--save-state {path}: folder {target.parent} is not writable")
+
+
+def remove_previous(out_dir: Path, previous: list[Path], needed: set[str], left: dict, written: list[str]) -> None:
+    """Once the new run's first files are written: the earlier run's files (listed by its
+    run.json, from `prepare`), then the folders they leave empty that the new run does
+    not write (`needed`: the folders it writes, relative to out_dir). `left["previous"]`
+    keeps the ones not yet removed (a failure midway records them); a file the new run
+    has already written under the same name is its own now and stays."""
+    mine = set(written)
+    for path in previous:
+        if (path.is_file() or path.is_symlink()) and path.relative_to(out_dir).as_posix() not in mine:
+            files.remove(path)
+        left["previous"] = left["previous"][1:]
+    for name in ("colmap/images", "colmap/sparse/0", "colmap/sparse", *RUN_FOLDERS):
+        folder = out_dir / name
+        if name not in needed and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+            files.remove(folder)

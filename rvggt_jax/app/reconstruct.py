@@ -29,12 +29,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import rvggt_jax
-from rvggt_jax.app import InternalError, UserError, exports, sinks
+from rvggt_jax.app import InternalError, UserError, exports, output_folder, sinks
 from rvggt_jax.app.scene_files import Streamed, write_scene
 from rvggt_jax.app.state_io import load_state, save_state
 from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS
 from rvggt_jax.driver import stream_chunks
-from rvggt_jax.files import make_dirs, remove, write_json
+from rvggt_jax.files import make_dirs, write_json
 from rvggt_jax.resources import device_memory, host_rss_mib, memory_limit_bytes, peak_host_rss_mib
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import CapacityError, choose_attention
@@ -356,7 +356,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
     run.log(f"attention: {choice.backend} ({choice.describe()})")
     # The folders this run makes are recorded before anything goes in them, so a later
     # --overwrite knows them as ours even if this run is killed.
-    owned = [name for name in ("depth", "colmap") if not (out_dir / name).exists()]
+    owned = [name for name in output_folder.RUN_FOLDERS if not (out_dir / name).exists()]
     written = sinks.Written(out_dir)  # every file this run writes (run.json's manifest)
     left = {"previous": [p.relative_to(out_dir).as_posix() for p in run.previous]}  # not yet removed
     spool = None
@@ -499,7 +499,9 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
             scores.append(out["selected_scores"])
             cameras.append(chunk_cams)
             if first_chunk:  # the new run works and its first files are written: the old one's go
-                _remove_previous(run.out_dir, list(run.previous), run.settings, left, written.names)
+                kept = {"colmap"} | ({"depth"} if run.settings.depth_maps else set())
+                kept |= {"colmap/images"} if run.settings.colmap_images else set()
+                output_folder.remove_previous(run.out_dir, list(run.previous), kept, left, written.names)
             last_frame, last_state = result.items[-1], result.state
             timings["steady_frames_per_s"] = steady_frames / steady_s if steady_s else None
             live = ""
@@ -609,26 +611,6 @@ def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop
     except OSError:
         pass  # a full disk may not take even this: the one-line error still says why
     return raised
-
-
-def _remove_previous(
-    out_dir: Path, previous: list[Path], settings: "OutputSettings", left: dict, written: list[str]
-) -> None:
-    """An earlier run's files (its own, listed by its run.json), and the folders they
-    leave empty that this run does not write; `left["previous"]` keeps the ones not yet
-    removed (a failure midway records them). A file this run has already written over
-    under the same name is its own now and stays."""
-    mine = set(written)
-    for path in previous:
-        if (path.is_file() or path.is_symlink()) and path.relative_to(out_dir).as_posix() not in mine:
-            remove(path)
-        left["previous"] = left["previous"][1:]
-    needed = {"colmap"} | ({"depth"} if settings.depth_maps else set())
-    needed |= {"colmap/images"} if settings.colmap_images else set()
-    for name in ("colmap/images", "depth", "colmap"):
-        folder = out_dir / name
-        if name not in needed and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
-            remove(folder)
 
 
 class _StopOnInterrupt:
