@@ -150,34 +150,6 @@ def _frames_after(frames, skip: int, meta: dict | None):
         yield frame
 
 
-def _sampling(source) -> dict:
-    """What decides which frames a source yields (a resume must see the same)."""
-    return {
-        "input": str(Path(source.spec).resolve()) if hasattr(source, "spec") else getattr(source, "name", None),
-        "every": getattr(source, "every", 1),
-        "fps": getattr(source, "fps", None),
-        "width": getattr(source, "width", None),
-    }
-
-
-def _frames_after(frames, skip: int, meta: dict | None):
-    """The source's frames from number `skip` on; the frame before must be the one the
-    saved state ended with, else the input or its sampling differs from the first run."""
-    for frame in frames:
-        if frame.index < skip:
-            if (
-                meta is not None
-                and frame.index == skip - 1
-                and (frame.source_index != meta["last_source_index"] or frame.name != meta["last_name"])
-            ):
-                raise UserError(
-                    f"the input does not line up with the saved state: its frame {skip - 1} is "
-                    f"{frame.name!r}, the state's was {meta['last_name']!r}"
-                )
-            continue
-        yield frame
-
-
 def reconstruct(
     source: Iterable,
     cfg: rvggt_jax.ModelConfig,
@@ -379,8 +351,9 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
         saved_state = _save_state(run, start, last, start.skip + len(streamed.names))
-        if hasattr(run.source, "dropped"):  # a live source stopped early: its counts are final once it is closed
-            run.source.close()
+        close = getattr(run.source, "close", None)  # a source holding a camera or a connection (live)
+        if close is not None:  # closed before its counts are read: a run stopped early leaves a frame pending
+            close()
         _, peak_dev = device_memory()
         record.update(
             {

@@ -127,14 +127,20 @@ class PointSink:
         self.spool.add(frame.points, frame.colors)
 
 
-class DepthSink:
-    """depth/NNNNNN.png (16-bit, `exports.DEPTH_PNG_SCALE`) and NNNNNN_conf.npy per frame."""
+class _FolderSink:
+    """A sink writing files into its FOLDER of --out (made when the sink is)."""
 
-    FOLDER = "depth"
+    FOLDER = ""
 
     def __init__(self, written: Written):
         self.written = written
         make_dirs(written.out_dir / self.FOLDER)
+
+
+class DepthSink(_FolderSink):
+    """depth/NNNNNN.png (16-bit, `exports.DEPTH_PNG_SCALE`) and NNNNNN_conf.npy per frame."""
+
+    FOLDER = "depth"
 
     def add(self, frame: FinishedFrame) -> None:
         stem = f"{self.FOLDER}/{frame.source.index:06d}"
@@ -142,14 +148,10 @@ class DepthSink:
         self.written.write(f"{stem}_conf.npy", npy_bytes(frame.depth_conf))
 
 
-class ColmapImageSink:
+class ColmapImageSink(_FolderSink):
     """colmap/images/: each model input frame, which the COLMAP cameras describe."""
 
     FOLDER = "colmap/images"
-
-    def __init__(self, written: Written):
-        self.written = written
-        make_dirs(written.out_dir / self.FOLDER)
 
     def add(self, frame: FinishedFrame) -> None:
         name = exports.colmap_image_name(frame.source.name)
@@ -157,8 +159,8 @@ class ColmapImageSink:
 
 
 class ViewerSink:
-    """The live viewer (`viewer.Scene`): each frame's depth unprojected with its predicted
-    camera, coloured by the frame (the reading `rvggt view` makes of the files)."""
+    """The live viewer (`viewer.Scene`): each frame's depth unprojected with its camera
+    (the given intrinsics where given), coloured by the frame (the reading `rvggt view` makes of the files)."""
 
     def __init__(self, scene):
         from rvggt_jax.app.viewer import frame_from_record
