@@ -16,6 +16,24 @@ from rvggt_jax.retrieval import POLICIES, THRESHOLDS, RetrievalConfig
 from rvggt_jax.spatial import SpatialConfig
 
 
+class InputPath(str):
+    """The parsed value of a flag that names a file the command reads (`type=InputPath`).
+
+    The mark travels with the value, so `input_paths` finds every input of any command,
+    including flags added later, and no output may ever be written over one of them.
+    """
+
+
+def input_paths(args: argparse.Namespace) -> list[str]:
+    """Every file or folder the parsed command line names as an input."""
+    found = []
+    for value in vars(args).values():
+        for v in value if isinstance(value, list | tuple) else (value,):
+            if isinstance(v, InputPath):
+                found.append(str(v))
+    return found
+
+
 def parse_size(text: str) -> tuple[int | None, int]:
     """'HxW' -> (H, W); a single number 'W' -> (None, W): the width, the height following
     the input's aspect ratio as the official preprocessing does."""

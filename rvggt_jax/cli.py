@@ -10,6 +10,7 @@ from rvggt_jax.app.commands import cmd_batch, cmd_build_kernels, cmd_demo, cmd_r
 
 
 def _add_output_options(p):
+    from rvggt_jax.arguments import InputPath
     from rvggt_jax.config import DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, LIVE_CHUNK
 
     g = p.add_argument_group("outputs")
@@ -51,6 +52,14 @@ def _add_output_options(p):
         "COLMAP, transforms.json, GLB, viewer, Rerun) and the depth is unprojected with them (implies --points depth)",
     )
     g.add_argument(
+        "--intrinsics-file",
+        type=InputPath,
+        default=None,
+        help="known intrinsics per frame, in input pixels, as --intrinsics: a COLMAP cameras.txt/.bin (several cameras "
+        "map to frames by name through the images.txt/.bin beside it) or JSON ({fx,fy,cx,cy}; {frames: [{file_path, "
+        "fx...}]}, nerfstudio's transforms.json as is; or a list, one per input frame)",
+    )
+    g.add_argument(
         "--no-colmap-images",
         action="store_true",
         help="do not write the input frames into colmap/images/ (the COLMAP model then names images it lacks)",
@@ -64,7 +73,7 @@ def _add_output_options(p):
     g.add_argument(
         "--strict", action="store_true", help="a video that stops decoding before its frame count is an error"
     )
-    g.add_argument("--resume", default=None, help="continue from a state saved with --save-state")
+    g.add_argument("--resume", type=InputPath, default=None, help="continue from a state saved with --save-state")
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -77,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.showwarning = _one_line_warning
     from rvggt_jax import processes
-    from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias
+    from rvggt_jax.arguments import InputPath, add_size_argument, add_stream_arguments, deprecated_alias
     from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, DEFAULT_WIDTH
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
@@ -86,11 +95,16 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")
     r.add_argument(
         "input",
+        type=InputPath,
         help="video file (anything OpenCV opens), image folder, glob pattern, or a live source: a camera index (0), "
         "a device (/dev/video0) or a stream URL (rtsp://, http:// MJPEG, ...)",
     )
-    r.add_argument("--weights", required=True, help="converted .safetensors, or the official .pth/.safetensors")
-    r.add_argument("--config", default=None, help="model config JSON (only for non-standard checkpoints)")
+    r.add_argument(
+        "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
+    )
+    r.add_argument(
+        "--config", type=InputPath, default=None, help="model config JSON (only for non-standard checkpoints)"
+    )
     r.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     r.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
     r.add_argument(
@@ -124,9 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         "batch",
         help="reconstruct many inputs, one output folder each, over one or many processes (jax.distributed)",
     )
-    b.add_argument("inputs", nargs="+", help="inputs, globs, or a .txt file listing one input per line")
-    b.add_argument("--weights", required=True, help="converted .safetensors, or the official .pth/.safetensors")
-    b.add_argument("--config", default=None, help="model config JSON (only for non-standard checkpoints)")
+    b.add_argument("inputs", nargs="+", type=InputPath, help="inputs, globs, or a .txt file listing one input per line")
+    b.add_argument(
+        "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
+    )
+    b.add_argument(
+        "--config", type=InputPath, default=None, help="model config JSON (only for non-standard checkpoints)"
+    )
     b.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     b.add_argument("--fps", type=float, default=None, help="sample videos at about this rate")
     b.add_argument("--max-frames", type=int, default=None, help="at most this many frames of each input")

@@ -51,3 +51,115 @@ def write_images(folder: Path, n: int, size: tuple[int, int] = (70, 56), seed: i
     for i in range(n):
         cv2.imwrite(str(folder / f"img_{i:03d}.png"), base[:, 4 * i : 4 * i + size[0]])
     return folder
+
+
+class _NormalPool:
+    """Standard-normal values for many large tensors at memory speed: one draw of a prime
+    length, read cyclically from a moving offset (rows of no tensor repeat each other)."""
+
+    def __init__(self, seed: int, size: int = 1_000_003):
+        self.values, self.offset = np.random.default_rng(seed).standard_normal(size, dtype=np.float32), 0
+
+    def __call__(self, shape: tuple[int, ...]) -> np.ndarray:
+        n = int(np.prod(shape))
+        out = np.resize(np.roll(self.values, -self.offset), n).reshape(shape)
+        self.offset = (self.offset + 7919 + n) % len(self.values)
+        return out
+
+
+def official_random_tensor(name: str, shape: tuple[int, ...], normal) -> np.ndarray:
+    """float32 random values for one tensor of an official StreamVGGT state dict, by its
+    key (`normal(shape)` draws standard normals): norms' weights 1, layer scales 0.5,
+    fan-in scaled weights, small biases, unit-scale tokens (the scales of `init_params`,
+    so every path moves the outputs)."""
+    leaf = name.rsplit(".", 1)[-1]
+    if leaf == "weight" and len(shape) == 1:
+        return np.ones(shape, np.float32)
+    if leaf == "gamma":
+        return np.full(shape, 0.5, np.float32)
+    values = normal(shape)
+    if leaf in ("bias", "in_proj_bias"):
+        return values * np.float32(0.02)
+    if leaf in ("weight", "in_proj_weight"):
+        return values / np.float32(np.sqrt(np.prod(shape[1:])))
+    return values * np.float32(0.5)
+
+
+def write_official_checkpoint(path: Path, shapes: dict[str, tuple[int, ...]], seed: int = 0, dtype=np.float16) -> Path:
+    """A randomly initialised checkpoint in the official key layout (`shapes`: official key
+    -> shape, e.g. the fixtures' full-size manifest) as a `.safetensors` file, written one
+    tensor at a time. float16 halves the full 1.2B model's file (2.5 GB)."""
+    from rvggt_jax.safetensors_io import write_streaming
+
+    normal = _NormalPool(seed)
+    entries = [
+        (name, tuple(shape), np.dtype(dtype), lambda n=name, s=tuple(shape): official_random_tensor(n, s, normal))
+        for name, shape in shapes.items()
+    ]
+    write_streaming(path, entries)
+    return path
+
+
+class MJPEGServer:
+    """A loopback MJPEG camera (multipart/x-mixed-replace over HTTP on 127.0.0.1) for the
+    live tests and benchmarks: `frames` (JPEG bytes) in a loop at `fps`, every connection
+    counted (`connections`) and each frame's send time kept (`sent`: perf_counter seconds).
+
+    Use as a context manager; `url` is the stream's address."""
+
+    def __init__(self, frames: list[bytes], fps: float = 30.0):
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        self.frames, self.fps, self.connections, self.sent = frames, fps, 0, []
+        self._stop = threading.Event()
+        camera = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self):  # noqa: N802 - the http.server API
+                camera.connections += 1
+                self.send_response(200)
+                self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+                self.end_headers()
+                camera._send(self.wfile)
+
+            def log_message(self, *args):
+                pass
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self.url = f"http://127.0.0.1:{self._server.server_address[1]}/stream.mjpg"
+
+    def _send(self, out) -> None:
+        import time
+
+        start, i = time.perf_counter(), 0
+        try:
+            while not self._stop.is_set():
+                jpg = self.frames[i % len(self.frames)]
+                out.write(b"--frame\r\nContent-Type: image/jpeg\r\n")
+                out.write(f"Content-Length: {len(jpg)}\r\n\r\n".encode() + jpg + b"\r\n")
+                out.flush()
+                self.sent.append(time.perf_counter())
+                i += 1
+                time.sleep(max(0.0, start + i / self.fps - time.perf_counter()))  # on the camera's clock, no drift
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+    def __enter__(self) -> "MJPEGServer":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._server.shutdown()
+        self._server.server_close()
+
+
+def texture_jpegs(n: int = 30, size: tuple[int, int] = (140, 80), seed: int = 0) -> list[bytes]:
+    """n JPEG frames (W, H = size) panning over one random texture, 8 px a frame."""
+    import cv2
+
+    w, h = size
+    texture = (np.random.default_rng(seed).random((h, w + 8 * n, 3)) * 255).astype(np.uint8)
+    return [cv2.imencode(".jpg", texture[:, 8 * i : 8 * i + w])[1].tobytes() for i in range(n)]

@@ -175,7 +175,40 @@ CASES = {
         a.extra("--no-bound", "--capacity", "4", "--top-k", "2"),
         "do not fit",
     ),
+    # known intrinsics
+    "intrinsics not four numbers": lambda d, a, r: (a.extra("--intrinsics", "80,80,35"), "--intrinsics must be"),
+    "intrinsics and a file": lambda d, a, r: (
+        a.extra("--intrinsics", "80,80,35,28", "--intrinsics-file", _write(d / "k.json", _ONE_CAMERA)),
+        "not both",
+    ),
+    "intrinsics file missing": lambda d, a, r: (a.extra("--intrinsics-file", d / "k.json"), "does not exist"),
+    "intrinsics file not JSON": lambda d, a, r: (a.extra("--intrinsics-file", _write(d / "k.json", "{")), "not JSON"),
+    "intrinsics file of another kind": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.yaml", "fx: 1")),
+        "expected a COLMAP",
+    ),
+    "intrinsics file fx zero": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.json", '{"fx": 0, "fy": 1, "cx": 0, "cy": 0}')),
+        "fx and fy > 0",
+    ),
+    "intrinsics file missing a frame": lambda d, a, r: (
+        a.extra(
+            "--intrinsics-file",
+            _write(d / "k.json", '{"frames": [{"file_path": "img_000.png", "fx": 1, "fy": 1, "cx": 0, "cy": 0}]}'),
+        ),
+        "no camera for frame img_001.png",
+    ),  # fmt: skip
+    "intrinsics file of another aspect ratio": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "cameras.txt", "1 PINHOLE 100 100 50 50 50 50\n")),
+        "another aspect ratio",
+    ),
+    "intrinsics file cameras.bin truncated": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "cameras.bin", b"\x01" + b"\0" * 12)),
+        "unreadable",
+    ),
 }
+
+_ONE_CAMERA = '{"fx": 80, "fy": 80, "cx": 35, "cy": 28}'
 
 
 def _touch(path: Path) -> Path:

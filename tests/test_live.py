@@ -3,58 +3,23 @@ MJPEG server the test starts and stops on 127.0.0.1. The newest frame is taken, 
 dropped and counted; the run ends at --max-frames and exports as for a file."""
 
 import json
-import threading
-import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-import cv2
 import numpy as np
 import pytest
 
 from rvggt_jax.cli import main
-
-
-class _MJPEG(BaseHTTPRequestHandler):
-    frames: list[bytes] = []
-    stop = threading.Event()
-
-    def do_GET(self):  # noqa: N802 - the http.server API
-        self.send_response(200)
-        self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
-        self.end_headers()
-        i = 0
-        try:
-            while not self.stop.is_set():
-                jpg = self.frames[i % len(self.frames)]
-                self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\n")
-                self.wfile.write(f"Content-Length: {len(jpg)}\r\n\r\n".encode() + jpg + b"\r\n")
-                i += 1
-                time.sleep(1 / 30)  # a 30 frames/s camera
-        except (BrokenPipeError, ConnectionResetError):
-            pass
-
-    def log_message(self, *args):
-        pass
+from rvggt_jax.testing import MJPEGServer, texture_jpegs
 
 
 @pytest.fixture
 def mjpeg_server():
-    rng = np.random.default_rng(0)
-    texture = (rng.random((80, 400, 3)) * 255).astype(np.uint8)
-    _MJPEG.frames = [cv2.imencode(".jpg", texture[:, 8 * i : 8 * i + 140])[1].tobytes() for i in range(30)]
-    _MJPEG.stop.clear()
-    server = ThreadingHTTPServer(("127.0.0.1", 0), _MJPEG)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield f"http://127.0.0.1:{server.server_address[1]}/stream.mjpg"
-    _MJPEG.stop.set()
-    server.shutdown()
-    server.server_close()
+    with MJPEGServer(texture_jpegs(30, (140, 80)), fps=30) as camera:  # a 30 frames/s camera
+        yield camera
 
 
 def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights, tmp_path, capsys):
     out = tmp_path / "live"
-    code = main(["reconstruct", mjpeg_server, *weights, "--out", str(out), "--max-frames", "6"])
+    code = main(["reconstruct", mjpeg_server.url, *weights, "--out", str(out), "--max-frames", "6"])
     err = capsys.readouterr().err
     assert code == 0, err
     record = json.loads((out / "run.json").read_text())
@@ -65,6 +30,7 @@ def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights,
     assert live["median_latency_s"] is not None and live["median_latency_s"] > 0
     assert "latency" in err and "dropped" in err  # the progress line reports both
     assert live["dropped"] > 0  # a 30 frames/s camera outruns the first chunk's compile: frames were dropped
+    assert mjpeg_server.connections == 1  # the stream is opened once
 
 
 def test_unreachable_live_source_is_one_line(tmp_path, weights, capsys):

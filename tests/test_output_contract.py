@@ -88,19 +88,22 @@ def test_convert_never_writes_over_its_checkpoint(spelling, world, capsys):
     assert snapshot(world) == before
 
 
-@pytest.mark.parametrize("target", ["weights", "config", "weights-hardlink", "input-image"])
+@pytest.mark.parametrize("target", ["weights", "config", "weights-hardlink", "input-image", "intrinsics-file"])
 def test_no_output_is_ever_written_over_an_input(target, world, capsys):
     i = world / "inputs"
     os.link(i / "tiny_checkpoint.safetensors", world / "hard.safetensors")
+    (i / "k.json").write_text('{"fx": 80, "fy": 80, "cx": 35, "cy": 28}')
     path = {
         "weights": i / "tiny_checkpoint.safetensors",
         "config": i / "sub" / ".." / "tiny_config.json",
         "weights-hardlink": world / "hard.safetensors",
         "input-image": i / "imgs" / "img_000.png",
+        "intrinsics-file": i / "k.json",
     }[target]
     (i / "sub").mkdir()
     before = snapshot(world)
-    code, err = rvggt(world, capsys, "--out", str(world / "out"), "--save-state", str(path), "--overwrite")
+    known = ["--intrinsics-file", str(i / "k.json")]
+    code, err = rvggt(world, capsys, "--out", str(world / "out"), *known, "--save-state", str(path), "--overwrite")
     refused(code, err, "is an input")
     after = snapshot(world)
     assert {k: v for k, v in after.items() if not k.startswith("out")} == before

@@ -85,3 +85,114 @@ def test_predicted_intrinsics_are_said_so(images, weights, tmp_path):
     assert main(["reconstruct", str(images), *weights, "--max-frames", "2", "--out", str(out)]) == 0
     assert _cameras(out)["intrinsics"] == "predicted"
     assert json.loads((out / "run.json").read_text())["intrinsics"] == "predicted"
+
+
+def _colmap_text_model(folder, cameras, images):
+    """A COLMAP text model by hand (cameras: id -> (model, w, h, params); images: name -> camera id)."""
+    folder.mkdir(parents=True)
+    (folder / "cameras.txt").write_text(
+        "# Camera list\n"
+        + "".join(f"{i} {m} {w} {h} {' '.join(map(repr, p))}\n" for i, (m, w, h, p) in cameras.items())
+    )
+    lines = [f"{n} 1 0 0 0 0 0 0 {cam} {name}\n\n" for n, (name, cam) in enumerate(images.items(), 1)]
+    (folder / "images.txt").write_text("# Image list\n" + "".join(lines))
+    (folder / "points3D.txt").write_text("")
+    return folder
+
+
+def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(images, weights, tmp_path):
+    """Two cameras in a binary COLMAP model (written by pycolmap from a text one), mapped to
+    the frames by image name through images.bin; the second camera calibrated at twice the
+    frames' resolution (scaled to it). The exported model, read back by pycolmap, carries
+    each frame's camera mapped through the preprocessing."""
+    from rvggt_jax.pose import intrinsics_after_preprocess
+
+    names = sorted(p.name for p in images.iterdir())[:4]
+    text = _colmap_text_model(
+        tmp_path / "calib_txt",
+        {1: ("PINHOLE", 70, 56, [81.0, 79.0, 35.25, 27.75]), 2: ("SIMPLE_PINHOLE", 140, 112, [150.0, 69.5, 55.5])},
+        {name: 1 + i % 2 for i, name in enumerate(names)},
+    )
+    (tmp_path / "calib").mkdir()
+    pycolmap.Reconstruction(str(text)).write_binary(str(tmp_path / "calib"))
+    out = tmp_path / "out"
+    args = ["reconstruct", str(images), *weights, "--max-frames", "4", "--out", str(out)]
+    assert main([*args, "--intrinsics-file", str(tmp_path / "calib" / "cameras.bin")]) == 0
+
+    given = {1: (81.0, 79.0, 35.25, 27.75), 2: (150.0 / 2, 150.0 / 2, (69.5 + 0.5) / 2 - 0.5, (55.5 + 0.5) / 2 - 0.5)}
+    rec = pycolmap.Reconstruction(str(out / "colmap/sparse/0"))
+    by_name = {img.name: img for img in rec.images.values()}
+    frames = _cameras(out)["frames"]
+    assert _cameras(out)["intrinsics"] == "given" and [f["name"] for f in frames] == names
+    for i, f in enumerate(frames):
+        k = intrinsics_after_preprocess(given[1 + i % 2], (56, 70), (56, 70))
+        np.testing.assert_allclose(f["intrinsics"], k, rtol=1e-12)
+        if np.isfinite(f["w2c"]).all():
+            camera = rec.cameras[by_name[colmap_image_name(f["name"])].camera_id]
+            np.testing.assert_allclose(camera.params, [k[0, 0], k[1, 1], k[0, 2], k[1, 2]], rtol=1e-12)
+    record = json.loads((out / "run.json").read_text())
+    assert record["intrinsics_given"] == {
+        "file": str(tmp_path / "calib" / "cameras.bin"),
+        "frames": "by name",
+        "cameras": 2,
+    }
+
+
+def _frame(name, index, hw=(56, 70)):
+    from rvggt_jax.app.frames import Frame
+
+    return Frame(index, index, name, np.zeros((*hw, 3), np.float32), hw)
+
+
+def test_intrinsics_files_of_each_kind_resolve_per_frame(tmp_path, capsys):
+    """JSON one camera / by file name (nerfstudio's transforms.json as is) / in order; COLMAP
+    text with one camera; a distortion model warns, a fisheye is refused, a frame the file
+    misses and another aspect ratio are one-line errors."""
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.known_cameras import read_file
+
+    one = tmp_path / "one.json"
+    one.write_text(json.dumps({"fx": 60, "fy": 61, "cx": 35, "cy": 28}))
+    assert read_file(one).for_frame(_frame("a.png", 3)) == (60.0, 61.0, 35.0, 28.0)
+
+    nerfstudio = tmp_path / "transforms.json"
+    nerfstudio.write_text(
+        json.dumps(
+            {
+                "fl_x": 140.0,
+                "fl_y": 140.0,
+                "cx": 69.5,
+                "cy": 55.5,
+                "w": 140,
+                "h": 112,
+                "frames": [{"file_path": "images/a.png"}, {"file_path": "images/b.png", "fl_x": 100.0, "fl_y": 90.0}],
+            }
+        )  # fmt: skip
+    )
+    known = read_file(nerfstudio)
+    assert known.for_frame(_frame("a.png", 0)) == (70.0, 70.0, 34.5, 27.5)  # scaled from 140x112 to 70x56
+    assert known.for_frame(_frame("b.png", 1)) == (50.0, 45.0, 34.5, 27.5)
+    with pytest.raises(UserError, match="no camera for frame c.png"):
+        known.for_frame(_frame("c.png", 2))
+    with pytest.raises(UserError, match="another aspect ratio"):
+        known.for_frame(_frame("a.png", 0, hw=(70, 70)))
+
+    ordered = tmp_path / "ordered.json"
+    ordered.write_text(json.dumps([{"fx": 1, "fy": 1, "cx": 0, "cy": 0}, {"fx": 2, "fy": 2, "cx": 0, "cy": 0}]))
+    assert read_file(ordered).for_frame(_frame("x", 1)) == (2.0, 2.0, 0.0, 0.0)
+    with pytest.raises(UserError, match="no camera"):
+        read_file(ordered).for_frame(_frame("x", 2))
+
+    radial = _colmap_text_model(tmp_path / "radial", {1: ("SIMPLE_RADIAL", 70, 56, [50.0, 35.0, 28.0, 0.1])}, {})
+    assert read_file(radial / "cameras.txt").for_frame(_frame("q.png", 0)) == (50.0, 50.0, 35.0, 28.0)
+    warned = capsys.readouterr().err
+    assert warned.startswith("warning:") and "distortion is ignored" in warned and warned.count("\n") == 1
+    fisheye = _colmap_text_model(tmp_path / "fish", {1: ("OPENCV_FISHEYE", 70, 56, [50, 50, 35, 28, 0, 0, 0, 0])}, {})
+    with pytest.raises(UserError, match="not a pinhole"):
+        read_file(fisheye / "cameras.txt")
+    two = _colmap_text_model(
+        tmp_path / "two", {1: ("PINHOLE", 70, 56, [1, 1, 0, 0]), 2: ("PINHOLE", 70, 56, [2, 2, 0, 0])}, {}
+    )
+    (two / "images.txt").unlink()
+    with pytest.raises(UserError, match="no images.txt beside it"):
+        read_file(two / "cameras.txt")

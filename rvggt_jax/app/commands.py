@@ -22,14 +22,9 @@ def _options(args):
         raise UserError(f"--conf is a percentile in [0, 100), got {args.conf}")
     if args.max_points < 0:
         raise UserError(f"--max-points must be >= 0, got {args.max_points}")
-    if getattr(args, "intrinsics", None):
-        try:
-            values = tuple(float(v) for v in args.intrinsics.split(","))
-        except ValueError:
-            values = ()
-        if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[0] <= 0 or values[1] <= 0:
-            raise UserError(f"--intrinsics must be fx,fy,cx,cy (finite, fx and fy > 0), got {args.intrinsics!r}")
-        args.intrinsics_values, args.points = values, "depth"
+    args.intrinsics_values = _known_intrinsics(args)
+    if args.intrinsics_values is not None:
+        args.points = "depth"
     if not (math.isfinite(args.voxel) and args.voxel >= 0):
         raise UserError(f"--voxel must be a size >= 0 (0 = off), got {args.voxel}")
     # Without --capacity a new stream's is the most that fits the machine (app.reconstruct
@@ -38,6 +33,23 @@ def _options(args):
         return stream_options(args, capacity_known=args.capacity is not None)
     except ValueError as e:
         raise UserError(str(e)) from None
+
+
+def _known_intrinsics(args):
+    """The cameras the user gave (--intrinsics or --intrinsics-file), or None."""
+    from rvggt_jax.app import UserError, known_cameras
+
+    flag, file = getattr(args, "intrinsics", None), getattr(args, "intrinsics_file", None)
+    if flag and file:
+        raise UserError("give --intrinsics or --intrinsics-file, not both")
+    if flag:
+        return known_cameras.from_flag(flag)
+    return known_cameras.read_file(file) if file else None
+
+
+def _settings_record(args) -> dict:
+    """The command line as run.json records it (the flags as given, JSON values only)."""
+    return {k: v for k, v in vars(args).items() if k not in ("run", "intrinsics_values")}
 
 
 def _settings(args):
@@ -85,7 +97,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from rvggt_jax.app import UserError
     from rvggt_jax.app.frames import FrameSource, LiveSource, is_live
     from rvggt_jax.app.reconstruct import reconstruct
-    from rvggt_jax.arguments import parse_size
+    from rvggt_jax.arguments import input_paths, parse_size
 
     options = _options(args)
     height, width = parse_size(args.size)
@@ -114,7 +126,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
-    inputs = [args.input, *(getattr(source, "files", None) or []), args.weights, args.config, args.resume]
+    inputs = [*input_paths(args), *(getattr(source, "files", None) or [])]
     output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", args.rerun))
     with output_folder.owning(out, inputs, targets=[args.save_state, args.rerun]):
         previous = output_folder.prepare(out, args.overwrite, args.input)
@@ -130,7 +142,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 _settings(args),
                 save_state_to=Path(args.save_state) if args.save_state else None,
                 resume_from=Path(args.resume) if args.resume else None,
-                settings_record={k: v for k, v in vars(args).items() if k != "run"},
+                settings_record=_settings_record(args),
                 view=scene,
                 rerun_to=Path(args.rerun) if args.rerun else None,
                 previous=previous,
@@ -247,7 +259,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from rvggt_jax.app.batch import list_inputs, merge, run_share
     from rvggt_jax.app.frames import FrameSource
     from rvggt_jax.app.reconstruct import reconstruct
-    from rvggt_jax.arguments import parse_size
+    from rvggt_jax.arguments import input_paths, parse_size
 
     if args.save_state or args.resume:
         raise UserError("rvggt batch does not take --save-state/--resume (a re-run skips the finished inputs)")
@@ -269,10 +281,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
         source = FrameSource(
             spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
         )
-        record = {k: v for k, v in vars(args).items() if k != "run"}
+        record = _settings_record(args)
         if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
             raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
-        with output_folder.owning(out_dir, [spec, *(getattr(source, "files", None) or []), args.weights, args.config]):
+        with output_folder.owning(out_dir, [spec, *(getattr(source, "files", None) or []), *input_paths(args)]):
             previous = output_folder.prepare(out_dir, True, spec)  # our own files of an unfinished earlier try go
             return reconstruct(
                 source,
@@ -289,9 +301,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     from rvggt_jax.files import guarded_by
 
-    root_folder = output_folder.OutputFolder(
-        out_root, inputs=[*inputs, args.weights, args.config]
-    )  # batch.json, the statuses
+    root_folder = output_folder.OutputFolder(out_root, inputs=[*inputs, *input_paths(args)])  # batch.json, the statuses
     with guarded_by(root_folder.check):
         statuses = run_share(inputs, out_root, process, count, one)
     processes.barrier("rvggt-batch-shares-finished")

@@ -30,6 +30,7 @@ import numpy as np
 
 import rvggt_jax
 from rvggt_jax.app import InternalError, UserError, exports, output_folder, sinks
+from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.app.scene_files import Streamed, write_scene
 from rvggt_jax.app.state_io import load_state, save_state
 from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS
@@ -57,8 +58,9 @@ class OutputSettings:
     points: where the exported world points come from: "pointmap" (the point head) or
       "depth" (the depth head unprojected with the camera; VGGT reports this branch as
       the more accurate one).
-    intrinsics: (fx, fy, cx, cy) in input pixels, the camera's known intrinsics: mapped
-      through the preprocessing once, they replace the predicted ones in every export
+    intrinsics: the cameras' known intrinsics (`known_cameras.KnownIntrinsics`: from
+      --intrinsics or --intrinsics-file, in input pixels): mapped through the
+      preprocessing once per frame, they replace the predicted ones in every export
       (the unprojected points, cameras.json, COLMAP, transforms.json, GLB, viewer, Rerun).
     colmap_text: write the COLMAP model as .txt files instead of COLMAP's binary ones.
     """
@@ -70,7 +72,7 @@ class OutputSettings:
     max_points: int = DEFAULT_MAX_POINTS
     colmap_images: bool = True
     points: str = "pointmap"
-    intrinsics: tuple[float, float, float, float] | None = None
+    intrinsics: KnownIntrinsics | None = None
     colmap_text: bool = False
 
     @property
@@ -260,6 +262,7 @@ def _start(run: Run) -> _Start:
     if first is None:
         raise UserError("no frames to process" + (f" after the {skip} already in the state" if skip else ""))
     image_hw = tuple(first.image.shape[:2])
+    _check_known_cameras(run, first)
     if state is not None:
         capacity, how = state.capacity, "the resumed state's"
     else:
@@ -269,6 +272,20 @@ def _start(run: Run) -> _Start:
             f"{_size(_state_bytes(run, image_hw, capacity))} ({how}; set with --capacity)"
         )
     return _Start(state, skip, itertools.chain([first], frames), image_hw, capacity, how, expect)
+
+
+def _check_known_cameras(run: Run, first) -> None:
+    """Given intrinsics cover every frame of a file list and fit the first frame's size:
+    checked before any compute (a frame they miss would otherwise fail the run midway)."""
+    known = run.settings.intrinsics
+    if known is None:
+        return
+    known.for_frame(first)
+    files = getattr(run.source, "files", None)
+    if files is not None:
+        every, most = getattr(run.source, "every", 1), getattr(run.source, "max_frames", None)
+        for index in list(range(0, len(files), every))[:most]:
+            known.camera(files[index].name, index)
 
 
 def _state_bytes(run: Run, image_hw: tuple[int, int], capacity: int) -> int:
@@ -361,8 +378,10 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                 "interrupted_after_frame": streamed.numbers[-1] if last.interrupted else None,
                 "signal": stop.signal_name if stop.signum else None,
                 "settings": run.settings_record,
+                "model": {**run.cfg.to_dict(), "parameters": sum(int(x.size) for x in jax.tree.leaves(run.params))},
                 "stream": {
                     "capacity": last.state.capacity,
+                    "state_bytes": last.state.nbytes,
                     "capacity_from": start.capacity_from,
                     "dtype": options.dtype,
                     "policy": options.retrieval.policy,
@@ -384,7 +403,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                 "state_saved_to": str(run.save_state_to) if saved_state else None,
                 "frames_expected": getattr(run.source, "expected_frames", None),
                 "frames_decoded": getattr(run.source, "frames_decoded", None),
-                "live": _live_record(run.source, last.latencies),
+                "live": _live_record(run.source, last),
             }
         )
         record["rerun_recording"] = str(run.rerun_to) if run.rerun_to is not None else None
@@ -408,13 +427,16 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
 @dataclasses.dataclass
 class _Last:
     """How the stream ended: the last frame and the state after it, whether a signal
-    stopped it, the timings and the live latencies (s, per chunk)."""
+    stopped it, the timings and the live latencies (s, per frame: after the first chunk,
+    and the first chunk's, which include the compile)."""
 
     frame: object
     state: StreamState
     interrupted: bool
     timings: dict
     latencies: list[float]
+    first_latencies: list[float]
+    counts_after_first: tuple[int, int] | None
 
 
 def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> tuple[Streamed, _Last]:
@@ -423,7 +445,9 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
     numbers, names, pose_enc, selected, scores, cameras = [], [], [], [], [], []
     timings = {"first_chunk_s_incl_compile": None, "steady_frames_per_s": None}
     steady_s, steady_frames = 0.0, 0
-    latencies: list[float] = []
+    latencies: list[float] = []  # live, per frame after the first chunk (whose include the compile)
+    first_latencies: list[float] = []
+    counts_after_first = None  # live: (received, dropped) when the first chunk was done
     last_frame, last_state = None, start.state
     bar = Progress()
     total = getattr(run.source, "expected_frames", None)
@@ -465,6 +489,8 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 progress["frames"] += 1  # streamed, whether or not its files can be written
                 for sink in frame_sinks:
                     sink.add(finished)
+                if frame.arrived is not None:  # live: from its arrival to its outputs in every sink
+                    (first_latencies if first_chunk else latencies).append(time.perf_counter() - frame.arrived)
                 numbers.append(finished.number)
                 names.append(frame.name)
             pose_enc.append(out["pose_enc"])
@@ -478,9 +504,11 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
             last_frame, last_state = result.items[-1], result.state
             timings["steady_frames_per_s"] = steady_frames / steady_s if steady_s else None
             live = ""
-            if result.items[-1].arrived is not None:  # live: arrival to outputs on the host
-                latencies.append(time.perf_counter() - result.items[-1].arrived)
-                live = f" | latency {1e3 * latencies[-1]:.0f} ms | dropped {run.source.dropped}/{run.source.received}"
+            if result.items[-1].arrived is not None:
+                if first_chunk:
+                    counts_after_first = (run.source.received, run.source.dropped)
+                newest = (latencies or first_latencies)[-1]
+                live = f" | latency {1e3 * newest:.0f} ms | dropped {run.source.dropped}/{run.source.received}"
             bar.update(len(names) + start.skip, timings["steady_frames_per_s"], total, live)
     except KeyboardInterrupt:
         aborted = True
@@ -504,7 +532,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         selected=np.concatenate(selected),
         scores=np.concatenate(scores),
     )
-    return streamed, _Last(last_frame, last_state, interrupted, timings, latencies)
+    return streamed, _Last(last_frame, last_state, interrupted, timings, latencies, first_latencies, counts_after_first)
 
 
 def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
@@ -534,15 +562,30 @@ def _inside(path: Path, folder: Path) -> bool:
     return root in real.parents
 
 
-def _live_record(source, latencies: list[float]) -> dict | None:
+def _live_record(source, last: "_Last") -> dict | None:
+    """A live source's counts and its latencies, arrival to outputs: median and p95 of the
+    steady frames (after the first chunk; the first chunk's, compile included, apart)."""
     if not hasattr(source, "dropped"):
         return None
+    steady = last.latencies or last.first_latencies  # a run of one chunk has only those
     return {
         "received": source.received,
         "dropped": source.dropped,
         "drop_rate": source.dropped / source.received if source.received else None,
-        "median_latency_s": float(np.median(latencies)) if latencies else None,
+        "steady_drop_rate": _steady_drop_rate(source, last.counts_after_first),
+        "median_latency_s": float(np.median(steady)) if steady else None,
+        "p95_latency_s": float(np.percentile(steady, 95)) if steady else None,
+        "latency_frames": len(steady),
+        "first_chunk_latency_s": float(max(last.first_latencies)) if last.first_latencies else None,
     }
+
+
+def _steady_drop_rate(source, counts_after_first) -> float | None:
+    """Frames dropped / received after the first chunk (the compile drops every frame it outlasts)."""
+    if counts_after_first is None:
+        return None
+    received, dropped = source.received - counts_after_first[0], source.dropped - counts_after_first[1]
+    return dropped / received if received > 0 else None
 
 
 def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop) -> BaseException:

@@ -85,7 +85,7 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         "points": int(len(xyz)),
         "points_from": settings.points,
         "intrinsics": intrinsics,
-        "intrinsics_given": list(settings.intrinsics) if settings.intrinsics else None,
+        "intrinsics_given": settings.intrinsics.record() if settings.intrinsics else None,
         "point_export": {
             "kept_points": spool.count,
             "max_points": settings.max_points,

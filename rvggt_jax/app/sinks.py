@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.app import exports
+from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.files import atomic_write, make_dirs, npy_bytes
 from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics, intrinsics_after_preprocess, unproject_depth
 
@@ -39,17 +40,19 @@ class Cameras:
         return Cameras(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Cameras)))
 
 
-def chunk_cameras(pose_enc: np.ndarray, frames, given: tuple[float, float, float, float] | None = None) -> Cameras:
+def chunk_cameras(pose_enc: np.ndarray, frames, given: KnownIntrinsics | None = None) -> Cameras:
     """The cameras of a chunk's frames and their poses pose_enc [n, 9], converted once for
-    all n frames: the predicted intrinsics, or the `given` (fx, fy, cx, cy) in input
-    pixels mapped through each frame's preprocessing (its input size to the model's)."""
+    all n frames: the predicted intrinsics, or each frame's `given` (fx, fy, cx, cy) in
+    input pixels mapped through its preprocessing (its input size to the model's)."""
     hw = tuple(frames[0].image.shape[:2])
     pose = jnp.asarray(pose_enc)
     w2c = extrinsics(pose)
     if given is None:
         k = np.asarray(intrinsics(pose, hw))
     else:
-        k = np.stack([intrinsics_after_preprocess(given, f.input_hw or hw, hw) for f in frames])  # float64, exact
+        k = np.stack(
+            [intrinsics_after_preprocess(given.for_frame(f), f.input_hw or hw, hw) for f in frames]
+        )  # float64, exact
     return Cameras(w2c=np.asarray(w2c), c2w=np.asarray(camera_to_world(w2c)), k=k)
 
 

@@ -1,0 +1,308 @@
+"""Intrinsics the user knows: `--intrinsics fx,fy,cx,cy` (one camera) or `--intrinsics-file`
+(a COLMAP `cameras.txt` / `cameras.bin`, or JSON), in input pixels, resolved per frame.
+
+Which frame gets which camera:
+- one camera in the file (or the flag): every frame;
+- a COLMAP file with several cameras: by image name, through the `images.txt` / `images.bin`
+  beside it (the model folder COLMAP writes);
+- JSON `{"frames": [{"file_path" or "name": ..., "fx" ...}]}`: by file name (nerfstudio's
+  `transforms.json` reads as is: `fl_x, fl_y, cx, cy, w, h` at the top or per frame);
+  a JSON list: per input frame, in order.
+
+A camera that records its image size (COLMAP always, JSON with `w`, `h`) is scaled to a
+frame of another size with the same aspect ratio (calibrated at 1920x1080, a 960x540
+video); another aspect ratio is an error. Lens distortion cannot be honoured on frames
+that are not undistorted: it is ignored with a warning, fisheye models are refused.
+"""
+
+import dataclasses
+import json
+import math
+import struct
+import sys
+from pathlib import Path
+
+from rvggt_jax.app import UserError
+
+Pinhole = tuple[float, float, float, float]  # fx, fy, cx, cy in input pixels
+
+# COLMAP camera models: id -> (name, number of parameters, how fx, fy, cx, cy are read).
+_F_CX_CY = lambda p: (p[0], p[0], p[1], p[2])  # noqa: E731 - a table of readers
+_FX_FY_CX_CY = lambda p: (p[0], p[1], p[2], p[3])  # noqa: E731
+COLMAP_MODELS = {
+    0: ("SIMPLE_PINHOLE", 3, _F_CX_CY),
+    1: ("PINHOLE", 4, _FX_FY_CX_CY),
+    2: ("SIMPLE_RADIAL", 4, _F_CX_CY),
+    3: ("RADIAL", 5, _F_CX_CY),
+    4: ("OPENCV", 8, _FX_FY_CX_CY),
+    5: ("OPENCV_FISHEYE", 8, _FX_FY_CX_CY),
+    6: ("FULL_OPENCV", 12, _FX_FY_CX_CY),
+    7: ("FOV", 5, _FX_FY_CX_CY),
+    8: ("SIMPLE_RADIAL_FISHEYE", 4, _F_CX_CY),
+    9: ("RADIAL_FISHEYE", 5, _F_CX_CY),
+    10: ("THIN_PRISM_FISHEYE", 12, _FX_FY_CX_CY),
+}
+_BY_NAME = {name: model_id for model_id, (name, _, _) in COLMAP_MODELS.items()}
+_PINHOLE_MODELS = {"SIMPLE_PINHOLE", "PINHOLE"}
+_REFUSED_MODELS = {"OPENCV_FISHEYE", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """One known camera: pinhole (fx, fy, cx, cy) in pixels of an image of size_hw (None: unknown)."""
+
+    pinhole: Pinhole
+    size_hw: tuple[int, int] | None = None
+
+    def at(self, input_hw: tuple[int, int], where: str) -> Pinhole:
+        """Its intrinsics for a frame of input_hw pixels (scaled when only the resolution differs)."""
+        if self.size_hw is None or tuple(self.size_hw) == tuple(input_hw):
+            return self.pinhole
+        (h, w), (ch, cw) = input_hw, self.size_hw
+        if abs(w / h - cw / ch) > 0.005 * (cw / ch):
+            raise UserError(
+                f"{where}: the camera is {cw}x{ch} but the frames are {w}x{h}, another aspect ratio "
+                "(intrinsics can be scaled to another resolution, not to a crop)"
+            )
+        sx, sy = w / cw, h / ch
+        fx, fy, cx, cy = self.pinhole
+        return (fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5)
+
+
+@dataclasses.dataclass(frozen=True)
+class KnownIntrinsics:
+    """The given cameras and which frame takes which.
+
+    Attributes:
+      origin: what gave them ("--intrinsics" or the file's path), for messages and run.json.
+      every_frame: the one camera of every frame, or None.
+      by_name: input file name -> camera.
+      in_order: the camera of each input frame, by its index in the input.
+    """
+
+    origin: str
+    every_frame: Camera | None = None
+    by_name: dict[str, Camera] = dataclasses.field(default_factory=dict)
+    in_order: tuple[Camera, ...] = ()
+
+    def camera(self, name: str, source_index: int) -> Camera:
+        """The camera of the input frame `name` (its index in the input: source_index); one
+        the file does not cover is an error (a guess would be a silent wrong camera)."""
+        camera = self.every_frame or self.by_name.get(name) or self.by_name.get(Path(name).stem)
+        if camera is None and source_index < len(self.in_order):
+            camera = self.in_order[source_index]
+        if camera is None:
+            raise UserError(f"{self.origin} has no camera for frame {name}")
+        return camera
+
+    def for_frame(self, frame) -> Pinhole:
+        """(fx, fy, cx, cy) of a `frames.Frame` in its input pixels."""
+        hw = frame.input_hw or tuple(frame.image.shape[:2])
+        return self.camera(frame.name, frame.source_index).at(hw, f"{self.origin} (frame {frame.name})")
+
+    def record(self):
+        """run.json's `intrinsics_given`: the four values of one camera from the flag, else
+        the file and how it maps cameras to frames."""
+        if self.origin == "--intrinsics":
+            return list(self.every_frame.pinhole)
+        mapping = "every frame" if self.every_frame else "by name" if self.by_name else "in order"
+        cameras = 1 if self.every_frame else len(set(self.by_name.values()) or self.in_order)
+        return {"file": self.origin, "frames": mapping, "cameras": cameras}
+
+
+def _checked(values, where: str) -> Pinhole:
+    try:
+        fx, fy, cx, cy = (float(v) for v in values)
+    except (TypeError, ValueError):
+        raise UserError(f"{where}: intrinsics must be four numbers fx, fy, cx, cy") from None
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise UserError(f"{where}: intrinsics must be finite with fx and fy > 0, got {fx},{fy},{cx},{cy}")
+    return fx, fy, cx, cy
+
+
+def from_flag(text: str) -> KnownIntrinsics:
+    """`--intrinsics fx,fy,cx,cy`: one camera for every frame."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4:
+        raise UserError(f"--intrinsics must be fx,fy,cx,cy (finite, fx and fy > 0), got {text!r}")
+    try:
+        return KnownIntrinsics("--intrinsics", every_frame=Camera(_checked(values, "--intrinsics")))
+    except UserError:
+        raise UserError(f"--intrinsics must be fx,fy,cx,cy (finite, fx and fy > 0), got {text!r}") from None
+
+
+def read_file(path: str | Path) -> KnownIntrinsics:
+    """`--intrinsics-file`: COLMAP cameras.txt / cameras.bin, or JSON (see the module doc)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"--intrinsics-file {path} does not exist" + (" (it is a folder)" if path.is_dir() else ""))
+    try:
+        if path.suffix.lower() == ".json":
+            return _from_json(path)
+        if path.suffix.lower() in (".txt", ".bin"):
+            return _from_colmap(path)
+    except (OSError, UnicodeDecodeError, struct.error, IndexError) as e:
+        raise UserError(f"--intrinsics-file {path}: unreadable ({type(e).__name__}: {e})") from None
+    raise UserError(f"--intrinsics-file {path}: expected a COLMAP cameras.txt / cameras.bin or a .json file")
+
+
+# --- JSON ---------------------------------------------------------------------------------
+
+
+def _json_camera(entry: dict, where: str, inherited: dict | None = None) -> Camera:
+    values = {**(inherited or {}), **{k: v for k, v in entry.items() if k in _JSON_KEYS}}
+    names = [
+        next((k for k in keys if k in values), None) for keys in (("fx", "fl_x"), ("fy", "fl_y"), ("cx",), ("cy",))
+    ]
+    if None in names:
+        raise UserError(f"{where}: needs fx (or fl_x), fy (or fl_y), cx and cy")
+    pinhole = _checked([values[n] for n in names], where)
+    size = None
+    if "w" in values and "h" in values:
+        try:
+            size = (int(values["h"]), int(values["w"]))
+        except (TypeError, ValueError):
+            raise UserError(f"{where}: w and h must be the image size in pixels") from None
+        if min(size) < 1:
+            raise UserError(f"{where}: w and h must be the image size in pixels")
+    return Camera(pinhole, size)
+
+
+_JSON_KEYS = {"fx", "fl_x", "fy", "fl_y", "cx", "cy", "w", "h"}
+
+
+def _from_json(path: Path) -> KnownIntrinsics:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise UserError(f"--intrinsics-file {path}: not JSON ({e})") from None
+    where = f"--intrinsics-file {path}"
+    if isinstance(data, list):
+        if not data or not all(isinstance(e, dict) for e in data):
+            raise UserError(f"{where}: a list must hold one {{fx, fy, cx, cy}} object per frame")
+        return KnownIntrinsics(str(path), in_order=tuple(_json_camera(e, f"{where}[{i}]") for i, e in enumerate(data)))
+    if not isinstance(data, dict):
+        raise UserError(f"{where}: expected an object or a list of objects")
+    shared = {k: v for k, v in data.items() if k in _JSON_KEYS}
+    frames = data.get("frames")
+    if frames is None:
+        return KnownIntrinsics(str(path), every_frame=_json_camera(data, where))
+    if not isinstance(frames, list) or not all(isinstance(f, dict) for f in frames):
+        raise UserError(f'{where}: "frames" must be a list of objects')
+    by_name = {}
+    for i, f in enumerate(frames):
+        name = f.get("file_path") or f.get("name")
+        if not isinstance(name, str):
+            raise UserError(f"{where}: frames[{i}] has no file_path or name")
+        camera = _json_camera(f, f"{where} frames[{i}]", shared)
+        by_name[Path(name).name] = by_name[Path(name).stem] = camera
+    return KnownIntrinsics(str(path), by_name=by_name)
+
+
+# --- COLMAP -------------------------------------------------------------------------------
+
+
+def _colmap_camera(model: str, width: int, height: int, params: list[float], where: str) -> Camera:
+    if model not in _BY_NAME:
+        raise UserError(f"{where}: unknown COLMAP camera model {model}")
+    if model in _REFUSED_MODELS:
+        raise UserError(
+            f"{where}: a {model} camera is not a pinhole; undistort the frames first (colmap image_undistorter)"
+        )
+    _, count, read = COLMAP_MODELS[_BY_NAME[model]]
+    if len(params) != count:
+        raise UserError(f"{where}: a {model} camera has {count} parameters, got {len(params)}")
+    if model not in _PINHOLE_MODELS and any(params[3 if read is _F_CX_CY else 4 :]):
+        print(
+            f"warning: {where}: the {model} camera's distortion is ignored (the frames are used as they are; "
+            "undistort them first for exact geometry)",
+            file=sys.stderr,
+        )
+    if width < 1 or height < 1:
+        raise UserError(f"{where}: a camera of {width}x{height} pixels")
+    return Camera(_checked(read(params), where), (height, width))
+
+
+def _colmap_cameras_text(path: Path) -> dict[int, Camera]:
+    cameras = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        parts = line.split()
+        try:
+            camera_id, model, width, height = int(parts[0]), parts[1], int(parts[2]), int(parts[3])
+            params = [float(p) for p in parts[4:]]
+        except (ValueError, IndexError):
+            raise UserError(f"--intrinsics-file {path}:{n}: not a COLMAP camera line") from None
+        cameras[camera_id] = _colmap_camera(model, width, height, params, f"--intrinsics-file {path}:{n}")
+    return cameras
+
+
+def _colmap_cameras_binary(path: Path) -> dict[int, Camera]:
+    data, cameras = path.read_bytes(), {}
+    (count,), at = struct.unpack_from("<Q", data, 0), 8
+    for _ in range(count):
+        camera_id, model_id, width, height = struct.unpack_from("<iiQQ", data, at)
+        at += 24
+        if model_id not in COLMAP_MODELS:
+            raise UserError(f"--intrinsics-file {path}: unknown COLMAP camera model id {model_id}")
+        name, n_params, _ = COLMAP_MODELS[model_id]
+        params = list(struct.unpack_from(f"<{n_params}d", data, at))
+        at += 8 * n_params
+        cameras[camera_id] = _colmap_camera(name, width, height, params, f"--intrinsics-file {path}")
+    if at != len(data):
+        raise UserError(f"--intrinsics-file {path}: not a COLMAP cameras.bin ({len(data) - at} bytes left over)")
+    return cameras
+
+
+def _colmap_image_cameras(folder: Path, binary: bool) -> dict[str, int] | None:
+    """image name -> camera id from the images file beside the cameras file (None: none there)."""
+    text, bin_ = folder / "images.txt", folder / "images.bin"
+    if binary and bin_.is_file():
+        data, names = bin_.read_bytes(), {}
+        (count,), at = struct.unpack_from("<Q", data, 0), 8
+        for _ in range(count):
+            camera_id = struct.unpack_from("<i", data, at + 4 + 56)[0]
+            at += 4 + 56 + 4
+            end = data.index(b"\0", at)
+            name = data[at:end].decode()
+            (points,) = struct.unpack_from("<Q", data, end + 1)
+            at = end + 1 + 8 + 24 * points
+            names[name] = camera_id
+        return names
+    if text.is_file():
+        lines = [line for line in text.read_text().splitlines() if not line.startswith("#")]
+        names, at = {}, 0
+        while at < len(lines):  # each image: its pose line, then its 2D points line (empty if none)
+            if not lines[at].strip():
+                at += 1
+                continue
+            parts = lines[at].split(maxsplit=9)
+            names[parts[9]] = int(parts[8])
+            at += 2
+        return names
+    return None
+
+
+def _from_colmap(path: Path) -> KnownIntrinsics:
+    binary = path.suffix.lower() == ".bin"
+    cameras = _colmap_cameras_binary(path) if binary else _colmap_cameras_text(path)
+    if not cameras:
+        raise UserError(f"--intrinsics-file {path}: holds no camera")
+    if len(cameras) == 1:
+        return KnownIntrinsics(str(path), every_frame=next(iter(cameras.values())))
+    images = _colmap_image_cameras(path.parent, binary)
+    if images is None:
+        raise UserError(
+            f"--intrinsics-file {path}: {len(cameras)} cameras, and no images.{'bin' if binary else 'txt'} beside it "
+            "to say which frame takes which"
+        )
+    by_name = {}
+    for name, camera_id in images.items():
+        if camera_id not in cameras:
+            raise UserError(f"--intrinsics-file {path}: image {name} names camera {camera_id}, not in the file")
+        by_name[Path(name).name] = by_name[Path(name).stem] = cameras[camera_id]
+    return KnownIntrinsics(str(path), by_name=by_name)
