@@ -6,6 +6,9 @@ nothing of it is vendored. Two modes:
 
   init: build the official model at our config with seeded random weights and save its
         state dict as .safetensors (official key names), so both sides share weights;
+  checkpoint: the official full-size class `StreamVGGT()` (track head included) with
+        seeded random weights, saved by `torch.save` as the official `.pth` is
+        (--config is not read; the benchmark of the full model through the tool uses it);
   run:  stream the frames through the official `inference()` (optionally with
         query-driven retrieval) and save per-frame wall times and outputs.
 """
@@ -94,9 +97,9 @@ def build_model(cfg: dict):  # -> the official torch StreamVGGT module (torch is
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=("init", "run"))
+    ap.add_argument("mode", choices=("init", "checkpoint", "run"))
     ap.add_argument("--checkout", required=True)
-    ap.add_argument("--config", required=True)
+    ap.add_argument("--config", default=None, help="our model config JSON (init, run)")
     ap.add_argument("--weights", required=True)
     ap.add_argument("--frames", help="npz with frames [T, 3, H, W] (run)")
     ap.add_argument("--out", help="npz of outputs and per-frame times (run)")
@@ -115,8 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     import_official(Path(args.checkout))
-    cfg = json.loads(Path(args.config).read_text())
     torch.manual_seed(args.seed)
+    if args.mode == "checkpoint":
+        from streamvggt.models.streamvggt import StreamVGGT
+
+        torch.save(StreamVGGT().state_dict(), args.weights)
+        return 0
+    if args.config is None:
+        ap.error(f"{args.mode} needs --config")
+    cfg = json.loads(Path(args.config).read_text())
     model = build_model(cfg)
     if args.mode == "init":
         from safetensors.torch import save_file

@@ -137,7 +137,7 @@ class MJPEGServer:
         try:
             while not self._stop.is_set():
                 jpg = self.frames[i % len(self.frames)]
-                out.write(b"--frame\r\nContent-Type: image/jpeg\r\n")
+                out.write(b"-" * 2 + b"frame\r\nContent-Type: image/jpeg\r\n")  # the multipart boundary
                 out.write(f"Content-Length: {len(jpg)}\r\n\r\n".encode() + jpg + b"\r\n")
                 out.flush()
                 self.sent.append(time.perf_counter())

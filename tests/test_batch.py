@@ -53,6 +53,10 @@ def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_p
     main(["batch", *map(str, good), str(empty), *common, "--out", str(one)])
     again = json.loads((one / "batch.json").read_text())
     assert (again["skipped"], again["failed"]) == (3, 1), again
+    for row in again["inputs"]:  # a skipped input keeps the time it took when it ran
+        if row["status"].startswith("skipped"):
+            took = json.loads((Path(row["output"]) / "run.json").read_text())["timings"]["total_s"]
+            assert row["seconds"] == round(took, 3) > 0
 
     two = tmp_path / "two"
     port = free_port()
@@ -94,3 +98,17 @@ def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path
                 assert (folder / rel).is_file() and (folder / rel).stat().st_size > 0, rel
     first = json.loads((out / good[0].name / "run.json").read_text())
     assert first["status"] == "done"
+
+
+def test_output_folders_are_named_after_the_inputs_without_a_videos_extension(tmp_path):
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.batch import output_names
+
+    for name in ("a/clip2.mp4", "b/clip.mp4", "c/clip.mov", "d/clip.mp4"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "shots").mkdir()
+    specs = [str(tmp_path / n) for n in ("a/clip2.mp4", "b/clip.mp4", "c/clip.mov", "shots")]
+    assert list(output_names(specs).values()) == ["clip2", "clip.mp4", "clip.mov", "shots"]
+    with pytest.raises(UserError, match="share an output folder: \\['clip.mp4'\\]"):
+        output_names([str(tmp_path / "b/clip.mp4"), str(tmp_path / "d/clip.mp4")])

@@ -115,3 +115,50 @@ def test_rerun_recording_reads_back_with_every_frame(images, weights, tmp_path):
     ):
         assert rows.get(entity) == 5, (entity, rows)
     assert "frame" in timelines
+
+
+def test_a_new_frame_or_a_slider_step_sends_only_the_frames_it_changes():
+    """The viewer draws each frame as its own node: adding a frame to a scene of 30 sends
+    that frame's points alone (the cost of showing a live frame does not grow with the run),
+    and the slider moving by k frames sends or removes those k."""
+    import socket
+
+    from rvggt_jax.app import viewer
+
+    def frame(i):
+        rng = np.random.default_rng(i)
+        c2w = np.hstack([np.eye(3), [[0.1 * i], [0], [0]]])
+        n = 100 + i
+        points, colors = rng.normal(size=(n, 3)).astype(np.float32), np.full((n, 3), 200, np.uint8)
+        return viewer.ViewFrame(points, colors, rng.random(n).astype(np.float32), c2w, 1.0, 1.25, None)
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    scene = viewer.Scene([frame(i) for i in range(30)], port=port)
+    try:
+        sent, removed = [], []
+        add, remove = scene.server.scene.add_point_cloud, scene.server.scene.remove_by_name
+        scene.server.scene.add_point_cloud = lambda name, **kw: (
+            sent.append((name, len(kw["points"]))),
+            add(name, **kw),
+        )
+        scene.server.scene.remove_by_name = lambda name: (removed.append(name), remove(name))
+        lines, add_lines = [], scene.server.scene.add_line_segments
+        scene.server.scene.add_line_segments = lambda name, **kw: (lines.append(name), add_lines(name, **kw))
+        scene.add_frame(frame(30))
+        assert lines == ["/trajectory/000030"]  # the trajectory grows by the new segment only
+        share = scene.conf_slider.value  # each frame's points above its own confidence percentile
+        assert [name for name, _ in sent] == ["/points/000030"]
+        assert sent[0][1] == np.sum(frame(30).conf >= np.percentile(frame(30).conf, share))
+        assert scene.status.content.startswith("frames 0-30 of 31")
+        sent.clear()
+        scene.frame_slider.value = 27  # three frames back: those three go, nothing is sent again
+        assert sent == [] and {f"/points/{i:06d}" for i in (28, 29, 30)} <= set(removed)
+        scene.frame_slider.value = 29
+        assert [name for name, _ in sent] == ["/points/000028", "/points/000029"]
+        sent.clear()
+        scene.add_frame(frame(31))  # the slider is not at the end: the new frame waits, hidden
+        assert sent == [] and scene.status.content.startswith("frames 0-29 of 32")
+    finally:
+        scene.close()

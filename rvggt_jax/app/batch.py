@@ -39,12 +39,32 @@ def list_inputs(specs: list[str]) -> list[str]:
     return sorted(dict.fromkeys(found))
 
 
-def output_name(spec: str) -> str:
-    """A folder name for an input: its file or folder name, made filesystem-safe."""
-    name = Path(spec.rstrip("/")).name
-    if name in ("", ".", ".."):  # "dir/.." names the folder it resolves to
-        name = Path(spec).resolve().name or "input"
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+def output_names(inputs: list[str]) -> dict[str, str]:
+    """Each input's output folder name: a folder's own name, a video's file name without
+    its extension (clip2.mp4 -> clip2/); inputs that would share a name keep their
+    extension (clip.mp4 -> clip.mp4/, clip.mov -> clip.mov/), made filesystem-safe. Two
+    that still share one are an error (say which)."""
+
+    def safe(name: str) -> str:
+        return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+    def full(spec: str) -> str:
+        name = Path(spec.rstrip("/")).name
+        if name in ("", ".", ".."):  # "dir/.." names the folder it resolves to
+            name = Path(spec).resolve().name or "input"
+        return name
+
+    def short(spec: str) -> str:
+        name = full(spec)
+        return Path(name).stem if Path(spec).is_file() and Path(name).stem else name
+
+    names = {spec: safe(short(spec)) for spec in inputs}
+    shared = {n for n in names.values() if list(names.values()).count(n) > 1}
+    names = {spec: safe(full(spec)) if n in shared else n for spec, n in names.items()}
+    clashes = sorted(n for n in set(names.values()) if list(names.values()).count(n) > 1)
+    if clashes:
+        raise UserError(f"inputs with the same name would share an output folder: {clashes}")
+    return names
 
 
 def share(inputs: list[str], process_id: int, num_processes: int) -> list[str]:
@@ -71,18 +91,16 @@ def run_share(
 ) -> list[dict]:
     """Reconstructs this process's share; returns one status per input of the share
     (also written to out_root/.batch/process-I.json after each input)."""
-    names = [output_name(s) for s in inputs]
-    clashes = {n for n in names if names.count(n) > 1}
-    if clashes:
-        raise UserError(f"inputs with the same name would share an output folder: {sorted(clashes)}")
+    names = output_names(inputs)  # of all inputs: the same in every process
     statuses = []
     status_file = out_root / ".batch" / f"process-{process_id}.json"
     status_file.parent.mkdir(parents=True, exist_ok=True)
     for spec in share(inputs, process_id, num_processes):
-        out_dir = out_root / output_name(spec)
+        out_dir = out_root / names[spec]
         done = finished(out_dir)
         t0 = time.perf_counter()
-        if done is not None:
+        if done is not None:  # its time is the one it took when it ran
+            took = (done.get("timings") or {}).get("total_s")
             status = {"input": spec, "status": "skipped (finished before)", "frames": done.get("frames")}
         else:
             try:
@@ -92,7 +110,8 @@ def run_share(
                 status = {"input": spec, "status": "failed", "error": str(e)}
             except Exception as e:  # noqa: BLE001 - one bad input must not stop the batch
                 status = {"input": spec, "status": "failed", "error": f"{type(e).__name__}: {e}".splitlines()[0]}
-        status.update(output=str(out_dir), seconds=round(time.perf_counter() - t0, 3), process=process_id)
+        seconds = took if done is not None and isinstance(took, int | float) else time.perf_counter() - t0
+        status.update(output=str(out_dir), seconds=round(seconds, 3), process=process_id)
         log(
             f"[process {process_id}] {spec}: {status['status']}"
             + (f" ({status['error']})" if "error" in status else "")

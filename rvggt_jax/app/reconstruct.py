@@ -462,6 +462,9 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         image_of=lambda f: f.image,
         keep=KEEP,
         stop=stop,
+        # A live frame's outputs go out as soon as they are done: overlapping would hold them
+        # until the camera's next frame has arrived and been dispatched (a frame time more).
+        overlap=getattr(run.source, "kind", None) != "live",
     )
     aborted = False
     try:

@@ -3,14 +3,18 @@
 Reads only what `rvggt reconstruct` writes: cameras.json (poses, intrinsics), depth/
 (16-bit depth PNGs and confidence .npy per frame) and colmap/images/ (the frames at the
 model's size) for the per-frame coloured points; points.ply where no depth maps were
-written. The scene shown is the frames up to the frame slider's value, the points above
-the confidence percentile of the slider, at most `max_points` points in all (a seeded
-subset, spread evenly over the frames): viser slows down past a few million points.
+written. The scene shown is the frames up to the frame slider's value, each frame's points
+above its own confidence percentile of the slider (as the export's --conf), at most
+`max_points` points in all (a seeded subset, spread evenly over the frames): viser slows
+down past a few million points.
 
 The viewer can also be fed while a video streams (`rvggt reconstruct --view`): `Scene`
-accepts frames as they finish (`add_frame`), from the host side of the chunk driver.
+accepts frames as they finish (`add_frame`), from the host side of the chunk driver. Each
+frame is its own node of the scene, so a new frame (or a step of the slider) sends only
+that frame's points: the cost of showing a frame does not grow with the frames before it.
 """
 
+import bisect
 import dataclasses
 import json
 import sys
@@ -179,7 +183,11 @@ class Scene:
         self.size_slider = gui.add_slider("point size", min=0.001, max=0.05, step=0.001, initial_value=0.01)
         self.show_cameras = gui.add_checkbox("cameras", initial_value=True)
         self.status = gui.add_markdown("")
-        for control in (self.frame_slider, self.conf_slider, self.size_slider, self.show_cameras):
+        self._drawn_upto = -1  # the last frame drawn (the slider's value when the scene was drawn)
+        self._shown: dict[int, int] = {}  # frame -> its points drawn now
+        self._without_camera: list[int] = []  # the frames whose camera is not finite (not drawn), in order
+        self.frame_slider.on_update(lambda _: self._slider_moved())
+        for control in (self.conf_slider, self.size_slider, self.show_cameras):
             control.on_update(lambda _: self.redraw())
         self._stop = threading.Event()
         self._player = threading.Thread(target=self._play_loop, daemon=True)
@@ -187,70 +195,136 @@ class Scene:
         for frame in frames:
             self.add_frame(frame, redraw=False)
         self.frame_slider.value = max(0, len(self.frames) - 1)
-        self.redraw()
+        self._slider_moved()
 
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
 
     def add_frame(self, frame: ViewFrame, redraw: bool = True) -> None:
-        """Adds one finished frame; the slider follows it if it was at the last frame."""
+        """Adds one finished frame; the slider follows it if it was at the last frame. A new
+        frame draws only its own points and camera (the rest of the scene is left as it
+        is), so a live run shows each frame at once however long it has run."""
         with self._lock:
             at_end = self.frame_slider.value >= len(self.frames) - 1
             self.frames.append(frame)
+            if not np.isfinite(frame.c2w).all():
+                self._without_camera.append(len(self.frames) - 1)
             self.frame_slider.max = max(1, len(self.frames) - 1)
+            if not redraw:
+                return
             if at_end:
-                self.frame_slider.value = len(self.frames) - 1
-        if redraw:
-            self.redraw()
+                t = len(self.frames) - 1
+                self._drawn_upto = t  # the slider's own callback then finds the scene drawn
+                self.frame_slider.value = t
+                self._draw_frame(t, current=True)
+                if t > 0:
+                    self._draw_camera(t - 1, current=False)
+            self._draw_status()
 
     def visible_points(self) -> tuple[np.ndarray, np.ndarray]:
-        """(xyz [n, 3], rgb [n, 3]) of the frames up to the slider, above the confidence
-        percentile, thinned to the point budget."""
-        upto = self.frames[: int(self.frame_slider.value) + 1]
-        xyz = np.concatenate([f.points for f in upto]) if upto else np.zeros((0, 3), np.float32)
-        rgb = np.concatenate([f.colors for f in upto]) if upto else np.zeros((0, 3), np.uint8)
-        conf = np.concatenate([f.conf for f in upto]) if upto else np.zeros((0,), np.float32)
-        if len(conf) and self.conf_slider.value > 0:
-            keep = conf >= np.percentile(conf, self.conf_slider.value)
+        """(xyz [n, 3], rgb [n, 3]) drawn now: each frame up to the slider, its points above
+        its own confidence percentile (as the export's --conf), at most `max_points` in all."""
+        upto = range(min(int(self.frame_slider.value), len(self.frames) - 1) + 1)
+        parts = [self._kept(i) for i in upto]
+        xyz = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3), np.float32)
+        rgb = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
+        return xyz, rgb
+
+    def _kept(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame i's points above its confidence percentile, within its share of the budget
+        (`max_points` over the frames there are when it is drawn: a frame added live keeps
+        the share it was drawn with until a control redraws the scene)."""
+        f = self.frames[i]
+        xyz, rgb = f.points, f.colors
+        if len(f.conf) and self.conf_slider.value > 0:
+            keep = f.conf >= np.percentile(f.conf, self.conf_slider.value)
             xyz, rgb = xyz[keep], rgb[keep]
-        if len(xyz) > self.max_points:
-            keep = np.random.default_rng(0).choice(len(xyz), self.max_points, replace=False)
+        share = max(1, self.max_points // max(1, len(self.frames)))
+        if len(xyz) > share and len(self.frames) * len(f.points) > self.max_points:
+            keep = np.sort(np.random.default_rng(i).choice(len(xyz), share, replace=False))
             xyz, rgb = xyz[keep], rgb[keep]
         return xyz, rgb
 
-    def redraw(self) -> None:
+    def _draw_frame(self, i: int, current: bool) -> None:
+        xyz, rgb = self._kept(i)
+        self._shown[i] = len(xyz)
+        self.server.scene.add_point_cloud(
+            f"/points/{i:06d}", points=xyz, colors=rgb, point_size=float(self.size_slider.value)
+        )
+        self._draw_camera(i, current)
+        self._draw_segment(i)
+
+    def _remove_frame(self, i: int) -> None:
+        self._shown.pop(i, None)
+        for node in ("points", "cameras", "trajectory"):
+            self.server.scene.remove_by_name(f"/{node}/{i:06d}")
+
+    def _draw_camera(self, i: int, current: bool) -> None:
+        f, name = self.frames[i], f"/cameras/{i:06d}"
+        if not self.show_cameras.value or not np.isfinite(f.c2w).all():
+            self.server.scene.remove_by_name(name)
+            return
+        self.server.scene.add_camera_frustum(
+            name,
+            fov=f.fov_y,
+            aspect=f.aspect,
+            scale=self._camera_scale(),
+            wxyz=_rotation_to_wxyz(f.c2w[:3, :3]),
+            position=f.c2w[:3, 3],
+            image=f.thumbnail,
+            color=(220, 60, 40) if current else (90, 90, 200),
+        )
+
+    def _draw_segment(self, i: int) -> None:
+        """The trajectory's segment into frame i, from the camera before it (both finite)."""
+        name = f"/trajectory/{i:06d}"
+        a, b = (self.frames[j].c2w[:3, 3] for j in (i - 1, i)) if i > 0 else (None, None)
+        if a is None or not (np.isfinite(a).all() and np.isfinite(b).all()):
+            self.server.scene.remove_by_name(name)
+            return
+        self.server.scene.add_line_segments(
+            name, points=np.stack([a, b])[None], colors=(240, 160, 40), thickness=2.0, thickness_units="screen"
+        )
+
+    def _draw_status(self) -> None:
+        t = min(int(self.frame_slider.value), len(self.frames) - 1)
+        shown = sum(n for i, n in self._shown.items() if i <= t)
+        hidden = bisect.bisect_right(self._without_camera, t)
+        undrawn = f" | {hidden} without a finite camera, not drawn" if hidden else ""
+        budget = f"{shown:,} points shown (budget {self.max_points:,})"
+        self.status.content = f"frames 0-{t} of {len(self.frames)}{undrawn} | {budget}"
+
+    def _slider_moved(self) -> None:
+        """Draws or removes only the frames between the old and the new slider value."""
         with self._lock:
-            xyz, rgb = self.visible_points()
-            scene = self.server.scene
-            scene.add_point_cloud("/points", points=xyz, colors=rgb, point_size=float(self.size_slider.value))
-            t = int(self.frame_slider.value)
-            scale = self._camera_scale()
-            for i, f in enumerate(self.frames):
-                name = f"/cameras/{i:06d}"
-                if i > t or not self.show_cameras.value or not np.isfinite(f.c2w).all():
-                    scene.remove_by_name(name)
-                    continue
-                scene.add_camera_frustum(
-                    name,
-                    fov=f.fov_y,
-                    aspect=f.aspect,
-                    scale=scale,
-                    wxyz=_rotation_to_wxyz(f.c2w[:3, :3]),
-                    position=f.c2w[:3, 3],
-                    image=f.thumbnail,
-                    color=(220, 60, 40) if i == t else (90, 90, 200),
-                )
-            centres = np.array([f.c2w[:3, 3] for f in self.frames[: t + 1] if np.isfinite(f.c2w).all()])
-            if len(centres) >= 2:
-                segments = np.stack([centres[:-1], centres[1:]], axis=1)
-                scene.add_line_segments(
-                    "/trajectory", points=segments, colors=(240, 160, 40), thickness=2.0, thickness_units="screen"
-                )
-            shown = f"{len(xyz):,} points shown (budget {self.max_points:,})"
-            hidden = sum(1 for f in self.frames[: t + 1] if not np.isfinite(f.c2w).all())
-            undrawn = f" | {hidden} without a finite camera, not drawn" if hidden else ""
-            self.status.content = f"frames 0-{t} of {len(self.frames)}{undrawn} | {shown}"
+            if not self.frames:
+                return
+            t, before = min(int(self.frame_slider.value), len(self.frames) - 1), self._drawn_upto
+            if t == before:
+                return
+            for i in range(before + 1, t + 1):  # forward: the frames now shown
+                self._draw_frame(i, current=i == t)
+            for i in range(t + 1, before + 1):  # back: the frames now hidden
+                self._remove_frame(i)
+            if 0 <= before <= len(self.frames) - 1 and before < t:
+                self._draw_camera(before, current=False)
+            if t < before:
+                self._draw_camera(t, current=True)
+            self._drawn_upto = t
+            self._draw_status()
+
+    def redraw(self) -> None:
+        """The whole scene again (a control changed): every frame up to the slider."""
+        with self._lock:
+            t = min(int(self.frame_slider.value), len(self.frames) - 1)
+            for i in range(len(self.frames)):
+                if i <= t:
+                    self._draw_frame(i, current=i == t)
+                else:
+                    self._remove_frame(i)
+            self._drawn_upto = t
+            self._draw_status()
 
     def _camera_scale(self) -> float:
         centres = np.array([f.c2w[:3, 3] for f in self.frames if np.isfinite(f.c2w).all()])
