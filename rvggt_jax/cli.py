@@ -129,7 +129,10 @@ def main(argv: list[str] | None = None) -> int:
     g = r.add_argument_group("viewer")
     g.add_argument("--view", action="store_true", help="serve the viewer while the video streams (rvggt view's)")
     g.add_argument(
-        "--rerun", default=None, help="also write a Rerun recording (FILE.rrd; pip install 'rvggt-jax[rerun]')"
+        "--rerun",
+        default=None,
+        help="also write a Rerun recording (FILE.rrd), or stream it live to a Rerun viewer at "
+        "rerun+http://HOST:PORT/proxy (pip install 'rvggt-jax[rerun]')",
     )
     g.add_argument("--view-port", type=int, default=8080, help="the viewer's port (default 8080)")
     g.add_argument("--view-host", default="127.0.0.1", help="the viewer's interface (default 127.0.0.1)")

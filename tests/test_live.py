@@ -162,3 +162,46 @@ def test_a_new_frame_or_a_slider_step_sends_only_the_frames_it_changes():
         assert sent == [] and scene.status.content.startswith("frames 0-29 of 32")
     finally:
         scene.close()
+
+
+def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_path):
+    """--rerun rerun+http://127.0.0.1:PORT/proxy: every frame reaches a real Rerun process
+    (`rerun --port PORT --save F`: it listens as a viewer does and writes what it receives);
+    nothing is written in --out for it and run.json names the address."""
+    import shutil
+    import signal
+    import socket
+    import subprocess
+    import time
+
+    pytest.importorskip("rerun", reason="the rerun extra is not installed (pip install '.[rerun]')")
+    from rerun.chunk import RrdReader
+
+    rerun_cli = shutil.which("rerun")
+    if rerun_cli is None:
+        pytest.skip("the rerun SDK's command is not on PATH")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    received = tmp_path / "received.rrd"
+    viewer = subprocess.Popen([rerun_cli, "--port", str(port), "--save", str(received)], stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 30
+        while time.time() < deadline:  # until it listens
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        out = tmp_path / "o"
+        address = f"rerun+http://127.0.0.1:{port}/proxy"
+        args = ["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "4", "--rerun", address]
+        assert main(args) == 0
+        record = json.loads((out / "run.json").read_text())
+        assert record["rerun_recording"] == address and not [n for n in record["written"] if n.endswith(".rrd")]
+    finally:
+        viewer.send_signal(signal.SIGINT)  # it finishes the file on the way out
+        viewer.wait(timeout=30)
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(received).stream():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert rows.get("/world/camera/image/depth") == 4 and rows.get("/world/points") == 4, rows

@@ -127,8 +127,11 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
     inputs = [*input_paths(args), *(getattr(source, "files", None) or [])]
-    output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", args.rerun))
-    with output_folder.owning(out, inputs, targets=[args.save_state, args.rerun]):
+    from rvggt_jax.app.rerun_log import is_viewer_address
+
+    rerun_file = None if is_viewer_address(args.rerun) else args.rerun  # an address is no file of ours
+    output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", rerun_file))
+    with output_folder.owning(out, inputs, targets=[args.save_state, rerun_file]):
         previous = output_folder.prepare(out, args.overwrite, args.input)
         scene = _start_view(args) if args.view else None
         try:
@@ -144,7 +147,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 resume_from=Path(args.resume) if args.resume else None,
                 settings_record=_settings_record(args),
                 view=scene,
-                rerun_to=Path(args.rerun) if args.rerun else None,
+                rerun_to=Path(rerun_file) if rerun_file else args.rerun,
                 previous=previous,
             )
             seconds = record["timings"]["total_s"]

@@ -96,7 +96,7 @@ class Run:
     settings_record: dict
     log: Callable[[str], None]
     view: object
-    rerun_to: Path | None
+    rerun_to: Path | str | None
     previous: tuple[Path, ...]
 
 
@@ -165,7 +165,7 @@ def reconstruct(
     settings_record: dict | None = None,
     log: Callable[[str], None] = print,
     view=None,
-    rerun_to: Path | None = None,
+    rerun_to: Path | str | None = None,
     previous: Sequence[Path] = (),
 ) -> dict:
     """Runs the stream over `source` and writes every export into `out_dir`.
@@ -176,7 +176,8 @@ def reconstruct(
 
     view: a `rvggt_jax.app.viewer.Scene` to feed each finished frame to (from the host
     side of the chunk driver, so the device never waits for it), or None.
-    rerun_to: write a Rerun recording of every finished frame here (`app.rerun_log`).
+    rerun_to: write a Rerun recording of every finished frame here (`app.rerun_log`), or
+      stream it to the Rerun viewer at this address (a str `rerun+http://HOST:PORT/proxy`).
 
     capacity: history slots of a new stream (None: the most that fit half of the memory
     this process may use, at most DEFAULT_CAPACITY: `_fit_capacity`); with `resume_from`
@@ -407,7 +408,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
             }
         )
         record["rerun_recording"] = str(run.rerun_to) if run.rerun_to is not None else None
-        if run.rerun_to is not None and _inside(run.rerun_to, out_dir):  # renamed into place as the run returns
+        if isinstance(run.rerun_to, Path) and _inside(run.rerun_to, out_dir):  # renamed into place as the run returns
             written.names.append(Path(os.path.realpath(run.rerun_to)).relative_to(os.path.realpath(out_dir)).as_posix())
         record["written"] = sorted({*written.names, "run.json"})
         record["owned"] = owned

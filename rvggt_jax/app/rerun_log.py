@@ -1,4 +1,6 @@
-"""`--rerun FILE.rrd`: a Rerun recording of the stream on a "frame" timeline.
+"""`--rerun FILE.rrd`: a Rerun recording of the stream on a "frame" timeline; or
+`--rerun rerun+http://HOST:PORT/proxy`: the same, streamed live to a running Rerun viewer
+(or `rerun --serve-grpc`, or `rerun --save F.rrd`) at that address.
 
 Per frame: the input image, the depth and its confidence, the camera (pose as a
 transform of `world/camera`, pinhole intrinsics on `world/camera/image`) and the
@@ -8,6 +10,7 @@ half-written .rrd (optional extra: `pip install 'rvggt-jax[rerun]'`).
 """
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -15,19 +18,34 @@ import numpy as np
 from rvggt_jax.app import UserError
 from rvggt_jax.files import checked
 
+VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+
+
+def is_viewer_address(spec) -> bool:
+    """A Rerun viewer's address (`rerun+http://127.0.0.1:9876/proxy`), not a file name."""
+    return isinstance(spec, str) and spec.startswith(VIEWER_SCHEMES)
+
 
 class RerunLog:
-    def __init__(self, path: Path, points_per_frame: int = 20_000):
+    def __init__(self, target: Path | str, points_per_frame: int = 20_000):
+        """target: the .rrd file to write, or a viewer's address (`is_viewer_address`)."""
         try:
             import rerun as rr
         except ImportError:
             raise UserError("--rerun needs the rerun SDK: pip install 'rvggt-jax[rerun]'") from None
-        self.rr, self.path, self.points_per_frame = rr, checked(path), points_per_frame  # the output guard
-        if not self.path.parent.is_dir():
-            raise UserError(f"--rerun {path}: folder {self.path.parent} does not exist")
-        self._partial = self.path.with_name(f".{self.path.name}.partial")
+        self.rr, self.points_per_frame = rr, points_per_frame
         self.rec = rr.RecordingStream("rvggt")
-        self.rec.save(str(self._partial))
+        if is_viewer_address(target):
+            self.path = self._partial = None
+            if not re.fullmatch(r"rerun(\+https?)?://[^/\s]+(:\d+)?/proxy", target):
+                raise UserError(f"--rerun {target}: a viewer's address is rerun+http://HOST:PORT/proxy")
+            self.rec.connect_grpc(target)  # the SDK buffers and retries: an absent viewer costs no frame
+        else:
+            self.path = checked(Path(target))  # the output guard
+            if not self.path.parent.is_dir():
+                raise UserError(f"--rerun {target}: folder {self.path.parent} does not exist")
+            self._partial = self.path.with_name(f".{self.path.name}.partial")
+            self.rec.save(str(self._partial))
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)  # OpenCV camera axes: x right, y down, z forward
 
     def frame(
@@ -60,6 +78,8 @@ class RerunLog:
         """Finishes the file under its name (keep) or removes the partial one."""
         self.rec.flush()
         self.rec.disconnect()
+        if self.path is None:  # streamed to a viewer: nothing on disk
+            return
         if keep:
             os.replace(self._partial, self.path)
         else:
