@@ -17,7 +17,6 @@ capacity the tool chose, from the run's own run.json.
 
 import argparse
 import json
-import platform
 import resource
 import subprocess
 import sys
@@ -29,13 +28,6 @@ def _child_peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 
 
-def _cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").is_file() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=None, help="an official-format .pth (official_runner.py checkpoint)")
@@ -44,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input-size", default="640x480", help="WxH of the input frames (default 640x480)")
     ap.add_argument("--out", default="runs/bench_full_model")
     args = ap.parse_args(argv)
+    from rvggt_jax.nn.attention_choice import machine_fingerprint
     from rvggt_jax.testing import write_images, write_official_checkpoint
 
     out = Path(args.out)
@@ -73,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = time.perf_counter() - t
     record = json.loads((run_dir / "run.json").read_text())
     result = {
-        "machine": {"cpu": _cpu_name(), "cores": len(__import__("os").sched_getaffinity(0))},
+        "machine": machine_fingerprint(),  # the CPU, its vector ISA, threads, kernel build
         "checkpoint": {"path": str(checkpoint), "bytes": checkpoint.stat().st_size},
         "convert": {"seconds": convert_s, "peak_rss_mib": convert_rss},
         "reconstruct": {

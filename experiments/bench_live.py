@@ -22,13 +22,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
-
-
 def _viewer_timed():
     """A live viewer on a free port whose add_frame durations (s) are kept."""
     import socket
@@ -110,12 +103,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import jax
 
+    from rvggt_jax.nn.attention_choice import machine_fingerprint
     from rvggt_jax.params import init_params
     from rvggt_jax.presets import PRESETS
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = {"machine": {"cpu": _cpu_name(), "jax": jax.__version__, "device": str(jax.devices()[0])}, "cells": []}
+    machine = {**machine_fingerprint(), "jax": jax.__version__, "device": str(jax.devices()[0])}
+    results = {"machine": machine, "cells": []}
     for name in args.configs:
         cfg, (_, width) = PRESETS[name]
         params = init_params(cfg, jax.random.PRNGKey(0))
