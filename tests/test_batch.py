@@ -112,3 +112,30 @@ def test_output_folders_are_named_after_the_inputs_without_a_videos_extension(tm
     assert list(output_names(specs).values()) == ["clip2", "clip.mp4", "clip.mov", "shots"]
     with pytest.raises(UserError, match="share an output folder: \\['clip.mp4'\\]"):
         output_names([str(tmp_path / "b/clip.mp4"), str(tmp_path / "d/clip.mp4")])
+
+
+def test_a_rerun_finds_each_finished_input_whatever_its_folder_is_named_now(tmp_path):
+    """Adding clip.mov to a batch that finished clip.mp4 renames clip.mp4's folder (clip/
+    would be shared): the re-run still finds clip.mp4's finished run in clip/ and skips it."""
+    from rvggt_jax.app.batch import run_share
+
+    (tmp_path / "in").mkdir()
+    mp4, mov = tmp_path / "in" / "clip.mp4", tmp_path / "in" / "clip.mov"
+    mp4.write_bytes(b"")
+    mov.write_bytes(b"")
+    out, made = tmp_path / "out", []
+
+    def reconstruct_one(spec, out_dir):
+        made.append((spec, out_dir.name))
+        out_dir.mkdir(parents=True)
+        record = {"status": "done", "frames": 3, "settings": {"input": spec}, "timings": {"total_s": 1.5}}
+        (out_dir / "run.json").write_text(json.dumps(record))
+        return record
+
+    run_share([str(mp4)], out, 0, 1, reconstruct_one, log=lambda m: None)
+    assert made == [(str(mp4), "clip")]
+    statuses = run_share([str(mov), str(mp4)], out, 0, 1, reconstruct_one, log=lambda m: None)
+    assert made[1:] == [(str(mov), "clip.mov")]  # only the new input ran
+    skipped = next(s for s in statuses if s["input"] == str(mp4))
+    assert skipped["status"].startswith("skipped") and skipped["output"] == str(out / "clip")
+    assert skipped["seconds"] == 1.5

@@ -206,7 +206,34 @@ CASES = {
         a.extra("--intrinsics-file", _write(d / "cameras.bin", b"\x01" + b"\0" * 12)),
         "unreadable",
     ),
+    "intrinsics file images.txt with a bad camera id": lambda d, a, r: (
+        a.extra("--intrinsics-file", _colmap_two_cameras(d, "1 1 0 0 0 0 0 0 x img_000.png\n\n")),
+        "unreadable",
+    ),
+    "intrinsics file naming two cameras for one image name": lambda d, a, r: (
+        a.extra(
+            "--intrinsics-file",
+            _colmap_two_cameras(d, "1 1 0 0 0 0 0 0 1 a/img_000.png\n\n2 1 0 0 0 0 0 0 2 b/img_000.png\n\n"),
+        ),
+        "two images named img_000.png",
+    ),
+    "intrinsics file with an infinite width": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.json", '{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "w": 1e400, "h": 1}')),
+        "unreadable",
+    ),
+    "rerun address with no viewer": lambda d, a, r: (
+        a.extra("--rerun", "rerun+http://127.0.0.1:9/proxy"),
+        "no Rerun viewer listens",
+    ),
 }
+
+
+def _colmap_two_cameras(folder: Path, images_txt: str) -> Path:
+    """A COLMAP text model of two cameras, its images.txt as given; the cameras.txt path."""
+    (folder / "cameras.txt").write_text("1 PINHOLE 70 56 80 80 35 28\n2 PINHOLE 70 56 60 60 35 28\n")
+    (folder / "images.txt").write_text(images_txt)
+    return folder / "cameras.txt"
+
 
 _ONE_CAMERA = '{"fx": 80, "fy": 80, "cx": 35, "cy": 28}'
 

@@ -172,25 +172,28 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
     import signal
     import socket
     import subprocess
+    import sys
     import time
+    from pathlib import Path
 
     pytest.importorskip("rerun", reason="the rerun extra is not installed (pip install '.[rerun]')")
     from rerun.chunk import RrdReader
 
-    rerun_cli = shutil.which("rerun")
+    rerun_cli = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
     if rerun_cli is None:
-        pytest.skip("the rerun SDK's command is not on PATH")
+        pytest.fail("the rerun SDK's command is missing (it comes with rerun-sdk)")
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     received = tmp_path / "received.rrd"
     viewer = subprocess.Popen([rerun_cli, "--port", str(port), "--save", str(received)], stderr=subprocess.PIPE)
     try:
-        deadline = time.time() + 30
-        while time.time() < deadline:  # until it listens
+        deadline = time.time() + 60
+        while True:  # until it listens
             with socket.socket() as probe:
                 if probe.connect_ex(("127.0.0.1", port)) == 0:
                     break
+            assert time.time() < deadline and viewer.poll() is None, "rerun never listened"
             time.sleep(0.2)
         out = tmp_path / "o"
         address = f"rerun+http://127.0.0.1:{port}/proxy"
@@ -205,3 +208,32 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
     for chunk in RrdReader(received).stream():
         rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
     assert rows.get("/world/camera/image/depth") == 4 and rows.get("/world/points") == 4, rows
+
+
+def test_a_long_live_run_keeps_the_viewer_within_its_point_budget():
+    """Frames keep arriving past the budget: what is drawn never exceeds max_points (each
+    frame's share is set anew when the total has grown by half), and never drops to nothing."""
+    import socket
+
+    from rvggt_jax.app import viewer
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    scene = viewer.Scene([], port=port, max_points=2000)
+    try:
+        scene.conf_slider.value = 0  # every point of a frame counts
+        rng = np.random.default_rng(0)
+        for i in range(200):
+            points = rng.normal(size=(100, 3)).astype(np.float32)
+            c2w = np.hstack([np.eye(3), [[0.01 * i], [0], [0]]])
+            frame = viewer.ViewFrame(
+                points, np.zeros((100, 3), np.uint8), np.ones(100, np.float32), c2w, 1.0, 1.0, None
+            )
+            scene.add_frame(frame)
+            drawn = sum(scene._shown.values())
+            assert drawn <= 2000 and drawn == scene._drawn_points
+            assert drawn >= min(100 * (i + 1), 2000) // 2  # thinned, not emptied
+        assert "points shown (budget 2,000)" in scene.status.content
+    finally:
+        scene.close()

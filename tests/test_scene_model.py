@@ -116,20 +116,26 @@ def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(images, 
     (tmp_path / "calib").mkdir()
     pycolmap.Reconstruction(str(text)).write_binary(str(tmp_path / "calib"))
     out = tmp_path / "out"
-    args = ["reconstruct", str(images), *weights, "--max-frames", "4", "--out", str(out)]
+    # 42 px wide: the 70x56 frames are resized and cropped (28x42), so the mapping is no identity
+    args = ["reconstruct", str(images), *weights, "--size", "42", "--max-frames", "4", "--out", str(out)]
     assert main([*args, "--intrinsics-file", str(tmp_path / "calib" / "cameras.bin")]) == 0
 
-    given = {1: (81.0, 79.0, 35.25, 27.75), 2: (150.0 / 2, 150.0 / 2, (69.5 + 0.5) / 2 - 0.5, (55.5 + 0.5) / 2 - 0.5)}
+    # camera 2 at the frames' 70x56 (pixel centres at integers): f 150 / 2, c (69.5 + 0.5) / 2 - 0.5
+    given = {1: (81.0, 79.0, 35.25, 27.75), 2: (75.0, 75.0, 34.5, 27.5)}
     rec = pycolmap.Reconstruction(str(out / "colmap/sparse/0"))
     by_name = {img.name: img for img in rec.images.values()}
     frames = _cameras(out)["frames"]
     assert _cameras(out)["intrinsics"] == "given" and [f["name"] for f in frames] == names
+    checked = 0
     for i, f in enumerate(frames):
-        k = intrinsics_after_preprocess(given[1 + i % 2], (56, 70), (56, 70))
+        k = intrinsics_after_preprocess(given[1 + i % 2], (56, 70), (28, 42))
         np.testing.assert_allclose(f["intrinsics"], k, rtol=1e-12)
         if np.isfinite(f["w2c"]).all():
             camera = rec.cameras[by_name[colmap_image_name(f["name"])].camera_id]
+            assert (camera.width, camera.height) == (42, 28)
             np.testing.assert_allclose(camera.params, [k[0, 0], k[1, 1], k[0, 2], k[1, 2]], rtol=1e-12)
+            checked += 1
+    assert checked == rec.num_reg_images() >= 1  # given intrinsics: only a non-finite pose leaves a camera out
     record = json.loads((out / "run.json").read_text())
     assert record["intrinsics_given"] == {
         "file": str(tmp_path / "calib" / "cameras.bin"),

@@ -14,6 +14,7 @@ import glob as globlib
 import json
 import re
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -39,32 +40,40 @@ def list_inputs(specs: list[str]) -> list[str]:
     return sorted(dict.fromkeys(found))
 
 
+def _folder_names(spec: str) -> tuple[str, str]:
+    """(short, full) folder names of an input: a video's file name without and with its
+    extension (a folder's own name twice), made filesystem-safe."""
+    name = Path(spec.rstrip("/")).name
+    if name in ("", ".", ".."):  # "dir/.." names the folder it resolves to
+        name = Path(spec).resolve().name or "input"
+    short = Path(name).stem if Path(spec).is_file() and Path(name).stem else name
+    return tuple(re.sub(r"[^A-Za-z0-9._-]+", "_", n) for n in (short, name))
+
+
 def output_names(inputs: list[str]) -> dict[str, str]:
     """Each input's output folder name: a folder's own name, a video's file name without
     its extension (clip2.mp4 -> clip2/); inputs that would share a name keep their
-    extension (clip.mp4 -> clip.mp4/, clip.mov -> clip.mov/), made filesystem-safe. Two
-    that still share one are an error (say which)."""
-
-    def safe(name: str) -> str:
-        return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
-
-    def full(spec: str) -> str:
-        name = Path(spec.rstrip("/")).name
-        if name in ("", ".", ".."):  # "dir/.." names the folder it resolves to
-            name = Path(spec).resolve().name or "input"
-        return name
-
-    def short(spec: str) -> str:
-        name = full(spec)
-        return Path(name).stem if Path(spec).is_file() and Path(name).stem else name
-
-    names = {spec: safe(short(spec)) for spec in inputs}
-    shared = {n for n in names.values() if list(names.values()).count(n) > 1}
-    names = {spec: safe(full(spec)) if n in shared else n for spec, n in names.items()}
-    clashes = sorted(n for n in set(names.values()) if list(names.values()).count(n) > 1)
+    extension (clip.mp4 -> clip.mp4/, clip.mov -> clip.mov/). Two that still share one are
+    an error (say which)."""
+    candidates = {spec: _folder_names(spec) for spec in inputs}
+    shorts = Counter(short for short, _ in candidates.values())
+    names = {spec: short if shorts[short] == 1 else full for spec, (short, full) in candidates.items()}
+    counts = Counter(names.values())
+    clashes = sorted(n for n, c in counts.items() if c > 1)
     if clashes:
         raise UserError(f"inputs with the same name would share an output folder: {clashes}")
     return names
+
+
+def _folder_of(out_root: Path, spec: str, name: str) -> Path:
+    """Where the input's run is: a finished run of this very input under either of its names
+    (the names depend on the other inputs, and earlier releases kept the extension), else `name`."""
+    for candidate in dict.fromkeys((name, *_folder_names(spec))):
+        record = finished(out_root / candidate)
+        settings = (record or {}).get("settings") or {}
+        if record is not None and (settings.get("input") == spec or spec in (settings.get("inputs") or [])):
+            return out_root / candidate
+    return out_root / name
 
 
 def share(inputs: list[str], process_id: int, num_processes: int) -> list[str]:
@@ -96,7 +105,7 @@ def run_share(
     status_file = out_root / ".batch" / f"process-{process_id}.json"
     status_file.parent.mkdir(parents=True, exist_ok=True)
     for spec in share(inputs, process_id, num_processes):
-        out_dir = out_root / names[spec]
+        out_dir = _folder_of(out_root, spec, names[spec])
         done = finished(out_dir)
         t0 = time.perf_counter()
         if done is not None:  # its time is the one it took when it ran

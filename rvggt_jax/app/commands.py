@@ -147,7 +147,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 resume_from=Path(args.resume) if args.resume else None,
                 settings_record=_settings_record(args),
                 view=scene,
-                rerun_to=Path(rerun_file) if rerun_file else args.rerun,
+                rerun_to=Path(rerun_file) if rerun_file else (args.rerun or None),
                 previous=previous,
             )
             seconds = record["timings"]["total_s"]
@@ -284,7 +284,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         source = FrameSource(
             spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
         )
-        record = _settings_record(args)
+        record = {**_settings_record(args), "input": spec}  # which of the inputs (a re-run finds it by this)
         if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
             raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
         with output_folder.owning(out_dir, [spec, *(getattr(source, "files", None) or []), *input_paths(args)]):

@@ -144,7 +144,9 @@ def read_file(path: str | Path) -> KnownIntrinsics:
             return _from_json(path)
         if path.suffix.lower() in (".txt", ".bin"):
             return _from_colmap(path)
-    except (OSError, UnicodeDecodeError, struct.error, IndexError) as e:
+    except UserError:
+        raise
+    except (OSError, ValueError, OverflowError, RecursionError, struct.error, IndexError) as e:
         raise UserError(f"--intrinsics-file {path}: unreadable ({type(e).__name__}: {e})") from None
     raise UserError(f"--intrinsics-file {path}: expected a COLMAP cameras.txt / cameras.bin or a .json file")
 
@@ -172,6 +174,7 @@ def _json_camera(entry: dict, where: str, inherited: dict | None = None) -> Came
 
 
 _JSON_KEYS = {"fx", "fl_x", "fy", "fl_y", "cx", "cy", "w", "h"}
+_JSON_DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio's names
 
 
 def _from_json(path: Path) -> KnownIntrinsics:
@@ -186,6 +189,18 @@ def _from_json(path: Path) -> KnownIntrinsics:
         return KnownIntrinsics(str(path), in_order=tuple(_json_camera(e, f"{where}[{i}]") for i, e in enumerate(data)))
     if not isinstance(data, dict):
         raise UserError(f"{where}: expected an object or a list of objects")
+    model = data.get("camera_model", "PINHOLE")
+    if model in _REFUSED_MODELS:
+        raise UserError(f"{where}: a {model} camera is not a pinhole; undistort the frames first")
+    distorted = [
+        k for k in _JSON_DISTORTION if any(e.get(k) for e in [data, *(data.get("frames") or [])] if isinstance(e, dict))
+    ]
+    if distorted:
+        print(
+            f"warning: {where}: its distortion ({', '.join(distorted)}) is ignored (the frames are used as they are; "
+            "undistort them first for exact geometry)",
+            file=sys.stderr,
+        )
     shared = {k: v for k, v in data.items() if k in _JSON_KEYS}
     frames = data.get("frames")
     if frames is None:
@@ -198,8 +213,20 @@ def _from_json(path: Path) -> KnownIntrinsics:
         if not isinstance(name, str):
             raise UserError(f"{where}: frames[{i}] has no file_path or name")
         camera = _json_camera(f, f"{where} frames[{i}]", shared)
-        by_name[Path(name).name] = by_name[Path(name).stem] = camera
+        _map_name(by_name, name, camera, where)
     return KnownIntrinsics(str(path), by_name=by_name)
+
+
+def _map_name(by_name: dict[str, Camera], name: str, camera: Camera, where: str) -> None:
+    """Frames are matched by file name (and stem): two entries of one name with different
+    cameras (cam0/0001.jpg, cam1/0001.jpg) would make the match a guess, so they are refused."""
+    for key in dict.fromkeys((Path(name).name, Path(name).stem)):
+        if by_name.get(key, camera) != camera:
+            raise UserError(
+                f"{where}: two images named {key} with different cameras; frames are matched by file name, "
+                "so give each camera's frames their own run"
+            )
+        by_name[key] = camera
 
 
 # --- COLMAP -------------------------------------------------------------------------------
@@ -212,6 +239,8 @@ def _colmap_camera(model: str, width: int, height: int, params: list[float], whe
         raise UserError(
             f"{where}: a {model} camera is not a pinhole; undistort the frames first (colmap image_undistorter)"
         )
+    if width < 1 or height < 1:
+        raise UserError(f"{where}: a camera of {width}x{height} pixels")
     _, count, read = COLMAP_MODELS[_BY_NAME[model]]
     if len(params) != count:
         raise UserError(f"{where}: a {model} camera has {count} parameters, got {len(params)}")
@@ -221,8 +250,6 @@ def _colmap_camera(model: str, width: int, height: int, params: list[float], whe
             "undistort them first for exact geometry)",
             file=sys.stderr,
         )
-    if width < 1 or height < 1:
-        raise UserError(f"{where}: a camera of {width}x{height} pixels")
     return Camera(_checked(read(params), where), (height, width))
 
 
@@ -272,6 +299,8 @@ def _colmap_image_cameras(folder: Path, binary: bool) -> dict[str, int] | None:
             (points,) = struct.unpack_from("<Q", data, end + 1)
             at = end + 1 + 8 + 24 * points
             names[name] = camera_id
+        if at != len(data):
+            raise UserError(f"--intrinsics-file: {bin_} is not a COLMAP images.bin ({len(data) - at} bytes off)")
         return names
     if text.is_file():
         lines = [line for line in text.read_text().splitlines() if not line.startswith("#")]
@@ -304,5 +333,5 @@ def _from_colmap(path: Path) -> KnownIntrinsics:
     for name, camera_id in images.items():
         if camera_id not in cameras:
             raise UserError(f"--intrinsics-file {path}: image {name} names camera {camera_id}, not in the file")
-        by_name[Path(name).name] = by_name[Path(name).stem] = cameras[camera_id]
+        _map_name(by_name, name, cameras[camera_id], f"--intrinsics-file {path}")
     return KnownIntrinsics(str(path), by_name=by_name)

@@ -283,10 +283,15 @@ def _check_known_cameras(run: Run, first) -> None:
         return
     known.for_frame(first)
     files = getattr(run.source, "files", None)
+    every, most = getattr(run.source, "every", 1), getattr(run.source, "max_frames", None)
     if files is not None:
-        every, most = getattr(run.source, "every", 1), getattr(run.source, "max_frames", None)
         for index in list(range(0, len(files), every))[:most]:
             known.camera(files[index].name, index)
+    elif known.in_order and getattr(run.source, "kind", None) == "video" and run.source.fps is None:
+        count = run.source.frame_count  # the container's count: a list per frame must reach its last sampled one
+        last = min(count - 1, (most - 1) * every if most else count - 1) // every * every
+        if count > 0:
+            known.camera(f"{run.source.video.stem}_{last:06d}", last)
 
 
 def _state_bytes(run: Run, image_hw: tuple[int, int], capacity: int) -> int:
@@ -580,6 +585,7 @@ def _live_record(source, last: "_Last") -> dict | None:
         "median_latency_s": float(np.median(steady)) if steady else None,
         "p95_latency_s": float(np.percentile(steady, 95)) if steady else None,
         "latency_frames": len(steady),
+        "latency_of": "steady frames" if last.latencies else "the first chunk (compile included): no other",
         "first_chunk_latency_s": float(max(last.first_latencies)) if last.first_latencies else None,
     }
 

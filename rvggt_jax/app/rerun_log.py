@@ -11,6 +11,7 @@ half-written .rrd (optional extra: `pip install 'rvggt-jax[rerun]'`).
 
 import os
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,17 @@ def is_viewer_address(spec) -> bool:
     return isinstance(spec, str) and spec.startswith(VIEWER_SCHEMES)
 
 
+def _check_listening(host: str, port: int, address: str) -> None:
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=5).close()
+    except OSError as e:
+        raise UserError(
+            f"--rerun {address}: no Rerun viewer listens there ({e.strerror or e}); start one first"
+        ) from None
+
+
 class RerunLog:
     def __init__(self, target: Path | str, points_per_frame: int = 20_000):
         """target: the .rrd file to write, or a viewer's address (`is_viewer_address`)."""
@@ -37,9 +49,11 @@ class RerunLog:
         self.rec = rr.RecordingStream("rvggt")
         if is_viewer_address(target):
             self.path = self._partial = None
-            if not re.fullmatch(r"rerun(\+https?)?://[^/\s]+(:\d+)?/proxy", target):
+            found = re.fullmatch(r"rerun(?:\+https?)?://([^/\s:]+):(\d+)/proxy", target)
+            if not found:
                 raise UserError(f"--rerun {target}: a viewer's address is rerun+http://HOST:PORT/proxy")
-            self.rec.connect_grpc(target)  # the SDK buffers and retries: an absent viewer costs no frame
+            _check_listening(found.group(1), int(found.group(2)), target)  # before any compute, not at the end
+            self.rec.connect_grpc(target)
         else:
             self.path = checked(Path(target))  # the output guard
             if not self.path.parent.is_dir():
@@ -76,10 +90,15 @@ class RerunLog:
 
     def close(self, keep: bool = True) -> None:
         """Finishes the file under its name (keep) or removes the partial one."""
+        if self.path is None:  # streamed to a viewer: nothing on disk
+            try:
+                self.rec.flush()
+                self.rec.disconnect()
+            except RuntimeError as e:  # the viewer went away mid-run: the run's own files are still whole
+                print(f"warning: --rerun: the viewer stopped taking the recording ({e})", file=sys.stderr)
+            return
         self.rec.flush()
         self.rec.disconnect()
-        if self.path is None:  # streamed to a viewer: nothing on disk
-            return
         if keep:
             os.replace(self._partial, self.path)
         else:

@@ -186,6 +186,10 @@ class Scene:
         self._drawn_upto = -1  # the last frame drawn (the slider's value when the scene was drawn)
         self._shown: dict[int, int] = {}  # frame -> its points drawn now
         self._without_camera: list[int] = []  # the frames whose camera is not finite (not drawn), in order
+        self._total_points = 0  # of every frame added
+        self._drawn_points = 0  # drawn now (the sum of _shown)
+        self._fraction = 1.0  # of each frame's points drawn: max_points' share, set by each full redraw
+        self._lo = self._hi = None  # the extent of the finite camera centres
         self.frame_slider.on_update(lambda _: self._slider_moved())
         for control in (self.conf_slider, self.size_slider, self.show_cameras):
             control.on_update(lambda _: self.redraw())
@@ -195,7 +199,8 @@ class Scene:
         for frame in frames:
             self.add_frame(frame, redraw=False)
         self.frame_slider.value = max(0, len(self.frames) - 1)
-        self._slider_moved()
+        if self.frames:
+            self.redraw()  # sets the budget's fraction for what is there
 
     @property
     def url(self) -> str:
@@ -208,46 +213,47 @@ class Scene:
         with self._lock:
             at_end = self.frame_slider.value >= len(self.frames) - 1
             self.frames.append(frame)
-            if not np.isfinite(frame.c2w).all():
-                self._without_camera.append(len(self.frames) - 1)
+            self._track(frame)
             self.frame_slider.max = max(1, len(self.frames) - 1)
             if not redraw:
                 return
+            if self._drawn_points + len(frame.points) * self._fraction > self.max_points:
+                if at_end:
+                    self.frame_slider.value = len(self.frames) - 1
+                self.redraw()  # over the budget: every frame thinned anew (the total has grown by half)
+                return
             if at_end:
-                t = len(self.frames) - 1
-                self._drawn_upto = t  # the slider's own callback then finds the scene drawn
-                self.frame_slider.value = t
-                self._draw_frame(t, current=True)
-                if t > 0:
-                    self._draw_camera(t - 1, current=False)
+                self.frame_slider.value = len(self.frames) - 1
+                self._slider_moved()  # draws the new frame (a no-op if the slider's callback already did)
             self._draw_status()
 
-    def visible_points(self) -> tuple[np.ndarray, np.ndarray]:
-        """(xyz [n, 3], rgb [n, 3]) drawn now: each frame up to the slider, its points above
-        its own confidence percentile (as the export's --conf), at most `max_points` in all."""
-        upto = range(min(int(self.frame_slider.value), len(self.frames) - 1) + 1)
-        parts = [self._kept(i) for i in upto]
-        xyz = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3), np.float32)
-        rgb = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
-        return xyz, rgb
+    def _track(self, frame: ViewFrame) -> None:
+        """The running facts a draw needs in O(1): the points there are, the cameras' extent."""
+        self._total_points += len(frame.points)
+        if np.isfinite(frame.c2w).all():
+            centre = frame.c2w[:3, 3]
+            self._lo = centre if self._lo is None else np.minimum(self._lo, centre)
+            self._hi = centre if self._hi is None else np.maximum(self._hi, centre)
+        else:
+            self._without_camera.append(len(self.frames) - 1)
 
     def _kept(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Frame i's points above its confidence percentile, within its share of the budget
-        (`max_points` over the frames there are when it is drawn: a frame added live keeps
-        the share it was drawn with until a control redraws the scene)."""
+        """Frame i's points above its confidence percentile, thinned by the budget's fraction
+        (a seeded subset: the same points each time it is drawn at that fraction)."""
         f = self.frames[i]
         xyz, rgb = f.points, f.colors
         if len(f.conf) and self.conf_slider.value > 0:
             keep = f.conf >= np.percentile(f.conf, self.conf_slider.value)
             xyz, rgb = xyz[keep], rgb[keep]
-        share = max(1, self.max_points // max(1, len(self.frames)))
-        if len(xyz) > share and len(self.frames) * len(f.points) > self.max_points:
-            keep = np.sort(np.random.default_rng(i).choice(len(xyz), share, replace=False))
+        if self._fraction < 1.0 and len(xyz):
+            n = max(1, int(len(xyz) * self._fraction))
+            keep = np.sort(np.random.default_rng(i).choice(len(xyz), n, replace=False))
             xyz, rgb = xyz[keep], rgb[keep]
         return xyz, rgb
 
     def _draw_frame(self, i: int, current: bool) -> None:
         xyz, rgb = self._kept(i)
+        self._drawn_points += len(xyz) - self._shown.get(i, 0)
         self._shown[i] = len(xyz)
         self.server.scene.add_point_cloud(
             f"/points/{i:06d}", points=xyz, colors=rgb, point_size=float(self.size_slider.value)
@@ -256,7 +262,7 @@ class Scene:
         self._draw_segment(i)
 
     def _remove_frame(self, i: int) -> None:
-        self._shown.pop(i, None)
+        self._drawn_points -= self._shown.pop(i, 0)
         for node in ("points", "cameras", "trajectory"):
             self.server.scene.remove_by_name(f"/{node}/{i:06d}")
 
@@ -315,8 +321,12 @@ class Scene:
             self._draw_status()
 
     def redraw(self) -> None:
-        """The whole scene again (a control changed): every frame up to the slider."""
+        """The whole scene again (a control changed, or the budget ran out): every frame up
+        to the slider, each frame's share of `max_points` set anew, two thirds of it filled
+        (the rest takes new frames live until the total has grown by half)."""
         with self._lock:
+            total = self._total_points
+            self._fraction = 1.0 if total <= self.max_points else (2 / 3) * self.max_points / total
             t = min(int(self.frame_slider.value), len(self.frames) - 1)
             for i in range(len(self.frames)):
                 if i <= t:
@@ -327,10 +337,9 @@ class Scene:
             self._draw_status()
 
     def _camera_scale(self) -> float:
-        centres = np.array([f.c2w[:3, 3] for f in self.frames if np.isfinite(f.c2w).all()])
-        if len(centres) < 2:
+        if self._lo is None:
             return 0.05
-        extent = float(np.linalg.norm(centres.max(0) - centres.min(0)))
+        extent = float(np.linalg.norm(self._hi - self._lo))
         return max(0.01, min(0.2, 0.05 * extent)) if np.isfinite(extent) and extent > 0 else 0.05
 
     def _play_loop(self) -> None:
