@@ -50,7 +50,7 @@ def test_pycolmap_reads_the_model_back_with_the_exported_cameras(given_run, imag
         camera = rec.cameras[image.camera_id]
         src = cv2.imread(str(images / f["name"]))
         k = intrinsics_after_preprocess((80.0, 78.0, 35.5, 27.5), src.shape[:2], (56, 70))
-        want = [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]
+        want = [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5]  # COLMAP's pixel centres are at +0.5
         assert camera.model.name == "PINHOLE" and (camera.width, camera.height) == (70, 56)
         if model == "bin":
             assert list(camera.params) == want  # exactly the mapped values
@@ -76,7 +76,7 @@ def test_transforms_json_is_cameras_json_in_nerfstudios_convention(given_run):
         np.testing.assert_allclose(c2w_cv[:3], np.asarray(f["c2w"]), rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(c2w_gl[3], [0, 0, 0, 1])
         k = np.asarray(f["intrinsics"])
-        assert [t["fl_x"], t["fl_y"], t["cx"], t["cy"]] == [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]
+        assert [t["fl_x"], t["fl_y"], t["cx"], t["cy"]] == [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5]
         assert (t["w"], t["h"]) == (70, 56)
 
 
@@ -120,8 +120,9 @@ def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(images, 
     args = ["reconstruct", str(images), *weights, "--size", "42", "--max-frames", "4", "--out", str(out)]
     assert main([*args, "--intrinsics-file", str(tmp_path / "calib" / "cameras.bin")]) == 0
 
-    # camera 2 at the frames' 70x56 (pixel centres at integers): f 150 / 2, c (69.5 + 0.5) / 2 - 0.5
-    given = {1: (81.0, 79.0, 35.25, 27.75), 2: (75.0, 75.0, 34.5, 27.5)}
+    # OpenCV's convention (pixel centres at integers: COLMAP's c - 0.5); camera 2 at the
+    # frames' 70x56: f 150 / 2, c as COLMAP scales it (69.5 / 2, 55.5 / 2) - 0.5
+    given = {1: (81.0, 79.0, 34.75, 27.25), 2: (75.0, 75.0, 34.25, 27.25)}
     rec = pycolmap.Reconstruction(str(out / "colmap/sparse/0"))
     by_name = {img.name: img for img in rec.images.values()}
     frames = _cameras(out)["frames"]
@@ -133,7 +134,8 @@ def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(images, 
         if np.isfinite(f["w2c"]).all():
             camera = rec.cameras[by_name[colmap_image_name(f["name"])].camera_id]
             assert (camera.width, camera.height) == (42, 28)
-            np.testing.assert_allclose(camera.params, [k[0, 0], k[1, 1], k[0, 2], k[1, 2]], rtol=1e-12)
+            want = [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5]  # back in COLMAP's convention
+            np.testing.assert_allclose(camera.params, want, rtol=1e-12)
             checked += 1
     assert checked == rec.num_reg_images() >= 1  # given intrinsics: only a non-finite pose leaves a camera out
     record = json.loads((out / "run.json").read_text())
@@ -176,8 +178,9 @@ def test_intrinsics_files_of_each_kind_resolve_per_frame(tmp_path, capsys):
         )  # fmt: skip
     )
     known = read_file(nerfstudio)
-    assert known.for_frame(_frame("a.png", 0)) == (70.0, 70.0, 34.5, 27.5)  # scaled from 140x112 to 70x56
-    assert known.for_frame(_frame("b.png", 1)) == (50.0, 45.0, 34.5, 27.5)
+    # nerfstudio's pixel centres are at +0.5: (69.5, 55.5) at 140x112 is (34.75, 27.75) at 70x56, then - 0.5
+    assert known.for_frame(_frame("a.png", 0)) == (70.0, 70.0, 34.25, 27.25)
+    assert known.for_frame(_frame("b.png", 1)) == (50.0, 45.0, 34.25, 27.25)
     with pytest.raises(UserError, match="no camera for frame c.png"):
         known.for_frame(_frame("c.png", 2))
     with pytest.raises(UserError, match="another aspect ratio"):
@@ -190,7 +193,7 @@ def test_intrinsics_files_of_each_kind_resolve_per_frame(tmp_path, capsys):
         read_file(ordered).for_frame(_frame("x", 2))
 
     radial = _colmap_text_model(tmp_path / "radial", {1: ("SIMPLE_RADIAL", 70, 56, [50.0, 35.0, 28.0, 0.1])}, {})
-    assert read_file(radial / "cameras.txt").for_frame(_frame("q.png", 0)) == (50.0, 50.0, 35.0, 28.0)
+    assert read_file(radial / "cameras.txt").for_frame(_frame("q.png", 0)) == (50.0, 50.0, 34.5, 27.5)
     warned = capsys.readouterr().err
     assert warned.startswith("warning:") and "distortion is ignored" in warned and warned.count("\n") == 1
     fisheye = _colmap_text_model(tmp_path / "fish", {1: ("OPENCV_FISHEYE", 70, 56, [50, 50, 35, 28, 0, 0, 0, 0])}, {})

@@ -9,6 +9,11 @@ Which frame gets which camera:
   `transforms.json` reads as is: `fl_x, fl_y, cx, cy, w, h` at the top or per frame);
   a JSON list: per input frame, in order.
 
+Principal points: `--intrinsics` and JSON's `fx, fy, cx, cy` are in OpenCV's convention (a
+pixel's centre at integer coordinates, as `cv2.calibrateCamera` gives them); COLMAP files and
+nerfstudio-style JSON (`fl_x`, `fl_y` or a `camera_model`) in theirs, a pixel's centre at
++0.5, and are converted (cx - 0.5) as they are read.
+
 A camera that records its image size (COLMAP always, JSON with `w`, `h`) is scaled to a
 frame of another size with the same aspect ratio (calibrated at 1920x1080, a 960x540
 video); another aspect ratio is an error. Lens distortion cannot be honoured on frames
@@ -154,14 +159,16 @@ def read_file(path: str | Path) -> KnownIntrinsics:
 # --- JSON ---------------------------------------------------------------------------------
 
 
-def _json_camera(entry: dict, where: str, inherited: dict | None = None) -> Camera:
+def _json_camera(entry: dict, where: str, inherited: dict | None = None, nerfstudio: bool = False) -> Camera:
     values = {**(inherited or {}), **{k: v for k, v in entry.items() if k in _JSON_KEYS}}
     names = [
         next((k for k in keys if k in values), None) for keys in (("fx", "fl_x"), ("fy", "fl_y"), ("cx",), ("cy",))
     ]
     if None in names:
         raise UserError(f"{where}: needs fx (or fl_x), fy (or fl_y), cx and cy")
-    pinhole = _checked([values[n] for n in names], where)
+    fx, fy, cx, cy = _checked([values[n] for n in names], where)
+    corner = names[0] == "fl_x" or names[1] == "fl_y" or nerfstudio  # nerfstudio's: pixel centres at +0.5
+    pinhole = (fx, fy, cx - 0.5, cy - 0.5) if corner else (fx, fy, cx, cy)
     size = None
     if "w" in values and "h" in values:
         try:
@@ -186,9 +193,11 @@ def _from_json(path: Path) -> KnownIntrinsics:
     if isinstance(data, list):
         if not data or not all(isinstance(e, dict) for e in data):
             raise UserError(f"{where}: a list must hold one {{fx, fy, cx, cy}} object per frame")
-        return KnownIntrinsics(str(path), in_order=tuple(_json_camera(e, f"{where}[{i}]") for i, e in enumerate(data)))
+        cameras = tuple(_json_camera(e, f"{where}[{i}]") for i, e in enumerate(data))
+        return KnownIntrinsics(str(path), in_order=cameras)
     if not isinstance(data, dict):
         raise UserError(f"{where}: expected an object or a list of objects")
+    nerfstudio = "camera_model" in data
     model = data.get("camera_model", "PINHOLE")
     if model in _REFUSED_MODELS:
         raise UserError(f"{where}: a {model} camera is not a pinhole; undistort the frames first")
@@ -204,7 +213,7 @@ def _from_json(path: Path) -> KnownIntrinsics:
     shared = {k: v for k, v in data.items() if k in _JSON_KEYS}
     frames = data.get("frames")
     if frames is None:
-        return KnownIntrinsics(str(path), every_frame=_json_camera(data, where))
+        return KnownIntrinsics(str(path), every_frame=_json_camera(data, where, nerfstudio=nerfstudio))
     if not isinstance(frames, list) or not all(isinstance(f, dict) for f in frames):
         raise UserError(f'{where}: "frames" must be a list of objects')
     by_name = {}
@@ -212,7 +221,7 @@ def _from_json(path: Path) -> KnownIntrinsics:
         name = f.get("file_path") or f.get("name")
         if not isinstance(name, str):
             raise UserError(f"{where}: frames[{i}] has no file_path or name")
-        camera = _json_camera(f, f"{where} frames[{i}]", shared)
+        camera = _json_camera(f, f"{where} frames[{i}]", shared, nerfstudio=nerfstudio)
         _map_name(by_name, name, camera, where)
     return KnownIntrinsics(str(path), by_name=by_name)
 
@@ -250,7 +259,8 @@ def _colmap_camera(model: str, width: int, height: int, params: list[float], whe
             "undistort them first for exact geometry)",
             file=sys.stderr,
         )
-    return Camera(_checked(read(params), where), (height, width))
+    fx, fy, cx, cy = _checked(read(params), where)
+    return Camera((fx, fy, cx - 0.5, cy - 0.5), (height, width))  # COLMAP's pixel centres are at +0.5
 
 
 def _colmap_cameras_text(path: Path) -> dict[int, Camera]:

@@ -8,7 +8,9 @@ Layout (COLMAP's own, which gsplat and nerfstudio open as is):
     colmap/sparse/0/points3D.bin         the exported point cloud (no tracks)
     transforms.json                      nerfstudio: per frame file_path, OpenGL c2w, fl_x ... h
 
-`text=True` writes the same model as COLMAP's .txt files. A camera with a non-finite
+`text=True` writes the same model as COLMAP's .txt files. Principal points are written in
+COLMAP's (and nerfstudio's) convention, a pixel's centre at +0.5; the tool's K (cameras.json)
+keeps OpenCV's, centres at integers. A camera with a non-finite
 pose or a focal length that is not finite and positive (random weights make them) is
 left out of both, with a warning: no tool can read it.
 """
@@ -47,7 +49,9 @@ class View:
 
     @property
     def pinhole(self) -> tuple[float, float, float, float]:
-        return float(self.k[0, 0]), float(self.k[1, 1]), float(self.k[0, 2]), float(self.k[1, 2])
+        """(fx, fy, cx, cy) in COLMAP's and nerfstudio's convention: a pixel's centre at +0.5
+        (K has OpenCV's, centres at integers: cx + 0.5)."""
+        return float(self.k[0, 0]), float(self.k[1, 1]), float(self.k[0, 2]) + 0.5, float(self.k[1, 2]) + 0.5
 
 
 def _usable(views: list[View]) -> list[tuple[int, View]]:
