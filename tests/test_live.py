@@ -148,9 +148,9 @@ def test_a_new_frame_or_a_slider_step_sends_only_the_frames_it_changes():
         scene.server.scene.add_line_segments = lambda name, **kw: (lines.append(name), add_lines(name, **kw))
         scene.add_frame(frame(30))
         assert lines == ["/trajectory/000030"]  # the trajectory grows by the new segment only
-        share = scene.conf_slider.value  # each frame's points above its own confidence percentile
+        percentile = scene.conf_slider.value  # each frame's points above its own confidence percentile
         assert [name for name, _ in sent] == ["/points/000030"]
-        assert sent[0][1] == np.sum(frame(30).conf >= np.percentile(frame(30).conf, share))
+        assert sent[0][1] == np.sum(frame(30).conf >= np.percentile(frame(30).conf, percentile))
         assert scene.status.content.startswith("frames 0-30 of 31")
         sent.clear()
         scene.frame_slider.value = 27  # three frames back: those three go, nothing is sent again

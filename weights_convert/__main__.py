@@ -4,14 +4,15 @@ import argparse
 import sys
 from pathlib import Path
 
+from rvggt_jax.arguments import InputPath, input_paths
 from rvggt_jax.config import config_from_file
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The converter's arguments (shared by `rvggt convert`)."""
-    ap.add_argument("src", help="official checkpoint (checkpoints.pth or .safetensors)")
+    ap.add_argument("src", type=InputPath, help="official checkpoint (checkpoints.pth or .safetensors)")
     ap.add_argument("dst", help="output .safetensors file")
-    ap.add_argument("--config", help="model config JSON (only for non-standard model sizes)")
+    ap.add_argument("--config", type=InputPath, help="model config JSON (only for non-standard model sizes)")
     ap.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
             raise ValueError(f"checkpoint {args.src} does not exist")
         # The destination goes through the tool's output guard: never the checkpoint or the
         # config themselves, whatever the spelling (sub/../X), link or hard link.
-        folder = OutputFolder(dst.parent, inputs=[args.src, args.config])
+        folder = OutputFolder(dst.parent, inputs=input_paths(args))
         with guarded_by(folder.check):
             cfg = convert_file(args.src, dst, cfg, show_progress=not args.quiet)
     except UserError as e:
