@@ -88,13 +88,23 @@ def intrinsics_after_preprocess(
 ) -> np.ndarray:
     """K [3, 3] in model pixels of intrinsics (fx, fy, cx, cy) given in input pixels,
     through the official preprocessing (resize to the model width, centre crop of the
-    height); pixel centres map as (x + 0.5) * scale - 0.5."""
+    height) and, for a frame whose own preprocessed height is not the stream's, the resize
+    of its height to the stream's (`frames.FrameSource` conforms mixed sizes so); pixel
+    centres map as (x + 0.5) * scale - 0.5."""
+    from rvggt_jax.preprocess import preprocessed_hw, resized_height
+
     fx, fy, cx, cy = k_input
     h, w = input_hw
     model_h, model_w = model_hw
-    resized_h = round(h * (model_w / w) / 14) * 14
+    own_h, _ = preprocessed_hw(input_hw, model_w)
+    resized_h = resized_height(input_hw, model_w)
     sx, sy = model_w / w, resized_h / h
-    top = (resized_h - model_h) // 2 if resized_h > model_h else 0
+    top = (resized_h - own_h) // 2 if resized_h > own_h else 0
+    cy_own = (cy + 0.5) * sy - 0.5 - top
+    if own_h == model_h:
+        return np.array([[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy, cy_own], [0, 0, 1]], np.float64)
+    conform = model_h / own_h  # the height resized to the stream's
     return np.array(
-        [[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy, (cy + 0.5) * sy - 0.5 - top], [0, 0, 1]], np.float64
+        [[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy * conform, (cy_own + 0.5) * conform - 0.5], [0, 0, 1]],
+        np.float64,
     )

@@ -9,10 +9,21 @@ PATCH = 14
 TARGET_WIDTH = 518
 
 
+def resized_height(input_hw: tuple[int, int], target: int = TARGET_WIDTH) -> int:
+    """The height a frame of input_hw (h, w) is resized to, before the crop to `target`."""
+    h, w = input_hw
+    return round(h * (target / w) / PATCH) * PATCH
+
+
+def preprocessed_hw(input_hw: tuple[int, int], target: int = TARGET_WIDTH) -> tuple[int, int]:
+    """(H, W) of a frame of input_hw after `preprocess`."""
+    return min(resized_height(input_hw, target), target), target
+
+
 def preprocess(rgb: np.ndarray, target: int = TARGET_WIDTH) -> np.ndarray:
     """uint8 [h, w, 3] RGB -> float32 [H, W, 3] in [0, 1] (official crop mode)."""
     h, w = rgb.shape[:2]
-    new_h = round(h * (target / w) / PATCH) * PATCH
+    new_h = resized_height((h, w), target)
     if new_h < PATCH:
         raise ValueError(f"frame of {w}x{h} is too flat for a {target}-wide model input")
     img = Image.fromarray(rgb).resize((target, new_h), Image.Resampling.BICUBIC)

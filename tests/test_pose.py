@@ -30,3 +30,15 @@ def test_extrinsics_intrinsics_and_camera_centre():
     c2w = np.asarray(camera_to_world(w2c))
     centre = c2w[:, 3]
     np.testing.assert_allclose(w2c[:, :3] @ centre + t, 0, atol=1e-5)  # the centre maps to the origin
+
+
+def test_given_intrinsics_follow_a_mixed_size_frame_through_its_resize_to_the_streams_size():
+    """A 70x70 frame in a stream of 70x56 frames is preprocessed to 70x70, then resized to
+    70x56 (FrameSource conforms mixed sizes): its K's rows scale by 56/70, so a centred
+    principal point stays centred and the vertical focal length shrinks with the height."""
+    from rvggt_jax.pose import intrinsics_after_preprocess
+
+    k = intrinsics_after_preprocess((50.0, 50.0, 34.5, 34.5), (70, 70), (56, 70))
+    np.testing.assert_allclose(k, [[50.0, 0, 34.5], [0, 40.0, 27.5], [0, 0, 1]], rtol=1e-12)
+    same = intrinsics_after_preprocess((50.0, 50.0, 34.5, 27.5), (56, 70), (56, 70))  # no resize: as given
+    np.testing.assert_array_equal(same, [[50.0, 0, 34.5], [0, 50.0, 27.5], [0, 0, 1]])
