@@ -169,7 +169,6 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
     (`rerun --port PORT --save F`: it listens as a viewer does and writes what it receives);
     nothing is written in --out for it and run.json names the address."""
     import shutil
-    import signal
     import socket
     import subprocess
     import sys
@@ -186,7 +185,8 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     received = tmp_path / "received.rrd"
-    viewer = subprocess.Popen([rerun_cli, "--port", str(port), "--save", str(received)], stderr=subprocess.PIPE)
+    with open(tmp_path / "rerun.log", "w") as log:  # a file, not a pipe: a full pipe would stall it
+        viewer = subprocess.Popen([rerun_cli, "--port", str(port), "--save", str(received)], stdout=log, stderr=log)
     try:
         deadline = time.time() + 60
         while True:  # until it listens
@@ -201,13 +201,27 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
         assert main(args) == 0
         record = json.loads((out / "run.json").read_text())
         assert record["rerun_recording"] == address and not [n for n in record["written"] if n.endswith(".rrd")]
+        deadline, rows = time.time() + 60, {}
+        while time.time() < deadline:  # what it received, as it writes it to disk
+            rows = _rrd_rows(received, RrdReader)
+            if rows.get("/world/camera/image/depth") == 4 and rows.get("/world/points") == 4:
+                break
+            time.sleep(0.5)
+        assert rows.get("/world/camera/image/depth") == 4 and rows.get("/world/points") == 4, rows
     finally:
-        viewer.send_signal(signal.SIGINT)  # it finishes the file on the way out
+        viewer.kill()
         viewer.wait(timeout=30)
+
+
+def _rrd_rows(path, reader) -> dict[str, int]:
+    """Rows per entity of an .rrd being written ({} while it cannot be read whole yet)."""
     rows: dict[str, int] = {}
-    for chunk in RrdReader(received).stream():
-        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
-    assert rows.get("/world/camera/image/depth") == 4 and rows.get("/world/points") == 4, rows
+    try:
+        for chunk in reader(path).stream():
+            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    except Exception:  # noqa: BLE001 - a message half-written at the end of the file: read again later
+        return {}
+    return rows
 
 
 def test_a_long_live_run_keeps_the_viewer_within_its_point_budget():
