@@ -105,13 +105,14 @@ class MJPEGServer:
     live tests and benchmarks: `frames` (JPEG bytes) in a loop at `fps`, every connection
     counted (`connections`) and each frame's send time kept (`sent`: perf_counter seconds).
 
+    `limit`: after that many frames the camera stalls (the connection stays open, silent).
     Use as a context manager; `url` is the stream's address."""
 
-    def __init__(self, frames: list[bytes], fps: float = 30.0):
+    def __init__(self, frames: list[bytes], fps: float = 30.0, limit: int | None = None):
         import threading
         from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-        self.frames, self.fps, self.connections, self.sent = frames, fps, 0, []
+        self.frames, self.fps, self.limit, self.connections, self.sent = frames, fps, limit, 0, []
         self._stop = threading.Event()
         camera = self
 
@@ -136,6 +137,9 @@ class MJPEGServer:
         start, i = time.perf_counter(), 0
         try:
             while not self._stop.is_set():
+                if self.limit is not None and i >= self.limit:
+                    self._stop.wait()  # stalled: open and silent until the server stops
+                    break
                 jpg = self.frames[i % len(self.frames)]
                 out.write(b"-" * 2 + b"frame\r\nContent-Type: image/jpeg\r\n")  # the multipart boundary
                 out.write(f"Content-Length: {len(jpg)}\r\n\r\n".encode() + jpg + b"\r\n")

@@ -139,3 +139,29 @@ def test_a_rerun_finds_each_finished_input_whatever_its_folder_is_named_now(tmp_
     skipped = next(s for s in statuses if s["input"] == str(mp4))
     assert skipped["status"].startswith("skipped") and skipped["output"] == str(out / "clip")
     assert skipped["seconds"] == 1.5
+
+
+def test_a_folder_and_a_video_of_one_stem_each_get_their_own_run(tmp_path):
+    """A folder clip/ and a video clip.avi: the video keeps its extension (clip.avi/) and is
+    reconstructed, not taken for the folder's finished run."""
+    from rvggt_jax.app.batch import run_share
+
+    (tmp_path / "in" / "clip").mkdir(parents=True)
+    (tmp_path / "in" / "clip.avi").write_bytes(b"")
+    made = []
+
+    def reconstruct_one(spec, out_dir):
+        made.append(out_dir.name)
+        out_dir.mkdir(parents=True)
+        record = {
+            "status": "done",
+            "frames": 1,
+            "settings": {"input": spec, "inputs": specs},
+            "timings": {"total_s": 1},
+        }
+        (out_dir / "run.json").write_text(json.dumps(record))
+        return record
+
+    specs = [str(tmp_path / "in" / "clip"), str(tmp_path / "in" / "clip.avi")]
+    statuses = run_share(specs, tmp_path / "out", 0, 1, reconstruct_one, log=lambda m: None)
+    assert sorted(made) == ["clip", "clip.avi"] and all(s["status"] == "done" for s in statuses)

@@ -8,6 +8,7 @@ ones marked to go through a real process."""
 
 import hashlib
 import json
+import os
 import struct
 import subprocess
 import sys
@@ -219,13 +220,42 @@ CASES = {
     ),
     "intrinsics file with an infinite width": lambda d, a, r: (
         a.extra("--intrinsics-file", _write(d / "k.json", '{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "w": 1e400, "h": 1}')),
-        "unreadable",
+        "whole pixels",
     ),
+    "intrinsics file camera_model a list": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.json", '{"camera_model": [1], "fx": 1, "fy": 1, "cx": 0, "cy": 0}')),
+        "camera_model must be",
+    ),
+    "intrinsics file frames a number": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.json", '{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "frames": 5}')),
+        '"frames" must be a list',
+    ),
+    "intrinsics file fx a string": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.json", '{"fx": "60", "fy": 60, "cx": 35, "cy": 28}')),
+        "must be numbers",
+    ),
+    "intrinsics file scaled to a zero focal length": lambda d, a, r: (
+        a.extra(
+            "--intrinsics-file",
+            _write(
+                d / "k.json",
+                '{"fx": 60, "fy": 60, "cx": 35, "cy": 28, "w": 1' + "0" * 400 + ', "h": 8' + "0" * 399 + "}",
+            ),
+        ),
+        "fx and fy > 0",
+    ),  # fmt: skip
+    "intrinsics file a fifo": lambda d, a, r: (a.extra("--intrinsics-file", _fifo(d / "k.json")), "not a regular file"),
+    "rerun port out of range": lambda d, a, r: (a.extra("--rerun", "rerun+http://127.0.0.1:99999/proxy"), "outside"),
     "rerun address with no viewer": lambda d, a, r: (
         a.extra("--rerun", "rerun+http://127.0.0.1:9/proxy"),
         "no Rerun viewer listens",
     ),
 }
+
+
+def _fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
 
 
 def _colmap_two_cameras(folder: Path, images_txt: str) -> Path:

@@ -251,3 +251,43 @@ def test_a_long_live_run_keeps_the_viewer_within_its_point_budget():
         assert "points shown (budget 2,000)" in scene.status.content
     finally:
         scene.close()
+
+
+def test_a_peer_that_takes_the_rerun_connection_but_never_reads_cannot_hold_the_run(
+    images, weights, tmp_path, capsys, monkeypatch
+):
+    """Something that accepts TCP on the address but is no Rerun viewer: the run finishes,
+    its end waits a bounded time for the recording, and says the viewer did not take it."""
+    import socket
+    import threading
+
+    from rvggt_jax.app import rerun_log
+
+    pytest.importorskip("rerun", reason="the rerun extra is not installed (pip install '.[rerun]')")
+    monkeypatch.setattr(rerun_log, "CLOSE_SECONDS", 1.0)
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    held = []
+    threading.Thread(target=lambda: held.append(server.accept()), daemon=True).start()
+    try:
+        address = f"rerun+http://127.0.0.1:{server.getsockname()[1]}/proxy"
+        args = ["reconstruct", str(images), *weights, "--out", str(tmp_path / "o"), "--max-frames", "2"]
+        assert main([*args, "--rerun", address]) == 0
+        assert "warning: --rerun: the viewer did not take the whole recording" in capsys.readouterr().err
+        assert json.loads((tmp_path / "o" / "run.json").read_text())["status"] == "done"
+    finally:
+        server.close()
+
+
+def test_a_live_stream_that_stalls_ends_the_run_and_says_so(weights, tmp_path, capsys, monkeypatch):
+    from rvggt_jax.app import frames
+
+    monkeypatch.setattr(frames, "STALL_SECONDS", 0.5)
+    with MJPEGServer(texture_jpegs(4, (140, 80)), fps=30, limit=2) as camera:  # two frames, then silence
+        out = tmp_path / "live"
+        assert main(["reconstruct", camera.url, *weights, "--out", str(out), "--max-frames", "5"]) == 0
+    err = capsys.readouterr().err
+    record = json.loads((out / "run.json").read_text())
+    assert 1 <= record["frames"] <= 2 and record["status"] == "done"
+    assert f"sent no frame in 0 s: ending after {record['frames']} frame(s) of the 5 asked for" in err

@@ -238,6 +238,7 @@ class ArraySource:
             yield Frame(i, i, f"{self.name}_{i:06d}", img)
 
 
+STALL_SECONDS = 5.0  # a live source that sends nothing this long after its first frame has stopped
 LIVE_PREFIXES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://")
 
 
@@ -328,10 +329,17 @@ class LiveSource:
             while self.max_frames is None or n < self.max_frames:
                 if self.duration is not None and time.perf_counter() - start >= self.duration:
                     return
-                item = self._newest(self._open_timeout if n == 0 else 5.0)
+                item = self._newest(self._open_timeout if n == 0 else STALL_SECONDS)
                 if item is None:
                     if n == 0 and not self._ended:
                         raise UserError(f"the live source {self.spec} sent no frame in {self._open_timeout:.0f} s")
+                    if not self._ended:  # a stream that stalls ends the run, said so (not a quiet success)
+                        wanted = f" of the {self.max_frames} asked for" if self.max_frames else ""
+                        print(
+                            f"warning: the live source {self.spec} sent no frame in {STALL_SECONDS:.0f} s: "
+                            f"ending after {n} frame(s){wanted}",
+                            file=sys.stderr,
+                        )
                     return
                 arrived, bgr = item
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

@@ -71,7 +71,7 @@ class Camera:
             )
         sx, sy = w / cw, h / ch
         fx, fy, cx, cy = self.pinhole
-        return (fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5)
+        return _checked((fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5), f"{where}, scaled to {w}x{h}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +143,8 @@ def read_file(path: str | Path) -> KnownIntrinsics:
     """`--intrinsics-file`: COLMAP cameras.txt / cameras.bin, or JSON (see the module doc)."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"--intrinsics-file {path} does not exist" + (" (it is a folder)" if path.is_dir() else ""))
+        what = "is a folder" if path.is_dir() else "is not a regular file" if path.exists() else "does not exist"
+        raise UserError(f"--intrinsics-file {path} {what}")
     try:
         if path.suffix.lower() == ".json":
             return _from_json(path)
@@ -166,17 +167,18 @@ def _json_camera(entry: dict, where: str, inherited: dict | None = None, nerfstu
     ]
     if None in names:
         raise UserError(f"{where}: needs fx (or fl_x), fy (or fl_y), cx and cy")
-    fx, fy, cx, cy = _checked([values[n] for n in names], where)
+    numbers = [values[n] for n in names]
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in numbers):
+        raise UserError(f"{where}: {', '.join(names)} must be numbers, got {numbers}")
+    fx, fy, cx, cy = _checked(numbers, where)
     corner = names[0] == "fl_x" or names[1] == "fl_y" or nerfstudio  # nerfstudio's: pixel centres at +0.5
     pinhole = (fx, fy, cx - 0.5, cy - 0.5) if corner else (fx, fy, cx, cy)
     size = None
     if "w" in values and "h" in values:
-        try:
-            size = (int(values["h"]), int(values["w"]))
-        except (TypeError, ValueError):
-            raise UserError(f"{where}: w and h must be the image size in pixels") from None
-        if min(size) < 1:
-            raise UserError(f"{where}: w and h must be the image size in pixels")
+        size = (values["h"], values["w"])
+        whole = all(isinstance(v, int) and not isinstance(v, bool) for v in size)
+        if not whole or min(size) < 1:
+            raise UserError(f"{where}: w and h must be the image size in whole pixels, got {values['w']}x{values['h']}")
     return Camera(pinhole, size)
 
 
@@ -199,6 +201,10 @@ def _from_json(path: Path) -> KnownIntrinsics:
         raise UserError(f"{where}: expected an object or a list of objects")
     nerfstudio = "camera_model" in data
     model = data.get("camera_model", "PINHOLE")
+    if not isinstance(model, str):
+        raise UserError(f"{where}: camera_model must be a name such as PINHOLE, got {model!r}")
+    if "frames" in data and not (isinstance(data["frames"], list) and all(isinstance(f, dict) for f in data["frames"])):
+        raise UserError(f'{where}: "frames" must be a list of objects')
     if model in _REFUSED_MODELS:
         raise UserError(f"{where}: a {model} camera is not a pinhole; undistort the frames first")
     distorted = [

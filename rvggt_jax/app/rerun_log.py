@@ -19,6 +19,7 @@ import numpy as np
 from rvggt_jax.app import UserError
 from rvggt_jax.files import checked
 
+CLOSE_SECONDS = 10.0  # how long the end of a run waits for a viewer to take the rest of the recording
 VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
@@ -49,10 +50,14 @@ class RerunLog:
         self.rec = rr.RecordingStream("rvggt")
         if is_viewer_address(target):
             self.path = self._partial = None
-            found = re.fullmatch(r"rerun(?:\+https?)?://([^/\s:]+):(\d+)/proxy", target)
+            found = re.fullmatch(r"rerun(?:\+https?)?://(\[[0-9a-fA-F:.]+\]|[^/\s:\[\]]+):(\d+)/proxy", target)
             if not found:
                 raise UserError(f"--rerun {target}: a viewer's address is rerun+http://HOST:PORT/proxy")
-            _check_listening(found.group(1), int(found.group(2)), target)  # before any compute, not at the end
+            if not 0 < int(found.group(2)) < 65536:
+                raise UserError(f"--rerun {target}: port {found.group(2)} is outside 1-65535")
+            _check_listening(
+                found.group(1).strip("[]"), int(found.group(2)), target
+            )  # before any compute, not at the end
             self.rec.connect_grpc(target)
         else:
             self.path = checked(Path(target))  # the output guard
@@ -88,14 +93,33 @@ class RerunLog:
             points, colors = points[keep], colors[keep]
         rec.log("world/points", rr.Points3D(points, colors=colors))
 
+    def _close_stream(self, seconds: float | None = None) -> None:
+        """Hands the rest to the viewer for at most `seconds`, in a thread of its own: a peer
+        that takes the connection but never reads (not a Rerun viewer) must not hold the run
+        or its signals (the SDK's flush blocks in native code)."""
+        import threading
+
+        seconds = CLOSE_SECONDS if seconds is None else seconds
+        failed = []
+
+        def finish():
+            try:
+                self.rec.flush(timeout_sec=seconds)
+                self.rec.disconnect()
+            except Exception as e:  # noqa: BLE001 - whatever the SDK raises for a lost viewer
+                failed.append(e)
+
+        worker = threading.Thread(target=finish, daemon=True)
+        worker.start()
+        worker.join(seconds + 2)
+        if worker.is_alive() or failed:
+            why = f" ({failed[0]})" if failed else f" in {seconds:.0f} s"
+            print(f"warning: --rerun: the viewer did not take the whole recording{why}", file=sys.stderr)
+
     def close(self, keep: bool = True) -> None:
         """Finishes the file under its name (keep) or removes the partial one."""
         if self.path is None:  # streamed to a viewer: nothing on disk
-            try:
-                self.rec.flush()
-                self.rec.disconnect()
-            except RuntimeError as e:  # the viewer went away mid-run: the run's own files are still whole
-                print(f"warning: --rerun: the viewer stopped taking the recording ({e})", file=sys.stderr)
+            self._close_stream()
             return
         self.rec.flush()
         self.rec.disconnect()
