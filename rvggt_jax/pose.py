@@ -100,11 +100,8 @@ def intrinsics_after_preprocess(
     resized_h = resized_height(input_hw, model_w)
     sx, sy = model_w / w, resized_h / h
     top = (resized_h - own_h) // 2 if resized_h > own_h else 0
-    cy_own = (cy + 0.5) * sy - 0.5 - top
-    if own_h == model_h:
-        return np.array([[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy, cy_own], [0, 0, 1]], np.float64)
-    conform = model_h / own_h  # the height resized to the stream's
-    return np.array(
-        [[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy * conform, (cy_own + 0.5) * conform - 0.5], [0, 0, 1]],
-        np.float64,
-    )
+    fy_m, cy_m = fy * sy, (cy + 0.5) * sy - 0.5 - top
+    if own_h != model_h:  # the height resized to the stream's
+        conform = model_h / own_h
+        fy_m, cy_m = fy_m * conform, (cy_m + 0.5) * conform - 0.5
+    return np.array([[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy_m, cy_m], [0, 0, 1]], np.float64)

@@ -68,12 +68,12 @@ def output_names(inputs: list[str]) -> dict[str, str]:
 def _folder_of(out_root: Path, spec: str, name: str) -> Path:
     """Where the input's run is: a finished run of this very input under either of its names
     (the names depend on the other inputs, and earlier releases kept the extension), else `name`."""
-    _, full = _folder_names(spec)
-    for candidate in dict.fromkeys((name, *_folder_names(spec))):
+    short, full = _folder_names(spec)
+    for candidate in dict.fromkeys((name, short, full)):
         record = finished(out_root / candidate)
-        settings = (record or {}).get("settings") or {}
         if record is None:
             continue
+        settings = record.get("settings") or {}
         if settings.get("input") == spec:  # recorded since the names change with the other inputs
             return out_root / candidate
         if "input" not in settings and candidate == full and spec in (settings.get("inputs") or []):

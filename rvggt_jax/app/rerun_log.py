@@ -55,9 +55,8 @@ class RerunLog:
                 raise UserError(f"--rerun {target}: a viewer's address is rerun+http://HOST:PORT/proxy")
             if not 0 < int(found.group(2)) < 65536:
                 raise UserError(f"--rerun {target}: port {found.group(2)} is outside 1-65535")
-            _check_listening(
-                found.group(1).strip("[]"), int(found.group(2)), target
-            )  # before any compute, not at the end
+            # before any compute: an absent viewer would otherwise be found at the run's end
+            _check_listening(found.group(1).strip("[]"), int(found.group(2)), target)
             self.rec.connect_grpc(target)
         else:
             self.path = checked(Path(target))  # the output guard

@@ -295,7 +295,7 @@ class Scene:
 
     def _draw_status(self) -> None:
         t = min(int(self.frame_slider.value), len(self.frames) - 1)
-        shown = sum(n for i, n in self._shown.items() if i <= t)
+        shown = self._drawn_points  # the frames drawn are exactly those up to the slider
         hidden = bisect.bisect_right(self._without_camera, t)
         undrawn = f" | {hidden} without a finite camera, not drawn" if hidden else ""
         budget = f"{shown:,} points shown (budget {self.max_points:,})"
@@ -313,7 +313,7 @@ class Scene:
                 self._draw_frame(i, current=i == t)
             for i in range(t + 1, before + 1):  # back: the frames now hidden
                 self._remove_frame(i)
-            if 0 <= before <= len(self.frames) - 1 and before < t:
+            if 0 <= before < t:
                 self._draw_camera(before, current=False)
             if t < before:
                 self._draw_camera(t, current=True)
