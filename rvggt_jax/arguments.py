@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from rvggt_jax.config import ATTENTION, DEFAULT_CAPACITY, DTYPES, StreamOptions
+from rvggt_jax.config import ATTENTION, CACHE_DTYPES, DEFAULT_CAPACITY, DTYPES, StreamOptions
 from rvggt_jax.errors import UserError
 from rvggt_jax.retrieval import POLICIES, THRESHOLDS, RetrievalConfig
 from rvggt_jax.spatial import SpatialConfig
@@ -149,6 +149,13 @@ def add_stream_arguments(
         "--dtype", choices=("auto", *DTYPES), default=dtype, help="auto: bfloat16 on an accelerator, float32 on the CPU"
     )
     g.add_argument(
+        "--cache-dtype",
+        choices=CACHE_DTYPES,
+        default=None,
+        help="how the history's K/V are stored (default: the --dtype): bfloat16 halves a float32 slot, "
+        "int8 (a scale per token and head) takes 0.27 of it; the retrieval is unaffected",
+    )
+    g.add_argument(
         "--attention",
         choices=ATTENTION,
         default="auto",
@@ -201,4 +208,5 @@ def stream_options(args: argparse.Namespace, policy: str | None = None, capacity
         spatial=spatial,
         bounded=bool(args.bounded),
         attention=getattr(args, "attention", "auto"),
+        cache_dtype=getattr(args, "cache_dtype", None),
     )

@@ -158,6 +158,10 @@ DEFAULT_MAX_POINTS = 5_000_000  # cap of the exported point cloud (--max-points)
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
+# How the K/V cache is stored (`rvggt_jax.nn.kv_layout`): a float dtype, or int8 with a
+# float32 scale per cached token and head.
+CacheDtype = Literal["float32", "bfloat16", "int8"]
+CACHE_DTYPES: tuple[str, ...] = get_args(CacheDtype)
 # The history attention's backends (`rvggt_jax.nn.history_attention` computes each), and
 # the option that names one or "auto" (measured: `rvggt_jax.nn.attention_choice`).
 Backend = Literal[
@@ -190,6 +194,11 @@ class StreamOptions:
         use), "cudnn" (fused kernel, NVIDIA GPU, bfloat16), "dpa" (the cudnn call on XLA),
         "pallas" / "splash" (Pallas kernels, GPU / TPU) or "auto" (the measured best for
         the platform it runs on).
+      cache_dtype: how the history's K/V are stored, independent of `dtype`: None (the
+        default: in `dtype`, as before), "float32", "bfloat16" or "int8" (a float32
+        scale per cached token and head; dequantised as the attention reads the selected
+        frames, never the whole cache). The retrieval descriptors stay float32 whatever
+        it is.
     """
 
     dtype: Dtype = "float32"
@@ -197,12 +206,21 @@ class StreamOptions:
     spatial: SpatialConfig = SpatialConfig()
     bounded: bool = False
     attention: Attention = "auto"
+    cache_dtype: CacheDtype | None = None
 
     def __post_init__(self):
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if self.cache_dtype is not None and self.cache_dtype not in CACHE_DTYPES:
+            raise ValueError(f"cache_dtype must be one of {CACHE_DTYPES}, got {self.cache_dtype!r}")
         if self.attention not in ATTENTION:
             raise ValueError(f"attention must be one of {ATTENTION}, got {self.attention!r}")
+
+
+    @property
+    def kv_dtype(self) -> str:
+        """The cache's storage dtype: `cache_dtype`, else the compute dtype."""
+        return self.cache_dtype or self.dtype
 
 
 def config_from_file(path: str | Path) -> ModelConfig:

@@ -138,7 +138,7 @@ def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
     if state is None:
         if capacity is None:
             raise ValueError("a new stream needs a capacity")
-        state = init_state(cfg, images.shape[1:3], capacity, np.dtype(options.dtype))
+        state = init_state(cfg, images.shape[1:3], capacity, options.kv_dtype)
     if images.shape[1:3] != tuple(state.image_hw):
         raise ValueError(
             f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "

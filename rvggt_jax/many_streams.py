@@ -102,7 +102,7 @@ def stream_batch(
         size = capacity if capacity is not None else t
 
         def make():
-            one = init_state(cfg, (h, w), size, jnp.dtype(options.dtype))
+            one = init_state(cfg, (h, w), size, options.kv_dtype)
             return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), one)
 
         states = jax.jit(make, out_shardings=batched)()

@@ -172,7 +172,7 @@ def layer_tokens(params, frames, *, cfg, options) -> tuple[np.ndarray, dict]:
     frames = jnp.asarray(frames, jnp.float32)
     t, h, w, _ = frames.shape
     options = resolve_options(options, cfg, (h, w), t)
-    state = init_state(cfg, (h, w), t, jnp.dtype(options.dtype))
+    state = init_state(cfg, (h, w), t, options.kv_dtype)
     out, layers = _scan_with_layers(params, state, frames, cfg, options)
     return np.asarray(layers), {name: np.asarray(out[name]) for name in ("pose_enc", "depth", "world_points")}
 

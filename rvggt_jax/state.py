@@ -17,7 +17,7 @@ from jax.typing import DTypeLike
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn.history_attention import History
-from rvggt_jax.nn.kv_layout import K_SLOT_AXIS, V_SLOT_AXIS, KVLayout
+from rvggt_jax.nn.kv_layout import K_SLOT_AXIS, SCALE_SLOT_AXIS, V_SLOT_AXIS, KVLayout, quantise
 from rvggt_jax.nn.layers import as_bits, from_bits
 from rvggt_jax.spatial import (
     SpatialConfig,
@@ -40,8 +40,9 @@ class StreamState:
 
     Attributes:
       k: [L, H, Dh, C, P] per global layer, the cached keys of each slot in final form
-        (k-norm and RoPE applied), kv dtype; the layout is `rvggt_jax.nn.kv_layout`'s.
-      v: [L, H, C, P, Dh] cached values, kv dtype.
+        (k-norm and RoPE applied), in the cache dtype (float32, bfloat16 or int8); the
+        layout is `rvggt_jax.nn.kv_layout`'s.
+      v: [L, H, C, P, Dh] cached values, cache dtype.
       frame_ids: int32 [C] frame number held by each slot, FREE (-1) if empty.
       key_desc: float32 [C, H, Dh] layer-0 key descriptor of each slot (patch mean of the
         raw key, before k-norm and RoPE).
@@ -53,6 +54,8 @@ class StreamState:
       tombstoned: bool [C] slot's frame was dropped by the memory bound or compression:
         never attended again, its metadata kept until the slot is reused.
       memory: the pose-aware spatial memory of the slots (see `rvggt_jax.spatial`).
+      k_scale, v_scale: float32 [L, H, C, P] an int8 cache's scale per token and head
+        (`kv_layout.quantise`); None for a float cache.
       image_hw: (H, W) static: the frame size the state was made for (its RoPE grid).
     """
 
@@ -66,6 +69,8 @@ class StreamState:
     overflowed: jax.Array
     tombstoned: jax.Array
     memory: SpatialMemory
+    k_scale: jax.Array | None = flax.struct.field(default=None, metadata={SLOT_BUFFER: True})
+    v_scale: jax.Array | None = flax.struct.field(default=None, metadata={SLOT_BUFFER: True})
     image_hw: tuple[int, int] = flax.struct.field(pytree_node=False, default=(0, 0))
 
     @property
@@ -93,7 +98,7 @@ class StreamState:
 
     def history(self, slots: jax.Array, valid: jax.Array) -> History:
         """The aggregator's view of the selected slots (slots int32 [N], valid bool [N])."""
-        return History(k=self.k, v=self.v, slots=slots, valid=valid)
+        return History(k=self.k, v=self.v, slots=slots, valid=valid, k_scale=self.k_scale, v_scale=self.v_scale)
 
     def camera_history(self, slot: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The camera head's cache: keys [Lc, Hc, Dc, C*4], values [Lc, Hc, C*4, Dc] and the
@@ -114,7 +119,8 @@ class FrameRecord:
     """What one frame leaves in its slot.
 
     Attributes:
-      k_rows: [L, H, Dh, P] keys of every global layer (kv layout).
+      k_rows: [L, H, Dh, P] keys of every global layer (kv layout), float (the cache's
+        dtype is applied, or the rows quantised, as they are written).
       v_rows: [L, H, P, Dh] values.
       key_desc: float32 [H, Dh] layer-0 key descriptor.
       cam_k, cam_v: float32 [Lc, 4, Hc, Dc] camera-trunk entries per block and iteration.
@@ -132,12 +138,14 @@ class FrameRecord:
 def init_state(
     cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_dtype: DTypeLike = jnp.float32
 ) -> StreamState:
-    """An empty state for images of size image_hw = (H, W) with `capacity` history slots."""
+    """An empty state for images of size image_hw = (H, W) with `capacity` history slots,
+    its K/V cache stored in `kv_dtype` (float32, bfloat16, or int8 with scales)."""
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     cfg.check_image_size(*image_hw)
     layout = KVLayout(cfg.depth, cfg.num_heads, cfg.head_dim, capacity, cfg.tokens_per_frame(*image_hw))
     k, v = layout.empty(kv_dtype)
+    k_scale, v_scale = layout.empty_scales(kv_dtype)
     hc, dc, it = cfg.cam_heads, cfg.cam_head_dim, CAMERA_ITERATIONS
     return StreamState(
         k=k,
@@ -150,6 +158,8 @@ def init_state(
         overflowed=jnp.zeros((), bool),
         tombstoned=jnp.zeros((capacity,), bool),
         memory=init_memory(capacity),
+        k_scale=k_scale,
+        v_scale=v_scale,
         image_hw=(int(image_hw[0]), int(image_hw[1])),
     )
 
@@ -198,9 +208,18 @@ def write_frame(
     memory = record_pose(state.memory, spatial, slot, record.pose_enc, frame_ids != FREE)
     total = state.num_frames + 1
     tombstoned |= scheduled_compression(spatial, memory, (frame_ids != FREE) & ~tombstoned, frame_ids, total, anchor)
+    k_rows, v_rows, scales = record.k_rows, record.v_rows, {}
+    if state.k_scale is not None:  # int8: a scale per token and head, over the head dim
+        k_rows, k_scale = quantise(k_rows, axis=2)  # [L, H, Dh, P] -> scale [L, H, P]
+        v_rows, v_scale = quantise(v_rows, axis=3)  # [L, H, P, Dh] -> scale [L, H, P]
+        scales = {
+            "k_scale": _write_slot(state.k_scale, slot, k_scale, axis=SCALE_SLOT_AXIS),
+            "v_scale": _write_slot(state.v_scale, slot, v_scale, axis=SCALE_SLOT_AXIS),
+        }
     return state.replace(
-        k=_write_slot(state.k, slot, record.k_rows, axis=K_SLOT_AXIS),  # k_rows [L, H, Dh, P]
-        v=_write_slot(state.v, slot, record.v_rows, axis=V_SLOT_AXIS),  # v_rows [L, H, P, Dh]
+        k=_write_slot(state.k, slot, k_rows, axis=K_SLOT_AXIS),  # k_rows [L, H, Dh, P]
+        v=_write_slot(state.v, slot, v_rows, axis=V_SLOT_AXIS),  # v_rows [L, H, P, Dh]
+        **scales,
         frame_ids=frame_ids,
         tombstoned=tombstoned,
         memory=memory,

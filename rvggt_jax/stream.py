@@ -87,6 +87,7 @@ def attention_shape(
         tokens=cfg.tokens_per_frame(*image_hw),
         history=history,
         dtype=options.dtype,
+        cache_dtype=options.cache_dtype or "",
     )
 
 
@@ -267,7 +268,7 @@ def stream(
     t, h, w, _ = frames.shape
     own_state = state is None  # a state made here is donated; a caller's stays usable
     if own_state:
-        state = init_state(cfg, (h, w), capacity if capacity is not None else t, jnp.dtype(options.dtype))
+        state = init_state(cfg, (h, w), capacity if capacity is not None else t, options.kv_dtype)
     check_fits(state, t, options)
     options = resolve_options(options, cfg, (h, w), state.capacity)
     return (_scan_donating if own_state else _scan)(params, state, frames, cfg, options, jnp.ones((t,), bool))

@@ -1,5 +1,5 @@
 // The cpu-flash kernel alone (no XLA), against a double-precision reference: every
-// head dim and frame size of the suite, float32 and bfloat16 caches, every valid count,
+// head dim and frame size of the suite, float32, bfloat16 and int8 caches, every valid count,
 // one and several threads. Built by tests/test_cpu_flash_builds.py for each ISA this
 // machine runs (native, AVX2, under AddressSanitizer + UndefinedBehaviorSanitizer, with
 // g++ and clang++, and for aarch64 NEON run under qemu-user).
@@ -80,13 +80,48 @@ uint16_t to_bf16(float x) {  // round to nearest even
   return uint16_t(bits >> 16);
 }
 
+enum class Cache { kF32, kBF16, kInt8 };
+const char* name(Cache kind) { return kind == Cache::kF32 ? "f32" : kind == Cache::kBF16 ? "bf16" : "int8"; }
+
 struct Case {
   int64_t P, H, Dh, L, C, N;
   std::vector<float> q, k, v;           // [P, H, Dh]
   std::vector<float> kc, vc;            // [L, H, Dh, C, P], [L, H, C, P, Dh]
   std::vector<uint16_t> kc16, vc16;     // the same in bfloat16
+  std::vector<int8_t> kc8, vc8;         // the same in int8 ...
+  std::vector<float> ks, vs;            // ... times these scales [L, H, C, P] (one per token and head)
   std::vector<int32_t> slots;           // [N]
 };
+
+// kc8/vc8 and their scales from kc/vc: per token and head, max |x| over Dh -> 127. A NaN
+// token (never selected) gets a NaN scale, so reading one still poisons the output.
+void quantise(Case& c) {
+  const int64_t P = c.P, H = c.H, Dh = c.Dh, C = c.C, L = c.L;
+  c.kc8.assign(c.kc.size(), 0), c.vc8.assign(c.vc.size(), 0);
+  c.ks.assign(L * H * C * P, 0.0f), c.vs.assign(L * H * C * P, 0.0f);
+  auto index_of = [&](bool is_key, int64_t l, int64_t h, int64_t d, int64_t slot, int64_t j) {
+    return is_key ? (((l * H + h) * Dh + d) * C + slot) * P + j : (((l * H + h) * C + slot) * P + j) * Dh + d;
+  };
+  for (int64_t l = 0; l < L; ++l)
+    for (int64_t h = 0; h < H; ++h)
+      for (int64_t slot = 0; slot < C; ++slot)
+        for (int64_t j = 0; j < P; ++j) {
+          const int64_t at = ((l * H + h) * C + slot) * P + j;
+          for (bool is_key : {true, false}) {
+            const auto& x = is_key ? c.kc : c.vc;
+            auto& q = is_key ? c.kc8 : c.vc8;
+            auto index = [&](int64_t l, int64_t h, int64_t d, int64_t slot, int64_t j) {
+              return index_of(is_key, l, h, d, slot, j);
+            };
+            float top = 0.0f;
+            for (int64_t d = 0; d < Dh; ++d) top = std::max(top, std::fabs(x[index(l, h, d, slot, j)]));
+            if (std::isnan(x[index(l, h, 0, slot, j)])) top = std::nanf("");
+            (is_key ? c.ks : c.vs)[at] = top / 127.0f;
+            for (int64_t d = 0; d < Dh && top > 0; ++d)
+              q[index(l, h, d, slot, j)] = int8_t(std::lround(x[index(l, h, d, slot, j)] * 127.0f / top));
+          }
+        }
+}
 
 // Random data; the slots never selected hold NaN, so reading one poisons the output.
 Case make_case(int64_t P, int64_t Dh, uint32_t seed) {
@@ -113,11 +148,14 @@ Case make_case(int64_t P, int64_t Dh, uint32_t seed) {
       }
   for (float x : c.kc) c.kc16.push_back(to_bf16(x));
   for (float x : c.vc) c.vc16.push_back(to_bf16(x));
+  quantise(c);
   return c;
 }
 
-float cache_value(const Case& c, bool bf16, bool key, size_t index) {
-  if (!bf16) return key ? c.kc[index] : c.vc[index];
+// A cache entry as the kernel must read it; `scale_at` is its token's scale index.
+float cache_value(const Case& c, Cache kind, bool key, size_t index, size_t scale_at) {
+  if (kind == Cache::kF32) return key ? c.kc[index] : c.vc[index];
+  if (kind == Cache::kInt8) return float(key ? c.kc8[index] : c.vc8[index]) * (key ? c.ks : c.vs)[scale_at];
   const uint32_t bits = uint32_t(key ? c.kc16[index] : c.vc16[index]) << 16;
   float out;
   std::memcpy(&out, &bits, 4);
@@ -129,7 +167,7 @@ float cache_value(const Case& c, bool bf16, bool key, size_t index) {
 struct Keys {
   std::vector<double> k, v;
 };
-Keys gather_keys(const Case& c, bool bf16, int64_t layer, int64_t count, int64_t h) {
+Keys gather_keys(const Case& c, Cache kind, int64_t layer, int64_t count, int64_t h) {
   const int64_t P = c.P, H = c.H, Dh = c.Dh, C = c.C;
   Keys out;
   for (int64_t j = 0; j < P; ++j)
@@ -140,9 +178,9 @@ Keys gather_keys(const Case& c, bool bf16, int64_t layer, int64_t count, int64_t
   for (int64_t f = 0; f < count; ++f)
     for (int64_t j = 0; j < P; ++j)
       for (int64_t d = 0; d < Dh; ++d) {
-        const int64_t slot = c.slots[f];
-        out.k.push_back(cache_value(c, bf16, true, (((layer * H + h) * Dh + d) * C + slot) * P + j));
-        out.v.push_back(cache_value(c, bf16, false, (((layer * H + h) * C + slot) * P + j) * Dh + d));
+        const int64_t slot = c.slots[f], scale_at = ((layer * H + h) * C + slot) * P + j;
+        out.k.push_back(cache_value(c, kind, true, (((layer * H + h) * Dh + d) * C + slot) * P + j, scale_at));
+        out.v.push_back(cache_value(c, kind, false, (((layer * H + h) * C + slot) * P + j) * Dh + d, scale_at));
       }
   return out;
 }
@@ -172,8 +210,10 @@ template <typename T>
 bool run_kernel(Pool& pool, const Case& c, const T* kc, const T* vc, int64_t layer, int64_t count,
                 std::vector<float>& out) {
   out.assign(c.P * c.H * c.Dh, NAN);
-  const auto pb = rf::make_problem(c.q.data(), c.k.data(), c.v.data(), kc, vc, c.slots.data(), out.data(), c.P, c.H,
-                                   c.Dh, c.C, layer, count, pool.num_threads());
+  const bool int8 = std::is_same_v<T, int8_t>;
+  const auto pb = rf::make_problem(c.q.data(), c.k.data(), c.v.data(), kc, vc, int8 ? c.ks.data() : nullptr,
+                                   int8 ? c.vs.data() : nullptr, c.slots.data(), out.data(), c.P, c.H, c.Dh, c.C,
+                                   layer, count, pool.num_threads());
   return rf::run(pool, pb) == rf::Status::kOk;
 }
 
@@ -200,17 +240,18 @@ int check(bool quick) {
     for (int64_t P : sizes) {
       const Case c = make_case(P, Dh, uint32_t(Dh * 7919 + P));
       const auto rows = rows_to_check(P);
-      for (bool bf16 : {false, true})
+      for (Cache kind : {Cache::kF32, Cache::kBF16, Cache::kInt8})
         for (int64_t count = 0; count <= c.N; ++count) {
           const int64_t layer = count % c.L;
           std::vector<double> want(rows.size() * c.H * Dh);  // [rows, H, Dh], shared by both pools
           for (int64_t h = 0; h < c.H; ++h) {
-            const Keys keys = gather_keys(c, bf16, layer, count, h);
+            const Keys keys = gather_keys(c, kind, layer, count, h);
             for (size_t r = 0; r < rows.size(); ++r) reference(c, keys, rows[r], h, &want[(r * c.H + h) * Dh]);
           }
           for (Pool* pool : {&one, &several}) {
-            const bool ran = bf16 ? run_kernel(*pool, c, c.kc16.data(), c.vc16.data(), layer, count, out)
-                                  : run_kernel(*pool, c, c.kc.data(), c.vc.data(), layer, count, out);
+            const bool ran = kind == Cache::kBF16   ? run_kernel(*pool, c, c.kc16.data(), c.vc16.data(), layer, count, out)
+                             : kind == Cache::kInt8 ? run_kernel(*pool, c, c.kc8.data(), c.vc8.data(), layer, count, out)
+                                                    : run_kernel(*pool, c, c.kc.data(), c.vc.data(), layer, count, out);
             double worst = ran ? 0.0 : INFINITY;
             size_t at = 0;
             for (int64_t i : rows)
@@ -225,7 +266,7 @@ int check(bool quick) {
             } else {
               ++failed;
               std::printf("FAILED Dh %lld P %lld %s count %lld threads %lld: error %.3g of the tolerance\n",
-                          (long long)Dh, (long long)P, bf16 ? "bf16" : "f32", (long long)count,
+                          (long long)Dh, (long long)P, name(kind), (long long)count,
                           (long long)pool->num_threads(), worst);
             }
           }

@@ -180,6 +180,8 @@ def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
         (32, 130, "bfloat16"),  # a bfloat16 cache: converted while packing
         (64, 129, "float32"),  # the full model's head dim
         (128, 1, "bfloat16"),  # the largest head dim, one token a frame
+        (24, 150, "int8"),  # an int8 cache: dequantised (times each token's scale) while packing
+        (64, 129, "int8"),
     ],
 )
 @pytest.mark.parametrize("march", ["native", "haswell"])
@@ -196,6 +198,7 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     from rvggt_jax.nn import cpu_flash
     from rvggt_jax.nn import history_attention as ha
     from rvggt_jax.nn.block import AttentionInputs
+    from rvggt_jax.nn.kv_layout import dequantise, quantise
 
     flags = cpu_flash.cpu_features()
     if march == "haswell" and not {"avx2", "fma", "bmi2", "f16c", "movbe"} <= flags:
@@ -209,29 +212,28 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     normal = lambda *shape: jnp.asarray(rng.standard_normal(shape, np.float32))  # noqa: E731
     q, k, v = normal(p, H, dh) * 3, normal(p, H, dh), normal(p, H, dh)
     qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
-    k_cache = (normal(L, H, dh, C, p) * 2).astype(cache_dtype)
-    v_cache = normal(L, H, C, p, dh).astype(cache_dtype)
-    slots = jnp.asarray([4, 0, 5, 2], jnp.int32)  # slots 1 and 3 are never selected:
-    k_cache, v_cache = k_cache.at[:, :, :, 1].set(300.0), v_cache.at[:, :, 1].set(1e4)  # garbage there
+    k_cache, v_cache = normal(L, H, dh, C, p) * 2, normal(L, H, C, p, dh)
+    # slots 1 and 3 are never selected: garbage there
+    k_cache, v_cache = k_cache.at[:, :, :, 1].set(300.0), v_cache.at[:, :, 1].set(1e4)
+    scales = {}
+    if cache_dtype == "int8":  # a scale per token and head; the reference reads the dequantised cache
+        (k_cache, k_scale), (v_cache, v_scale) = quantise(k_cache, axis=2), quantise(v_cache, axis=4)
+        scales = {"k_scale": k_scale, "v_scale": v_scale}
+        k_float, v_float = dequantise(k_cache, k_scale, axis=2), dequantise(v_cache, v_scale, axis=4)
+    else:
+        k_cache, v_cache = k_cache.astype(cache_dtype), v_cache.astype(cache_dtype)
+        k_float, v_float = k_cache.astype(jnp.float32), v_cache.astype(jnp.float32)
+    slots = jnp.asarray([4, 0, 5, 2], jnp.int32)
     kernel = jax.jit(functools.partial(cpu_flash.history_attention, march=march))
     for count in range(N + 1):
-        history = ha.History(
-            k=k_cache.astype(jnp.float32),
-            v=v_cache.astype(jnp.float32),
-            slots=slots.at[count:].set(1),
-            valid=jnp.arange(N) < count,
-        )
+        history = ha.History(k=k_float, v=v_float, slots=slots.at[count:].set(1), valid=jnp.arange(N) < count)
         ref = np.asarray(ha.attend_history(qkv, history, 1, backend="xla"))
-        got = np.asarray(kernel(q, k, v, k_cache, v_cache, history.slots, jnp.int32(count), 1))
+        got = np.asarray(kernel(q, k, v, k_cache, v_cache, history.slots, jnp.int32(count), 1, **scales))
         np.testing.assert_allclose(got, ref, rtol=2e-5, atol=2e-5, err_msg=f"count {count}")
-    batched = jax.vmap(kernel, in_axes=(0, 0, 0, None, None, None, 0, None))
-    both = batched(
-        jnp.stack([q, -q]), jnp.stack([k, k]), jnp.stack([v, v]), k_cache, v_cache, slots, jnp.asarray([1, 3]), 0
-    )
+    batched = jax.vmap(lambda q, k, v, count: kernel(q, k, v, k_cache, v_cache, slots, count, 0, **scales))
+    both = batched(jnp.stack([q, -q]), jnp.stack([k, k]), jnp.stack([v, v]), jnp.asarray([1, 3]))
     for i, (sign, count) in enumerate([(1, 1), (-1, 3)]):
-        history = ha.History(
-            k=k_cache.astype(jnp.float32), v=v_cache.astype(jnp.float32), slots=slots, valid=jnp.arange(N) < count
-        )
+        history = ha.History(k=k_float, v=v_float, slots=slots, valid=jnp.arange(N) < count)
         flipped = AttentionInputs(q=sign * q, k=k, v=v, q_normed=q, k_raw=k)
         ref = np.asarray(ha.attend_history(flipped, history, 0, backend="xla"))
         np.testing.assert_allclose(np.asarray(both[i]), ref, rtol=2e-5, atol=2e-5)

@@ -170,7 +170,9 @@ def test_without_a_compiler_the_run_says_so_in_one_line_and_measures_the_others(
     stream = json.loads((out / "run.json").read_text())["stream"]
     choice = stream["attention_choice"]
     assert choice["how"] == "measured" and set(choice["timings_ms"]) == {"blocked", "xla"}
-    assert stream["attention"] == choice["backend"] == min(choice["timings_ms"], key=choice["timings_ms"].get)
+    # The fastest measured (the record rounds to microseconds: two may tie there).
+    assert stream["attention"] == choice["backend"]
+    assert choice["timings_ms"][choice["backend"]] == min(choice["timings_ms"].values())
     assert "needs a C++ compiler" in choice["skipped"]["cpu-flash"]
     assert f"attention: {stream['attention']} (measured: " in r.stdout
 
@@ -210,7 +212,7 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     assert code == 0 and json.loads((out / "run.json").read_text())["stream"]["capacity"] == 128
     code, printed, _ = run(2 * (fixed + 3 * per_slot))  # the budget of 3 fits, budget + 1 does not
     assert code == 2 and printed.err.count("\n") == 1 and "the smallest stream (4 slots" in printed.err
-    assert "--size" in printed.err and "--dtype bfloat16" in printed.err
+    assert "--size" in printed.err and "--cache-dtype int8" in printed.err
     # Given: the state alone must fit (twice would be refused at 1.5x, once is not).
     code, printed, _ = run(int(1.5 * nbytes(6)), "--capacity", "6")
     assert code == 0, printed.err

@@ -269,7 +269,7 @@ def _start(run: Run) -> _Start:
     else:
         capacity, how = _fit_capacity(run, image_hw)
         run.log(
-            f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]} in {run.options.dtype}, "
+            f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]}, cache in {run.options.kv_dtype}, "
             f"{_size(_state_bytes(run, image_hw, capacity))} ({how}; set with --capacity)"
         )
     return _Start(state, skip, itertools.chain([first], frames), image_hw, capacity, how, expect)
@@ -296,7 +296,7 @@ def _check_known_cameras(run: Run, first) -> None:
 
 def _state_bytes(run: Run, image_hw: tuple[int, int], capacity: int) -> int:
     """Bytes of a new state of `capacity` slots (shapes only: nothing is allocated)."""
-    return jax.eval_shape(lambda: init_state(run.cfg, image_hw, capacity, jnp.dtype(run.options.dtype))).nbytes
+    return jax.eval_shape(lambda: init_state(run.cfg, image_hw, capacity, run.options.kv_dtype)).nbytes
 
 
 def _size(nbytes: float) -> str:
@@ -320,7 +320,7 @@ def _fit_capacity(run: Run, image_hw: tuple[int, int]) -> tuple[int, str]:
         if limit is not None and nbytes > limit:
             raise UserError(
                 f"--capacity {run.capacity} needs {_size(nbytes)} of stream memory at {hw}, more than the "
-                f"{_size(limit)} here; use a smaller --capacity, --size or --dtype bfloat16"
+                f"{_size(limit)} here; use a smaller --capacity or --size, or --cache-dtype int8"
             )
         return run.capacity, "given"
     smallest = run.options.retrieval.budget + 1
@@ -333,7 +333,7 @@ def _fit_capacity(run: Run, image_hw: tuple[int, int]) -> tuple[int, str]:
         raise UserError(
             f"the smallest stream ({smallest} slots: the budget of {smallest - 1} frames and the one being written) "
             f"needs {_size(fixed + smallest * per_slot)} at {hw}, more than half of the {_size(limit)} here; "
-            "use a smaller --size, --top-k or --dtype bfloat16"
+            "use a smaller --size or --top-k, or --cache-dtype int8"
         )
     return min(DEFAULT_CAPACITY, fits), f"fitted to half of the {_size(limit)} here (at most {DEFAULT_CAPACITY})"
 
@@ -390,6 +390,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                     "state_bytes": last.state.nbytes,
                     "capacity_from": start.capacity_from,
                     "dtype": options.dtype,
+                    "cache_dtype": options.kv_dtype,
                     "policy": options.retrieval.policy,
                     "bounded": options.bounded,
                     "attention": choice.backend,

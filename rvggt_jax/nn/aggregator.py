@@ -55,7 +55,8 @@ class AggregatorOutput:
     """Attributes:
     dpt_tokens: [4, P, 2C] frame ++ global tokens of the layers cfg.dpt_layers.
     last_tokens: [P, 2C] frame ++ global tokens of the last layer (camera head input).
-    k_rows: [L, H, Dh, P] this frame's keys of every global layer (final form, kv layout).
+    k_rows: [L, H, Dh, P] this frame's keys of every global layer (final form, kv layout),
+      float: the state stores them in its cache dtype.
     v_rows: [L, H, P, Dh] this frame's values.
     """
 
@@ -164,13 +165,12 @@ def finish(
     # invariant); the rows of all layers come out of it for the caller to write once.
     (x, frame_out, inter), (k_rest, v_rest) = jax.lax.scan(layer, (x, first.tokens, inter), jnp.arange(1, cfg.depth))
     k0, v0 = frame_rows(first.qkv.k, first.qkv.v)
-    kv_dtype = history.k.dtype
     return AggregatorOutput(
         dpt_tokens=inter
         if kept == list(cfg.dpt_layers)
         else inter[np.asarray([kept.index(i) for i in cfg.dpt_layers])],
         last_tokens=jnp.concatenate([frame_out, x], -1),
-        k_rows=jnp.concatenate([k0[None], k_rest]).astype(kv_dtype),
-        v_rows=jnp.concatenate([v0[None], v_rest]).astype(history.v.dtype),
+        k_rows=jnp.concatenate([k0[None], k_rest]),
+        v_rows=jnp.concatenate([v0[None], v_rest]),
         layer_tokens=inter if every_layer else None,
     )

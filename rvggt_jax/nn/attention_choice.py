@@ -30,6 +30,7 @@ import numpy as np
 from rvggt_jax.nn import cpu_flash
 from rvggt_jax.nn.block import AttentionInputs
 from rvggt_jax.nn.history_attention import History, attend_frame, attend_history, resolve_backend
+from rvggt_jax.nn.kv_layout import KVLayout
 
 CPU_CANDIDATES = ("cpu-flash", "blocked", "xla")
 # "xla" materialises the history logits [H, P, N * P]; past this it is not timed (it
@@ -48,7 +49,8 @@ class AttentionShape:
       tokens: P tokens a frame.
       history: frames attended besides the frame itself in steady state (the budget, or
         every slot for policy "full").
-      dtype: the matmul / cache dtype, "float32" or "bfloat16".
+      dtype: the matmul dtype, "float32" or "bfloat16".
+      cache_dtype: how the K/V cache is stored ("" = in `dtype`; "int8" with scales).
     """
 
     heads: int
@@ -56,9 +58,15 @@ class AttentionShape:
     tokens: int
     history: int
     dtype: str
+    cache_dtype: str = ""
+
+    @property
+    def kv_dtype(self) -> str:
+        return self.cache_dtype or self.dtype
 
     def key(self) -> str:
-        return f"H{self.heads}-Dh{self.head_dim}-P{self.tokens}-N{self.history}-{self.dtype}"
+        cache = f"-cache-{self.cache_dtype}" if self.cache_dtype and self.cache_dtype != self.dtype else ""
+        return f"H{self.heads}-Dh{self.head_dim}-P{self.tokens}-N{self.history}-{self.dtype}{cache}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,12 +141,17 @@ def _inputs(shape: AttentionShape, seed: int = 0):
     normal = lambda *s: jnp.asarray(rng.standard_normal(s, np.float32))  # noqa: E731
     q, k, v = normal(P, H, Dh), normal(P, H, Dh), normal(P, H, Dh)
     qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
-    dtype = jnp.dtype(shape.dtype)
+    layout = KVLayout(layers=1, heads=H, head_dim=Dh, slots=max(N, 1), tokens=P)
+    k, v = layout.empty(shape.kv_dtype)
+    k_scale, v_scale = layout.empty_scales(shape.kv_dtype)
+    if k_scale is None:
+        k, v = normal(*layout.k_shape).astype(k.dtype), normal(*layout.v_shape).astype(v.dtype)
+    else:  # int8: random codes, unit scales (the kernel's work does not depend on the values)
+        k = jnp.asarray(rng.integers(-127, 128, layout.k_shape, np.int8))
+        v = jnp.asarray(rng.integers(-127, 128, layout.v_shape, np.int8))
+        k_scale, v_scale = k_scale + np.float32(1 / 127), v_scale + np.float32(1 / 127)
     history = History(
-        k=normal(1, H, Dh, max(N, 1), P).astype(dtype),
-        v=normal(1, H, max(N, 1), P, Dh).astype(dtype),
-        slots=jnp.arange(N, dtype=jnp.int32),
-        valid=jnp.ones((N,), bool),
+        k=k, v=v, slots=jnp.arange(N, dtype=jnp.int32), valid=jnp.ones((N,), bool), k_scale=k_scale, v_scale=v_scale
     )
     return qkv, history
 

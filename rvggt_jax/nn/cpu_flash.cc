@@ -17,6 +17,7 @@ namespace {
 
 ffi::Error history_attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k_own,
                              ffi::Buffer<ffi::F32> v_own, ffi::AnyBuffer k_cache, ffi::AnyBuffer v_cache,
+                             ffi::Buffer<ffi::F32> k_scale, ffi::Buffer<ffi::F32> v_scale,
                              ffi::Buffer<ffi::S32> slots, ffi::Buffer<ffi::S32> count_layer,
                              ffi::ResultBuffer<ffi::F32> out) {
   const auto qd = q.dimensions();
@@ -41,8 +42,13 @@ ffi::Error history_attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi:
   for (int32_t i = 0; i < count; ++i)
     if (slots.typed_data()[i] < 0 || slots.typed_data()[i] >= kd[3])
       return ffi::Error::InvalidArgument("cpu-flash: a selected slot is out of range");
+  const bool int8 = k_cache.element_type() == ffi::S8;
+  const int64_t scales = int8 ? kd[0] * H * kd[3] * P : 0;  // [L, H, C, P] for int8, else empty
+  if (k_scale.element_count() != scales || v_scale.element_count() != scales)
+    return ffi::Error::InvalidArgument("cpu-flash: an int8 cache needs scales [L, H, C, P]; a float cache none");
   auto solve = [&](auto* k_data, auto* v_data) {
     const auto pb = rf::make_problem(q.typed_data(), k_own.typed_data(), v_own.typed_data(), k_data, v_data,
+                                     int8 ? k_scale.typed_data() : nullptr, int8 ? v_scale.typed_data() : nullptr,
                                      slots.typed_data(), out->typed_data(), P, H, Dh, kd[3], layer, count,
                                      pool.num_threads());
     switch (rf::run(pool, pb)) {
@@ -61,8 +67,10 @@ ffi::Error history_attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi:
     case ffi::BF16:
       return solve(static_cast<const uint16_t*>(k_cache.untyped_data()),
                    static_cast<const uint16_t*>(v_cache.untyped_data()));
+    case ffi::S8:
+      return solve(static_cast<const int8_t*>(k_cache.untyped_data()), static_cast<const int8_t*>(v_cache.untyped_data()));
     default:
-      return ffi::Error::InvalidArgument("cpu-flash: caches must be float32 or bfloat16");
+      return ffi::Error::InvalidArgument("cpu-flash: caches must be float32, bfloat16 or int8");
   }
 }
 
@@ -81,6 +89,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(RvggtHistoryAttention, history_attention,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // own values [P, H, Dh]
                                   .Arg<ffi::AnyBuffer>()         // key cache [L, H, Dh, C, P]
                                   .Arg<ffi::AnyBuffer>()         // value cache [L, H, C, P, Dh]
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // int8 key scales [L, H, C, P], else [0]
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // int8 value scales [L, H, C, P], else [0]
                                   .Arg<ffi::Buffer<ffi::S32>>()  // slots [N]
                                   .Arg<ffi::Buffer<ffi::S32>>()  // (valid count, layer) [2]
                                   .Ret<ffi::Buffer<ffi::F32>>());  // [P, H, Dh]

@@ -357,6 +357,8 @@ def history_attention(
     slots: jax.Array,
     count: jax.Array,
     layer: int | jax.Array,
+    k_scale: jax.Array | None = None,
+    v_scale: jax.Array | None = None,
     march: str | None = None,
 ) -> jax.Array:
     """[P, H, Dh] float32: the queries' softmax attention over their own keys and the
@@ -364,21 +366,29 @@ def history_attention(
 
     Args:
       q, k, v: [P, H, Dh] the frame's queries (unscaled), keys and values.
-      k_cache: [L, H, Dh, C, P] the cached keys, float32 or bfloat16.
+      k_cache: [L, H, Dh, C, P] the cached keys, float32, bfloat16 or int8.
       v_cache: [L, H, C, P, Dh] the cached values, same dtype.
       slots: int32 [N] cache slots; the first `count` are attended.
       count: int32 [] valid entries of `slots`.
       layer: int32 [] which layer of the caches.
+      k_scale, v_scale: float32 [L, H, C, P] an int8 cache's scales (`kv_layout`): the
+        kernel dequantises each selected token as it reads it; None for a float cache.
       march: which prepared build to call (default: `default_march()`).
     """
     layout = KVLayout.of(k_cache)
     if v_cache.shape != layout.v_shape or q.shape != (layout.tokens, layout.heads, layout.head_dim):
         raise ValueError(f"cpu-flash: q {q.shape} and caches {k_cache.shape}, {v_cache.shape} are not kv_layout's")
+    if (k_scale is None) != (v_scale is None) or (k_scale is not None and k_scale.shape != layout.scale_shape):
+        raise ValueError(f"cpu-flash: int8 scales must both be {layout.scale_shape}")
+    no_scale = jnp.zeros((0,), jnp.float32)
     target = prepared(march).target
     f32 = jnp.float32
     count_layer = jnp.stack([jnp.asarray(count, jnp.int32), jnp.asarray(layer, jnp.int32)])
     call = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(q.shape, f32), vmap_method="sequential")
-    return call(q.astype(f32), k.astype(f32), v.astype(f32), k_cache, v_cache, slots.astype(jnp.int32), count_layer)
+    k_scale, v_scale = (no_scale, no_scale) if k_scale is None else (k_scale, v_scale)
+    return call(
+        q.astype(f32), k.astype(f32), v.astype(f32), k_cache, v_cache, k_scale, v_scale, slots.astype(jnp.int32), count_layer
+    )
 
 
 def self_attention(q: jax.Array, k: jax.Array, v: jax.Array, march: str | None = None) -> jax.Array:
@@ -386,4 +396,4 @@ def self_attention(q: jax.Array, k: jax.Array, v: jax.Array, march: str | None =
     frame blocks); q, k, v [P, H, Dh]. The same kernel with an empty cache."""
     P, H, Dh = q.shape
     empty_k, empty_v = KVLayout(layers=1, heads=H, head_dim=Dh, slots=0, tokens=P).empty(jnp.float32)
-    return history_attention(q, k, v, empty_k, empty_v, jnp.zeros((0,), jnp.int32), jnp.int32(0), 0, march)
+    return history_attention(q, k, v, empty_k, empty_v, jnp.zeros((0,), jnp.int32), jnp.int32(0), 0, march=march)

@@ -136,6 +136,7 @@ inline vf exp2_nonpositive(vf x) {
 }
 
 inline float to_float(float x) { return x; }
+inline float to_float(int8_t x) { return float(x); }
 inline float to_float(uint16_t bf16) {
   const uint32_t bits = uint32_t(bf16) << 16;
   float out;
@@ -144,7 +145,9 @@ inline float to_float(uint16_t bf16) {
 }
 
 // Where the keys and values of one call live. Own: [P, H, Dh] (the frame's projections);
-// cache: keys [L, H, Dh, C, P], values [L, H, C, P, Dh] (the stream state's layout).
+// cache: keys [L, H, Dh, C, P], values [L, H, C, P, Dh] (the stream state's layout),
+// float32, bfloat16 (T = uint16_t) or int8; an int8 cache's token (key or value vector)
+// is its int8 entries times its float32 scale, scales [L, H, C, P] (nullptr otherwise).
 template <typename T>
 struct Problem {
   const float* q;        // [P, H, Dh]
@@ -152,6 +155,8 @@ struct Problem {
   const float* v_own;    // [P, H, Dh]
   const T* k_cache;      // [L, H, Dh, C, P]
   const T* v_cache;      // [L, H, C, P, Dh]
+  const float* k_scale;  // [L, H, C, P] int8 only
+  const float* v_scale;  // [L, H, C, P] int8 only
   const int32_t* slots;  // [N]
   float* out;            // [P, H, Dh]
   int64_t P, H, Dh, C, layer, count;
@@ -161,9 +166,11 @@ struct Problem {
   // A cache frame's keys can be read in place (no packing) when they are float32 and
   // Dh fills whole vectors: then its keys [Dh, P] are Dh rows of P contiguous floats.
   static constexpr bool kFloat = std::is_same_v<T, float>;
+  static constexpr bool kInt8 = std::is_same_v<T, int8_t>;
   bool in_place() const { return kFloat && Dh == dh_pad; }
   const T* cache_keys(int64_t h, int64_t slot) const { return k_cache + ((layer * H + h) * Dh * C + slot) * P; }
   const T* cache_values(int64_t h, int64_t slot) const { return v_cache + ((layer * H + h) * C + slot) * P * Dh; }
+  int64_t scale_row(int64_t h, int64_t slot) const { return ((layer * H + h) * C + slot) * P; }
 };
 
 // One chunk of at most TK keys: key j's component d at k[d * k_stride + j], its value
@@ -241,15 +248,30 @@ Chunk pack_next(const Problem<T>& pb, int64_t h, const Span* spans, int64_t n_sp
       const int64_t slot = pb.slots[span.frame - 1];
       const T* kc = pb.cache_keys(h, slot);
       const T* vc = pb.cache_values(h, slot);
-      for (int64_t d = 0; d < Dh; ++d) {
-        const T* kr = kc + d * pb.C * pb.P + j0;
-        float* dst = sc.keys + d * TK + done;
-        for (int64_t j = 0; j < run; ++j) dst[j] = to_float(kr[j]);
-      }
-      for (int64_t j = 0; j < run; ++j) {
-        const T* vr = vc + (j0 + j) * Dh;
-        float* dst = sc.vals + (done + j) * dp;
-        for (int64_t d = 0; d < Dh; ++d) dst[d] = to_float(vr[d]);
+      if constexpr (Problem<T>::kInt8) {  // dequantised as packed: int8 times the token's scale
+        const float* ks = pb.k_scale + pb.scale_row(h, slot) + j0;
+        const float* vs = pb.v_scale + pb.scale_row(h, slot) + j0;
+        for (int64_t d = 0; d < Dh; ++d) {
+          const T* kr = kc + d * pb.C * pb.P + j0;
+          float* dst = sc.keys + d * TK + done;
+          for (int64_t j = 0; j < run; ++j) dst[j] = to_float(kr[j]) * ks[j];
+        }
+        for (int64_t j = 0; j < run; ++j) {
+          const T* vr = vc + (j0 + j) * Dh;
+          float* dst = sc.vals + (done + j) * dp;
+          for (int64_t d = 0; d < Dh; ++d) dst[d] = to_float(vr[d]) * vs[j];
+        }
+      } else {
+        for (int64_t d = 0; d < Dh; ++d) {
+          const T* kr = kc + d * pb.C * pb.P + j0;
+          float* dst = sc.keys + d * TK + done;
+          for (int64_t j = 0; j < run; ++j) dst[j] = to_float(kr[j]);
+        }
+        for (int64_t j = 0; j < run; ++j) {
+          const T* vr = vc + (j0 + j) * Dh;
+          float* dst = sc.vals + (done + j) * dp;
+          for (int64_t d = 0; d < Dh; ++d) dst[d] = to_float(vr[d]);
+        }
       }
     }
     done += run;
@@ -531,14 +553,15 @@ Status run(Pool& pool, const Problem<T>& pb) {
 // threads evenly loaded.
 template <typename T>
 Problem<T> make_problem(const float* q, const float* k_own, const float* v_own, const T* k_cache, const T* v_cache,
-                        const int32_t* slots, float* out, int64_t P, int64_t H, int64_t Dh, int64_t C, int64_t layer,
-                        int64_t count, int64_t threads) {
+                        const float* k_scale, const float* v_scale, const int32_t* slots, float* out, int64_t P,
+                        int64_t H, int64_t Dh, int64_t C, int64_t layer, int64_t count, int64_t threads) {
   const int64_t dh_pad = (Dh + W - 1) / W * W;
   threads = std::max<int64_t>(1, threads);
   const int64_t splits = std::clamp<int64_t>((4 * threads + H - 1) / std::max<int64_t>(H, 1), 1,
                                              std::max<int64_t>(1, (P + TQ - 1) / TQ));
   const int64_t group = ((P + splits - 1) / splits + RQ - 1) / RQ * RQ;
-  return Problem<T>{q, k_own, v_own, k_cache, v_cache, slots, out, P, H, Dh, C, layer, count, dh_pad, group};
+  return Problem<T>{q,     k_own, v_own, k_cache, v_cache, k_scale, v_scale, slots, out, P,
+                    H,     Dh,    C,     layer,   count,   dh_pad,  group};
 }
 
 }  // namespace rvggt_flash

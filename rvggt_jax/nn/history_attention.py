@@ -17,7 +17,7 @@ from jax.typing import DTypeLike
 from rvggt_jax.config import BACKENDS, Backend
 from rvggt_jax.nn import attention_kernels, cpu_flash, layers
 from rvggt_jax.nn.block import AttentionInputs
-from rvggt_jax.nn.kv_layout import KVLayout
+from rvggt_jax.nn.kv_layout import KVLayout, dequantise
 
 # Keys per step of the blocked loop: enough work per iteration that the loop's overhead
 # vanishes, small enough that a block's logits [H, P, G * P] stay in cache. Measured on
@@ -74,12 +74,15 @@ class History:
       v: [L, H, C, P, Dh] cached values.
       slots: int32 [N] the slots to attend, chosen once per frame (ascending frame order).
       valid: bool [N] False for padding entries of `slots`, which contribute nothing.
+      k_scale, v_scale: float32 [L, H, C, P] an int8 cache's scales (`kv_layout`), else None.
     """
 
     k: jax.Array
     v: jax.Array
     slots: jax.Array
     valid: jax.Array
+    k_scale: jax.Array | None = None
+    v_scale: jax.Array | None = None
 
 
 def gather_layer(history: History, layer: int | jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -89,11 +92,23 @@ def gather_layer(history: History, layer: int | jax.Array) -> tuple[jax.Array, j
     One gather per buffer straight from the flattened rows, so only the N selected
     frames of this layer are read (slicing the layer first would copy all C slots).
     """
+    k_hist, v_hist = _gather(history, layer, history.slots)
+    return k_hist, v_hist, jnp.repeat(history.valid, KVLayout.of(history.k).tokens)
+
+
+def _gather(history: History, layer, slots: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The keys [H, Dh, n * P] and values [H, n * P, Dh] of `slots` [n] of one layer, in
+    the cache's float dtype; an int8 cache's are dequantised here, the n frames only."""
     layout = KVLayout.of(history.k)
-    H, Dh, P, n = layout.heads, layout.head_dim, layout.tokens, history.slots.shape[0]
-    k_hist = _take_rows(layout.flat_k(history.k), layout.k_rows(layer, history.slots)).reshape(H, Dh, n * P)
-    v_hist = _take_rows(layout.flat_v(history.v), layout.v_rows(layer, history.slots)).reshape(H, n * P, Dh)
-    return k_hist, v_hist, jnp.repeat(history.valid, P)
+    H, Dh, P, n = layout.heads, layout.head_dim, layout.tokens, slots.shape[0]
+    k = _take_rows(layout.flat_k(history.k), layout.k_rows(layer, slots)).reshape(H, Dh, n * P)
+    v = _take_rows(layout.flat_v(history.v), layout.v_rows(layer, slots)).reshape(H, n * P, Dh)
+    if history.k_scale is None:
+        return k, v
+    rows = layout.v_rows(layer, slots)  # a scale row per (layer, head, slot), as a value row
+    k_scale = jnp.take(layout.flat_scale(history.k_scale), rows, axis=0, mode="clip").reshape(H, n * P)
+    v_scale = jnp.take(layout.flat_scale(history.v_scale), rows, axis=0, mode="clip").reshape(H, n * P)
+    return dequantise(k, k_scale, axis=1), dequantise(v, v_scale, axis=2)
 
 
 def _take_rows(flat: jax.Array, rows: jax.Array) -> jax.Array:
@@ -136,7 +151,9 @@ def attend_history(
         return _blocked(qkv, history, layer, dtype)
     if backend == "cpu-flash":
         count = jnp.sum(history.valid.astype(jnp.int32))
-        return cpu_flash.history_attention(qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, count, layer)
+        return cpu_flash.history_attention(
+            qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, count, layer, history.k_scale, history.v_scale
+        )
     if backend == "cudnn":
         return fused(qkv, history, layer, dtype, implementation="cudnn")
     if backend == "dpa":
@@ -196,13 +213,9 @@ def _blocked(qkv: AttentionInputs, history: History, layer, dtype, block: int | 
     count = jnp.sum(history.valid.astype(jnp.int32))
     g = min(block or frames_per_block(P), history.slots.shape[0])
     slots = jnp.concatenate([history.slots, jnp.zeros((g,), history.slots.dtype)])
-    # One block's keys [H, Dh, g * P] and values come out of one gather each, as in `gather_layer`.
-    k_flat, v_flat = layout.flat_k(history.k), layout.flat_v(history.v)
 
-    def block(i, carry):
-        block_slots = jax.lax.dynamic_slice(slots, (i * g,), (g,))
-        k = _take_rows(k_flat, layout.k_rows(layer, block_slots)).reshape(H, Dh, g * P)
-        v = _take_rows(v_flat, layout.v_rows(layer, block_slots)).reshape(H, g * P, Dh)
+    def block(i, carry):  # one block's keys [H, Dh, g * P] and values [H, g * P, Dh]
+        k, v = _gather(history, layer, jax.lax.dynamic_slice(slots, (i * g,), (g,)))
         lg = jnp.einsum("hqd,hdk->hqk", qh, k.astype(dtype), precision=prec, preferred_element_type=f32) * scale
         real = jnp.repeat(i * g + jnp.arange(g) < count, P)  # [g * P]
         return _online_update(carry, jnp.where(real[None, None, :], lg, -jnp.inf), v, dtype)
