@@ -216,7 +216,6 @@ class StreamOptions:
         if self.attention not in ATTENTION:
             raise ValueError(f"attention must be one of {ATTENTION}, got {self.attention!r}")
 
-
     @property
     def kv_dtype(self) -> str:
         """The cache's storage dtype: `cache_dtype`, else the compute dtype."""

@@ -96,7 +96,8 @@ def test_an_int8_cache_is_never_copied_to_float32_whole(backend, small_model):
     cpu-flash: inside the kernel), so no float32 array of the cache's size is in the program."""
     cfg, params = small_model
     state = init_state(cfg, (28, 28), 12, "int8")
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=4, anchor=1), attention=backend, cache_dtype="int8")
+    retrieval = RetrievalConfig(top_k=4, anchor=1)
+    options = rvggt_jax.StreamOptions(retrieval=retrieval, attention=backend, cache_dtype="int8")
     options = resolve_options(options, cfg, (28, 28), 12)
     fn = jax.jit(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options))
     text = fn.lower(params, state, random_frames(1, 28, 28)[0]).compile().as_text()

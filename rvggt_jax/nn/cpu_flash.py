@@ -386,9 +386,8 @@ def history_attention(
     count_layer = jnp.stack([jnp.asarray(count, jnp.int32), jnp.asarray(layer, jnp.int32)])
     call = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(q.shape, f32), vmap_method="sequential")
     k_scale, v_scale = (no_scale, no_scale) if k_scale is None else (k_scale, v_scale)
-    return call(
-        q.astype(f32), k.astype(f32), v.astype(f32), k_cache, v_cache, k_scale, v_scale, slots.astype(jnp.int32), count_layer
-    )
+    own = (q.astype(f32), k.astype(f32), v.astype(f32))
+    return call(*own, k_cache, v_cache, k_scale, v_scale, slots.astype(jnp.int32), count_layer)
 
 
 def self_attention(q: jax.Array, k: jax.Array, v: jax.Array, march: str | None = None) -> jax.Array:

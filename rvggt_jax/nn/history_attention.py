@@ -195,7 +195,7 @@ def _online_update(carry, logits, values, dtype):
 def _blocked(qkv: AttentionInputs, history: History, layer, dtype, block: int | None = None) -> jax.Array:
     """The "blocked" backend; `block` frames per loop step (default `frames_per_block`)."""
     layout = KVLayout.of(history.k)
-    H, Dh, P = layout.heads, layout.head_dim, layout.tokens
+    Dh, P = layout.head_dim, layout.tokens
     prec = layers.matmul_precision(dtype)
     f32 = jnp.float32
     qh = jnp.swapaxes(qkv.q, 0, 1).astype(dtype)  # [H, P, Dh]
