@@ -7,11 +7,12 @@ from rvggt_jax.many_streams import local_streams, stream_batch
 from rvggt_jax.params import init_params
 from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import CapacityError, FrameOutputs, step, stream
+from rvggt_jax.stream import CapacityError, FrameOutputs, localize, step, stream
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "localize",
     "CapacityError",
     "FrameOutputs",
     "ModelConfig",

@@ -6,10 +6,55 @@ import argparse
 import sys
 import warnings
 
-from rvggt_jax.app.commands import cmd_batch, cmd_build_kernels, cmd_demo, cmd_reconstruct, cmd_view
+from rvggt_jax.app.commands import cmd_batch, cmd_build_kernels, cmd_demo, cmd_localize, cmd_reconstruct, cmd_view
 
 
-def _add_output_options(p):
+def _add_input_options(p):
+    """The input and how it is read (reconstruct, localize)."""
+    from rvggt_jax.arguments import InputPath, add_size_argument, deprecated_alias
+    from rvggt_jax.config import DEFAULT_WIDTH
+
+    p.add_argument(
+        "input",
+        type=InputPath,
+        help="video file (anything OpenCV opens), image folder, glob pattern, or a live source: a camera index (0), "
+        "a device (/dev/video0) or a stream URL (rtsp://, http:// MJPEG, ...)",
+    )
+    p.add_argument(
+        "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
+    )
+    p.add_argument(
+        "--config", type=InputPath, default=None, help="model config JSON (only for non-standard checkpoints)"
+    )
+    p.add_argument("--every", type=int, default=1, help="keep every k-th frame")
+    p.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
+    p.add_argument(
+        "--duration", type=float, default=None, help="live sources: stop after this many seconds (or Ctrl-C)"
+    )
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames")
+    add_size_argument(
+        p,
+        str(DEFAULT_WIDTH),
+        f"model input width W, a multiple of 14 (default {DEFAULT_WIDTH}, the official preprocessing's; the "
+        f"height follows the aspect ratio, rounded to a multiple of 14 and cropped to at most {DEFAULT_WIDTH})",
+    )
+    deprecated_alias(p, "--width", str)
+
+
+def _add_viewer_options(p):
+    g = p.add_argument_group("viewer")
+    g.add_argument("--view", action="store_true", help="serve the viewer while the video streams (rvggt view's)")
+    g.add_argument(
+        "--rerun",
+        default=None,
+        help="also write a Rerun recording (FILE.rrd), or stream it live to a Rerun viewer at "
+        "rerun+http://HOST:PORT/proxy (pip install 'rvggt-jax[rerun]')",
+    )
+    g.add_argument("--view-port", type=int, default=8080, help="the viewer's port (default 8080)")
+    g.add_argument("--view-host", default="127.0.0.1", help="the viewer's interface (default 127.0.0.1)")
+
+
+def _add_output_options(p, state_files: bool = True):
     from rvggt_jax.arguments import InputPath
     from rvggt_jax.config import DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, LIVE_CHUNK
 
@@ -69,11 +114,21 @@ def _add_output_options(p):
         action="store_true",
         help="write the COLMAP model (colmap/sparse/0/) as .txt files instead of COLMAP's binary .bin files",
     )
-    g.add_argument("--save-state", default=None, help="write the stream state here at the end")
     g.add_argument(
         "--strict", action="store_true", help="a video that stops decoding before its frame count is an error"
     )
+    if not state_files:
+        return
+    g.add_argument("--save-state", default=None, help="write the stream state here at the end")
     g.add_argument("--resume", type=InputPath, default=None, help="continue from a state saved with --save-state")
+    g.add_argument(
+        "--map",
+        type=InputPath,
+        default=None,
+        help="continue a map saved with --save-state from another input (a second walk through the same place): "
+        "this input's frames are numbered after the map's, retrieve from its history as from their own, and every "
+        "export is in the map's world frame; --save-state then holds both",
+    )
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -86,38 +141,14 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.showwarning = _one_line_warning
     from rvggt_jax import processes
-    from rvggt_jax.arguments import InputPath, add_size_argument, add_stream_arguments, deprecated_alias
-    from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, DEFAULT_WIDTH
+    from rvggt_jax.arguments import InputPath, add_size_argument, add_stream_arguments
+    from rvggt_jax.config import ATTENTION, DEFAULT_CAPACITY, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, DEFAULT_WIDTH
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
     ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")
-    r.add_argument(
-        "input",
-        type=InputPath,
-        help="video file (anything OpenCV opens), image folder, glob pattern, or a live source: a camera index (0), "
-        "a device (/dev/video0) or a stream URL (rtsp://, http:// MJPEG, ...)",
-    )
-    r.add_argument(
-        "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
-    )
-    r.add_argument(
-        "--config", type=InputPath, default=None, help="model config JSON (only for non-standard checkpoints)"
-    )
-    r.add_argument("--every", type=int, default=1, help="keep every k-th frame")
-    r.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
-    r.add_argument(
-        "--duration", type=float, default=None, help="live sources: stop after this many seconds (or Ctrl-C)"
-    )
-    r.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames")
-    add_size_argument(
-        r,
-        str(DEFAULT_WIDTH),
-        f"model input width W, a multiple of 14 (default {DEFAULT_WIDTH}, the official preprocessing's; the "
-        f"height follows the aspect ratio, rounded to a multiple of 14 and cropped to at most {DEFAULT_WIDTH})",
-    )
-    deprecated_alias(r, "--width", str)
+    _add_input_options(r)
     add_stream_arguments(
         r,
         capacity=None,
@@ -126,17 +157,23 @@ def main(argv: list[str] | None = None) -> int:
         "a resumed run keeps its state's)",
     )
     _add_output_options(r)
-    g = r.add_argument_group("viewer")
-    g.add_argument("--view", action="store_true", help="serve the viewer while the video streams (rvggt view's)")
-    g.add_argument(
-        "--rerun",
-        default=None,
-        help="also write a Rerun recording (FILE.rrd), or stream it live to a Rerun viewer at "
-        "rerun+http://HOST:PORT/proxy (pip install 'rvggt-jax[rerun]')",
-    )
-    g.add_argument("--view-port", type=int, default=8080, help="the viewer's port (default 8080)")
-    g.add_argument("--view-host", default="127.0.0.1", help="the viewer's interface (default 127.0.0.1)")
+    _add_viewer_options(r)
     r.set_defaults(run=cmd_reconstruct)
+    lo = sub.add_parser(
+        "localize",
+        help="localise every frame of an input against a saved map (--save-state), leaving the map as it is",
+        description="Each frame is streamed as the map's next frame without being stored: its camera, depth and "
+        "points come out in the map's world frame and retrieval.json names the map frames it retrieved. The "
+        "map's stream options are used; live sources work (a camera tracked against a saved map).",
+    )
+    lo.add_argument("map_file", metavar="MAP", type=InputPath, help="a state saved with rvggt reconstruct --save-state")
+    _add_input_options(lo)
+    lo.add_argument(
+        "--attention", choices=ATTENTION, default="auto", help="how the attention is computed (as rvggt reconstruct)"
+    )
+    _add_output_options(lo, state_files=False)
+    _add_viewer_options(lo)
+    lo.set_defaults(run=cmd_localize, save_state=None, resume=None, map=None, capacity=None)
     b = sub.add_parser(
         "batch",
         help="reconstruct many inputs, one output folder each, over one or many processes (jax.distributed)",
@@ -158,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         capacity_help=f"history slots of each stream (default: the most, up to {DEFAULT_CAPACITY}, that fit half "
         "of the memory)",
     )
-    _add_output_options(b)
+    _add_output_options(b, state_files=False)  # one state per input has no flag here
     processes.add_process_arguments(b)
     b.set_defaults(run=cmd_batch)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")

@@ -221,6 +221,21 @@ class StreamOptions:
         """The cache's storage dtype: `cache_dtype`, else the compute dtype."""
         return self.cache_dtype or self.dtype
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON values (a saved state keeps them: `rvggt localize` streams as its map did)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "StreamOptions":
+        """The options `to_dict` wrote (a wrong key or value is a ValueError or TypeError)."""
+        return cls(
+            **{
+                **d,
+                "retrieval": RetrievalConfig(**d.get("retrieval", {})),
+                "spatial": SpatialConfig(**d.get("spatial", {})),
+            }
+        )
+
 
 def config_from_file(path: str | Path) -> ModelConfig:
     """A `ModelConfig` from a JSON file; every problem is a one-line ValueError naming

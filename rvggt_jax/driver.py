@@ -10,7 +10,9 @@ checks) streams through `stream_chunks`. It
 - checks an unbounded stream's capacity without a device round trip per chunk;
 - donates each chunk's state to the next chunk's call, so a state never lives twice;
 - stops between chunks when asked (`stop`), handing over the chunk in flight, so the
-  last state handed over always covers exactly the frames handed over.
+  last state handed over always covers exactly the frames handed over;
+- or localises the frames against a saved map (`localize`): the map is read, never
+  written or donated, and every frame sees all of it.
 """
 
 import dataclasses
@@ -24,7 +26,7 @@ import numpy as np
 from rvggt_jax.config import DEFAULT_CHUNK, ModelConfig, StreamOptions
 from rvggt_jax.params import Params
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import FIELDS, CapacityError, check_fits, stream_padded
+from rvggt_jax.stream import FIELDS, CapacityError, check_fits, localize_padded, stream_padded
 
 
 @dataclasses.dataclass
@@ -76,6 +78,7 @@ def stream_chunks(
     keep: Sequence[str] = FIELDS,
     overlap: bool = True,
     stop: Callable[[], bool] = lambda: False,
+    localize: bool = False,
 ) -> Iterator[ChunkResult]:
     """Streams `items` through the model, yielding one `ChunkResult` per chunk.
 
@@ -92,12 +95,16 @@ def stream_chunks(
         runs alone, for clean per-chunk timings).
       stop: asked before each new chunk is read; True ends the stream there (the chunk
         in flight is finished and handed over first).
-    The `state` passed in is consumed (donated to the first chunk's call).
+      localize: `state` is a map to localise every frame against (`stream.localize`):
+        it is only read, and every result's state is it.
+    The `state` passed in is consumed (donated to the first chunk's call), unless localising.
     Raises:
       CapacityError: before dispatching a chunk an unbounded state cannot hold.
     """
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if localize and state is None:
+        raise ValueError("localising needs a map (a state)")
     keep = tuple(keep)
     pending = None  # (items, outputs on device, state, first frame, dispatch time)
     ready_at = time.perf_counter()
@@ -109,14 +116,19 @@ def stream_chunks(
             batch = None if stop() else next(batches, None)
             if batch is None:
                 break
-            images, state, free_known = _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known)
+            images, state, free_known = _prepare(
+                batch, image_of, chunk, cfg, options, state, capacity, None if localize else free_known, localize
+            )
         except BaseException:
             if pending is not None:
                 yield _receive(pending, keep, ready_at)
             raise
         first_frame, next_frame = next_frame, next_frame + len(batch)
         dispatched = time.perf_counter()
-        state, out = stream_padded(params, images, len(batch), cfg=cfg, options=options, state=state, donate=True)
+        if localize:
+            out = localize_padded(params, images, cfg=cfg, options=options, state=state)
+        else:
+            state, out = stream_padded(params, images, len(batch), cfg=cfg, options=options, state=state, donate=True)
         if pending is not None:
             result = _receive(pending, keep, ready_at)
             ready_at = time.perf_counter()
@@ -131,9 +143,10 @@ def stream_chunks(
         yield _receive(pending, keep, ready_at)
 
 
-def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
+def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known, localize=False):
     """The chunk's frames [chunk, H, W, 3] (padded), the state (made at the first frame's
-    size if None) and the host's count of free slots, after the checks."""
+    size if None) and the host's count of free slots, after the checks (localising
+    writes no slot: no capacity check)."""
     images = np.stack([np.asarray(image_of(item), np.float32) for item in batch])
     if state is None:
         if capacity is None:
@@ -144,7 +157,7 @@ def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known):
             f"frame of {images.shape[2]}x{images.shape[1]} does not match the stream's "
             f"{state.image_hw[1]}x{state.image_hw[0]}"
         )
-    if not options.bounded:
+    if not options.bounded and not localize:
         if free_known is None or len(batch) > free_known:
             check_fits(state, len(batch), options)  # a host read only when the count says it may not fit
             free_known = int(np.min(np.sum(np.asarray(state.free), axis=-1)))

@@ -194,6 +194,79 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
     return new_state, outputs, agg.layer_tokens
 
 
+def as_of(state: StreamState, frame: jax.Array | int) -> StreamState:
+    """The map `state` as a frame numbered `frame` (int32 []; -1: the whole map) saw it
+    when it was streamed: the slots of frames numbered `frame` and later read as empty,
+    the frame count is `frame`. Exact for an unbounded map (a bounded one keeps its final
+    tombstones). Only the slot table changes: the K/V buffers are not touched."""
+    frame = jnp.asarray(frame, jnp.int32)
+    whole = frame < 0
+    return state.replace(
+        frame_ids=jnp.where(whole | (state.frame_ids < frame), state.frame_ids, FREE),
+        num_frames=jnp.where(whole, state.num_frames, frame),
+    )
+
+
+def localize_step(
+    params: Params,
+    state: StreamState,
+    image: jax.Array,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+) -> FrameOutputs:
+    """The outputs of `image` [H, W, 3] streamed as the next frame of the map `state`,
+    without writing it: it retrieves from the map's live slots and its camera attends to
+    the map's camera cache, and nothing is stored (the state is only read). Its pose and
+    points are in the map's world frame (the map's frame 0's camera)."""
+    local = dataclasses.replace(options, bounded=False)  # nothing is written: no room to make
+    _, outputs, _ = _step(params, state, image, cfg, local, False, every_layer=False)
+    return outputs
+
+
+def _localize_frames(params, state, frames, cfg, options, views):
+    """frames [T, H, W, 3]; views int32 [T] (each frame's `as_of`, -1: the whole map)."""
+    global _traces
+    _traces += 1  # runs at trace time only
+
+    def one(xs):
+        image, view = xs
+        return localize_step(params, as_of(state, view), image, cfg=cfg, options=options)
+
+    return jax.lax.map(one, (frames, views))
+
+
+_localize = jax.jit(_localize_frames, static_argnames=("cfg", "options"))
+
+
+def localize(
+    params: Params,
+    state: StreamState,
+    frames: ArrayLike,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    as_of_frames: ArrayLike | None = None,
+) -> FrameOutputs:
+    """Every frame of `frames` [T, H, W, 3] localised against the saved map `state`, which
+    is left as it was (one jitted `lax.map`; the state is read, never written).
+
+    Args:
+      state: the map (a stream state); `options` should be the ones it was streamed with.
+      as_of_frames: int32 [T] or None: frame t sees the map as of its frame as_of_frames[t]
+        (`as_of`: only the map frames numbered below it; -1 = the whole map). A map frame
+        localised as of its own number gets the outputs its stream gave it.
+    Returns:
+      FrameOutputs stacked [T, ...]; `selected` holds map frame numbers.
+    """
+    frames = jnp.asarray(frames, jnp.float32)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must be [T, H, W, 3], got {tuple(frames.shape)}")
+    views = jnp.full(frames.shape[:1], -1, jnp.int32) if as_of_frames is None else jnp.asarray(as_of_frames, jnp.int32)
+    options = resolve_options(options, cfg, frames.shape[1:3], state.capacity)
+    return _localize(params, state, frames, cfg, options, views)
+
+
 _traces = 0
 
 
@@ -292,3 +365,14 @@ def stream_padded(
     is_frame = jnp.arange(frames.shape[0]) < num_frames
     options = resolve_options(options, cfg, frames.shape[1:3], state.capacity)
     return (_scan_donating if donate else _scan)(params, state, frames, cfg, options, is_frame)
+
+
+def localize_padded(
+    params: Params, frames: ArrayLike, *, cfg: ModelConfig, options: StreamOptions, state: StreamState
+) -> FrameOutputs:
+    """`localize` of every frame of `frames` [T, H, W, 3] against the whole map `state`
+    (the chunk driver's call: rows past the real frames are padding, their outputs
+    meaningless; the map is read, never written or donated)."""
+    frames = jnp.asarray(frames, jnp.float32)
+    options = resolve_options(options, cfg, frames.shape[1:3], state.capacity)
+    return _localize(params, state, frames, cfg, options, jnp.full(frames.shape[:1], -1, jnp.int32))

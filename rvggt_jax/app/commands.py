@@ -27,8 +27,12 @@ def _options(args):
         args.points = "depth"
     if not (math.isfinite(args.voxel) and args.voxel >= 0):
         raise UserError(f"--voxel must be a size >= 0 (0 = off), got {args.voxel}")
+    if getattr(args, "map_file", None) is not None:  # rvggt localize: the map's own options
+        from rvggt_jax.app.state_io import map_options
+
+        return map_options(args.map_file, args.attention)
     # Without --capacity a new stream's is the most that fits the machine (app.reconstruct
-    # chooses it at the first frame's size), a resumed one keeps its state's.
+    # chooses it at the first frame's size), a resumed or continued one keeps its state's.
     try:
         return stream_options(args, capacity_known=args.capacity is not None)
     except ValueError as e:
@@ -121,8 +125,11 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         )
     out = Path(args.out)
     output_folder.check_state_file(args.save_state)
-    if args.resume and not Path(args.resume).is_file():
-        raise UserError(f"--resume {args.resume} does not exist")
+    if args.resume and args.map:
+        raise UserError("give --resume (the same input, continued) or --map (another input after a map), not both")
+    for flag, path in (("--resume", args.resume), ("--map", args.map), ("the map", getattr(args, "map_file", None))):
+        if path and not Path(path).is_file():
+            raise UserError(f"{flag} {path} does not exist")
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
@@ -149,6 +156,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 view=scene,
                 rerun_to=Path(rerun_file) if rerun_file else (args.rerun or None),
                 previous=previous,
+                map_from=Path(args.map) if args.map else None,
+                localize_map=Path(args.map_file) if getattr(args, "map_file", None) else None,
             )
             seconds = record["timings"]["total_s"]
             print(
@@ -162,6 +171,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             if scene is not None:
                 scene.close()
     return _exit_code(record)
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    """`rvggt localize MAP INPUT`: `rvggt reconstruct INPUT` against the saved map, which
+    it only reads (no state is saved; the map's options)."""
+    return cmd_reconstruct(args)
 
 
 def _exit_code(record: dict) -> int:

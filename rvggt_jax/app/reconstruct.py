@@ -97,6 +97,8 @@ class Run:
     view: object
     rerun_to: Path | str | None
     previous: tuple[Path, ...]
+    map_from: Path | None
+    localize_map: Path | None
 
 
 class Progress:
@@ -166,8 +168,17 @@ def reconstruct(
     view=None,
     rerun_to: Path | str | None = None,
     previous: Sequence[Path] = (),
+    map_from: Path | None = None,
+    localize_map: Path | None = None,
 ) -> dict:
     """Runs the stream over `source` and writes every export into `out_dir`.
+
+    map_from: continue the map saved there from another input (`--map`): this input's
+      frames are numbered after the map's, retrieve from its history as from their own,
+      and every export is in the map's world frame; a saved state holds both.
+    localize_map: localise every frame against the map saved there (`rvggt localize`):
+      the map is read, never changed; `options` should be the map's own
+      (`state_io.map_options`); no state is saved.
 
     previous: an earlier run's files in `out_dir` (`--overwrite`): removed only once this
     run has finished its first chunk (until then its run.json lists them, so a run that
@@ -201,6 +212,8 @@ def reconstruct(
         view=view,
         rerun_to=rerun_to,
         previous=tuple(Path(p) for p in previous),
+        map_from=Path(map_from) if map_from is not None else None,
+        localize_map=Path(localize_map) if localize_map is not None else None,
     )
     stop = _StopOnInterrupt(log)  # from the start: a Ctrl-C while loading or compiling is handled too
     recording = None
@@ -222,11 +235,13 @@ def reconstruct(
 @dataclasses.dataclass
 class _Start:
     """Where the stream starts: the state (None: a new one of `capacity` slots), the
-    frames already in it (`skip`), the frames to stream (`first` and the rest) and
-    what a saved state must match (`expect`)."""
+    input's frames already in it (`skip`), the stream number of the input's frame 0
+    (`first_number`: after a map's frames), the frames to stream (`first` and the rest)
+    and what a saved state must match (`expect`)."""
 
     state: StreamState | None
     skip: int
+    first_number: int
     frames: Iterable
     image_hw: tuple[int, int]
     capacity: int
@@ -242,8 +257,19 @@ def _start(run: Run) -> _Start:
         from rvggt_jax.params import fingerprint
 
         expect["weights"] = fingerprint(run.params)
-    state, skip, meta = None, 0, None
-    if run.resume_from is not None:
+    state, skip, meta, first_number = None, 0, None, 0
+    saved = run.map_from or run.localize_map
+    if saved is not None:  # another input's map: its config and weights, and for --map its options
+        checks = {k: v for k, v in expect.items() if k not in ("sampling", "options" if run.localize_map else "")}
+        state, meta = load_state(saved, run.cfg, checks)
+        first_number = int(state.num_frames) if run.map_from else 0
+        if run.capacity is not None and run.capacity != state.capacity:
+            raise UserError(f"the map has {state.capacity} slots; --capacity {run.capacity} cannot change it")
+        run.log(
+            f"{'continuing' if run.map_from else 'localising against'} the map {saved} "
+            f"({int(state.num_frames)} frames, {state.capacity} slots)"
+        )
+    elif run.resume_from is not None:
         state, meta = load_state(run.resume_from, run.cfg, {k: v for k, v in expect.items() if k != "sampling"})
         if meta.get("sampling") != expect["sampling"]:
             raise UserError(
@@ -255,23 +281,30 @@ def _start(run: Run) -> _Start:
                 f"the saved state has {state.capacity} slots; --capacity {run.capacity} cannot change it "
                 "(leave --capacity out when resuming)"
             )
-        skip = int(state.num_frames)
+        first_number = int(meta.get("first_number", 0))  # a continued map's: its own frames come after
+        skip = int(state.num_frames) - first_number
         run.log(f"resuming after {skip} frames from {run.resume_from}")
     frames = _frames_after(iter(run.source), skip, meta)
     first = next(frames, None)
     if first is None:
         raise UserError("no frames to process" + (f" after the {skip} already in the state" if skip else ""))
     image_hw = tuple(first.image.shape[:2])
+    if state is not None and image_hw != tuple(state.image_hw):
+        h, w = state.image_hw
+        raise UserError(
+            f"the input's frames are {image_hw[1]}x{image_hw[0]} at this --size; the saved state's are {w}x{h} "
+            f"(use --size {w} and an input of the same aspect ratio)"
+        )
     _check_known_cameras(run, first)
     if state is not None:
-        capacity, how = state.capacity, "the resumed state's"
+        capacity, how = state.capacity, "the map's" if saved else "the resumed state's"
     else:
         capacity, how = _fit_capacity(run, image_hw)
         run.log(
             f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]}, cache in {run.options.kv_dtype}, "
             f"{_size(_state_bytes(run, image_hw, capacity))} ({how}; set with --capacity)"
         )
-    return _Start(state, skip, itertools.chain([first], frames), image_hw, capacity, how, expect)
+    return _Start(state, skip, first_number, itertools.chain([first], frames), image_hw, capacity, how, expect)
 
 
 def _check_known_cameras(run: Run, first) -> None:
@@ -372,7 +405,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         streamed, last = _stream(run, start, options, frame_sinks, stop, written, left, progress)
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
-        saved_state = _save_state(run, start, last, start.skip + len(streamed.names))
+        saved_state = _save_state(run, start, last, start.first_number + start.skip + len(streamed.names))
         close = getattr(run.source, "close", None)  # a source holding a camera or a connection (live)
         if close is not None:  # closed before its counts are read: a run stopped early leaves a frame pending
             close()
@@ -410,6 +443,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                 "frames_expected": getattr(run.source, "expected_frames", None),
                 "frames_decoded": getattr(run.source, "frames_decoded", None),
                 "live": _live_record(run.source, last),
+                "map": _map_record(run, start),
             }
         )
         record["rerun_recording"] = str(run.rerun_to) if run.rerun_to is not None else None
@@ -471,6 +505,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         # A live frame's outputs go out as soon as they are done: overlapping would hold them
         # until the camera's next frame has arrived and been dispatched (a frame time more).
         overlap=getattr(run.source, "kind", None) != "live",
+        localize=run.localize_map is not None,
     )
     aborted = False
     try:
@@ -485,7 +520,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
             for j, frame in enumerate(result.items):
                 points, colors = sinks.frame_points(out, j, frame, chunk_cams, run.settings.point_choice)
                 finished = sinks.FinishedFrame(
-                    number=frame.index,  # the source numbers frames from the start of the input
+                    number=start.first_number + frame.index,  # the input's frame 0 follows a map's frames
                     source=frame,
                     depth=out["depth"][j, ..., 0],
                     depth_conf=out["depth_conf"][j],
@@ -550,6 +585,7 @@ def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
     `frames`: how many the state holds (the saved state's and this run's)."""
     if run.save_state_to is None or any(a.is_deleted() for a in jax.tree.leaves(last.state)):
         return False
+    options = run.options if run.options.attention == "auto" else dataclasses.replace(run.options, attention="auto")
     save_state(
         run.save_state_to,
         last.state,
@@ -559,11 +595,22 @@ def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
             "capacity": last.state.capacity,
             "kv_dtype": str(last.state.k.dtype),
             "frames": frames,
+            "first_number": start.first_number,
+            "stream_options": options.to_dict(),  # what `rvggt localize` streams with
             "last_source_index": last.frame.source_index,
             "last_name": last.frame.name,
         },
     )
     return True
+
+
+def _map_record(run: Run, start: _Start) -> dict | None:
+    """What a run did with a saved map (None: it made its own)."""
+    if run.localize_map is not None:
+        return {"localized_against": str(run.localize_map), "map_frames": int(start.state.num_frames), "changed": False}
+    if run.map_from is not None:
+        return {"continued": str(run.map_from), "map_frames": start.first_number}
+    return None
 
 
 def _inside(path: Path, folder: Path) -> bool:

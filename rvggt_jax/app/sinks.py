@@ -146,7 +146,7 @@ class DepthSink(_FolderSink):
     FOLDER = "depth"
 
     def add(self, frame: FinishedFrame) -> None:
-        stem = f"{self.FOLDER}/{frame.source.index:06d}"
+        stem = f"{self.FOLDER}/{frame.number:06d}"
         self.written.write(f"{stem}.png", exports.depth_png_bytes(frame.depth))
         self.written.write(f"{stem}_conf.npy", npy_bytes(frame.depth_conf))
 

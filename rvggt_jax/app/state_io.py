@@ -5,6 +5,7 @@ stored as its uint16 bits) plus `__meta__`, a JSON string with the model config,
 stream options, the image size and capacity, which a resume must match.
 """
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.app import UserError
-from rvggt_jax.config import ModelConfig
+from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.files import atomic_write, npz_bytes
 from rvggt_jax.state import StreamState, init_state
 
@@ -33,11 +34,8 @@ def save_state(path: Path, state: StreamState, meta: dict) -> None:
     atomic_write(Path(path), npz_bytes(arrays))
 
 
-def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState, dict]:
-    """Restores a state saved by `save_state`, checking it belongs to this run.
-
-    `expect` holds the meta fields that must be equal (config, options, image size...).
-    """
+def _open(path: Path):
+    """The archive and its meta; a UserError line if it is no saved state."""
     try:
         data = np.load(path, allow_pickle=False)
         meta = json.loads(str(data["__meta__"]))
@@ -46,6 +44,28 @@ def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState,
         raise UserError(f"{path} is not a saved rvggt state ({detail})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise UserError(f"{path} is not a saved rvggt state")
+    return data, meta
+
+
+def map_options(path: Path, attention: str = "auto") -> StreamOptions:
+    """The stream options a saved map was made with (`rvggt localize` streams with them),
+    with `attention` (how it is computed, not what) as asked."""
+    _, meta = _open(path)
+    try:
+        options = StreamOptions.from_dict(meta["stream_options"])
+    except KeyError:
+        raise UserError(f"{path} was saved by an older rvggt without its stream options; save the map again") from None
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{path}: unreadable stream options ({e})") from None
+    return dataclasses.replace(options, attention=attention)
+
+
+def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState, dict]:
+    """Restores a state saved by `save_state`, checking it belongs to this run.
+
+    `expect` holds the meta fields that must be equal (config, options, image size...).
+    """
+    data, meta = _open(path)
     for key, value in expect.items():
         if key == "weights" and meta.get(key) != value:
             raise UserError(f"{path} was saved with other weights (fingerprint {meta.get(key)} vs {value})")
