@@ -56,7 +56,14 @@ def _add_viewer_options(p):
 
 def _add_output_options(p, state_files: bool = True):
     from rvggt_jax.arguments import InputPath
-    from rvggt_jax.config import DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, LIVE_CHUNK
+    from rvggt_jax.config import (
+        DEFAULT_CHUNK,
+        DEFAULT_CONF_PERCENTILE,
+        DEFAULT_LOOP_GAP,
+        DEFAULT_LOOP_Z,
+        DEFAULT_MAX_POINTS,
+        LIVE_CHUNK,
+    )
 
     g = p.add_argument_group("outputs")
     g.add_argument("--out", required=True, help="output folder")
@@ -115,6 +122,20 @@ def _add_output_options(p, state_files: bool = True):
         help="write the COLMAP model (colmap/sparse/0/) as .txt files instead of COLMAP's binary .bin files",
     )
     g.add_argument(
+        "--loop-gap",
+        type=int,
+        default=DEFAULT_LOOP_GAP,
+        help=f"loops.json: a revisit's retrieved frame lies more than this many frames back "
+        f"(default {DEFAULT_LOOP_GAP})",
+    )
+    g.add_argument(
+        "--loop-z",
+        type=float,
+        default=DEFAULT_LOOP_Z,
+        help="loops.json: ... and its relevance stands this many std above the frame's mean relevance over every "
+        f"cached frame (default {DEFAULT_LOOP_Z:g})",
+    )
+    g.add_argument(
         "--strict", action="store_true", help="a video that stops decoding before its frame count is an error"
     )
     if not state_files:
@@ -142,7 +163,15 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = _one_line_warning
     from rvggt_jax import processes
     from rvggt_jax.arguments import InputPath, add_size_argument, add_stream_arguments
-    from rvggt_jax.config import ATTENTION, DEFAULT_CAPACITY, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS, DEFAULT_WIDTH
+    from rvggt_jax.config import (
+        ATTENTION,
+        DEFAULT_CAPACITY,
+        DEFAULT_CONF_PERCENTILE,
+        DEFAULT_LOOP_GAP,
+        DEFAULT_LOOP_Z,
+        DEFAULT_MAX_POINTS,
+        DEFAULT_WIDTH,
+    )
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
     ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
@@ -209,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
         voxel=0.0,
         no_depth=False,
         max_points=DEFAULT_MAX_POINTS,
+        loop_gap=DEFAULT_LOOP_GAP,
+        loop_z=DEFAULT_LOOP_Z,
     )
     v = sub.add_parser("view", help="open an output folder of rvggt reconstruct in a web viewer (viser)")
     v.add_argument("out_dir", help="a folder written by rvggt reconstruct or rvggt demo")

@@ -155,6 +155,8 @@ EVAL_CHUNK = 16  # the evaluation runner's (long sequences, throughput only)
 DEFAULT_WIDTH = 518  # model input width (--size): the official preprocessing's
 DEFAULT_CONF_PERCENTILE = 50.0  # per frame, points kept above this confidence percentile (--conf)
 DEFAULT_MAX_POINTS = 5_000_000  # cap of the exported point cloud (--max-points)
+DEFAULT_LOOP_GAP = 30  # a revisit's match lies more than this many frames back (--loop-gap)
+DEFAULT_LOOP_Z = 2.0  # and stands this many std above the frame's mean relevance (--loop-z)
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)

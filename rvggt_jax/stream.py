@@ -51,6 +51,8 @@ class FrameOutputs:
       selected: int32 [N] history frame numbers attended, ascending, -1 padded (N = the
         budget, or the capacity for policy "full").
       selected_scores: float32 [N] their relevance, NaN where padded.
+      score_mean, score_std: float32 [] the frame's relevance over every live cached
+        frame (what a retrieved frame stands out of: `app.revisits`); NaN with no history.
     """
 
     pose_enc: jax.Array
@@ -60,6 +62,8 @@ class FrameOutputs:
     world_points_conf: jax.Array
     selected: jax.Array
     selected_scores: jax.Array
+    score_mean: jax.Array
+    score_std: jax.Array
 
     def __getitem__(self, name: str) -> jax.Array:
         """By-name access, for loops over `PREDICTIONS`."""
@@ -190,6 +194,7 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
         world_points_conf=points_conf,
         selected=jnp.where(valid, state.frame_ids[slots], FREE),
         selected_scores=jnp.where(valid, scores[slots], jnp.nan),
+        **_score_spread(scores, state.live),
     )
     return new_state, outputs, agg.layer_tokens
 
@@ -265,6 +270,15 @@ def localize(
     views = jnp.full(frames.shape[:1], -1, jnp.int32) if as_of_frames is None else jnp.asarray(as_of_frames, jnp.int32)
     options = resolve_options(options, cfg, frames.shape[1:3], state.capacity)
     return _localize(params, state, frames, cfg, options, views)
+
+
+def _score_spread(scores: jax.Array, live: jax.Array) -> dict[str, jax.Array]:
+    """Mean and std (float32 []) of scores [C] over the live slots (NaN if none)."""
+    n = jnp.sum(live.astype(jnp.float32))
+    mean = jnp.sum(jnp.where(live, scores, 0.0)) / jnp.maximum(n, 1.0)
+    std = jnp.sqrt(jnp.sum(jnp.where(live, jnp.square(scores - mean), 0.0)) / jnp.maximum(n, 1.0))
+    none = n == 0
+    return {"score_mean": jnp.where(none, jnp.nan, mean), "score_std": jnp.where(none, jnp.nan, std)}
 
 
 _traces = 0

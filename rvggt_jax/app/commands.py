@@ -22,6 +22,8 @@ def _options(args):
         raise UserError(f"--conf is a percentile in [0, 100), got {args.conf}")
     if args.max_points < 0:
         raise UserError(f"--max-points must be >= 0, got {args.max_points}")
+    if args.loop_gap < 0 or not math.isfinite(args.loop_z):
+        raise UserError(f"--loop-gap must be >= 0 and --loop-z a number, got {args.loop_gap} and {args.loop_z}")
     args.intrinsics_values = _known_intrinsics(args)
     if args.intrinsics_values is not None:
         args.points = "depth"
@@ -69,6 +71,8 @@ def _settings(args):
         points=getattr(args, "points", "pointmap"),
         intrinsics=getattr(args, "intrinsics_values", None),
         colmap_text=getattr(args, "colmap_text", False),
+        loop_gap=args.loop_gap,
+        loop_z=args.loop_z,
     )
 
 
@@ -166,6 +170,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 flush=True,
             )
             if scene is not None:
+                from rvggt_jax.app.viewer import load_loops
+
+                scene.show_loops(load_loops(out, [f.number for f in scene.frames]))  # known once the run is done
                 _serve_until_interrupt(scene, f"the viewer stays up at {scene.url}; Ctrl-C to close it")
         finally:
             if scene is not None:

@@ -32,14 +32,24 @@ from rvggt_jax.app import InternalError, UserError, exports, output_folder, sink
 from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.app.scene_files import Streamed, write_scene
 from rvggt_jax.app.state_io import load_state, save_state
-from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CHUNK, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS
+from rvggt_jax.config import (
+    DEFAULT_CAPACITY,
+    DEFAULT_CHUNK,
+    DEFAULT_CONF_PERCENTILE,
+    DEFAULT_LOOP_GAP,
+    DEFAULT_LOOP_Z,
+    DEFAULT_MAX_POINTS,
+)
 from rvggt_jax.driver import stream_chunks
 from rvggt_jax.files import make_dirs, write_json
 from rvggt_jax.resources import device_memory, host_rss_mib, memory_limit_bytes, peak_host_rss_mib
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import CapacityError, choose_attention
 
-KEEP = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "selected", "selected_scores")
+KEEP = (
+    *("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"),
+    *("selected", "selected_scores", "score_mean", "score_std"),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +72,8 @@ class OutputSettings:
       preprocessing once per frame, they replace the predicted ones in every export
       (the unprojected points, cameras.json, COLMAP, transforms.json, GLB, viewer, Rerun).
     colmap_text: write the COLMAP model as .txt files instead of COLMAP's binary ones.
+    loop_gap, loop_z: the revisits written to loops.json (`app.revisits`): a retrieved
+      frame more than loop_gap frames back, loop_z std above the frame's mean relevance.
     """
 
     chunk: int = DEFAULT_CHUNK
@@ -73,6 +85,8 @@ class OutputSettings:
     points: str = "pointmap"
     intrinsics: KnownIntrinsics | None = None
     colmap_text: bool = False
+    loop_gap: int = DEFAULT_LOOP_GAP
+    loop_z: float = DEFAULT_LOOP_Z
 
     @property
     def point_choice(self) -> sinks.PointChoice:
@@ -482,7 +496,7 @@ class _Last:
 def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> tuple[Streamed, _Last]:
     """Streams every frame through the chunk driver and each finished frame through the
     sinks; the earlier run's files go once the first chunk's are written."""
-    numbers, names, pose_enc, selected, scores, cameras = [], [], [], [], [], []
+    numbers, names, pose_enc, selected, scores, cameras, spreads = [], [], [], [], [], [], []
     timings = {"first_chunk_s_incl_compile": None, "steady_frames_per_s": None}
     steady_s, steady_frames = 0.0, 0
     latencies: list[float] = []  # live, per frame after the first chunk (whose include the compile)
@@ -540,6 +554,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
             pose_enc.append(out["pose_enc"])
             selected.append(out["selected"])
             scores.append(out["selected_scores"])
+            spreads.append(np.stack([out["score_mean"], out["score_std"]], axis=1))
             cameras.append(chunk_cams)
             if first_chunk:  # the new run works and its first files are written: the old one's go
                 kept = {"colmap"} | ({"depth"} if run.settings.depth_maps else set())
@@ -575,6 +590,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         cameras=sinks.Cameras.concatenate(cameras),
         selected=np.concatenate(selected),
         scores=np.concatenate(scores),
+        score_spread=np.concatenate(spreads),
     )
     return streamed, _Last(last_frame, last_state, interrupted, timings, latencies, first_latencies, counts_after_first)
 

@@ -1,12 +1,12 @@
 """The files written once the stream has ended: cameras, trajectory, retrieval, the
-capped point cloud, the COLMAP model and nerfstudio's transforms.json (`scene_model`),
-the GLB scene and the preview."""
+revisits (loops.json, `revisits`), the capped point cloud, the COLMAP model and
+nerfstudio's transforms.json (`scene_model`), the GLB scene and the preview."""
 
 import dataclasses
 
 import numpy as np
 
-from rvggt_jax.app import exports, scene_model
+from rvggt_jax.app import exports, revisits, scene_model
 from rvggt_jax.app.sinks import Cameras, Written
 from rvggt_jax.files import write_json
 
@@ -23,6 +23,7 @@ class Streamed:
       image_hw: (H, W) the model's frame size.
       pose_enc: float32 [n, 9]; cameras: their `Cameras` (converted once, per chunk).
       selected: int32 [n, N] history frames attended (-1 padded); scores: float32 [n, N].
+      score_spread: float32 [n, 2] each frame's relevance over every cached frame: mean, std.
     """
 
     numbers: list[int]
@@ -32,6 +33,7 @@ class Streamed:
     cameras: Cameras
     selected: np.ndarray
     scores: np.ndarray
+    score_spread: np.ndarray
 
 
 def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
@@ -66,6 +68,12 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     ]
     write_json(written.out_dir / "retrieval.json", {"frames": retrieval})
     written.names.append("retrieval.json")
+    mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
+    loops = revisits.find_revisits(
+        np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
+    )
+    write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
+    written.names.append("loops.json")
     xyz, rgb = spool.sample(settings.max_points)
     sampled = len(xyz)
     xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
@@ -95,4 +103,5 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
         "colmap_cameras_left_out": sum(not v.usable for v in views),
         "colmap_model": scene_model.SPARSE + (" (text)" if settings.colmap_text else " (binary)"),
+        "loops": len(loops),
     }

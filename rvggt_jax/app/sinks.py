@@ -173,7 +173,12 @@ class ViewerSink:
 
     def add(self, frame: FinishedFrame) -> None:
         hw = frame.source.image.shape[:2]
-        camera = {"c2w": frame.c2w.tolist(), "intrinsics": frame.k.tolist(), "image_size_hw": list(hw)}
+        camera = {
+            "c2w": frame.c2w.tolist(),
+            "intrinsics": frame.k.tolist(),
+            "image_size_hw": list(hw),
+            "frame": frame.number,
+        }
         image = np.round(frame.source.image * 255).astype(np.uint8)
         self.scene.add_frame(self._from_record(camera, frame.depth, frame.depth_conf, image, self.budget, frame.number))
 

@@ -37,6 +37,7 @@ class ViewFrame:
       points: float32 [n, 3] world points; colors: uint8 [n, 3]; conf: float32 [n].
       c2w: float64 [3, 4] camera-to-world; fov_y: vertical field of view (radians);
       aspect: width / height; thumbnail: uint8 [h, w, 3] (small) or None.
+      number: its frame number in the stream (cameras.json's "frame"; -1 unknown).
     """
 
     points: np.ndarray
@@ -46,6 +47,7 @@ class ViewFrame:
     fov_y: float
     aspect: float
     thumbnail: np.ndarray | None
+    number: int = -1
 
 
 def _thumbnail(image: np.ndarray, width: int = 96) -> np.ndarray:
@@ -86,7 +88,20 @@ def frame_from_record(
         points, confs = world[ok], c[ok].astype(np.float32)
         colors = rgb[ok] if rgb is not None else np.full((len(ok), 3), 160, np.uint8)
     thumb = _thumbnail(image) if image is not None else None
-    return ViewFrame(points, colors, confs, c2w, fov_y, w / h, thumb)
+    return ViewFrame(points, colors, confs, c2w, fov_y, w / h, thumb, int(camera.get("frame", -1)))
+
+
+def load_loops(out_dir: Path, numbers: list[int]) -> list[tuple[int, int]]:
+    """loops.json's revisits as pairs of indices into the frames numbered `numbers` (a
+    pair whose matched frame is not in the folder, e.g. a map's, is left out); [] if
+    there is no readable loops.json."""
+    try:
+        loops = json.loads((Path(out_dir) / "loops.json").read_text())["loops"]
+        at = {int(n): i for i, n in enumerate(numbers)}
+        pairs = [(at.get(int(loop["frame"])), at.get(int(loop["matched"]))) for loop in loops]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    return [(a, b) for a, b in pairs if a is not None and b is not None]
 
 
 def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
@@ -205,6 +220,22 @@ class Scene:
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
+
+    def show_loops(self, pairs: list[tuple[int, int]]) -> int:
+        """Draws each revisit (frame index, matched frame index) as a line between the two
+        cameras (both finite); returns how many were drawn."""
+        with self._lock:
+            ends = [
+                (self.frames[a].c2w[:3, 3], self.frames[b].c2w[:3, 3]) for a, b in pairs if max(a, b) < len(self.frames)
+            ]
+            ends = [np.stack(e) for e in ends if np.isfinite(e[0]).all() and np.isfinite(e[1]).all()]
+            if ends:
+                self.server.scene.add_line_segments(
+                    "/loops", points=np.stack(ends), colors=(200, 40, 200), thickness=3.0, thickness_units="screen"
+                )
+            else:
+                self.server.scene.remove_by_name("/loops")
+            return len(ends)
 
     def add_frame(self, frame: ViewFrame, redraw: bool = True) -> None:
         """Adds one finished frame; the slider follows it if it was at the last frame. A new
@@ -373,4 +404,6 @@ def serve(out_dir: Path, host: str, port: int, max_points: int) -> Scene:
     """Loads `out_dir` and starts the viewer on it (returns at once; the server runs in
     its own threads)."""
     frames = load_output(out_dir, max_points)
-    return Scene(frames, host=host, port=port, max_points=max_points)
+    scene = Scene(frames, host=host, port=port, max_points=max_points)
+    scene.show_loops(load_loops(out_dir, [f.number for f in frames]))
+    return scene
