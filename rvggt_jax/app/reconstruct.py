@@ -547,6 +547,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 progress["frames"] += 1  # streamed, whether or not its files can be written
                 for sink in frame_sinks:
                     sink.add(finished)
+                stop.check()
                 if frame.arrived is not None:  # live: from its arrival to its outputs in every sink
                     (first_latencies if first_chunk else latencies).append(time.perf_counter() - frame.arrived)
                 numbers.append(finished.number)
@@ -569,6 +570,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 newest = (latencies or first_latencies)[-1]
                 live = f" | latency {1e3 * newest:.0f} ms | dropped {run.source.dropped}/{run.source.received}"
             bar.update(len(names) + start.skip, timings["steady_frames_per_s"], total, live)
+        stop.check()  # a second signal swallowed in the last chunk's hand-over
     except KeyboardInterrupt:
         aborted = True
         run.log("\naborted: exporting the frames finished so far (no state is saved)")
@@ -714,12 +716,19 @@ class _StopOnInterrupt:
     def __init__(self, log: Callable[[str], None]):
         self.requested = False  # asked while frames were still streaming
         self.exporting = False
+        self.aborted = False  # a second signal came (its KeyboardInterrupt may have been swallowed)
         self.signum: int | None = None
         self._asked_during_export = False
         self._log = log
         self._previous = {}
+        self._unraisable = None
         if threading.current_thread() is threading.main_thread():
             self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+            # A signal that lands in a garbage-collection or __del__ callback has its
+            # KeyboardInterrupt swallowed there ("Exception ignored in ...", a traceback on
+            # stderr): say nothing, and `check` raises it again at the next safe point.
+            self._unraisable = sys.unraisablehook
+            sys.unraisablehook = self._swallowed
 
     @property
     def signal_name(self) -> str:
@@ -730,9 +739,8 @@ class _StopOnInterrupt:
         if self.signum is None:
             self.signum = signum
         if self.requested or self._asked_during_export:
-            aborted = KeyboardInterrupt()
-            aborted.signum = self.signum  # the exit code is 128 + the first signal's number
-            raise aborted
+            self.aborted = True
+            raise self._abort()
         if self.exporting:
             self._asked_during_export = True
             self._log(f"\n{self.signal_name}: the frames are all done; finishing the export ({again} again to abort)")
@@ -740,10 +748,27 @@ class _StopOnInterrupt:
         self.requested = True
         self._log(f"\n{self.signal_name}: finishing the chunk in flight, then exporting ({again} again to abort)")
 
+    def _abort(self) -> KeyboardInterrupt:
+        aborted = KeyboardInterrupt()
+        aborted.signum = self.signum  # the exit code is 128 + the first signal's number
+        return aborted
+
+    def _swallowed(self, unraisable) -> None:
+        if not (self.aborted and isinstance(unraisable.exc_value, KeyboardInterrupt)):
+            (self._unraisable or sys.__unraisablehook__)(unraisable)
+
+    def check(self) -> None:
+        """Raises the abort a second signal asked for, if it was swallowed where it landed."""
+        if self.aborted:
+            raise self._abort()
+
     def __call__(self) -> bool:
+        self.check()
         return self.requested
 
     def restore(self) -> None:
         for s, previous in self._previous.items():
             signal.signal(s, previous)
         self._previous = {}
+        if self._unraisable is not None:
+            sys.unraisablehook, self._unraisable = self._unraisable, None
