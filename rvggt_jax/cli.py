@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         capacity_help=f"history slots of each stream (default: the most, up to {DEFAULT_CAPACITY}, that fit half "
         "of the memory)",
     )
-    _add_output_options(b, state_files=False)  # one state per input has no flag here
+    _add_output_options(b)
     processes.add_process_arguments(b)
     b.set_defaults(run=cmd_batch)
     d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")

@@ -33,6 +33,25 @@ def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights,
     assert mjpeg_server.connections == 1  # the stream is opened once
 
 
+def test_a_live_camera_is_tracked_against_a_saved_map(mjpeg_server, weights, tmp_path):
+    """`rvggt localize MAP http://...`: a live source localised against a map saved from the
+    same camera; every frame it took is exported, the map file is left as it was."""
+    assert main(["reconstruct", mjpeg_server.url, *weights, "--out", str(tmp_path / "map"), "--max-frames", "3",
+                 "--save-state", str(tmp_path / "map.npz")]) == 0  # fmt: skip
+    before = (tmp_path / "map.npz").read_bytes()
+    model = weights[: weights.index("--size") + 2]
+    out = tmp_path / "tracked"
+    code = main(
+        ["localize", str(tmp_path / "map.npz"), mjpeg_server.url, *model, "--out", str(out), "--max-frames", "4"]
+    )
+    assert code == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["frames"] == 4 and record["live"]["received"] - record["live"]["dropped"] == 4
+    assert record["map"]["localized_against"] == str(tmp_path / "map.npz") and record["map"]["map_frames"] == 3
+    assert all(0 <= f < 3 for r in json.loads((out / "retrieval.json").read_text())["frames"] for f in r["selected"])
+    assert (tmp_path / "map.npz").read_bytes() == before
+
+
 def test_unreachable_live_source_is_one_line(tmp_path, weights, capsys):
     code = main(["reconstruct", "http://127.0.0.1:9/none.mjpg", *weights, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err

@@ -98,6 +98,21 @@ def test_map_flags_are_checked_in_one_line(walks, weights, tmp_path, capsys):
         code = main(["reconstruct", str(walks / "b"), *weights, *map(str, extra), "--out", str(tmp_path / f"o{i}")])
         err = capsys.readouterr().err
         assert code == 2 and message in err and err.count("\n") == 1, (extra, err)
+    # A map belongs to the weights that made it: continued or localised with others, refused.
+    at = weights.index("--weights") + 1
+    other = tmp_path / "other.safetensors"
+    data = bytearray(open(weights[at], "rb").read())
+    data[-3] ^= 0x40  # one float of the last tensor: same config, other weights
+    other.write_bytes(bytes(data))
+    others = [*weights[:at], str(other), *weights[at + 1 :]]
+    for i, command in enumerate(
+        [["reconstruct", str(walks / "b"), *others, "--map"], ["localize", *others[: others.index("--size") + 2]]]
+    ):
+        args = [*command, str(tmp_path / "a.npz")] if command[0] == "reconstruct" else [
+            command[0], str(tmp_path / "a.npz"), str(walks / "b"), *command[1:]]  # fmt: skip
+        code = main([*args, "--out", str(tmp_path / f"w{i}")])
+        err = capsys.readouterr().err
+        assert code == 2 and "other weights" in err and err.count("\n") == 1, (command[0], err)
 
 
 def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, reference_dir):

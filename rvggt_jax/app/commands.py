@@ -286,8 +286,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from rvggt_jax.app.reconstruct import reconstruct
     from rvggt_jax.arguments import input_paths, parse_size
 
-    if args.save_state or args.resume:
-        raise UserError("rvggt batch does not take --save-state/--resume (a re-run skips the finished inputs)")
+    if args.save_state or args.resume or args.map:
+        raise UserError("rvggt batch does not take --save-state/--resume/--map (a re-run skips the finished inputs)")
     process, count = processes.join(args)  # before anything touches a JAX backend
     inputs = list_inputs(args.inputs)
     options = _options(args)

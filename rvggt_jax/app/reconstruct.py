@@ -267,7 +267,8 @@ def _start(run: Run) -> _Start:
     """A resumed state checked against this run, the first frame read, and a new
     state's memory checked against the machine's."""
     expect = {"config": run.cfg.to_dict(), "options": repr(run.options), "sampling": _sampling(run.source)}
-    if run.save_state_to is not None or run.resume_from is not None:  # a state belongs to the weights that made it
+    states = (run.save_state_to, run.resume_from, run.map_from, run.localize_map)
+    if any(path is not None for path in states):  # a state belongs to the weights that made it
         from rvggt_jax.params import fingerprint
 
         expect["weights"] = fingerprint(run.params)
