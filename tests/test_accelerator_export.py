@@ -67,6 +67,21 @@ def test_accelerator_program_lowers_for_its_chip(platform, backend, kernel, prog
     assert state.k.size not in sizes and state.v.size not in sizes
 
 
+@pytest.mark.parametrize("platform, backend, kernel", [c for c in CASES if c[2]])
+def test_an_int8_cache_lowers_for_its_chip_without_a_float32_copy(platform, backend, kernel, shapes):
+    """bfloat16 compute over an int8 cache (codes and scales) on the chips' kernels: only the
+    selected frames are dequantised, so no float32 array of the cache's size is in the module."""
+    cfg, params, _ = shapes
+    state = jax.eval_shape(lambda: init_state(cfg, HW, 6, "int8"))
+    retrieval = RetrievalConfig(top_k=3, anchor=1)
+    options = rvggt_jax.StreamOptions(dtype="bfloat16", retrieval=retrieval, attention=backend, cache_dtype="int8")
+    fn = lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options)  # noqa: E731
+    text = exported_text(fn, platform, params, state, jax.ShapeDtypeStruct(HW + (3,), jnp.float32))
+    assert kernel in custom_calls(text) and state.k.dtype == jnp.int8
+    sizes = float32_sizes(text)
+    assert state.k.size not in sizes and state.v.size not in sizes
+
+
 def test_the_float32_copy_check_can_fail(shapes):
     """The detector above finds a float32 copy of the cache where there is one."""
     _, _, state = shapes

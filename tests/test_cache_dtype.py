@@ -55,10 +55,11 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound_on_every_cpu_b
     """Float32 compute over a bfloat16 or int8 cache: the retrieval descriptors stay float32
     (they come from the frame's own first layer, before any history is read), so every
     selection is the official one; each output within CACHE_TOLERANCE of the official;
-    "xla", "blocked" and "cpu-flash" read the same cache to 1e-5 of each other."""
+    "xla", "blocked", "cpu-flash" and "dpa" (the cudnn call on XLA) read the same cache to
+    1e-5 of each other."""
     frames, ref, selections = fixture_prefix
     outs = {}
-    for backend in ("xla", "blocked", "cpu-flash"):
+    for backend in ("xla", "blocked", "cpu-flash", "dpa"):
         state, out = _stream(tiny_params, tiny_cfg, frames, attention=backend, cache_dtype=cache_dtype)
         assert state.k.dtype == cache_dtype and state.key_desc.dtype == jnp.float32
         assert (state.k_scale is not None) == (cache_dtype == "int8")
@@ -69,7 +70,7 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound_on_every_cpu_b
             assert err < CACHE_TOLERANCE[cache_dtype], (backend, name, err)
             assert err > 1e-6, (backend, name, "the cache was not compacted")  # float32 gives ~1e-6
         outs[backend] = out
-    for backend in ("blocked", "cpu-flash"):
+    for backend in ("blocked", "cpu-flash", "dpa"):
         for name in PREDICTIONS:
             assert max_relative_error(outs[backend][name], outs["xla"][name]) < 1e-5, (backend, name)
 
