@@ -48,18 +48,19 @@ def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tin
     assert jax.tree.structure(named_state) == jax.tree.structure(state)
 
 
+# The stream through the CPU's default backend ("auto" picks cpu-flash here), and int8 also
+# through the reference "xla"; every backend's reading of the cache is the test below.
+STREAM_BACKENDS = {"bfloat16": ("cpu-flash",), "int8": ("xla", "cpu-flash")}
+
+
 @pytest.mark.parametrize("cache_dtype", ["bfloat16", "int8"])
-def test_a_compact_cache_keeps_the_selections_and_its_error_bound_on_every_cpu_backend(
-    cache_dtype, fixture_prefix, tiny_cfg, tiny_params
-):
+def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, fixture_prefix, tiny_cfg, tiny_params):
     """Float32 compute over a bfloat16 or int8 cache: the retrieval descriptors stay float32
     (they come from the frame's own first layer, before any history is read), so every
-    selection is the official one; each output within CACHE_TOLERANCE of the official;
-    "xla", "blocked", "cpu-flash" and "dpa" (the cudnn call on XLA) read the same cache to
-    1e-5 of each other."""
+    selection is the official one; each output within CACHE_TOLERANCE of the official."""
     frames, ref, selections = fixture_prefix
     outs = {}
-    for backend in ("xla", "blocked", "cpu-flash", "dpa"):
+    for backend in STREAM_BACKENDS[cache_dtype]:
         state, out = _stream(tiny_params, tiny_cfg, frames, attention=backend, cache_dtype=cache_dtype)
         assert state.k.dtype == cache_dtype and state.key_desc.dtype == jnp.float32
         assert (state.k_scale is not None) == (cache_dtype == "int8")
@@ -70,9 +71,38 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound_on_every_cpu_b
             assert err < CACHE_TOLERANCE[cache_dtype], (backend, name, err)
             assert err > 1e-6, (backend, name, "the cache was not compacted")  # float32 gives ~1e-6
         outs[backend] = out
-    for backend in ("blocked", "cpu-flash", "dpa"):
-        for name in PREDICTIONS:
-            assert max_relative_error(outs[backend][name], outs["xla"][name]) < 1e-5, (backend, name)
+    for name in PREDICTIONS if len(outs) > 1 else ():
+        assert max_relative_error(outs["cpu-flash"][name], outs["xla"][name]) < 1e-5, name
+
+
+@pytest.mark.parametrize("backend", ["xla", "blocked", "cpu-flash", "dpa", "pallas-interpret", "splash-interpret"])
+def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
+    """One global layer's history attention over an int8 cache (codes and scales) equals the
+    same backend over the float32 cache those codes stand for, for every valid count;
+    unselected slots hold garbage (large codes and scales) that must never be read."""
+    from rvggt_jax.nn import history_attention as ha
+    from rvggt_jax.nn.block import AttentionInputs
+    from rvggt_jax.nn.kv_layout import dequantise, quantise
+
+    L, H, Dh, C, P, N = 2, 2, 16, 5, 24, 3
+    rng = np.random.default_rng(1)
+    normal = lambda *shape: jnp.asarray(rng.standard_normal(shape, np.float32))  # noqa: E731
+    q, k, v = normal(P, H, Dh), normal(P, H, Dh), normal(P, H, Dh)
+    qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+    (k8, ks), (v8, vs) = quantise(normal(L, H, Dh, C, P), axis=2), quantise(normal(L, H, C, P, Dh), axis=4)
+    ks, vs = ks.at[:, :, 1].set(1e3), vs.at[:, :, 1].set(1e3)  # slot 1 is never selected
+    floats = dict(k=dequantise(k8, ks, axis=2), v=dequantise(v8, vs, axis=4))
+    slots = jnp.asarray([3, 0, 4], jnp.int32)
+    attend = jax.jit(lambda qkv, history: ha.attend_history(qkv, history, 1, backend=backend))
+    if backend == "cpu-flash":
+        from rvggt_jax.nn import cpu_flash
+
+        cpu_flash.prepare()  # built outside the trace, as the stream's options are resolved
+    for count in range(N + 1):
+        common = dict(slots=slots.at[count:].set(1), valid=jnp.arange(N) < count)
+        got = attend(qkv, ha.History(k=k8, v=v8, k_scale=ks, v_scale=vs, **common))
+        want = attend(qkv, ha.History(**floats, **common))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5, err_msg=f"{count}")
 
 
 def test_slot_bytes_follow_the_cache_dtype(tiny_cfg):
@@ -107,22 +137,19 @@ def test_an_int8_cache_is_never_copied_to_float32_whole(backend, small_model):
     assert state.k.size not in sizes and state.v.size not in sizes
 
 
-def test_an_int8_state_saves_and_resumes_exactly(small_model, tmp_path):
-    """A saved int8 state (codes and scales) restores bit for bit, and the stream resumed
-    from it equals the stream that never stopped."""
+def test_an_int8_state_saves_and_restores_bit_for_bit(small_model, tmp_path):
+    """A saved int8 state (codes and scales) restores leaf for leaf, bit for bit (a resumed
+    stream then continues exactly: the step is deterministic, test_cli's resume test)."""
     from rvggt_jax.app.state_io import load_state, save_state
 
     cfg, params = small_model
-    frames = random_frames(6, 28, 28)
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention="xla", cache_dtype="int8")
-    whole_state, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=6)
-    half, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, options=options, capacity=6)
-    save_state(tmp_path / "s.npz", half, {"image_hw": [28, 28], "capacity": 6, "kv_dtype": str(half.k.dtype)})
+    state, _ = rvggt_jax.stream(params, random_frames(3, 28, 28), cfg=cfg, options=options, capacity=6)
+    save_state(tmp_path / "s.npz", state, {"image_hw": [28, 28], "capacity": 6, "kv_dtype": str(state.k.dtype)})
     loaded, _ = load_state(tmp_path / "s.npz", cfg, {})
-    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(half), strict=True):
+    assert jax.tree.structure(loaded) == jax.tree.structure(state)
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(state), strict=True):
+        assert a.dtype == b.dtype
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert loaded.k.dtype == jnp.int8 and loaded.k_scale.shape == half.k_scale.shape
-    end, rest = rvggt_jax.stream(params, frames[3:], cfg=cfg, options=options, state=loaded)
-    for name in PREDICTIONS:
-        np.testing.assert_array_equal(np.asarray(rest[name]), np.asarray(whole[name])[3:], err_msg=name)
-    np.testing.assert_array_equal(np.asarray(end.k_scale), np.asarray(whole_state.k_scale))
+    assert loaded.k.dtype == jnp.int8 and loaded.k_scale.shape == state.k_scale.shape
+    assert np.asarray(loaded.k_scale).any()  # the frames' scales, not the empty slots' zeros

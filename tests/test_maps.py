@@ -138,17 +138,15 @@ def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, r
     assert record["state_saved_to"] is None and record["status"] == "done"
 
 
-@pytest.mark.parametrize("backend", ["xla", "cpu-flash"])
-def test_a_map_frame_localised_as_of_its_number_gets_its_streamed_outputs(
-    backend, reference_dir, tiny_cfg, tiny_params
-):
+def test_a_map_frame_localised_as_of_its_number_gets_its_streamed_outputs(reference_dir, tiny_cfg, tiny_params):
     """The rule: frame t localised with `as_of_frames[t] = t` sees the map as frame t saw
     it (the slots of frames t and later empty, t frames counted): every output, selection
     and score of the map's own run, bit for bit. The map is not consumed: localising
-    twice gives the same bits."""
+    twice gives the same bits. (The view changes the slot table only, so it is the same for
+    every backend; the CPU's default one runs.)"""
     ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
     frames = ref["frames"][:10].transpose(0, 2, 3, 1)
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention=backend)
+    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention="cpu-flash")
     state, streamed = rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options, capacity=10)
     kept = [np.asarray(a).copy() for a in jax.tree.leaves(state)]
     replay = rvggt_jax.localize(tiny_params, state, frames, cfg=tiny_cfg, options=options, as_of_frames=np.arange(10))

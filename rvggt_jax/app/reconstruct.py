@@ -275,8 +275,8 @@ def _start(run: Run) -> _Start:
     state, skip, meta, first_number = None, 0, None, 0
     saved = run.map_from or run.localize_map
     if saved is not None:  # another input's map: its config and weights, and for --map its options
-        checks = {k: v for k, v in expect.items() if k not in ("sampling", "options" if run.localize_map else "")}
-        state, meta = load_state(saved, run.cfg, checks)
+        unchecked = {"sampling"} | ({"options"} if run.localize_map else set())  # localize streams with the map's
+        state, meta = load_state(saved, run.cfg, {k: v for k, v in expect.items() if k not in unchecked})
         first_number = int(state.num_frames) if run.map_from else 0
         if run.capacity is not None and run.capacity != state.capacity:
             raise UserError(f"the map has {state.capacity} slots; --capacity {run.capacity} cannot change it")
@@ -604,7 +604,7 @@ def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
     `frames`: how many the state holds (the saved state's and this run's)."""
     if run.save_state_to is None or any(a.is_deleted() for a in jax.tree.leaves(last.state)):
         return False
-    options = run.options if run.options.attention == "auto" else dataclasses.replace(run.options, attention="auto")
+    options = dataclasses.replace(run.options, attention="auto")  # what is computed; how is each run's own
     save_state(
         run.save_state_to,
         last.state,
