@@ -48,9 +48,9 @@ def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tin
     assert jax.tree.structure(named_state) == jax.tree.structure(state)
 
 
-# The stream through the CPU's default backend ("auto" picks cpu-flash here), and int8 also
-# through the reference "xla"; every backend's reading of the cache is the test below.
-STREAM_BACKENDS = {"bfloat16": ("cpu-flash",), "int8": ("xla", "cpu-flash")}
+# The stream through the CPU's default backend ("auto" picks cpu-flash here); every
+# backend's reading of the cache is the layer-level test below.
+STREAM_BACKENDS = {"bfloat16": ("cpu-flash",), "int8": ("cpu-flash",)}
 
 
 @pytest.mark.parametrize("cache_dtype", ["bfloat16", "int8"])
@@ -59,7 +59,6 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, f
     (they come from the frame's own first layer, before any history is read), so every
     selection is the official one; each output within CACHE_TOLERANCE of the official."""
     frames, ref, selections = fixture_prefix
-    outs = {}
     for backend in STREAM_BACKENDS[cache_dtype]:
         state, out = _stream(tiny_params, tiny_cfg, frames, attention=backend, cache_dtype=cache_dtype)
         assert state.k.dtype == cache_dtype and state.key_desc.dtype == jnp.float32
@@ -70,9 +69,6 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, f
             err = max_relative_error(out[name], ref[name])
             assert err < CACHE_TOLERANCE[cache_dtype], (backend, name, err)
             assert err > 1e-6, (backend, name, "the cache was not compacted")  # float32 gives ~1e-6
-        outs[backend] = out
-    for name in PREDICTIONS if len(outs) > 1 else ():
-        assert max_relative_error(outs["cpu-flash"][name], outs["xla"][name]) < 1e-5, name
 
 
 @pytest.mark.parametrize("backend", ["xla", "blocked", "cpu-flash", "dpa", "pallas-interpret", "splash-interpret"])

@@ -152,8 +152,8 @@ def test_a_map_frame_localised_as_of_its_number_gets_its_streamed_outputs(refere
     replay = rvggt_jax.localize(tiny_params, state, frames, cfg=tiny_cfg, options=options, as_of_frames=np.arange(10))
     for name in OUTPUTS:
         np.testing.assert_array_equal(np.asarray(replay[name]), np.asarray(streamed[name]), err_msg=name)
-    against_all = rvggt_jax.localize(tiny_params, state, frames[3:5], cfg=tiny_cfg, options=options)
-    again = rvggt_jax.localize(tiny_params, state, frames[3:5], cfg=tiny_cfg, options=options)
+    against_all = rvggt_jax.localize(tiny_params, state, frames, cfg=tiny_cfg, options=options)  # the same program
+    again = rvggt_jax.localize(tiny_params, state, frames, cfg=tiny_cfg, options=options)
     for name in OUTPUTS:
         np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(against_all[name]), err_msg=name)
     assert (np.asarray(against_all.selected) >= 5).any()  # the whole map: later frames retrieved too
