@@ -75,7 +75,7 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, f
 def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     """One global layer's history attention over an int8 cache (codes and scales) equals the
     same backend over the float32 cache those codes stand for, for every valid count;
-    unselected slots hold garbage (large codes and scales) that must never be read."""
+    padded entries point at an unselected slot whose garbage differs between the two caches."""
     from rvggt_jax.nn import history_attention as ha
     from rvggt_jax.nn.block import AttentionInputs
     from rvggt_jax.nn.kv_layout import dequantise, quantise
@@ -86,8 +86,13 @@ def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     q, k, v = normal(P, H, Dh), normal(P, H, Dh), normal(P, H, Dh)
     qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
     (k8, ks), (v8, vs) = quantise(normal(L, H, Dh, C, P), axis=2), quantise(normal(L, H, C, P, Dh), axis=4)
-    ks, vs = ks.at[:, :, 1].set(1e3), vs.at[:, :, 1].set(1e3)  # slot 1 is never selected
-    floats = dict(k=dequantise(k8, ks, axis=2), v=dequantise(v8, vs, axis=4))
+    # Slot 1 is never selected (padding points at it): its garbage differs between the two
+    # caches (huge scales in the int8 one, other values in the float one), so a backend that
+    # let a padded entry count would give two different answers.
+    floats = dict(
+        k=dequantise(k8, ks, axis=2).at[:, :, :, 1].set(-7.0), v=dequantise(v8, vs, axis=4).at[:, :, 1].set(9.0)
+    )
+    ks, vs = ks.at[:, :, 1].set(1e3), vs.at[:, :, 1].set(1e3)
     slots = jnp.asarray([3, 0, 4], jnp.int32)
     attend = jax.jit(lambda qkv, history: ha.attend_history(qkv, history, 1, backend=backend))
     if backend == "cpu-flash":

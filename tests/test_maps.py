@@ -136,6 +136,8 @@ def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, r
     record = json.loads((tmp_path / "loc" / "run.json").read_text())
     assert record["map"] == {"localized_against": str(tmp_path / "a.npz"), "map_frames": 3, "changed": False}
     assert record["state_saved_to"] is None and record["status"] == "done"
+    # No revisits against a map: its frame numbers and the input's are not one sequence.
+    assert record["loops"] is None and not (tmp_path / "loc" / "loops.json").exists()
 
 
 def test_a_map_frame_localised_as_of_its_number_gets_its_streamed_outputs(reference_dir, tiny_cfg, tiny_params):

@@ -69,7 +69,7 @@ def test_a_run_writes_loops_json_from_its_own_scores(images, weights, tmp_path):
     assert main(["reconstruct", str(images), *weights, "--loop-gap", "1", "--loop-z", "0.5", "--out", str(out)]) == 0
     loops = json.loads((out / "loops.json").read_text())
     retrieval = json.loads((out / "retrieval.json").read_text())["frames"]
-    assert loops["gap"] == 1 and loops["z"] == 0.5
+    assert loops["gap"] == 1 and loops["z"] == 0.5 and loops["loops"]
     for loop in loops["loops"]:
         row = next(r for r in retrieval if r["frame"] == loop["frame"])
         assert loop["matched"] in row["selected"] and loop["frame"] - loop["matched"] > 1

@@ -149,6 +149,7 @@ RUN_FILES = (
     "cameras.json",
     "trajectory.txt",
     "retrieval.json",
+    "loops.json",
     "run.json",
     "preview.png",
     "transforms.json",

@@ -266,7 +266,9 @@ class _Start:
 def _start(run: Run) -> _Start:
     """A resumed state checked against this run, the first frame read, and a new
     state's memory checked against the machine's."""
-    expect = {"config": run.cfg.to_dict(), "options": repr(run.options), "sampling": _sampling(run.source)}
+    # The cache dtype spelled out: a float32 stream's state is the same with or without --cache-dtype float32.
+    spelled = dataclasses.replace(run.options, cache_dtype=run.options.kv_dtype)
+    expect = {"config": run.cfg.to_dict(), "options": repr(spelled), "sampling": _sampling(run.source)}
     states = (run.save_state_to, run.resume_from, run.map_from, run.localize_map)
     if any(path is not None for path in states):  # a state belongs to the weights that made it
         from rvggt_jax.params import fingerprint
@@ -420,6 +422,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         streamed, last = _stream(run, start, options, frame_sinks, stop, written, left, progress)
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
+        stop.check()  # two signals during the export: abort (the one swallowed in a callback too)
         saved_state = _save_state(run, start, last, start.first_number + start.skip + len(streamed.names))
         close = getattr(run.source, "close", None)  # a source holding a camera or a connection (live)
         if close is not None:  # closed before its counts are read: a run stopped early leaves a frame pending
@@ -471,7 +474,14 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         return record
     except BaseException as error:
         failure = _record_failure(
-            out_dir, error, owned, written.names, left["previous"], progress["frames"], start.skip, stop
+            out_dir,
+            error,
+            owned,
+            written.names,
+            left["previous"],
+            progress["frames"],
+            start.first_number + start.skip,
+            stop,
         )
         raise failure from None
     finally:
@@ -548,7 +558,6 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 progress["frames"] += 1  # streamed, whether or not its files can be written
                 for sink in frame_sinks:
                     sink.add(finished)
-                stop.check()
                 if frame.arrived is not None:  # live: from its arrival to its outputs in every sink
                     (first_latencies if first_chunk else latencies).append(time.perf_counter() - frame.arrived)
                 numbers.append(finished.number)
@@ -571,9 +580,12 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 newest = (latencies or first_latencies)[-1]
                 live = f" | latency {1e3 * newest:.0f} ms | dropped {run.source.dropped}/{run.source.received}"
             bar.update(len(names) + start.skip, timings["steady_frames_per_s"], total, live)
-        stop.check()  # a second signal swallowed in the last chunk's hand-over
+            stop.check()  # a second signal swallowed where it landed: abort here, between chunks
+        stop.check()
     except KeyboardInterrupt:
         aborted = True
+        whole = sum(len(p) for p in pose_enc)  # an abort inside a chunk's frames: export whole chunks only
+        del numbers[whole:], names[whole:]
         run.log("\naborted: exporting the frames finished so far (no state is saved)")
     finally:
         bar.close()
@@ -594,6 +606,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         selected=np.concatenate(selected),
         scores=np.concatenate(scores),
         score_spread=np.concatenate(spreads),
+        revisits=run.localize_map is None,
     )
     return streamed, _Last(last_frame, last_state, interrupted, timings, latencies, first_latencies, counts_after_first)
 

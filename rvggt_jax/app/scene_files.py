@@ -24,6 +24,8 @@ class Streamed:
       pose_enc: float32 [n, 9]; cameras: their `Cameras` (converted once, per chunk).
       selected: int32 [n, N] history frames attended (-1 padded); scores: float32 [n, N].
       score_spread: float32 [n, 2] each frame's relevance over every cached frame: mean, std.
+      revisits: write loops.json (False when the frames were localised against a map: their
+        numbers and the map's are not one sequence, so a gap between them means nothing).
     """
 
     numbers: list[int]
@@ -34,6 +36,7 @@ class Streamed:
     selected: np.ndarray
     scores: np.ndarray
     score_spread: np.ndarray
+    revisits: bool = True
 
 
 def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
@@ -68,12 +71,14 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     ]
     write_json(written.out_dir / "retrieval.json", {"frames": retrieval})
     written.names.append("retrieval.json")
-    mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
-    loops = revisits.find_revisits(
-        np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
-    )
-    write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
-    written.names.append("loops.json")
+    loops = None
+    if s.revisits:
+        mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
+        loops = revisits.find_revisits(
+            np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
+        )
+        write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
+        written.names.append("loops.json")
     xyz, rgb = spool.sample(settings.max_points)
     sampled = len(xyz)
     xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
@@ -103,5 +108,5 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
         "colmap_cameras_left_out": sum(not v.usable for v in views),
         "colmap_model": scene_model.SPARSE + (" (text)" if settings.colmap_text else " (binary)"),
-        "loops": len(loops),
+        "loops": len(loops) if loops is not None else None,
     }
