@@ -10,9 +10,8 @@ from rvggt_jax.app.commands import cmd_batch, cmd_build_kernels, cmd_demo, cmd_l
 
 
 def _add_input_options(p):
-    """The input and how it is read (reconstruct, localize)."""
-    from rvggt_jax.arguments import InputPath, add_size_argument, deprecated_alias
-    from rvggt_jax.config import DEFAULT_WIDTH
+    """One input and how it is read (reconstruct, localize)."""
+    from rvggt_jax.arguments import InputPath, deprecated_alias
 
     p.add_argument(
         "input",
@@ -20,6 +19,19 @@ def _add_input_options(p):
         help="video file (anything OpenCV opens), image folder, glob pattern, or a live source: a camera index (0), "
         "a device (/dev/video0) or a stream URL (rtsp://, http:// MJPEG, ...)",
     )
+    _add_model_and_sampling_options(p)
+    p.add_argument(
+        "--duration", type=float, default=None, help="live sources: stop after this many seconds (or Ctrl-C)"
+    )
+    deprecated_alias(p, "--width", str)
+
+
+def _add_model_and_sampling_options(p):
+    """The weights, and which frames of an input the model sees at which size (reconstruct,
+    localize, batch)."""
+    from rvggt_jax.arguments import InputPath, add_size_argument
+    from rvggt_jax.config import DEFAULT_WIDTH
+
     p.add_argument(
         "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
     )
@@ -28,17 +40,13 @@ def _add_input_options(p):
     )
     p.add_argument("--every", type=int, default=1, help="keep every k-th frame")
     p.add_argument("--fps", type=float, default=None, help="sample a video at about this rate")
-    p.add_argument(
-        "--duration", type=float, default=None, help="live sources: stop after this many seconds (or Ctrl-C)"
-    )
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames of an input")
     add_size_argument(
         p,
         str(DEFAULT_WIDTH),
         f"model input width W, a multiple of 14 (default {DEFAULT_WIDTH}, the official preprocessing's; the "
         f"height follows the aspect ratio, rounded to a multiple of 14 and cropped to at most {DEFAULT_WIDTH})",
     )
-    deprecated_alias(p, "--width", str)
 
 
 def _add_viewer_options(p):
@@ -170,7 +178,6 @@ def main(argv: list[str] | None = None) -> int:
         DEFAULT_LOOP_GAP,
         DEFAULT_LOOP_Z,
         DEFAULT_MAX_POINTS,
-        DEFAULT_WIDTH,
     )
 
     ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
@@ -208,16 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         help="reconstruct many inputs, one output folder each, over one or many processes (jax.distributed)",
     )
     b.add_argument("inputs", nargs="+", type=InputPath, help="inputs, globs, or a .txt file listing one input per line")
-    b.add_argument(
-        "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
-    )
-    b.add_argument(
-        "--config", type=InputPath, default=None, help="model config JSON (only for non-standard checkpoints)"
-    )
-    b.add_argument("--every", type=int, default=1, help="keep every k-th frame")
-    b.add_argument("--fps", type=float, default=None, help="sample videos at about this rate")
-    b.add_argument("--max-frames", type=int, default=None, help="at most this many frames of each input")
-    add_size_argument(b, str(DEFAULT_WIDTH), "model input width W (as rvggt reconstruct)")
+    _add_model_and_sampling_options(b)
     add_stream_arguments(
         b,
         capacity=None,

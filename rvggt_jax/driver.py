@@ -117,7 +117,7 @@ def stream_chunks(
             if batch is None:
                 break
             images, state, free_known = _prepare(
-                batch, image_of, chunk, cfg, options, state, capacity, None if localize else free_known, localize
+                batch, image_of, chunk, cfg, options, state, capacity, free_known, localize
             )
         except BaseException:
             if pending is not None:

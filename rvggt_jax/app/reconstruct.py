@@ -46,11 +46,6 @@ from rvggt_jax.resources import device_memory, host_rss_mib, memory_limit_bytes,
 from rvggt_jax.state import StreamState, init_state
 from rvggt_jax.stream import CapacityError, choose_attention
 
-KEEP = (
-    *("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"),
-    *("selected", "selected_scores", "score_mean", "score_std"),
-)
-
 
 @dataclasses.dataclass(frozen=True)
 class OutputSettings:
@@ -525,7 +520,6 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         capacity=start.capacity,
         chunk=run.settings.chunk,
         image_of=lambda f: f.image,
-        keep=KEEP,
         stop=stop,
         # A live frame's outputs go out as soon as they are done: overlapping would hold them
         # until the camera's next frame has arrived and been dispatched (a frame time more).
