@@ -104,6 +104,13 @@ def _scene_pixels(shot: np.ndarray) -> np.ndarray:
     return np.abs(canvas - background).sum(-1) > 60
 
 
+def _changed_pixels(first: np.ndarray, second: np.ndarray) -> int:
+    """How many pixels of the 3D canvas differ between two screenshots."""
+    h, w = first.shape[:2]
+    diff = np.abs(first.astype(int) - second.astype(int)).sum(-1) > 60
+    return int(diff[: h - 10, : int(w * 0.55)].sum())
+
+
 def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_path):
     import websockets
 
@@ -159,8 +166,18 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
                     await page.call(
                         "Input.dispatchKeyEvent", type=kind, key="Home", code="Home", windowsVirtualKeyCode=36
                     )
-                await asyncio.sleep(3.0)
-                second = await page.screenshot()
+                # The slider's callback runs in the viewer's process and the browser then redraws
+                # (software GL): on a loaded machine that takes seconds. Wait until the drawing has
+                # changed and settled, with a deadline; the assertions below judge what it became.
+                start, second, previous = time.time(), first, int(_scene_pixels(first).sum())
+                while time.time() - start < 60:
+                    await asyncio.sleep(1.5)
+                    shot = await page.screenshot()
+                    count = int(_scene_pixels(shot).sum())
+                    settled = abs(count - previous) <= 0.01 * max(count, 1)
+                    second, previous = shot, count
+                    if settled and _changed_pixels(first, shot) > 500:
+                        break
                 value = await page.js("document.querySelector('[role=slider]').getAttribute('aria-valuenow')")
                 return first, second, value
 
@@ -171,8 +188,8 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
         assert drawn.sum() > 2000  # the cloud (and cameras) are on the canvas
         ys, xs = np.nonzero(drawn)
         assert ys.std() > 10 and xs.std() > 10  # spread over the canvas, not a single blob of UI
-        changed = (np.abs(first.astype(int) - second.astype(int)).sum(-1) > 60)[: drawn.shape[0], : drawn.shape[1]]
-        assert changed.sum() > 500, changed.sum()  # frame 0 alone is drawn differently from all 12 frames
+        changed = _changed_pixels(first, second)
+        assert changed > 500, changed  # frame 0 alone is drawn differently from all 12 frames
         assert after.sum() < drawn.sum(), (after.sum(), drawn.sum())  # and with fewer points
     finally:
         viewer.terminate()
