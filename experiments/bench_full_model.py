@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 def _child_peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
@@ -46,7 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     elif args.manifest:
         manifest = json.loads(Path(args.manifest).read_text())
         checkpoint = write_official_checkpoint(
-            out / "official_random.safetensors", {k: tuple(v["shape"]) for k, v in manifest.items()}
+            out / "official_random.safetensors",
+            {k: tuple(v["shape"]) for k, v in manifest.items()},
+            dtype=np.float16,  # the file its BENCHMARKS rows were measured with
         )
     else:
         ap.error("give --checkpoint (official .pth) or --manifest")

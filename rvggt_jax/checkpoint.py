@@ -7,7 +7,6 @@ memory, the official `.pth` or `.safetensors` checkpoint.
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 from rvggt_jax.config import ModelConfig
 
@@ -23,4 +22,6 @@ def load(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConf
     from weights_convert.convert import load_official  # the converter owns foreign formats
 
     cfg, params = load_official(path, config)
-    return cfg, jax.tree.map(jnp.asarray, params)
+    # device_put, not jnp.asarray: the latter compiles a small program per distinct shape
+    # (hundreds for the full model); a transfer gives the same values without one.
+    return cfg, jax.device_put(params)

@@ -11,6 +11,7 @@ import struct
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+import ml_dtypes  # installed with jax (its bfloat16): a vectorised, exact bfloat16 <-> float32 cast
 import numpy as np
 
 _DTYPES = {
@@ -25,7 +26,7 @@ _DTYPES = {
     "BOOL": np.dtype("?"),
 }
 _BF16 = "BF16"
-_NAMES = {v: k for k, v in _DTYPES.items()}
+_NAMES = {v: k for k, v in _DTYPES.items()} | {np.dtype(ml_dtypes.bfloat16): _BF16}
 MAX_HEADER = 100 * 1024 * 1024
 
 
@@ -34,7 +35,13 @@ class SafetensorsError(ValueError):
 
 
 def _bf16_to_f32(raw: np.ndarray) -> np.ndarray:
-    return (raw.astype(np.uint32) << 16).view(np.float32)
+    """bfloat16 bit patterns (uint16) -> float32, exactly (the 16 bits are float32's top half)."""
+    return raw.view(ml_dtypes.bfloat16).astype(np.float32)
+
+
+def _little_endian(dtype) -> np.dtype:
+    dtype = np.dtype(dtype)
+    return dtype if dtype.itemsize == 1 or dtype == ml_dtypes.bfloat16 else dtype.newbyteorder("<")
 
 
 class SafetensorsFile:
@@ -130,7 +137,7 @@ def write_streaming(
     for name, shape, dtype, _ in entries:
         nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize if shape else np.dtype(dtype).itemsize
         header[name] = {
-            "dtype": _NAMES[np.dtype(dtype).newbyteorder("<")],
+            "dtype": _NAMES[_little_endian(dtype)],
             "shape": list(shape),
             "data_offsets": [offset, offset + nbytes],
         }
@@ -145,7 +152,7 @@ def write_streaming(
         f.write(struct.pack("<Q", len(blob)))
         f.write(blob)
         for name, shape, dtype, make in entries:
-            arr = np.ascontiguousarray(make(), dtype=np.dtype(dtype).newbyteorder("<"))
+            arr = np.ascontiguousarray(make(), dtype=_little_endian(dtype))
             if arr.shape != tuple(shape):
                 raise SafetensorsError(f"{name}: produced shape {arr.shape}, header says {tuple(shape)}")
             arr.tofile(f)

@@ -85,10 +85,14 @@ def official_random_tensor(name: str, shape: tuple[int, ...], normal) -> np.ndar
     return values * np.float32(0.5)
 
 
-def write_official_checkpoint(path: Path, shapes: dict[str, tuple[int, ...]], seed: int = 0, dtype=np.float16) -> Path:
+def write_official_checkpoint(path: Path, shapes: dict[str, tuple[int, ...]], seed: int = 0, dtype=None) -> Path:
     """A randomly initialised checkpoint in the official key layout (`shapes`: official key
     -> shape, e.g. the fixtures' full-size manifest) as a `.safetensors` file, written one
-    tensor at a time. float16 halves the full 1.2B model's file (2.5 GB)."""
+    tensor at a time. bfloat16 by default: it halves the full 1.2B model's file (2.5 GB),
+    and unlike float16 it converts to and from float32 at memory speed."""
+    import ml_dtypes
+
+    dtype = ml_dtypes.bfloat16 if dtype is None else dtype
     from rvggt_jax.safetensors_io import write_streaming
 
     normal = _NormalPool(seed)

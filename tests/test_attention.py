@@ -30,6 +30,7 @@ RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1)  # the retrieval
 PREFIX = {b: 12 for b in RUN_HERE if b.endswith("-interpret")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", RUN_HERE)
 def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(
     backend, reference_dir, tiny_cfg, tiny_params
@@ -76,6 +77,7 @@ def test_backend_names_are_checked_not_replaced():
         rvggt_jax.StreamOptions(attention="flash")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block", [1, 2, 3, 5])
 def test_blocked_matches_the_reference_for_any_block_size(block):
     """Several blocks, a partial last one, padded entries pointing at garbage slots."""
@@ -102,6 +104,7 @@ def test_blocked_matches_the_reference_for_any_block_size(block):
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-6, atol=2e-6, err_msg=f"count {count}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", [b for b in RUN_HERE if not b.endswith("-interpret")])
 def test_only_the_reference_materialises_history_logits(backend, small_model, monkeypatch):
     """Structural (no run): the compiled step of "blocked" holds no [H, P, N * P]-shaped
@@ -151,6 +154,7 @@ def test_pallas_kernels_match_masked_softmax(kernel):
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
     """Structural (no run): XLA's CPU backend has no bfloat16 gather or slot update, and
     converted the whole K/V cache to float32 for them (13 GB at full size); the cache's
@@ -184,6 +188,7 @@ def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
         (64, 129, "int8"),
     ],
 )
+@pytest.mark.slow
 @pytest.mark.parametrize("march", ["native", "haswell"])
 def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     """The C++ kernel alone, through XLA, against the "xla" form for every valid count (0 =
@@ -274,6 +279,7 @@ def test_cpu_flash_is_refused_off_the_cpu():
         resolve_backend("cpu-flash", "gpu")
 
 
+@pytest.mark.slow
 def test_cpu_flash_runs_the_full_models_head_dim_through_the_step():
     """The full architecture's head dim (64, in the global, frame and DINOv2 blocks: the
     kernel's own template and register blocks) through whole steps with history, against

@@ -54,6 +54,7 @@ def test_nan_poses_never_corrupt_the_grid_or_crash(small_model):
     assert np.isfinite(np.asarray(out["depth"])).all()  # the dense heads do not depend on the pose
 
 
+@pytest.mark.slow
 def test_pose_aware_compression_runs_inside_the_stream(small_model):
     from rvggt_jax.spatial import SpatialConfig
 

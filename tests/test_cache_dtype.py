@@ -38,6 +38,7 @@ def _stream(params, cfg, frames, **options):
     return rvggt_jax.stream(params, frames, cfg=cfg, options=rvggt_jax.StreamOptions(retrieval=RETRIEVE, **options))
 
 
+@pytest.mark.slow
 def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tiny_cfg, tiny_params):
     frames, _, _ = fixture_prefix
     state, out = _stream(tiny_params, tiny_cfg, frames, attention="xla")
@@ -53,6 +54,7 @@ def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tin
 STREAM_BACKENDS = {"bfloat16": ("cpu-flash",), "int8": ("cpu-flash",)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cache_dtype", ["bfloat16", "int8"])
 def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, fixture_prefix, tiny_cfg, tiny_params):
     """Float32 compute over a bfloat16 or int8 cache: the retrieval descriptors stay float32
@@ -71,6 +73,7 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, f
             assert err > 1e-6, (backend, name, "the cache was not compacted")  # float32 gives ~1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["xla", "blocked", "cpu-flash", "dpa", "pallas-interpret", "splash-interpret"])
 def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     """One global layer's history attention over an int8 cache (codes and scales) equals the
@@ -122,6 +125,7 @@ def test_slot_bytes_follow_the_cache_dtype(tiny_cfg):
     assert int8 == rest + kv_f32 // 4 + 2 * 4 * kv_f32 // (8 * layout[2])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["blocked", "cpu-flash"])
 def test_an_int8_cache_is_never_copied_to_float32_whole(backend, small_model):
     """Structural (no run): only the selected frames are dequantised (blocked: one block;
@@ -138,6 +142,7 @@ def test_an_int8_cache_is_never_copied_to_float32_whole(backend, small_model):
     assert state.k.size not in sizes and state.v.size not in sizes
 
 
+@pytest.mark.slow
 def test_an_int8_state_saves_and_restores_bit_for_bit(small_model, tmp_path):
     """A saved int8 state (codes and scales) restores leaf for leaf, bit for bit (a resumed
     stream then continues exactly: the step is deterministic, test_cli's resume test)."""

@@ -6,6 +6,7 @@ import sys
 
 import cv2
 import numpy as np
+import pytest
 
 from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
@@ -16,6 +17,7 @@ def rvggt(*args):
     return r.returncode, r.stdout, r.stderr
 
 
+@pytest.mark.slow
 def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path):
     out = tmp_path / "out"
     assert (
@@ -70,6 +72,7 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
     assert not list(out.glob("**/*.partial")) and not list(out.glob(".*spool"))
 
 
+@pytest.mark.slow
 def test_reconstruct_video_with_sampling(tmp_path, weights):
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (70, 56))
@@ -109,6 +112,7 @@ def test_glob_and_mixed_sizes_warn(tmp_path, weights, capsys):
     assert "warning" in err and "resizing" in err
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
     common = [*weights, "--top-k", "2", "--capacity", "8"]
     assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "one")]) == 0
@@ -145,12 +149,14 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
 # Bad input (one line, exit 2, nothing touched): tests/test_hostile_inputs.py, case by case.
 
 
+@pytest.mark.slow
 def test_demo_runs_without_download(tmp_path):
     code, stdout, _ = rvggt("demo", "--out", tmp_path / "demo", "--frames", "6")
     assert code == 0 and "RANDOM" in stdout
     assert (tmp_path / "demo" / "points.ply").is_file()
 
 
+@pytest.mark.slow
 def test_without_a_compiler_the_run_says_so_in_one_line_and_measures_the_others(images, weights, tmp_path):
     """The CPU's C++ kernel is built on first use: with no compiler the run goes on with
     the faster of the other CPU backends (measured), says why in one warning line, and
@@ -177,6 +183,7 @@ def test_without_a_compiler_the_run_says_so_in_one_line_and_measures_the_others(
     assert f"attention: {stream['attention']} (measured: " in r.stdout
 
 
+@pytest.mark.slow
 def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memory(
     images, reference_dir, tmp_path, capsys, monkeypatch
 ):

@@ -149,6 +149,29 @@ def test_pth_and_safetensors_hold_the_same_tensors(reference_dir):
         np.testing.assert_array_equal(a.get(k), b.get(k))
 
 
+def test_bfloat16_tensors_read_back_as_their_exact_float32_values(tmp_path):
+    """A bfloat16 file (the writer rounds float32 to nearest even) reads back as float32
+    equal to the bit patterns' top halves: checked against the raw bytes, bit by bit."""
+    import ml_dtypes
+
+    from rvggt_jax.safetensors_io import SafetensorsFile, write_streaming
+
+    values = np.random.default_rng(0).standard_normal((33, 17)).astype(np.float32)
+    values[0, :4] = [np.inf, -np.inf, 0.0, -0.0]
+    path = tmp_path / "bf16.safetensors"
+    write_streaming(path, [("w", values.shape, np.dtype(ml_dtypes.bfloat16), lambda: values)])
+    source = SafetensorsFile(path)
+    assert source.dtype_name("w") == "BF16"
+    got = source.get("w")
+    raw = np.frombuffer(path.read_bytes()[-values.size * 2 :], "<u2").reshape(values.shape)
+    expected = (raw.astype(np.uint32) << 16).view(np.float32)
+    assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), expected.view(np.uint32))
+    finite = np.isfinite(values)
+    assert np.all(np.abs(got[finite] - values[finite]) <= np.abs(values[finite]) * 2.0**-8)  # rounded to nearest
+    assert np.array_equal(got[~finite], values[~finite])
+
+
+@pytest.mark.slow
 def test_convert_cli_writes_atomically_and_refuses_overwrite(reference_dir, tmp_path):
     out = tmp_path / "tiny.safetensors"
     cmd = [

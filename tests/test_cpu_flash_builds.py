@@ -34,7 +34,7 @@ def _builds() -> dict[str, tuple[str, list[str]]]:
             builds[isa] = ("g++", ["-O3", march])
         march = "-march=haswell" if HASWELL <= cpu_flash.cpu_features() else "-march=native"
         sanitize = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
-        builds["sanitized"] = ("g++", ["-O2", "-g", march, "-DRVGGT_VALUE_ACC=2", *sanitize])
+        builds["sanitized"] = ("g++", ["-O1", "-g", march, "-DRVGGT_VALUE_ACC=2", *sanitize])
     if shutil.which("clang++"):
         builds["clang"] = ("clang++", ["-O3", "-march=native"])
     if shutil.which("aarch64-linux-gnu-g++") and shutil.which("qemu-aarch64"):
@@ -138,6 +138,7 @@ def cache_copy(built_cache, tmp_path, monkeypatch) -> Path:
     return copy / library
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("compiler", ["g++", "clang++"])
 def test_the_xla_library_builds_with_each_compiler(compiler, built_cache, tmp_path, monkeypatch):
     if not shutil.which(compiler):
@@ -211,6 +212,7 @@ def test_a_library_outside_the_cache_folder_is_refused(built_cache, tmp_path):
         cpu_flash.check_trusted(root / library, tmp_path)
 
 
+@pytest.mark.slow
 def test_processes_building_at_once_leave_one_library_and_no_partial_file(tmp_path):
     """Several processes' first use at once: each compiles to a temporary name and renames
     it into place, so the cache ends with exactly one complete library."""
@@ -231,6 +233,7 @@ def test_processes_building_at_once_leave_one_library_and_no_partial_file(tmp_pa
     assert [f.name for f in files] == ["cpu_flash.so"], files
 
 
+@pytest.mark.slow
 def test_build_kernels_builds_ahead_of_time_and_measures_auto(tmp_path):
     env = dict(os.environ, RVGGT_CACHE_DIR=str(tmp_path))
     env.pop(cpu_flash.MARCH_ENV, None)

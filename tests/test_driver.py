@@ -14,6 +14,7 @@ from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_fram
 OPTIONS = small_options()  # the canonical small stream (rvggt_jax.testing): programs shared with other tests
 
 
+@pytest.mark.slow
 def test_chunks_equal_one_scan_and_compile_once(small_model):
     cfg, params = small_model
     frames = random_frames(11, 28, 28)
@@ -29,6 +30,7 @@ def test_chunks_equal_one_scan_and_compile_once(small_model):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_padding_frames_leave_the_state_untouched(small_model):
     cfg, params = small_model
     state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
@@ -38,6 +40,7 @@ def test_padding_frames_leave_the_state_untouched(small_model):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_unbounded_overflow_is_refused_before_the_chunk_runs(small_model):
     cfg, params = small_model
     options = small_options(bounded=False)

@@ -37,6 +37,7 @@ def test_loaders_apply_the_official_preprocessing(scene):
     np.testing.assert_allclose(tum.load(3)["c2w"], synthetic.camera_path(6)[3], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_ground_truth_as_prediction_scores_perfectly(scene):
     """The harness plumbing (alignment, crop, ICP, metrics) on a prediction = the GT."""
     seq = datasets.seven_scenes(scene / "7scenes", max_frames=3)[0]

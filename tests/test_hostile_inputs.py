@@ -337,6 +337,7 @@ def _snapshot(root: Path) -> dict[str, str]:
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_hostile_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir, capsys):
     inputs = tmp_path / "inputs"
@@ -380,6 +381,7 @@ def test_sixteen_bit_and_grey_images_read_as_they_look(tmp_path):
     np.testing.assert_allclose(colour, rgb16 / 257, atol=1)
 
 
+@pytest.mark.slow
 def test_paths_with_glob_characters_are_taken_as_they_are(tmp_path, images, weights):
     import shutil
 

@@ -11,23 +11,28 @@ import pytest
 import rvggt_jax
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import FIELDS, PREDICTIONS, resolve_options
+from rvggt_jax.stream import FIELDS, PREDICTIONS, resolve_options, stream_padded
 from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
 
 
 @pytest.mark.slow
 def test_jit_equals_eager(small_model):
     cfg, params = small_model
-    frames = random_frames(2, 28, 42)
-    _, jitted = rvggt_jax.stream(params, frames, cfg=cfg)
-    # Frame 0 jitted, then frame 1 op by op: it attends to frame 0's cached K/V (eager
-    # steps are slow: one is enough to run every op of a step with history).
-    state, _ = rvggt_jax.stream(params, frames[:1], cfg=cfg, state=init_state(cfg, (28, 42), 2))
-    options = resolve_options(rvggt_jax.StreamOptions(), cfg, (28, 42), 2)  # what stream ran
+    frames = random_frames(4, *SMALL_HW)
+    options = small_options()
+    # The canonical 4-frame stream jitted (the program the tests below compile too), then
+    # its last frame op by op from the state after frames 0-2 (the same program, the last
+    # frame padding): it attends to cached K/V and runs the bounded memory's bookkeeping
+    # (eager steps are slow: one is enough to run every op of a step with history).
+    _, jitted = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    state, _ = stream_padded(params, frames, 3, cfg=cfg, options=options, state=state, donate=True)
+    resolved = resolve_options(options, cfg, SMALL_HW, SMALL_CAPACITY)  # what stream ran
     with jax.disable_jit():
-        state, out = rvggt_jax.step(params, state, jnp.asarray(frames[1]), cfg=cfg, options=options)
+        state, out = rvggt_jax.step(params, state, jnp.asarray(frames[3]), cfg=cfg, options=resolved)
+    assert int(state.num_frames) == 4
     for k in FIELDS:
-        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][1]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][3]), rtol=1e-5, atol=1e-5)
 
 
 def test_changing_one_patch_changes_other_tokens(small_model):
@@ -43,6 +48,7 @@ def test_changing_one_patch_changes_other_tokens(small_model):
     assert not np.allclose(a["pose_enc"], b["pose_enc"])
 
 
+@pytest.mark.slow
 def test_frame_outputs_do_not_depend_on_later_frames(small_model):
     cfg, params = small_model
     frames = random_frames(4, 28, 28)
@@ -62,6 +68,7 @@ def test_frame_outputs_do_not_depend_on_later_frames(small_model):
     assert not np.allclose(a["depth"][3], c["depth"][3])
 
 
+@pytest.mark.slow
 def test_frames_take_the_first_free_slots_and_overflow_is_an_error(small_model):
     cfg, params = small_model
     frames = random_frames(3, 28, 28)
@@ -73,6 +80,7 @@ def test_frames_take_the_first_free_slots_and_overflow_is_an_error(small_model):
         rvggt_jax.stream(params, frames, cfg=cfg, state=state)
 
 
+@pytest.mark.slow
 def test_streaming_in_two_calls_equals_one(small_model):
     cfg, params = small_model
     frames = random_frames(4, 28, 28)
@@ -85,6 +93,7 @@ def test_streaming_in_two_calls_equals_one(small_model):
         np.testing.assert_allclose(np.concatenate([a[k], b[k]]), whole[k], rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_full_size_model_and_state_shapes_without_allocation():
     cfg = ModelConfig.streamvggt()
     params = jax.eval_shape(lambda k: rvggt_jax.init_params(cfg, k), jax.random.PRNGKey(0))
@@ -101,6 +110,7 @@ def test_full_size_model_and_state_shapes_without_allocation():
     assert out["world_points"].shape == (392, 518, 3) and out["pose_enc"].shape == (9,)
 
 
+@pytest.mark.slow
 def test_bfloat16_option_runs_close_to_float32(small_model):
     cfg, params = small_model
     frames = random_frames(3, 28, 28)

@@ -17,6 +17,7 @@ def mjpeg_server():
         yield camera
 
 
+@pytest.mark.slow
 def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights, tmp_path, capsys):
     out = tmp_path / "live"
     code = main(["reconstruct", mjpeg_server.url, *weights, "--out", str(out), "--max-frames", "6"])
@@ -33,6 +34,7 @@ def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights,
     assert mjpeg_server.connections == 1  # the stream is opened once
 
 
+@pytest.mark.slow
 def test_a_live_camera_is_tracked_against_a_saved_map(mjpeg_server, weights, tmp_path):
     """`rvggt localize MAP http://...`: a live source localised against a map saved from the
     same camera; every frame it took is exported, the map file is left as it was."""
@@ -58,6 +60,7 @@ def test_unreachable_live_source_is_one_line(tmp_path, weights, capsys):
     assert code == 2 and err.startswith("error:") and err.count("\n") == 1, err
 
 
+@pytest.mark.slow
 def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
     """`--view`: every finished frame reaches the viewer during the run, chunk by chunk,
     and the viewer answers over HTTP."""
@@ -99,6 +102,7 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
         scene.close()
 
 
+@pytest.mark.slow
 def test_rerun_recording_reads_back_with_every_frame(images, weights, tmp_path):
     pytest.importorskip("rerun", reason="the rerun extra is not installed (pip install '.[rerun]')")
     from rerun.chunk import RrdReader
@@ -299,6 +303,7 @@ def test_a_peer_that_takes_the_rerun_connection_but_never_reads_cannot_hold_the_
         server.close()
 
 
+@pytest.mark.slow
 def test_a_live_stream_that_stalls_ends_the_run_and_says_so(weights, tmp_path, capsys, monkeypatch):
     from rvggt_jax.app import frames
 

@@ -41,6 +41,7 @@ def _state_leaves(path):
     return {k: data[k] for k in data.files if k != "__meta__"}, json.loads(str(data["__meta__"]))
 
 
+@pytest.mark.slow
 def test_a_map_continued_by_another_input_equals_one_run_over_both(walks, weights, tmp_path):
     """A then `B --map A` gives B's frames exactly the outputs, numbers and selections one
     run over A and B gave them, and saves the state that run saved (bit for bit); a
@@ -115,6 +116,7 @@ def test_map_flags_are_checked_in_one_line(walks, weights, tmp_path, capsys):
         assert code == 2 and "other weights" in err and err.count("\n") == 1, (command[0], err)
 
 
+@pytest.mark.slow
 def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, reference_dir):
     """`rvggt localize A B`: B's first frame gets exactly what the continuation `B --map A`
     gave it (both see all of A and nothing else), every frame names the map frames it
@@ -140,6 +142,7 @@ def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, r
     assert record["loops"] is None and not (tmp_path / "loc" / "loops.json").exists()
 
 
+@pytest.mark.slow
 def test_a_map_frame_localised_as_of_its_number_gets_its_streamed_outputs(reference_dir, tiny_cfg, tiny_params):
     """The rule: frame t localised with `as_of_frames[t] = t` sees the map as frame t saw
     it (the slots of frames t and later empty, t frames counted): every output, selection

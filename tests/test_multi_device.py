@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 import rvggt_jax
 from rvggt_jax.retrieval import RetrievalConfig
@@ -9,6 +10,7 @@ from rvggt_jax.state import init_state
 from rvggt_jax.testing import random_frames
 
 
+@pytest.mark.slow
 def test_batched_streams_equal_single_streams(small_model):
     """One process, one device: B streams in one call, each equal to its stream alone.
     (Sharding over several devices and hosts, and continuing from returned states:
@@ -25,6 +27,7 @@ def test_batched_streams_equal_single_streams(small_model):
     assert not np.allclose(out["depth"][0], out["depth"][1])  # the streams really differ
 
 
+@pytest.mark.slow
 def test_one_compile_per_chunk_shape(small_model):
     from rvggt_jax.stream import scan_traces
 

@@ -123,6 +123,7 @@ def test_no_output_is_ever_written_over_an_input(target, world, capsys):
         ["--capacity", "1"],
     ],
 )
+@pytest.mark.slow
 def test_a_refused_overwrite_keeps_the_previous_outputs_bit_for_bit(bad, world, capsys):
     out = world / "out"
     code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--max-frames", "3")
@@ -246,6 +247,7 @@ def test_a_bug_of_ours_is_one_line_exit_1_and_a_failed_run_json(world, capsys, m
     assert record["status"] == "failed" and record["traceback"]
 
 
+@pytest.mark.slow
 def test_an_unreadable_frame_mid_folder_fails_the_record(world, capsys):
     (world / "inputs" / "imgs" / "img_002.png").write_bytes(b"\x89PNG damaged")
     out = world / "out"
@@ -300,6 +302,7 @@ def test_an_existing_path_is_never_taken_for_a_camera(tmp_path, monkeypatch):
     assert not is_live("2024") and not is_live("0") and is_live("camera:0")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("port", ["99999", "-1"])
 def test_the_viewer_refuses_a_port_it_cannot_use_at_once(port, tmp_path):
     pytest.importorskip("viser")

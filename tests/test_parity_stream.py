@@ -76,6 +76,7 @@ def test_parity_command_writes_the_outputs_and_fails_on_a_mismatch(reference_dir
     assert verdicts == {name: "FAIL" if name == "depth" else "ok" for name in PREDICTIONS}
 
 
+@pytest.mark.slow
 def test_layer_diagnostic_names_the_first_departing_layer_and_frame(reference_dir, tiny_cfg, tmp_path, capsys):
     """`parity layers` against a dump in the official runner's format: our own layers
     (4 frames of the fixture: streaming is causal, so a prefix is a fixture too) with

@@ -15,6 +15,7 @@ def rvggt(images, weights, out, *flags) -> int:
     return main(["reconstruct", str(images), *weights, "--top-k", "2", "--out", str(out), *map(str, flags)])
 
 
+@pytest.mark.slow
 def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_path, capsys):
     s1, s2 = tmp_path / "s1.npz", tmp_path / "s2.npz"
     assert rvggt(images, weights, tmp_path / "a", "--capacity", 6, "--max-frames", 3, "--save-state", s1) == 0
@@ -156,6 +157,7 @@ def test_points_from_depth_unproject_with_the_given_intrinsics(images, weights, 
     assert not (tmp_path / "bad").exists()  # refused before anything was made
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("repeated", [(3, 1, 1, 0), (2, 2, 2, 2)])
 def test_dpt_heads_read_a_repeated_layer_at_every_index(repeated):
     """A config naming one aggregator layer several times (the "small" preset's (0, 1, 1, 1))

@@ -101,6 +101,7 @@ def _primitives(jaxpr, seen):
     return seen
 
 
+@pytest.mark.slow
 def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
     cfg, params = small_model
     options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1))
@@ -119,6 +120,7 @@ def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
     assert np.asarray(out["selected"]).shape == (6, 3)
 
 
+@pytest.mark.slow
 def test_budget_reached_only_after_history_exceeds_it(small_model):
     cfg, params = small_model
     frames = random_frames(9, 28, 28)
@@ -169,6 +171,7 @@ def test_baseline_policies():
     assert got == [0, 14, 15, 16, 17]
 
 
+@pytest.mark.slow
 def test_segment_paper_variant():
     # Two bumps: the paper's variant takes each bump's peak and fills by score.
     scores = np.full(30, -1.0)

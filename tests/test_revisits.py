@@ -5,6 +5,7 @@ cameras of each."""
 import json
 
 import numpy as np
+import pytest
 
 from rvggt_jax.app.revisits import find_revisits, loops_json
 
@@ -60,6 +61,7 @@ def test_no_history_or_no_spread_is_no_revisit():
     assert find_revisits(numbers, selected, scores, mean, std, gap=30, z=2.0) == []
 
 
+@pytest.mark.slow
 def test_a_run_writes_loops_json_from_its_own_scores(images, weights, tmp_path):
     """loops.json lists exactly the retrieved frames the rule admits, recomputed here
     from retrieval.json and the stream's own score spread (with a gap of 1 on 8 frames)."""

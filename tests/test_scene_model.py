@@ -100,6 +100,7 @@ def _colmap_text_model(folder, cameras, images):
     return folder
 
 
+@pytest.mark.slow
 def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(images, weights, tmp_path):
     """Two cameras in a binary COLMAP model (written by pycolmap from a text one), mapped to
     the frames by image name through images.bin; the second camera calibrated at twice the

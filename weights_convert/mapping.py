@@ -21,9 +21,19 @@ class Transform:
     shape: Callable[[tuple], tuple]
 
 
+def transposed(a: np.ndarray, band: int = 64) -> np.ndarray:
+    """a [m, n] -> a contiguous copy of a.T [n, m], written in bands of `band` columns:
+    numpy's whole transposed copy walks one of the two arrays a row of the other apart
+    and runs several times slower on the large matrices of the full model."""
+    out = np.empty(a.shape[::-1], a.dtype)
+    for i in range(0, a.shape[0], band):
+        out[:, i : i + band] = a[i : i + band].T
+    return out
+
+
 IDENTITY = Transform("identity", lambda a: a, lambda s: tuple(s))
 # torch Linear [out, in] -> kernel [in, out]
-LINEAR = Transform("linear_transpose", lambda a: a.T, lambda s: tuple(s[::-1]))
+LINEAR = Transform("linear_transpose", lambda a: transposed(a) if a.ndim == 2 else a.T, lambda s: tuple(s[::-1]))
 # torch Conv2d [out, in, kh, kw] -> HWIO [kh, kw, in, out]
 CONV = Transform("conv_oihw_to_hwio", lambda a: a.transpose(2, 3, 1, 0), lambda s: (s[2], s[3], s[1], s[0]))
 # torch ConvTranspose2d [in, out, kh, kw] -> [in, kh, kw, out]

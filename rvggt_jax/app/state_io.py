@@ -90,5 +90,6 @@ def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState,
         a = a.view(jnp.bfloat16) if t.dtype == jnp.bfloat16 else a.astype(t.dtype)
         if a.shape != t.shape:
             raise UserError(f"{path}: field {name} has shape {a.shape}, expected {t.shape}")
-        leaves.append(jnp.asarray(a))
+        leaves.append(a)
+    leaves = jax.device_put(leaves)  # one transfer per leaf, no program compiled per shape
     return jax.tree.unflatten(jax.tree.structure(template), leaves), meta

@@ -50,23 +50,32 @@ def camera_head(
     own_k = jnp.zeros((depth, CAMERA_ITERATIONS, heads, cfg.cam_head_dim), F32)
     own_v = jnp.zeros_like(own_k)
     iteration_ids = jnp.arange(CAMERA_ITERATIONS)
-    raw = None
-    for it in range(CAMERA_ITERATIONS):
-        pose_in = p["empty_pose_tokens"][None] if raw is None else raw
+
+    # The iterations and the trunk's blocks are `lax.scan`s, not Python loops: one copy of
+    # a block in the compiled program instead of 4 x depth (the step's compile time).
+    def trunk_block(carry, b):
+        y, own_k, own_v, it = carry
+        bp = jax.tree.map(lambda a: a[b], p["trunk"])
+        # History = cached frames + this frame's earlier iterations; the block appends the
+        # current iteration's own token itself.
+        own = (jnp.transpose(own_k[b], (1, 2, 0)), jnp.swapaxes(own_v[b], 0, 1), iteration_ids < it)
+        y, aux = cached_block(
+            y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, cached=[(hist_k[b], hist_v[b], hist_mask), own]
+        )
+        return (y, own_k.at[b, it].set(aux.k[0]), own_v.at[b, it].set(aux.v[0]), it), None
+
+    def iteration(carry, it):
+        raw, own_k, own_v = carry  # raw [1, 9]: the estimate so far (unused at iteration 0)
+        first = it == 0
+        pose_in = jnp.where(first, p["empty_pose_tokens"][None], raw)
         e = layers.linear(pose_in, p["embed_pose"])  # [1, 2C]
         mod = layers.linear(jax.nn.silu(e), p["pose_ln_modulation"])  # [1, 6C]
         shift, scale, gate = jnp.split(mod, 3, axis=-1)
         y = gate * (layers.layer_norm(t, None, ADALN_EPS) * (1 + scale) + shift) + t
-        for b in range(depth):
-            bp = jax.tree.map(lambda a, b=b: a[b], p["trunk"])
-            # History = cached frames + this frame's earlier iterations; the block
-            # appends the current iteration's own token itself.
-            own = (jnp.transpose(own_k[b], (1, 2, 0)), jnp.swapaxes(own_v[b], 0, 1), iteration_ids < it)
-            y, aux = cached_block(
-                y, bp, num_heads=heads, ln_eps=TRUNK_LN_EPS, cached=[(hist_k[b], hist_v[b], hist_mask), own]
-            )
-            own_k = own_k.at[b, it].set(aux.k[0])
-            own_v = own_v.at[b, it].set(aux.v[0])
+        (y, own_k, own_v, _), _ = jax.lax.scan(trunk_block, (y, own_k, own_v, it), jnp.arange(depth))
         delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])
-        raw = delta if raw is None else raw + delta
+        return (jnp.where(first, delta, raw + delta), own_k, own_v), None  # where: iteration 0 adds nothing
+
+    raw = jnp.zeros((1, p["empty_pose_tokens"].shape[-1]), F32)
+    (raw, own_k, own_v), _ = jax.lax.scan(iteration, (raw, own_k, own_v), iteration_ids)
     return activate_pose(raw[0]), own_k, own_v
