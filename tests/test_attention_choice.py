@@ -77,6 +77,29 @@ def test_a_measured_choice_is_cached_for_the_machine(private_cache, monkeypatch)
     assert other.how == "measured" and other.backend == "xla"
 
 
+def test_a_process_measuring_makes_the_others_wait_and_read_its_choice(private_cache, monkeypatch):
+    """While one process holds the machine's measuring lock, another one's "auto" waits
+    (it measures nothing), then reads back the choice the first wrote."""
+    import fcntl
+    import os
+    import threading
+
+    monkeypatch.setattr(attention_choice, "time_backend", lambda *a, **k: pytest.fail("measured while locked"))
+    attention_choice._write_cache({}, SHAPE, {})  # makes the private folder
+    lock = os.open(private_cache / (attention_choice.CHOICE_FILE + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+    fcntl.flock(lock, fcntl.LOCK_EX)  # "another process" is measuring
+    got = []
+    waiting = threading.Thread(target=lambda: got.append(choose("auto", SHAPE, "cpu")))
+    waiting.start()
+    waiting.join(timeout=1.0)
+    assert waiting.is_alive() and not got  # blocked on the lock, not measuring
+    machine = attention_choice.machine_fingerprint()
+    attention_choice._write_cache(machine, SHAPE, {"backend": "blocked", "timings_ms": {"blocked": 1.0, "xla": 2.0}})
+    os.close(lock)  # the other process is done
+    waiting.join(timeout=30)
+    assert got and got[0].backend == "blocked" and got[0].how == "cached"
+
+
 def test_a_damaged_cache_file_is_measured_over(private_cache, monkeypatch):
     monkeypatch.setattr(
         attention_choice, "time_backend", lambda backend, shape, **kw: {"blocked": 1.0}.get(backend, 5.0)

@@ -33,6 +33,33 @@ def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_pat
     assert json.loads((tmp_path / "c/run.json").read_text())["stream"]["capacity"] == 6
 
 
+@pytest.mark.slow
+def test_a_resumed_auto_run_keeps_the_saved_states_backend(images, weights, tmp_path, monkeypatch):
+    """Backends agree only to rounding: "auto" resuming a state runs the backend the state
+    was streamed with, even where the machine's cached choice now names another (another
+    run measured on a busy machine), so the resumed stream stays bit for bit one run."""
+    from rvggt_jax.nn import attention_choice
+
+    state = tmp_path / "s.npz"
+    assert rvggt(images, weights, tmp_path / "a", "--max-frames", 3, "--save-state", state) == 0
+    saved = json.loads((tmp_path / "a/run.json").read_text())["stream"]["attention"]
+    assert json.loads(str(np.load(state)["__meta__"]))["attention"] == saved
+    other = "blocked" if saved != "blocked" else "xla"
+
+    class EveryShape(dict):  # the machine's cache, naming `other` for every shape class
+        def get(self, key, default=None):
+            return {"backend": other, "timings_ms": {other: 1.0, saved: 2.0}}
+
+    monkeypatch.setattr(attention_choice, "_known", {})
+    monkeypatch.setattr(attention_choice, "_read_cache", lambda machine: EveryShape())
+    assert rvggt(images, weights, tmp_path / "fresh", "--max-frames", 3) == 0
+    fresh = json.loads((tmp_path / "fresh/run.json").read_text())["stream"]
+    assert fresh["attention"] == other and fresh["attention_choice"]["how"] == "cached"  # a new run reads the cache
+    assert rvggt(images, weights, tmp_path / "b", "--resume", state) == 0
+    resumed = json.loads((tmp_path / "b/run.json").read_text())["stream"]
+    assert resumed["attention"] == saved and resumed["attention_choice"]["how"] == "saved"
+
+
 def test_resume_with_another_sampling_is_refused(images, weights, tmp_path, capsys):
     state = tmp_path / "s.npz"
     assert rvggt(images, weights, tmp_path / "a", "--capacity", 6, "--max-frames", 3, "--save-state", state) == 0

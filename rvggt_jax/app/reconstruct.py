@@ -246,7 +246,9 @@ class _Start:
     """Where the stream starts: the state (None: a new one of `capacity` slots), the
     input's frames already in it (`skip`), the stream number of the input's frame 0
     (`first_number`: after a map's frames), the frames to stream (`first` and the rest)
-    and what a saved state must match (`expect`)."""
+    and what a saved state must match (`expect`); `saved_backend`: the attention backend
+    a resumed state or map was streamed with (None: a new stream, or a state saved
+    before states recorded it)."""
 
     state: StreamState | None
     skip: int
@@ -256,6 +258,7 @@ class _Start:
     capacity: int
     capacity_from: str
     expect: dict
+    saved_backend: str | None = None
 
 
 def _start(run: Run) -> _Start:
@@ -316,7 +319,10 @@ def _start(run: Run) -> _Start:
             f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]}, cache in {run.options.kv_dtype}, "
             f"{_size(_state_bytes(run, image_hw, capacity))} ({how}; set with --capacity)"
         )
-    return _Start(state, skip, first_number, itertools.chain([first], frames), image_hw, capacity, how, expect)
+    saved_backend = (meta or {}).get("attention")
+    return _Start(
+        state, skip, first_number, itertools.chain([first], frames), image_hw, capacity, how, expect, saved_backend
+    )
 
 
 def _check_known_cameras(run: Run, first) -> None:
@@ -382,13 +388,29 @@ def _fit_capacity(run: Run, image_hw: tuple[int, int]) -> tuple[int, str]:
     return min(DEFAULT_CAPACITY, fits), f"fitted to half of the {_size(limit)} here (at most {DEFAULT_CAPACITY})"
 
 
+def _choose_backend(run: Run, start: _Start):
+    """The attention backend of this run. With --attention auto, a resumed state or a
+    map runs the backend it was streamed with (where that backend runs here): backends
+    agree only to rounding, so this keeps a resumed or continued stream bit for bit one
+    run, whatever a measurement on a busy machine or another run's cached choice says."""
+    if run.options.attention == "auto" and start.saved_backend:
+        saved = dataclasses.replace(run.options, attention=start.saved_backend)
+        try:
+            choice = choose_attention(saved, run.cfg, start.image_hw, start.capacity)
+        except ValueError:  # streamed elsewhere (another chip, no compiler here): choose afresh
+            pass
+        else:
+            return dataclasses.replace(choice, how="saved")
+    return choose_attention(run.options, run.cfg, start.image_hw, start.capacity)
+
+
 def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
     """`reconstruct` with its interrupt handler `stop` installed."""
     out_dir, settings = run.out_dir, run.settings
     make_dirs(out_dir)
     start = _start(run)
     try:  # before anything is written: an explicit backend that cannot run is refused here
-        choice = choose_attention(run.options, run.cfg, start.image_hw, start.capacity)
+        choice = _choose_backend(run, start)
     except ValueError as e:
         raise UserError(str(e)) from None
     options = dataclasses.replace(run.options, attention=choice.backend)
@@ -418,7 +440,8 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
         stop.check()  # two signals during the export: abort (the one swallowed in a callback too)
-        saved_state = _save_state(run, start, last, start.first_number + start.skip + len(streamed.names))
+        held = start.first_number + start.skip + len(streamed.names)  # frames the saved state holds
+        saved_state = _save_state(run, start, last, held, choice.backend)
         close = getattr(run.source, "close", None)  # a source holding a camera or a connection (live)
         if close is not None:  # closed before its counts are read: a run stopped early leaves a frame pending
             close()
@@ -605,10 +628,11 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
     return streamed, _Last(last_frame, last_state, interrupted, timings, latencies, first_latencies, counts_after_first)
 
 
-def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
+def _save_state(run: Run, start: _Start, last: _Last, frames: int, backend: str) -> bool:
     """--save-state: the state after the last exported frame, unless an abort handed it
     to a chunk that never finished (then its buffers are gone and nothing is saved).
-    `frames`: how many the state holds (the saved state's and this run's)."""
+    `frames`: how many the state holds (the saved state's and this run's); `backend`:
+    the attention backend that streamed them (a resume's "auto" runs it again)."""
     if run.save_state_to is None or any(a.is_deleted() for a in jax.tree.leaves(last.state)):
         return False
     options = dataclasses.replace(run.options, attention="auto")  # what is computed; how is each run's own
@@ -623,6 +647,7 @@ def _save_state(run: Run, start: _Start, last: _Last, frames: int) -> bool:
             "frames": frames,
             "first_number": start.first_number,
             "stream_options": options.to_dict(),  # what `rvggt localize` streams with
+            "attention": backend,
             "last_source_index": last.frame.source_index,
             "last_name": last.frame.name,
         },

@@ -10,6 +10,7 @@ machine measures a shape class once. Accelerators get "xla" until
 run.json keeps.
 """
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -76,8 +77,8 @@ class Choice:
     Attributes:
       backend: the resolved name (never "auto").
       how: "explicit" (asked for by name), "measured" (timed now), "cached" (timed
-        earlier on this machine, read back) or "platform" (no measurement on this
-        platform yet).
+        earlier on this machine, read back), "platform" (no measurement on this
+        platform yet) or "saved" (the backend a resumed state or map was streamed with).
       timings_ms: candidate -> median ms of one layer (history + frame attention).
       skipped: candidate -> why it was not timed.
       machine: the fingerprint the choice is cached under.
@@ -222,20 +223,51 @@ def _choose(name, shape, platform_name, timer) -> Choice:
     if logits > XLA_LOGITS_LIMIT_BYTES:
         skipped["xla"] = f"its history logits would take {logits / 2**30:.1f} GiB"
     candidates = [c for c in CPU_CANDIDATES if c not in skipped]
-    if timer is None:
-        cached = _read_cache(machine).get(shape.key())
-        if _valid_entry(cached, candidates):
-            return Choice(cached["backend"], "cached", cached["timings_ms"], skipped, machine, shape)
-    timings: dict[str, float] = {}
-    for candidate in candidates:
-        if timer is not None:
-            timings[candidate] = timer(candidate, shape)
-        else:  # a candidate past twice the best so far cannot win: stop timing it
-            timings[candidate] = time_backend(candidate, shape, give_up_ms=2 * min(timings.values(), default=np.inf))
-    backend = min(timings, key=timings.get)
-    if timer is None:
-        _write_cache(machine, shape, {"backend": backend, "timings_ms": timings})
-    return Choice(backend, "measured", timings, skipped, machine, shape)
+    if timer is not None:
+        timings = {candidate: timer(candidate, shape) for candidate in candidates}
+        return Choice(min(timings, key=timings.get), "measured", timings, skipped, machine, shape)
+    cached = _read_cache(machine).get(shape.key())
+    if not _valid_entry(cached, candidates):
+        with _measuring_lock():  # processes started together measure once and agree
+            cached = _read_cache(machine).get(shape.key())  # another may have measured meanwhile
+            if not _valid_entry(cached, candidates):
+                timings: dict[str, float] = {}
+                for candidate in candidates:  # a candidate past twice the best so far cannot win: stop timing it
+                    give_up = 2 * min(timings.values(), default=np.inf)
+                    timings[candidate] = time_backend(candidate, shape, give_up_ms=give_up)
+                backend = min(timings, key=timings.get)
+                _write_cache(machine, shape, {"backend": backend, "timings_ms": timings})
+                return Choice(backend, "measured", timings, skipped, machine, shape)
+    return Choice(cached["backend"], "cached", cached["timings_ms"], skipped, machine, shape)
+
+
+@contextlib.contextmanager
+def _measuring_lock():
+    """An exclusive lock on the machine's choice file, held while one process measures
+    and writes: another process of the same machine and shape waits and reads that
+    choice back (two measurements on a busy machine can disagree, and backends agree
+    only to rounding), and no process's entry is lost to another's write. Without a
+    lock (no fcntl, an unwritable cache) each process measures alone, as before."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    from rvggt_jax.files import unguarded
+
+    path = _cache_path().with_name(CHOICE_FILE + ".lock")
+    try:
+        with unguarded():  # the machine's cache, not a run's output
+            cpu_flash._private_folder(path.parent)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o600)
+    except OSError:
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
 
 
 def _valid_entry(entry, candidates) -> bool:

@@ -47,7 +47,9 @@ def camera_head(
     heads = cfg.cam_heads
     depth = cfg.cam_trunk_depth
     t = layers.layer_norm(camera_token[None], p["token_norm"], 1e-5)  # [1, 2C]
-    own_k = jnp.zeros((depth, CAMERA_ITERATIONS, heads, cfg.cam_head_dim), F32)
+    # The carries start as zeros "like" the token: under shard_map (batched streams) they
+    # then vary over the batch axis as the values written into them do.
+    own_k = jnp.zeros_like(t, F32, shape=(depth, CAMERA_ITERATIONS, heads, cfg.cam_head_dim))
     own_v = jnp.zeros_like(own_k)
     iteration_ids = jnp.arange(CAMERA_ITERATIONS)
 
@@ -76,6 +78,6 @@ def camera_head(
         delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])
         return (jnp.where(first, delta, raw + delta), own_k, own_v), None  # where: iteration 0 adds nothing
 
-    raw = jnp.zeros((1, p["empty_pose_tokens"].shape[-1]), F32)
+    raw = jnp.zeros_like(t, F32, shape=(1, p["empty_pose_tokens"].shape[-1]))
     (raw, own_k, own_v), _ = jax.lax.scan(iteration, (raw, own_k, own_v), iteration_ids)
     return activate_pose(raw[0]), own_k, own_v
