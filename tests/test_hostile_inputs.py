@@ -337,8 +337,12 @@ def _snapshot(root: Path) -> dict[str, str]:
     }
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("case", list(CASES))
+STREAMING_CASES = {"unbounded capacity too small"}  # refused only once frames have streamed: a compile
+
+
+@pytest.mark.parametrize(
+    "case", [pytest.param(c, marks=pytest.mark.slow) if c in STREAMING_CASES else c for c in CASES]
+)
 def test_hostile_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir, capsys):
     inputs = tmp_path / "inputs"
     inputs.mkdir()

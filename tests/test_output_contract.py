@@ -123,7 +123,6 @@ def test_no_output_is_ever_written_over_an_input(target, world, capsys):
         ["--capacity", "1"],
     ],
 )
-@pytest.mark.slow
 def test_a_refused_overwrite_keeps_the_previous_outputs_bit_for_bit(bad, world, capsys):
     out = world / "out"
     code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--max-frames", "3")
