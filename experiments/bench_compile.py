@@ -59,20 +59,25 @@ def main():
         params = jax.eval_shape(lambda: init_params(cfg, jax.random.PRNGKey(0)))  # shapes: nothing runs
     else:
         ref = Path(args.reference)
-        cfg, params = rvggt_jax.load(ref / "tiny_checkpoint.safetensors", ModelConfig.from_json(ref / "tiny_config.json"))
+        cfg, params = rvggt_jax.load(
+            ref / "tiny_checkpoint.safetensors", ModelConfig.from_json(ref / "tiny_config.json")
+        )
     hw = tuple(int(v) for v in args.size.lower().split("x"))
     options = resolve_options(rvggt_jax.StreamOptions(attention=args.attention), cfg, hw, args.capacity)
     state = jax.eval_shape(lambda: init_state(cfg, hw, args.capacity))
     image = jax.ShapeDtypeStruct((*hw, 3), jnp.float32)
-    whole = lambda p, s, x: step(p, s, x, cfg=cfg, options=options)  # noqa: E731
+
+    def whole():  # a new function each time: jit would reuse an earlier trace of the same one
+        return lambda p, s, x: step(p, s, x, cfg=cfg, options=options)
+
     stream_module = sys.modules["rvggt_jax.stream"]
-    rows = {"step": compile_seconds(whole, params, state, image)}
+    rows = {"step": compile_seconds(whole(), params, state, image)}
     real_dpt, real_camera = stream_module.dpt_head, stream_module.camera_head
     try:
         stream_module.dpt_head = zeros_like_output(real_dpt)
-        rows["step without the DPT heads"] = compile_seconds(whole, params, state, image)
+        rows["step without the DPT heads"] = compile_seconds(whole(), params, state, image)
         stream_module.camera_head = zeros_like_output(real_camera)
-        rows["step without the DPT and camera heads"] = compile_seconds(whole, params, state, image)
+        rows["step without the DPT and camera heads"] = compile_seconds(whole(), params, state, image)
     finally:
         stream_module.dpt_head, stream_module.camera_head = real_dpt, real_camera
     record = {
