@@ -209,7 +209,11 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
         port = sock.getsockname()[1]
     received = tmp_path / "received.rrd"
     with open(tmp_path / "rerun.log", "w") as log:  # a file, not a pipe: a full pipe would stall it
-        viewer = subprocess.Popen([rerun_cli, "--port", str(port), "--save", str(received)], stdout=log, stderr=log)
+        # Its own process group: `rerun` is a launcher whose child is the server, and killing
+        # the launcher alone left the server running after the test.
+        viewer = subprocess.Popen(
+            [rerun_cli, "--port", str(port), "--save", str(received)], stdout=log, stderr=log, start_new_session=True
+        )
     try:
         deadline = time.time() + 60
         while True:  # until it listens
@@ -232,7 +236,10 @@ def test_rerun_streams_live_to_a_rerun_process_on_loopback(images, weights, tmp_
             time.sleep(0.5)
         assert rows.get("/world/camera/image/depth") == 4 and rows.get("/world/points") == 4, rows
     finally:
-        viewer.kill()
+        import os
+        import signal
+
+        os.killpg(viewer.pid, signal.SIGKILL)  # the launcher and the server it started
         viewer.wait(timeout=30)
 
 
