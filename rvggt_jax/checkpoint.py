@@ -7,6 +7,7 @@ memory, the official `.pth` or `.safetensors` checkpoint.
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from rvggt_jax.config import ModelConfig
 
@@ -24,4 +25,7 @@ def load(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConf
     cfg, params = load_official(path, config)
     # device_put, not jnp.asarray: the latter compiles a small program per distinct shape
     # (hundreds for the full model); a transfer gives the same values without one.
-    return cfg, jax.device_put(params)
+    # A leaf that is a view of the file (a memory map) is copied first: on the CPU device_put
+    # may share its memory, and the weights must not change if the file is written over.
+    owned = jax.tree.map(lambda a: a if a.flags.owndata else np.array(a), params)
+    return cfg, jax.device_put(owned)

@@ -85,19 +85,37 @@ def test_a_process_measuring_makes_the_others_wait_and_read_its_choice(private_c
     import threading
 
     monkeypatch.setattr(attention_choice, "time_backend", lambda *a, **k: pytest.fail("measured while locked"))
+    read, real_read = threading.Event(), attention_choice._read_cache
+    monkeypatch.setattr(attention_choice, "_read_cache", lambda machine: (read.set(), real_read(machine))[1])
     attention_choice._write_cache({}, SHAPE, {})  # makes the private folder
     lock = os.open(private_cache / (attention_choice.CHOICE_FILE + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
-    fcntl.flock(lock, fcntl.LOCK_EX)  # "another process" is measuring
     got = []
-    waiting = threading.Thread(target=lambda: got.append(choose("auto", SHAPE, "cpu")))
-    waiting.start()
-    waiting.join(timeout=1.0)
-    assert waiting.is_alive() and not got  # blocked on the lock, not measuring
-    machine = attention_choice.machine_fingerprint()
-    attention_choice._write_cache(machine, SHAPE, {"backend": "blocked", "timings_ms": {"blocked": 1.0, "xla": 2.0}})
-    os.close(lock)  # the other process is done
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # "another process" is measuring
+        waiting = threading.Thread(target=lambda: got.append(choose("auto", SHAPE, "cpu")), daemon=True)
+        waiting.start()
+        assert read.wait(timeout=30)  # it found no choice and went for the lock...
+        waiting.join(timeout=1.0)
+        assert waiting.is_alive() and not got  # ...and waits there, measuring nothing
+        machine = attention_choice.machine_fingerprint()
+        attention_choice._write_cache(
+            machine, SHAPE, {"backend": "blocked", "timings_ms": {"blocked": 1.0, "xla": 2.0}}
+        )
+    finally:
+        os.close(lock)  # the other process is done (also when an assertion failed: no hung thread)
     waiting.join(timeout=30)
     assert got and got[0].backend == "blocked" and got[0].how == "cached"
+
+
+def test_an_unwritable_cache_folder_measures_without_a_lock(tmp_path, monkeypatch):
+    """No lock can be made (the cache folder cannot be created): "auto" still measures."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("RVGGT_CACHE_DIR", str(blocker / "cache"))  # under a file: never a folder
+    monkeypatch.setattr(attention_choice, "_known", {})
+    monkeypatch.setattr(attention_choice, "time_backend", lambda backend, shape, **kw: {"xla": 1.0}.get(backend, 5.0))
+    choice = choose("auto", SHAPE, "cpu")
+    assert choice.backend == "xla" and choice.how == "measured"
 
 
 def test_a_damaged_cache_file_is_measured_over(private_cache, monkeypatch):

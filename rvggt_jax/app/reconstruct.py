@@ -394,10 +394,10 @@ def _choose_backend(run: Run, start: _Start):
     agree only to rounding, so this keeps a resumed or continued stream bit for bit one
     run, whatever a measurement on a busy machine or another run's cached choice says."""
     if run.options.attention == "auto" and start.saved_backend:
-        saved = dataclasses.replace(run.options, attention=start.saved_backend)
-        try:
+        try:  # a name this version lacks, another chip's backend, no compiler here: choose afresh
+            saved = dataclasses.replace(run.options, attention=start.saved_backend)
             choice = choose_attention(saved, run.cfg, start.image_hw, start.capacity)
-        except ValueError:  # streamed elsewhere (another chip, no compiler here): choose afresh
+        except ValueError:
             pass
         else:
             return dataclasses.replace(choice, how="saved")

@@ -260,14 +260,18 @@ def _measuring_lock():
         with unguarded():  # the machine's cache, not a run's output
             cpu_flash._private_folder(path.parent)
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o600)
-    except OSError:
-        yield
-        return
+    except (OSError, cpu_flash.BuildError):  # an unwritable or untrusted cache folder: no lock
+        fd = None
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        if fd is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            except OSError:  # a filesystem without locks (some NFS): measure alone
+                pass
         yield
     finally:
-        os.close(fd)  # closing releases the lock
+        if fd is not None:
+            os.close(fd)  # closing releases the lock
 
 
 def _valid_entry(entry, candidates) -> bool:
