@@ -25,7 +25,16 @@ def load(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConf
     cfg, params = load_official(path, config)
     # device_put, not jnp.asarray: the latter compiles a small program per distinct shape
     # (hundreds for the full model); a transfer gives the same values without one.
-    # A leaf that is a view of the file (a memory map) is copied first: on the CPU device_put
+    # A leaf that is a view of a file (a memory map) is copied first: on the CPU device_put
     # may share its memory, and the weights must not change if the file is written over.
-    owned = jax.tree.map(lambda a: a if a.flags.owndata else np.array(a), params)
+    owned = jax.tree.map(lambda a: np.array(a) if _views_a_file(a) else a, params)
     return cfg, jax.device_put(owned)
+
+
+def _views_a_file(a: np.ndarray) -> bool:
+    """Whether `a`'s memory is a file's memory map (a np.memmap anywhere in its bases)."""
+    while a is not None:
+        if isinstance(a, np.memmap):
+            return True
+        a = getattr(a, "base", None)
+    return False

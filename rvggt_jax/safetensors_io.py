@@ -34,11 +34,6 @@ class SafetensorsError(ValueError):
     pass
 
 
-def _bf16_to_f32(raw: np.ndarray) -> np.ndarray:
-    """bfloat16 bit patterns (uint16) -> float32, exactly (the 16 bits are float32's top half)."""
-    return raw.view(ml_dtypes.bfloat16).astype(np.float32)
-
-
 def _little_endian(dtype) -> np.dtype:
     dtype = np.dtype(dtype)
     return dtype if dtype.itemsize == 1 or dtype == ml_dtypes.bfloat16 else dtype.newbyteorder("<")
@@ -98,6 +93,13 @@ class SafetensorsFile:
         return self._entries[name]["dtype"]
 
     def get(self, name) -> np.ndarray:
+        """One tensor as a NumPy array (bfloat16 widened to float32, exactly)."""
+        arr = self.stored(name)
+        return arr.astype(np.float32) if arr.dtype == ml_dtypes.bfloat16 else arr
+
+    def stored(self, name) -> np.ndarray:
+        """One tensor in its stored dtype (bfloat16 as `ml_dtypes.bfloat16`): a read-only
+        view of the file, for a caller that converts while it copies."""
         e = self._entries[name]
         a, b = e["data_offsets"]
         shape = tuple(e["shape"])
@@ -114,7 +116,7 @@ class SafetensorsFile:
             else np.zeros((0,), dt)
         )
         arr = np.asarray(arr).reshape(shape)
-        return _bf16_to_f32(arr) if kind == _BF16 else arr
+        return arr.view(ml_dtypes.bfloat16) if kind == _BF16 else arr
 
 
 def write_streaming(

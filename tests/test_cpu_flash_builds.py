@@ -215,10 +215,10 @@ def test_a_library_outside_the_cache_folder_is_refused(built_cache, tmp_path):
 @pytest.mark.slow
 def test_processes_building_at_once_leave_one_library_and_no_partial_file(tmp_path):
     """Several processes' first use at once: each compiles to a temporary name and renames
-    it into place, so the cache ends with exactly one complete library."""
-    env = dict(os.environ, RVGGT_CACHE_DIR=str(tmp_path), **{cpu_flash.MARCH_ENV: "x86-64"})
-    if os.uname().machine != "x86_64":
-        env[cpu_flash.MARCH_ENV] = "armv8-a"
+    it into place, so the cache ends with exactly one complete library (the default
+    target: the narrowest x86-64 build compiles three times as long, with the same race)."""
+    env = dict(os.environ, RVGGT_CACHE_DIR=str(tmp_path))
+    env.pop(cpu_flash.MARCH_ENV, None)
     code = "from rvggt_jax.nn import cpu_flash; print(cpu_flash.prepare().isa)"
     runs = [
         subprocess.Popen(

@@ -7,6 +7,7 @@ full copies of it; the peak is about one stacked leaf.
 
 import json
 import math
+import mmap
 import re
 import sys
 from collections import defaultdict
@@ -17,7 +18,7 @@ import numpy as np
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.params import flatten, param_shapes, unflatten
 from rvggt_jax.safetensors_io import SafetensorsError, SafetensorsFile, write_streaming
-from weights_convert.mapping import BLOCK_STACKS, skip_reason, target_of
+from weights_convert.mapping import BLOCK_STACKS, IDENTITY, skip_reason, target_of
 from weights_convert.torch_pickle import TorchCheckpoint
 
 FORMAT = "rvggt_jax"
@@ -161,13 +162,22 @@ def plan(source: TorchCheckpoint | SafetensorsFile, cfg: ModelConfig) -> tuple[d
     return dict(sources), targets
 
 
+def empty_leaf(shape) -> np.ndarray:
+    """An uninitialised float32 array in anonymous private memory. Not np.empty: numpy
+    asks the kernel for huge pages on large arrays, and where memory is fragmented each
+    first touch then waits for compaction (the full model loaded in 17-18 s instead of
+    6-7 s on a 2-core VM with transparent huge pages on "madvise", BENCHMARKS.md)."""
+    count = math.prod(shape)
+    buffer = mmap.mmap(-1, max(count, 1) * TARGET_DTYPE.itemsize)
+    return np.frombuffer(buffer, TARGET_DTYPE, count=count).reshape(shape)
+
+
 def _materialize(source, entries, shape):
-    if len(entries) == 1 and entries[0][1] is None:
-        key, _, tr = entries[0]
-        return np.ascontiguousarray(tr.apply(source.get(key)), dtype=TARGET_DTYPE)
-    out = np.empty(shape, TARGET_DTYPE)  # filled layer by layer, no second copy
+    """The float32 leaf of `shape` from its checkpoint tensors: each read in its stored
+    dtype and written once, converted and re-laid-out, into the leaf (or its layer)."""
+    out = empty_leaf(shape)
     for key, index, tr in entries:
-        out[index] = tr.apply(source.get(key))
+        tr.write_into(source.stored(key), out if index is None else out[index])
     return out
 
 
@@ -216,7 +226,7 @@ def load_converted(source: SafetensorsFile, config: ModelConfig | None = None) -
         raise ConversionError(
             f"{source.path}: parameter {not_float[0]} is stored as {source.dtype_name(not_float[0])}, not a float type"
         )
-    return cfg, unflatten({n: np.asarray(source.get(n), TARGET_DTYPE) for n in targets})
+    return cfg, unflatten({n: _materialize(source, [(n, None, IDENTITY)], targets[n]) for n in targets})
 
 
 class _Progress:

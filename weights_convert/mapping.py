@@ -14,26 +14,48 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Transform:
-    """A layout change, applied to the data and (without reading data) to the shape."""
+    """A layout change, applied to the data and (without reading data) to the shape.
+
+    `write(a, out)` writes the changed `a` into `out` (float32, preallocated) in one pass,
+    converting the dtype as it copies; the default copies `apply(a)`, a view for the
+    axis permutations."""
 
     name: str
     apply: Callable[[np.ndarray], np.ndarray]
     shape: Callable[[tuple], tuple]
+    write: Callable[[np.ndarray, np.ndarray], None] | None = None
+
+    def write_into(self, a: np.ndarray, out: np.ndarray) -> None:
+        (self.write or (lambda a, out: np.copyto(out, self.apply(a), casting="same_kind")))(a, out)
 
 
 def transposed(a: np.ndarray, band: int = 64) -> np.ndarray:
-    """a [m, n] -> a contiguous copy of a.T [n, m], written in bands of `band` columns:
-    numpy's whole transposed copy walks one of the two arrays a row of the other apart
-    and runs several times slower on the large matrices of the full model."""
+    """a [m, n] -> a contiguous copy of a.T [n, m] (see `write_transposed`)."""
     out = np.empty(a.shape[::-1], a.dtype)
-    for i in range(0, a.shape[0], band):
-        out[:, i : i + band] = a[i : i + band].T
+    write_transposed(a, out, band)
     return out
+
+
+def write_transposed(a: np.ndarray, out: np.ndarray, band: int = 64) -> None:
+    """out [n, m] = a.T for a [m, n] (any float dtype into out's), written in bands of
+    `band` columns: numpy's whole transposed copy walks one of the two arrays a row of
+    the other apart and runs several times slower on the large matrices of the full model."""
+    for i in range(0, a.shape[0], band):
+        np.copyto(out[:, i : i + band], a[i : i + band].T, casting="same_kind")
+
+
+def _write_linear(a: np.ndarray, out: np.ndarray) -> None:
+    if a.ndim == 2:
+        write_transposed(a, out)
+    else:
+        np.copyto(out, a.T, casting="same_kind")
 
 
 IDENTITY = Transform("identity", lambda a: a, lambda s: tuple(s))
 # torch Linear [out, in] -> kernel [in, out]
-LINEAR = Transform("linear_transpose", lambda a: transposed(a) if a.ndim == 2 else a.T, lambda s: tuple(s[::-1]))
+LINEAR = Transform(
+    "linear_transpose", lambda a: transposed(a) if a.ndim == 2 else a.T, lambda s: tuple(s[::-1]), _write_linear
+)
 # torch Conv2d [out, in, kh, kw] -> HWIO [kh, kw, in, out]
 CONV = Transform("conv_oihw_to_hwio", lambda a: a.transpose(2, 3, 1, 0), lambda s: (s[2], s[3], s[1], s[0]))
 # torch ConvTranspose2d [in, out, kh, kw] -> [in, kh, kw, out]

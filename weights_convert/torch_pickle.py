@@ -130,6 +130,10 @@ class TorchCheckpoint:
     def dtype_name(self, name) -> str:
         return self.tensors[name].dtype_name
 
+    def stored(self, name) -> np.ndarray:
+        """`get`: a zip member is read into memory whole anyway."""
+        return self.get(name)
+
     def get(self, name) -> np.ndarray:
         """Reads one tensor as a contiguous NumPy array (bfloat16 widened to float32)."""
         ref = self.tensors[name]
