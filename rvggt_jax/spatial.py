@@ -233,9 +233,12 @@ def scheduled_compression(
 ) -> jax.Array:
     """bool [C]: the official periodic compression's tombstones after `total` frames.
 
-    The O(C^2) region grouping runs only on the frames where compression is due (a
-    `lax.cond`), not on every frame. Frames without a region (non-finite pose) are never
-    compressible (the official code cannot produce them).
+    Frames without a region (non-finite pose) are never compressible (the official code
+    cannot produce them). The O(C^2) region grouping runs on every frame and is selected
+    where compression is due: a `lax.cond` here (which skipped it) failed to trace
+    vmapped inside shard_map (`stream_batch` of bounded streams: "pvary is a
+    invariant->variant collective" on the keep table, jax 0.10), and a few [C, C]
+    comparisons cost nothing beside a frame of the network.
     """
     if not cfg.pose_aware:
         return jnp.zeros_like(live)
@@ -244,9 +247,7 @@ def scheduled_compression(
     protect_start = jnp.maximum(anchor, total - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
     enough = jnp.sum(eligible) >= cfg.min_compressible
-    return jax.lax.cond(
-        due & enough, lambda: thin_regions(cfg, mem.cell, eligible, frame_ids), lambda: jnp.zeros_like(live)
-    )
+    return (due & enough) & thin_regions(cfg, mem.cell, eligible, frame_ids)
 
 
 def evict_for_space(
@@ -261,11 +262,7 @@ def evict_for_space(
     newest = jnp.max(jnp.where(live, frame_ids, -1))
     protect_start = jnp.maximum(anchor, newest + 1 - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
-    thinned = jax.lax.cond(
-        jnp.sum(eligible) >= cfg.min_compressible,
-        lambda: thin_regions(cfg, mem.cell, eligible, frame_ids),
-        lambda: jnp.zeros_like(live),
-    )
+    thinned = (jnp.sum(eligible) >= cfg.min_compressible) & thin_regions(cfg, mem.cell, eligible, frame_ids)
     candidates = live & (frame_ids >= anchor)
     cell = jnp.where(mem.has_pose[:, None], mem.cell, NO_CELL)  # pose-less frames share one group
     same = jnp.all(cell[:, None, :] == cell[None, :, :], axis=-1) & candidates[:, None] & candidates[None, :]

@@ -188,12 +188,9 @@ def next_slot(state: StreamState) -> jax.Array:
 def make_room(state: StreamState, spatial: SpatialConfig, anchor: int) -> StreamState:
     """Bounded mode: when every slot is live, tombstone frames to free at least one
     (region thinning, else the oldest non-anchor frame of the most populated region).
-    The O(C^2) grouping runs only when the memory is full (a `lax.cond`)."""
-    room = jax.lax.cond(
-        ~state.free.any(),
-        lambda: evict_for_space(spatial, state.memory, state.live, state.frame_ids, anchor),
-        lambda: jnp.zeros_like(state.tombstoned),
-    )
+    The O(C^2) grouping runs on every frame, selected when the memory is full (not a
+    `lax.cond`: see `spatial.scheduled_compression`)."""
+    room = ~state.free.any() & evict_for_space(spatial, state.memory, state.live, state.frame_ids, anchor)
     return state.replace(tombstoned=state.tombstoned | room)
 
 

@@ -36,16 +36,18 @@ def test_jit_equals_eager(small_model):
 
 
 def test_changing_one_patch_changes_other_tokens(small_model):
+    """Frame 0 of the canonical stream (its compiled program) with patch (0, 0) inverted:
+    the pixels of the far patch (1, 1) change, so information crossed tokens."""
     cfg, params = small_model
-    frames = random_frames(1, 42, 42)
-    _, a = rvggt_jax.stream(params, frames, cfg=cfg)
+    stream = functools.partial(rvggt_jax.stream, cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY)
+    frames = random_frames(4, *SMALL_HW)
+    _, a = stream(params, frames)
     frames2 = frames.copy()
     frames2[0, :14, :14] = 1.0 - frames2[0, :14, :14]  # patch (0, 0) only
-    _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
-    # Pixels of the far patch (2, 2) change: information crossed tokens.
-    far = np.abs(np.asarray(a["depth"][0, 28:, 28:]) - np.asarray(b["depth"][0, 28:, 28:])).max()
+    _, b = stream(params, frames2)
+    far = np.abs(np.asarray(a["depth"][0, 14:, 14:]) - np.asarray(b["depth"][0, 14:, 14:])).max()
     assert far > 1e-4
-    assert not np.allclose(a["pose_enc"], b["pose_enc"])
+    assert not np.allclose(a["pose_enc"][0], b["pose_enc"][0])
 
 
 @pytest.mark.slow
@@ -70,14 +72,15 @@ def test_frame_outputs_do_not_depend_on_later_frames(small_model):
 
 @pytest.mark.slow
 def test_frames_take_the_first_free_slots_and_overflow_is_an_error(small_model):
+    """3 frames into 4 slots (the canonical program, its last frame padding), then 3
+    more into the unbounded default: refused before anything runs."""
     cfg, params = small_model
-    frames = random_frames(3, 28, 28)
-    state0 = init_state(cfg, (28, 28), 4)
-    state, _ = rvggt_jax.stream(params, frames, cfg=cfg, state=state0)
+    state0 = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    state, _ = stream_padded(params, random_frames(4, *SMALL_HW), 3, cfg=cfg, options=small_options(), state=state0)
     assert int(state.num_frames) == 3
     np.testing.assert_array_equal(np.asarray(state.frame_ids), [0, 1, 2, -1])
     with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
-        rvggt_jax.stream(params, frames, cfg=cfg, state=state)
+        rvggt_jax.stream(params, random_frames(3, *SMALL_HW), cfg=cfg, state=state)
 
 
 @pytest.mark.slow
@@ -113,9 +116,10 @@ def test_full_size_model_and_state_shapes_without_allocation():
 @pytest.mark.slow
 def test_bfloat16_option_runs_close_to_float32(small_model):
     cfg, params = small_model
-    frames = random_frames(3, 28, 28)
-    _, f32 = rvggt_jax.stream(params, frames, cfg=cfg)
-    state, bf16 = rvggt_jax.stream(params, frames, cfg=cfg, options=rvggt_jax.StreamOptions(dtype="bfloat16"))
+    frames = random_frames(4, *SMALL_HW)
+    stream = functools.partial(rvggt_jax.stream, cfg=cfg, capacity=SMALL_CAPACITY)
+    _, f32 = stream(params, frames, options=small_options())  # the canonical program
+    state, bf16 = stream(params, frames, options=small_options(dtype="bfloat16"))
     assert state.k.dtype == jnp.bfloat16
     for k in PREDICTIONS:
         err = np.abs(np.asarray(bf16[k]) - np.asarray(f32[k])).max() / np.abs(np.asarray(f32[k])).max()

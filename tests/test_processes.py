@@ -2,6 +2,7 @@
 an evaluation grid split over them gives the single process's results.json and table,
 and `stream_batch` over a two-host mesh gives every stream what it gives alone."""
 
+import functools
 import json
 import os
 import textwrap
@@ -79,15 +80,14 @@ HOST = textwrap.dedent("""
     import jax, numpy as np
     jax.distributed.initialize(sys.argv[1], 2, int(sys.argv[2]), initialization_timeout=120)
     import rvggt_jax
-    from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.testing import random_frames, small_model
+    from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_model, small_options
     me = jax.process_index()
     assert len(jax.devices()) == 4 and len(jax.local_devices()) == 2, jax.devices()
     cfg, params = small_model()
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=1, anchor=1))
+    options = small_options()
     # This host's two streams: global streams 2 * me and 2 * me + 1.
-    frames = np.stack([random_frames(4, 28, 28, seed=10 + 2 * me + j) for j in range(2)])
-    states, first = rvggt_jax.stream_batch(params, frames[:, :2], cfg=cfg, options=options, capacity=4)
+    frames = np.stack([random_frames(4, *SMALL_HW, seed=10 + 2 * me + j) for j in range(2)])
+    states, first = rvggt_jax.stream_batch(params, frames[:, :2], cfg=cfg, options=options, capacity=SMALL_CAPACITY)
     states, second = rvggt_jax.stream_batch(params, frames[:, 2:], cfg=cfg, options=options, states=states)
     assert first["depth"].shape[0] == 4 and not first["depth"].is_fully_addressable  # one global batch
     # Each device holds exactly one stream, and only this host's.
@@ -108,14 +108,11 @@ HOST = textwrap.dedent("""
 
 def test_stream_batch_over_two_hosts_equals_each_stream_alone(small_model, tmp_path):
     import rvggt_jax
-    from rvggt_jax.retrieval import RetrievalConfig
-    from rvggt_jax.testing import random_frames
+    from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
 
     cfg, params = small_model
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=1, anchor=1))
-    alone = [
-        rvggt_jax.stream(params, random_frames(4, 28, 28, seed=10 + i), cfg=cfg, options=options)[1] for i in range(4)
-    ]
+    stream = functools.partial(rvggt_jax.stream, cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY)
+    alone = [stream(params, random_frames(4, *SMALL_HW, seed=10 + i))[1] for i in range(4)]  # the canonical program
     keys = ("pose_enc", "depth", "world_points_conf", "selected")
     np.savez(tmp_path / "alone.npz", **{k: np.stack([np.asarray(a[k]) for a in alone]) for k in keys})
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
