@@ -60,46 +60,60 @@ class _NormalPool:
     def __init__(self, seed: int, size: int = 1_000_003):
         self.values, self.offset = np.random.default_rng(seed).standard_normal(size, dtype=np.float32), 0
 
-    def __call__(self, shape: tuple[int, ...]) -> np.ndarray:
-        n = int(np.prod(shape))
-        out = np.resize(np.roll(self.values, -self.offset), n).reshape(shape)
-        self.offset = (self.offset + 7919 + n) % len(self.values)
-        return out
+    def fill(self, out: np.ndarray) -> None:
+        """Fills the flat float32 `out` with the next len(out) values."""
+        n, size, at, done = out.size, self.values.size, self.offset, 0
+        while done < n:
+            run = min(n - done, size - at)
+            out[done : done + run] = self.values[at : at + run]
+            done, at = done + run, (at + run) % size
+        self.offset = (self.offset + 7919 + n) % size
 
 
-def official_random_tensor(name: str, shape: tuple[int, ...], normal) -> np.ndarray:
+def official_random_tensor(name: str, shape: tuple[int, ...], normal: _NormalPool, out: np.ndarray) -> np.ndarray:
     """float32 random values for one tensor of an official StreamVGGT state dict, by its
-    key (`normal(shape)` draws standard normals): norms' weights 1, layer scales 0.5,
-    fan-in scaled weights, small biases, unit-scale tokens (the scales of `init_params`,
-    so every path moves the outputs)."""
+    key, written into the flat float32 `out` (at least the tensor's size; the filled
+    view is returned): norms' weights 1, layer scales 0.5, fan-in scaled weights, small
+    biases, unit-scale tokens (the scales of `init_params`, so every path moves the outputs)."""
+    values = out[: int(np.prod(shape))]
     leaf = name.rsplit(".", 1)[-1]
     if leaf == "weight" and len(shape) == 1:
-        return np.ones(shape, np.float32)
-    if leaf == "gamma":
-        return np.full(shape, 0.5, np.float32)
-    values = normal(shape)
-    if leaf in ("bias", "in_proj_bias"):
-        return values * np.float32(0.02)
-    if leaf in ("weight", "in_proj_weight"):
-        return values / np.float32(np.sqrt(np.prod(shape[1:])))
-    return values * np.float32(0.5)
+        values[:] = 1.0
+    elif leaf == "gamma":
+        values[:] = 0.5
+    else:
+        normal.fill(values)
+        if leaf in ("bias", "in_proj_bias"):
+            np.multiply(values, np.float32(0.02), out=values)
+        elif leaf in ("weight", "in_proj_weight"):
+            np.divide(values, np.float32(np.sqrt(np.prod(shape[1:]))), out=values)
+        else:
+            np.multiply(values, np.float32(0.5), out=values)
+    return values.reshape(shape)
 
 
 def write_official_checkpoint(path: Path, shapes: dict[str, tuple[int, ...]], seed: int = 0, dtype=None) -> Path:
     """A randomly initialised checkpoint in the official key layout (`shapes`: official key
     -> shape, e.g. the fixtures' full-size manifest) as a `.safetensors` file, written one
-    tensor at a time. bfloat16 by default: it halves the full 1.2B model's file (2.5 GB),
-    and unlike float16 it converts to and from float32 at memory speed."""
+    tensor at a time from two buffers the size of the largest tensor (fresh arrays per
+    tensor cost more in page faults than the values). bfloat16 by default: it halves the
+    full 1.2B model's file (2.5 GB), and unlike float16 it converts at memory speed."""
     import ml_dtypes
 
-    dtype = ml_dtypes.bfloat16 if dtype is None else dtype
     from rvggt_jax.safetensors_io import write_streaming
 
+    dtype = np.dtype(ml_dtypes.bfloat16 if dtype is None else dtype)
+    largest = max((int(np.prod(shape)) for shape in shapes.values()), default=0)
+    scratch, stored = np.empty(largest, np.float32), np.empty(largest, dtype)
     normal = _NormalPool(seed)
-    entries = [
-        (name, tuple(shape), np.dtype(dtype), lambda n=name, s=tuple(shape): official_random_tensor(n, s, normal))
-        for name, shape in shapes.items()
-    ]
+
+    def make(name, shape):
+        values = official_random_tensor(name, shape, normal, scratch)
+        out = stored[: values.size].reshape(shape)
+        np.copyto(out, values, casting="same_kind")
+        return out
+
+    entries = [(name, tuple(shape), dtype, lambda n=name, s=tuple(shape): make(n, s)) for name, shape in shapes.items()]
     write_streaming(path, entries)
     return path
 
