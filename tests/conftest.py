@@ -36,6 +36,55 @@ def _release_compiled_programs():
     gc.collect()
 
 
+# Seconds each module took in a fresh-clone CI run on 2 cores (tests/*.py; a module not
+# listed counts one second a test). Only the workers' schedule reads them: the longest
+# modules start first, so the workers finish together (xdist's own order is by test
+# count, which started the one-test full-architecture and two-test multi-process
+# modules last, one worker idle while the other ran them for a minute).
+MODULE_SECONDS = {
+    "test_cpu_flash_builds.py": 177,
+    "test_attention.py": 163,
+    "test_cli.py": 80,
+    "test_processes.py": 80,
+    "test_retrieval.py": 63,
+    "test_cache_dtype.py": 58,
+    "test_invariants.py": 58,
+    "test_full_architecture.py": 53,
+    "test_interrupts.py": 49,
+    "test_parity_stream.py": 41,
+    "test_live.py": 40,
+    "test_output_contract.py": 38,
+    "test_maps.py": 31,
+    "test_regressions.py": 30,
+    "test_metrics.py": 30,
+    "test_eval_harness.py": 28,
+    "test_batch.py": 27,
+    "test_hostile_inputs.py": 24,
+    "test_viewer.py": 22,
+    "test_driver.py": 20,
+    "test_multi_device.py": 17,
+    "test_scene_model.py": 14,
+}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile` (the default here) handing out the longest module first."""
+    if config.getoption("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class LongestFirst(LoadFileScheduling):
+        def _assign_work_unit(self, node):
+            def seconds(scope):
+                return MODULE_SECONDS.get(Path(scope).name, len(self.workqueue[scope]))
+
+            self.workqueue.move_to_end(max(self.workqueue, key=seconds), last=False)
+            super()._assign_work_unit(node)
+
+    return LongestFirst(config, log)
+
+
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
 
