@@ -5,7 +5,9 @@
 // g++ and clang++, and for aarch64 NEON run under qemu-user).
 //
 //   cpu_flash_check              the full check; prints "N passed, M failed", exit 1 on a failure
-//   cpu_flash_check quick        fewer head dims and frame sizes (emulated and sanitized runs)
+//   cpu_flash_check quick        fewer head dims and frame sizes (emulated and sanitized runs);
+//                                built with -D RVGGT_QUICK_ONLY the kernel has code for those
+//                                head dims alone (a quarter of the compile) and only this runs
 //   cpu_flash_check bench P H DH N THREADS REPS
 //                                milliseconds per call, float32 cache (tuning the blocks)
 
@@ -23,6 +25,11 @@
 #include <thread>
 #include <vector>
 
+// The quick check's head dims: below one vector, not a multiple of the lanes, the full model's.
+#define RVGGT_QUICK_HEAD_DIMS 8, 24, 64
+#ifdef RVGGT_QUICK_ONLY
+#define RVGGT_ONLY_HEAD_DIMS RVGGT_QUICK_HEAD_DIMS
+#endif
 #include "cpu_flash_kernel.h"
 
 namespace rf = rvggt_flash;
@@ -230,7 +237,7 @@ int check(bool quick) {
   // the lanes, and the full model's; frame sizes of one token, below one tile, past the
   // query tiles' edges, and two whole key chunks with a packed tail.
   const std::vector<int64_t> dims =
-      quick ? std::vector<int64_t>{8, 24, 64} : std::vector<int64_t>{8, 16, 24, 32, 48, 64, 128};
+      quick ? std::vector<int64_t>{RVGGT_QUICK_HEAD_DIMS} : std::vector<int64_t>{8, 16, 24, 32, 48, 64, 128};
   const std::vector<int64_t> sizes =
       quick ? std::vector<int64_t>{1, 7, 129, 300} : std::vector<int64_t>{1, 7, 127, 128, 129, 300, 1041};
   Pool one(1), several(3);
@@ -305,5 +312,12 @@ int main(int argc, char** argv) {
   if (argc >= 8 && std::string(argv[1]) == "bench")
     return bench(std::atoll(argv[2]), std::atoll(argv[3]), std::atoll(argv[4]), std::atoll(argv[5]), std::atoi(argv[6]),
                  std::atoi(argv[7]));
-  return check(argc >= 2 && std::string(argv[1]) == "quick");
+  const bool quick = argc >= 2 && std::string(argv[1]) == "quick";
+#ifdef RVGGT_QUICK_ONLY
+  if (!quick) {
+    std::fprintf(stderr, "built with RVGGT_QUICK_ONLY: only `cpu_flash_check quick` runs\n");
+    return 2;
+  }
+#endif
+  return check(quick);
 }

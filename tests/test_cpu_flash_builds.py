@@ -26,8 +26,13 @@ X86 = [("native", "-march=native"), ("avx2", "-march=haswell"), ("sse2", "-march
 needs_gxx = pytest.mark.skipif(not shutil.which("g++"), reason="g++ is not installed")
 
 
+QUICK = ("sse2", "sanitized", "clang", "neon")  # the builds that run `cpu_flash_check quick`
+
+
 def _builds() -> dict[str, tuple[str, list[str]]]:
-    """Every build of the check this machine can make: name -> (compiler, flags)."""
+    """Every build of the check this machine can make: name -> (compiler, flags). The
+    builds that run only the quick case list have kernel code for its head dims alone
+    (-DRVGGT_QUICK_ONLY: 3 instantiations instead of up to 32, a quarter of the compile)."""
     builds = {}
     if shutil.which("g++"):
         for isa, march in X86 if os.uname().machine == "x86_64" else [("native", "-march=native")]:
@@ -39,7 +44,9 @@ def _builds() -> dict[str, tuple[str, list[str]]]:
         builds["clang"] = ("clang++", ["-O3", "-march=native"])
     if shutil.which("aarch64-linux-gnu-g++") and shutil.which("qemu-aarch64"):
         builds["neon"] = ("aarch64-linux-gnu-g++", ["-O3", "-march=armv8-a", "-static"])
-    return builds
+    return {
+        name: (cc, [*flags, "-DRVGGT_QUICK_ONLY"] if name in QUICK else flags) for name, (cc, flags) in builds.items()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +90,7 @@ def native_isa() -> str:
 def test_kernel_for_each_isa_this_machine_runs(isa, march, check_binaries):
     if isa == "avx2" and not HASWELL <= cpu_flash.cpu_features():
         pytest.skip("this CPU cannot run -march=haswell code")
-    last = run_check(check_binaries, isa, mode="" if isa != "sse2" else "quick")
+    last = run_check(check_binaries, isa, mode="quick" if isa in QUICK else "")
     lanes = {"avx512": 16, "avx2": 8, "neon": 4, "generic": 4}
     expected = native_isa() if isa == "native" else {"avx2": "avx2", "sse2": "generic"}[isa]
     assert last.startswith(f"isa {expected} lanes {lanes[expected]}"), last

@@ -93,6 +93,21 @@ static_assert(W == 4 || W == 8 || W == 16, "lanes must be 4, 8 or 16");
 static_assert(RQ % LR == 0 && TK % KB == 0, "logit blocks must tile RQ rows and TK keys");
 static_assert(VA >= 1, "at least one value accumulator");
 
+// Which head dims have code: every one up to kMaxHeadDim (one instantiation per vector
+// count DV = ceil(Dh / W)), or, with -D RVGGT_ONLY_HEAD_DIMS=8,24,64 (the check's builds
+// that run only its quick case list), just those: an emulated or sanitized build then
+// compiles 3 instantiations instead of up to 32. Other head dims return kHeadDimTooLarge.
+#ifdef RVGGT_ONLY_HEAD_DIMS
+constexpr int kOnlyHeadDims[] = {RVGGT_ONLY_HEAD_DIMS};
+constexpr bool has_code(int dv) {
+  for (int dh : kOnlyHeadDims)
+    if ((dh + W - 1) / W == dv) return true;
+  return false;
+}
+#else
+constexpr bool has_code(int) { return true; }
+#endif
+
 typedef float vf __attribute__((vector_size(4 * W), aligned(4), may_alias));
 typedef int32_t vi __attribute__((vector_size(4 * W), aligned(4), may_alias));
 
@@ -503,8 +518,14 @@ Status run(Pool& pool, const Problem<T>& pb) {
   if (pb.P == 0 || pb.H == 0 || pb.Dh == 0) return Status::kOk;  // nothing to attend
   bool ok = true;
   switch (pb.dh_pad / W) {
-#define RVGGT_CASE(dv) \
-  case dv: ok = run_all<dv>(pool, pb); break;
+#define RVGGT_CASE(dv)                  \
+  case dv:                              \
+    if constexpr (has_code(dv)) {       \
+      ok = run_all<dv>(pool, pb);       \
+      break;                            \
+    } else {                            \
+      return Status::kHeadDimTooLarge;  \
+    }
     RVGGT_CASE(1)
     RVGGT_CASE(2)
     RVGGT_CASE(3)
