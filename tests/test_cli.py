@@ -210,11 +210,12 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
         code = main(["reconstruct", str(images), *flags, *extra, "--out", str(out)])
         return code, capsys.readouterr(), out
 
-    code, printed, out = run(2 * (fixed + 10 * per_slot) + per_slot // 2)  # half holds exactly 10 slots
+    # Half holds exactly 6 slots: the canonical run's capacity, so its compiled program.
+    code, printed, out = run(2 * (fixed + 6 * per_slot) + per_slot // 2)
     assert code == 0, printed.err
     stream = json.loads((out / "run.json").read_text())["stream"]
-    assert stream["capacity"] == 10 and stream["capacity_from"].startswith("fitted to half of the")
-    assert "stream memory: 10 history slots" in printed.out
+    assert stream["capacity"] == 6 and stream["capacity_from"].startswith("fitted to half of the")
+    assert "stream memory: 6 history slots" in printed.out
     code, _, out = run(2**50)
     assert code == 0 and json.loads((out / "run.json").read_text())["stream"]["capacity"] == 128
     code, printed, _ = run(2 * (fixed + 3 * per_slot))  # the budget of 3 fits, budget + 1 does not
