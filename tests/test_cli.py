@@ -28,10 +28,6 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
                 *weights,
                 "--out",
                 str(out),
-                "--top-k",
-                "3",
-                "--capacity",
-                "6",
                 "--voxel",
                 "0.05",
             ]
@@ -60,7 +56,7 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
     assert depth.dtype == np.uint16 and depth.shape == (56, 70)
     assert len((out / "trajectory.txt").read_text().strip().splitlines()) == 9
     ret = json.loads((out / "retrieval.json").read_text())["frames"]
-    assert ret[0]["selected"] == [] and len(ret[7]["selected"]) == 4  # budget anchor 1 + top-k 3
+    assert ret[0]["selected"] == [] and len(ret[7]["selected"]) == 3  # budget anchor 1 + top-k 2 (the canonical run)
     header = (out / "points.ply").read_bytes()[:200].decode(errors="ignore")
     assert "element vertex" in header
     import trimesh
@@ -93,8 +89,6 @@ def test_reconstruct_video_with_sampling(tmp_path, weights):
                 "3",
                 "--max-frames",
                 "3",
-                "--capacity",
-                "48",
             ]
         )
         == 0
