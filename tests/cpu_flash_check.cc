@@ -309,9 +309,6 @@ int bench(int64_t P, int64_t H, int64_t Dh, int64_t N, int threads, int reps) {
 }
 
 int main(int argc, char** argv) {
-  if (argc >= 8 && std::string(argv[1]) == "bench")
-    return bench(std::atoll(argv[2]), std::atoll(argv[3]), std::atoll(argv[4]), std::atoll(argv[5]), std::atoi(argv[6]),
-                 std::atoi(argv[7]));
   const bool quick = argc >= 2 && std::string(argv[1]) == "quick";
 #ifdef RVGGT_QUICK_ONLY
   if (!quick) {
@@ -319,5 +316,8 @@ int main(int argc, char** argv) {
     return 2;
   }
 #endif
+  if (argc >= 8 && std::string(argv[1]) == "bench")
+    return bench(std::atoll(argv[2]), std::atoll(argv[3]), std::atoll(argv[4]), std::atoll(argv[5]), std::atoi(argv[6]),
+                 std::atoi(argv[7]));
   return check(quick);
 }

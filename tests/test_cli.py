@@ -108,7 +108,7 @@ def test_glob_and_mixed_sizes_warn(tmp_path, weights, capsys):
 
 @pytest.mark.slow
 def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
-    common = weights  # the canonical run: 8 frames in 6 slots, so the resumed state carries evictions too
+    common = weights  # the canonical run: 8 frames in 6 slots, so the run after the resume evicts
     assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "one")]) == 0
     state = tmp_path / "state.npz"
     assert (

@@ -27,11 +27,14 @@ needs_gxx = pytest.mark.skipif(not shutil.which("g++"), reason="g++ is not insta
 
 
 QUICK = ("sse2", "sanitized", "clang", "neon")  # the builds that run `cpu_flash_check quick`
+# ...and of those, the ones built with kernel code for the quick head dims alone. The x86-64
+# (4-lane) build keeps every head dim: the one build here that compiles the whole 4-lane kernel.
+QUICK_ONLY = ("sanitized", "clang", "neon")
 
 
 def _builds() -> dict[str, tuple[str, list[str]]]:
     """Every build of the check this machine can make: name -> (compiler, flags). The
-    builds that run only the quick case list have kernel code for its head dims alone
+    QUICK_ONLY builds have kernel code for the quick case list's head dims alone
     (-DRVGGT_QUICK_ONLY: 3 instantiations instead of up to 32, a quarter of the compile)."""
     builds = {}
     if shutil.which("g++"):
@@ -44,9 +47,8 @@ def _builds() -> dict[str, tuple[str, list[str]]]:
         builds["clang"] = ("clang++", ["-O3", "-march=native"])
     if shutil.which("aarch64-linux-gnu-g++") and shutil.which("qemu-aarch64"):
         builds["neon"] = ("aarch64-linux-gnu-g++", ["-O3", "-march=armv8-a", "-static"])
-    return {
-        name: (cc, [*flags, "-DRVGGT_QUICK_ONLY"] if name in QUICK else flags) for name, (cc, flags) in builds.items()
-    }
+    quick_only = ["-DRVGGT_QUICK_ONLY"]
+    return {name: (cc, [*flags, *quick_only] if name in QUICK_ONLY else flags) for name, (cc, flags) in builds.items()}
 
 
 @pytest.fixture(scope="module")

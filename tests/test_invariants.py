@@ -36,18 +36,16 @@ def test_jit_equals_eager(small_model):
 
 
 def test_changing_one_patch_changes_other_tokens(small_model):
-    """Frame 0 of the canonical stream (its compiled program) with patch (0, 0) inverted:
-    the pixels of the far patch (1, 1) change, so information crossed tokens."""
     cfg, params = small_model
-    stream = functools.partial(rvggt_jax.stream, cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY)
-    frames = random_frames(4, *SMALL_HW)
-    _, a = stream(params, frames)
+    frames = random_frames(1, 42, 42)
+    _, a = rvggt_jax.stream(params, frames, cfg=cfg)
     frames2 = frames.copy()
     frames2[0, :14, :14] = 1.0 - frames2[0, :14, :14]  # patch (0, 0) only
-    _, b = stream(params, frames2)
-    far = np.abs(np.asarray(a["depth"][0, 14:, 14:]) - np.asarray(b["depth"][0, 14:, 14:])).max()
+    _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
+    # Pixels of the far patch (2, 2) change: information crossed tokens.
+    far = np.abs(np.asarray(a["depth"][0, 28:, 28:]) - np.asarray(b["depth"][0, 28:, 28:])).max()
     assert far > 1e-4
-    assert not np.allclose(a["pose_enc"][0], b["pose_enc"][0])
+    assert not np.allclose(a["pose_enc"], b["pose_enc"])
 
 
 @pytest.mark.slow

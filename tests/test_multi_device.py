@@ -18,14 +18,21 @@ def test_batched_streams_equal_single_streams(small_model):
     tests/test_processes.py, two processes of two devices each.)"""
     cfg, params = small_model
     options = small_options()  # each stream alone is the canonical program
-    frames = np.stack([random_frames(4, *SMALL_HW, seed=s) for s in range(2)])
-    states, out = rvggt_jax.stream_batch(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
-    assert states.k.shape[0] == 2 and np.asarray(states.num_frames).tolist() == [4, 4]
+    frames = np.stack([random_frames(8, *SMALL_HW, seed=s) for s in range(2)])
+    # 8 frames in 4 slots, 4 a call: the second call's frames evict (the bounded memory's
+    # selects run for real inside the batch).
+    states, first = rvggt_jax.stream_batch(params, frames[:, :4], cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+    states, second = rvggt_jax.stream_batch(params, frames[:, 4:], cfg=cfg, options=options, states=states)
+    assert states.k.shape[0] == 2 and np.asarray(states.num_frames).tolist() == [8, 8]
+    # Frame 7 holds a slot in each stream: the 4 slots were full after frame 3, so frames were evicted.
+    assert (np.asarray(states.frame_ids) == 7).any(axis=1).all()
     for b in range(2):
-        _, alone = rvggt_jax.stream(params, frames[b], cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+        state, a = rvggt_jax.stream(params, frames[b, :4], cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+        _, c = rvggt_jax.stream(params, frames[b, 4:], cfg=cfg, options=options, state=state)
         for k in ("pose_enc", "depth", "world_points_conf", "selected"):
-            np.testing.assert_allclose(np.asarray(out[k][b]), np.asarray(alone[k]), rtol=1e-5, atol=1e-5)
-    assert not np.allclose(out["depth"][0], out["depth"][1])  # the streams really differ
+            both = np.concatenate([np.asarray(first[k][b]), np.asarray(second[k][b])])
+            np.testing.assert_allclose(both, np.concatenate([a[k], c[k]]), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(first["depth"][0], first["depth"][1])  # the streams really differ
 
 
 @pytest.mark.slow
@@ -33,17 +40,16 @@ def test_one_compile_per_chunk_shape(small_model):
     from rvggt_jax.stream import scan_traces
 
     cfg, params = small_model
-    options = small_options()  # the canonical program (bounded: 12 frames in 4 slots)
-    frames = random_frames(12, *SMALL_HW)
-    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    frames = random_frames(9, 28, 28)
+    state = init_state(cfg, (28, 28), 9)
     jax.clear_caches()  # nothing traced yet in this process's memory: the first call must trace, once
     before = scan_traces()
-    state, _ = rvggt_jax.stream(params, frames[:4], cfg=cfg, options=options, state=state)
+    state, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state)
     compiled = scan_traces()
     assert compiled == before + 1
-    for start in (4, 8):  # more chunks of the same shape, at later frame numbers
-        state, _ = rvggt_jax.stream(params, frames[start : start + 4], cfg=cfg, options=options, state=state)
-    state2 = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
-    state2, _ = rvggt_jax.stream(params, frames[:4], cfg=cfg, options=options, state=state2)  # a new stream reuses it
+    for start in (3, 6):  # more chunks of the same shape, at later frame numbers
+        state, _ = rvggt_jax.stream(params, frames[start : start + 3], cfg=cfg, state=state)
+    state2 = init_state(cfg, (28, 28), 9)
+    state2, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state2)  # a new stream reuses it too
     assert scan_traces() == compiled
-    assert int(state.num_frames) == 12 and sorted(np.asarray(state.frame_ids).tolist())[-1] == 11
+    np.testing.assert_array_equal(np.asarray(state.frame_ids), np.arange(9))

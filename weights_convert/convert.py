@@ -24,6 +24,7 @@ from weights_convert.torch_pickle import TorchCheckpoint
 FORMAT = "rvggt_jax"
 FORMAT_VERSION = "1"
 TARGET_DTYPE = np.dtype(np.float32)
+_HUGE_PAGE_REQUEST_BYTES = 4 << 20  # numpy's madvise(MADV_HUGEPAGE) threshold
 _FLOAT_DTYPES = {"F32", "F16", "BF16", "F64", "float", "half", "bfloat16", "double"}
 
 
@@ -163,12 +164,15 @@ def plan(source: TorchCheckpoint | SafetensorsFile, cfg: ModelConfig) -> tuple[d
 
 
 def empty_leaf(shape) -> np.ndarray:
-    """An uninitialised float32 array in anonymous private memory. Not np.empty: numpy
-    asks the kernel for huge pages on large arrays, and where memory is fragmented each
-    first touch then waits for compaction (the full model loaded in 17-18 s instead of
-    6-7 s on a 2-core VM with transparent huge pages on "madvise", BENCHMARKS.md)."""
+    """An uninitialised float32 array; from numpy's huge-page threshold (4 MiB) up, in a
+    private anonymous mapping of its own. Not np.empty there: numpy asks the kernel for huge
+    pages on large arrays, and where memory is fragmented each first touch then waits for
+    compaction (the full model loaded in 10-21 s instead of 4-6 s on a 2-core VM with
+    transparent huge pages on "madvise", BENCHMARKS.md)."""
     count = math.prod(shape)
-    buffer = mmap.mmap(-1, max(count, 1) * TARGET_DTYPE.itemsize)
+    if count * TARGET_DTYPE.itemsize < _HUGE_PAGE_REQUEST_BYTES:
+        return np.empty(shape, TARGET_DTYPE)
+    buffer = mmap.mmap(-1, count * TARGET_DTYPE.itemsize, flags=mmap.MAP_PRIVATE)
     return np.frombuffer(buffer, TARGET_DTYPE, count=count).reshape(shape)
 
 
