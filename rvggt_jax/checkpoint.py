@@ -7,7 +7,6 @@ memory, the official `.pth` or `.safetensors` checkpoint.
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from rvggt_jax.config import ModelConfig
 
@@ -24,17 +23,7 @@ def load(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConf
 
     cfg, params = load_official(path, config)
     # device_put, not jnp.asarray: the latter compiles a small program per distinct shape
-    # (hundreds for the full model); a transfer gives the same values without one.
-    # A leaf that is a view of a file (a memory map) is copied first: on the CPU device_put
-    # may share its memory, and the weights must not change if the file is written over.
-    owned = jax.tree.map(lambda a: np.array(a) if _views_a_file(a) else a, params)
-    return cfg, jax.device_put(owned)
-
-
-def _views_a_file(a: np.ndarray) -> bool:
-    """Whether `a`'s memory is a file's memory map (a np.memmap anywhere in its bases)."""
-    while a is not None:
-        if isinstance(a, np.memmap):
-            return True
-        a = getattr(a, "base", None)
-    return False
+    # (hundreds for the full model); a transfer gives the same values without one. Every
+    # leaf is memory the loader allocated and filled (never a view of the file), so the
+    # weights cannot change if the file is written over, even where device_put shares it.
+    return cfg, jax.device_put(params)

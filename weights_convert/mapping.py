@@ -29,13 +29,6 @@ class Transform:
         (self.write or (lambda a, out: np.copyto(out, self.apply(a), casting="same_kind")))(a, out)
 
 
-def transposed(a: np.ndarray, band: int = 64) -> np.ndarray:
-    """a [m, n] -> a contiguous copy of a.T [n, m] (see `write_transposed`)."""
-    out = np.empty(a.shape[::-1], a.dtype)
-    write_transposed(a, out, band)
-    return out
-
-
 def write_transposed(a: np.ndarray, out: np.ndarray, band: int = 64) -> None:
     """out [n, m] = a.T for a [m, n] (any float dtype into out's), written in bands of
     `band` columns: numpy's whole transposed copy walks one of the two arrays a row of
@@ -53,9 +46,7 @@ def _write_linear(a: np.ndarray, out: np.ndarray) -> None:
 
 IDENTITY = Transform("identity", lambda a: a, lambda s: tuple(s))
 # torch Linear [out, in] -> kernel [in, out]
-LINEAR = Transform(
-    "linear_transpose", lambda a: transposed(a) if a.ndim == 2 else a.T, lambda s: tuple(s[::-1]), _write_linear
-)
+LINEAR = Transform("linear_transpose", lambda a: a.T, lambda s: tuple(s[::-1]), _write_linear)
 # torch Conv2d [out, in, kh, kw] -> HWIO [kh, kw, in, out]
 CONV = Transform("conv_oihw_to_hwio", lambda a: a.transpose(2, 3, 1, 0), lambda s: (s[2], s[3], s[1], s[0]))
 # torch ConvTranspose2d [in, out, kh, kw] -> [in, kh, kw, out]
