@@ -71,3 +71,24 @@ def buffers_spanning(hlo_text: str, tokens: int, min_keys: int) -> list[str]:
         if len(dims) >= 2 and dims[-2] == tokens and dims[-1] >= min_keys:
             found.add(match.group(0))
     return sorted(found)
+
+
+def widened_copies(hlo_text: str, narrow: str, elements: set[int]) -> list[str]:
+    """The float32 `convert`s of a compiled program (`compiled.as_text()`) from a
+    `narrow` array (HLO's dtype name: "bf16", "s8") of one of the element counts in
+    `elements`: the signature of a whole compact cache widened to float32 (XLA:CPU does
+    that to run an op it lacks for the narrow type)."""
+    import math
+    import re
+
+    types = dict(re.findall(r"(%[\w.\-]+) = (\w+\[[\d,]*\])", hlo_text))  # instruction -> its type
+
+    def count(kind: str) -> int:
+        return math.prod(int(d) for d in kind[kind.index("[") + 1 : -1].split(",") if d)
+
+    found = []
+    for name, kind, operand in re.findall(r"(%[\w.\-]+) = (f32\[[\d,]*\])\S* convert\((%[\w.\-]+)\)", hlo_text):
+        source = types.get(operand, "")
+        if source.startswith(narrow + "[") and count(source) in elements:
+            found.append(f"{name}: {source} -> {kind}")
+    return found

@@ -349,16 +349,41 @@ def stream(
       CapacityError: if the state cannot hold all T frames (full-cache semantics never
         drop history silently).
     """
-    frames = jnp.asarray(frames, jnp.float32)
-    if frames.ndim != 4 or frames.shape[-1] != 3:
+    program, args = _stream_call(params, frames, cfg, options, state, capacity, check=True)
+    return program(*args)
+
+
+def compiled_stream(
+    params: Params,
+    frames: ArrayLike,
+    *,
+    cfg: ModelConfig,
+    options: StreamOptions = StreamOptions(),
+    state: StreamState | None = None,
+    capacity: int | None = None,
+) -> jax.stages.Compiled:
+    """The compiled program `stream` runs for these arguments, not run (`frames` may be
+    a `jax.ShapeDtypeStruct`): its `as_text()`, `memory_analysis()`. Compiling costs
+    nothing more where the process, or JAX's persistent compilation cache, holds it."""
+    program, args = _stream_call(params, frames, cfg, options, state, capacity, check=False)
+    return program.lower(*args).compile()
+
+
+def _stream_call(params, frames, cfg, options, state, capacity, check: bool):
+    """(the jitted scan, its arguments) of `stream`; `check`: refuse frames an unbounded
+    state cannot hold (before the backend is chosen: "auto" may measure)."""
+    if not isinstance(frames, jax.ShapeDtypeStruct):
+        frames = jnp.asarray(frames, jnp.float32)
+    if len(frames.shape) != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be [T, H, W, 3], got {tuple(frames.shape)}")
     t, h, w, _ = frames.shape
     own_state = state is None  # a state made here is donated; a caller's stays usable
     if own_state:
         state = init_state(cfg, (h, w), capacity if capacity is not None else t, options.kv_dtype)
-    check_fits(state, t, options)
+    if check:
+        check_fits(state, t, options)
     options = resolve_options(options, cfg, (h, w), state.capacity)
-    return (_scan_donating if own_state else _scan)(params, state, frames, cfg, options, jnp.ones((t,), bool))
+    return (_scan_donating if own_state else _scan), (params, state, frames, cfg, options, jnp.ones((t,), bool))
 
 
 def stream_padded(

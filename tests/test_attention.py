@@ -14,7 +14,7 @@ from rvggt_jax.nn.history_attention import BACKENDS, resolve_backend
 from rvggt_jax.parity import compare_outputs, max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import PREDICTIONS, resolve_options
+from rvggt_jax.stream import PREDICTIONS
 from rvggt_jax.testing import random_frames
 
 # The chip-only backends run here as their exact kernels in Pallas interpret mode
@@ -104,26 +104,37 @@ def test_blocked_matches_the_reference_for_any_block_size(block):
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-6, atol=2e-6, err_msg=f"count {count}")
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("backend", [b for b in RUN_HERE if not b.endswith("-interpret")])
 def test_only_the_reference_materialises_history_logits(backend, small_model, monkeypatch):
-    """Structural (no run): the compiled step of "blocked" holds no [H, P, N * P]-shaped
-    array; the reference does (so the check can fail). "dpa" is XLA's own attention and
-    materialises them too (cuDNN's kernel, which that call stands for here, does not)."""
+    """Structural (no run): the compiled history attention of "blocked" and "cpu-flash"
+    (one global layer as the step calls it: a 40-slot state's cache, 31 selected frames,
+    the layer a traced index) holds no [H, P, N * P]-shaped array; the reference does (so
+    the check can fail). "dpa" is XLA's own attention and materialises them too (cuDNN's
+    kernel, which that call stands for here, does not). Only the history attention makes
+    arrays with a frame's P queries against N * P keys, so it is checked alone: each
+    backend's whole step is compiled and run by the parity test above."""
     import jax
+    import jax.numpy as jnp
 
     from rvggt_jax.nn import history_attention
+    from rvggt_jax.nn.block import AttentionInputs
     from rvggt_jax.resources import buffers_spanning
 
-    cfg, params = small_model
-    # 4 of these 9-token frames a block, as 1 of the paper's 1041-token frames is.
-    monkeypatch.setattr(history_attention, "BLOCK_KEYS", 4 * cfg.tokens_per_frame(28, 28))
-    state = init_state(cfg, (28, 28), 40)
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=30, anchor=1), attention=backend)
-    options = resolve_options(options, cfg, (28, 28), 40)  # builds cpu-flash, outside the trace
-    fn = jax.jit(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options))
-    text = fn.lower(params, state, random_frames(1, 28, 28)[0]).compile().as_text()
+    cfg, _ = small_model
     tokens = cfg.tokens_per_frame(28, 28)
+    # 4 of these 9-token frames a block, as 1 of the paper's 1041-token frames is.
+    monkeypatch.setattr(history_attention, "BLOCK_KEYS", 4 * tokens)
+    resolve_backend(backend, "cpu")  # builds cpu-flash, outside the trace
+    state = init_state(cfg, (28, 28), 40)
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.standard_normal((tokens, cfg.num_heads, cfg.head_dim), np.float32)) for _ in "qkv")
+    qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+    history = state.history(jnp.arange(31, dtype=jnp.int32), jnp.ones(31, bool))
+
+    def attend(qkv, history, layer):
+        return history_attention.attend_history(qkv, history, layer, backend=backend)
+
+    text = jax.jit(attend).lower(qkv, history, jnp.int32(1)).compile().as_text()
     found = buffers_spanning(text, tokens, 31 * tokens // 2)
     assert bool(found) == (backend in ("xla", "dpa")), (backend, found)
 
@@ -157,22 +168,23 @@ def test_pallas_kernels_match_masked_softmax(kernel):
 @pytest.mark.slow
 def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
     """Structural (no run): XLA's CPU backend has no bfloat16 gather or slot update, and
-    converted the whole K/V cache to float32 for them (13 GB at full size); the cache's
-    reads and writes now move raw bits, so no float32 array of the cache's size is left."""
-    import re
-
+    widened the whole K/V cache to float32 for them (13 GB at full size); the cache's
+    reads and writes now move raw bits, so no `convert` of a cache-sized bfloat16 array
+    is left. The program is the canonical stream in bfloat16, the one test_invariants'
+    bfloat16 test runs (compiled once for both)."""
     import jax
-    import jax.numpy as jnp
+
+    from rvggt_jax.resources import widened_copies
+    from rvggt_jax.stream import compiled_stream
+    from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, small_options
 
     cfg, params = small_model
-    state = init_state(cfg, (28, 28), 12, jnp.bfloat16)
-    options = rvggt_jax.StreamOptions(dtype="bfloat16", retrieval=RetrievalConfig(top_k=4, anchor=1))
-    options = resolve_options(options, cfg, (28, 28), 12)
-    fn = jax.jit(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options))
-    text = fn.lower(params, state, random_frames(1, 28, 28)[0]).compile().as_text()
-    sizes = {int(np.prod([int(d) for d in dims.split(",") if d])) for dims in re.findall(r"f32\[([\d,]*)\]", text)}
-    assert state.k.dtype == "bfloat16"
-    assert state.k.size not in sizes and state.v.size not in sizes
+    options = small_options(dtype="bfloat16")
+    frames = random_frames(4, *SMALL_HW)
+    text = compiled_stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY).as_text()
+    state = jax.eval_shape(lambda: init_state(cfg, SMALL_HW, SMALL_CAPACITY, options.kv_dtype))
+    assert f"bf16[{','.join(map(str, state.k.shape))}]" in text  # the cache is in the program, as bfloat16
+    assert not widened_copies(text, "bf16", {state.k.size, state.v.size})
 
 
 @pytest.mark.parametrize(

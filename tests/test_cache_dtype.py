@@ -4,7 +4,6 @@ the official retrieval fixture, stays within its stated error, is read the same 
 CPU backend, is never copied whole to float32, and saves and restores as it is."""
 
 import json
-import re
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +14,7 @@ import rvggt_jax
 from rvggt_jax.parity import max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import PREDICTIONS, resolve_options
-from rvggt_jax.testing import random_frames
+from rvggt_jax.stream import PREDICTIONS
 
 RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1)  # the retrieval fixture's
 PREFIX = 12  # frames of the fixture: past frame 5 the budget is full and every frame retrieves
@@ -127,32 +125,33 @@ def test_slot_bytes_follow_the_cache_dtype(tiny_cfg):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["blocked", "cpu-flash"])
-def test_an_int8_cache_is_never_copied_to_float32_whole(backend, small_model):
+def test_an_int8_cache_is_never_copied_to_float32_whole(backend, fixture_prefix, tiny_cfg, tiny_params):
     """Structural (no run): only the selected frames are dequantised (blocked: one block;
-    cpu-flash: inside the kernel), so no float32 array of the cache's size is in the program."""
-    cfg, params = small_model
-    state = init_state(cfg, (28, 28), 12, "int8")
-    retrieval = RetrievalConfig(top_k=4, anchor=1)
-    options = rvggt_jax.StreamOptions(retrieval=retrieval, attention=backend, cache_dtype="int8")
-    options = resolve_options(options, cfg, (28, 28), 12)
-    fn = jax.jit(lambda p, s, x: rvggt_jax.step(p, s, x, cfg=cfg, options=options))
-    text = fn.lower(params, state, random_frames(1, 28, 28)[0]).compile().as_text()
-    sizes = {int(np.prod([int(d) for d in dims.split(",") if d])) for dims in re.findall(r"f32\[([\d,]*)\]", text)}
-    assert state.k.dtype == jnp.int8 and f"s8[{','.join(map(str, state.k.shape))}]" in text
-    assert state.k.size not in sizes and state.v.size not in sizes
+    cpu-flash: inside the kernel), so no `convert` of a cache-sized int8 array is in the
+    program. The programs are the ones the tests around run (cpu-flash: the compact-cache
+    test's; blocked: the save-and-restore test's), compiled once for both."""
+    from rvggt_jax.resources import widened_copies
+    from rvggt_jax.stream import compiled_stream
+
+    frames, _, _ = fixture_prefix
+    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=backend, cache_dtype="int8")
+    text = compiled_stream(tiny_params, frames, cfg=tiny_cfg, options=options).as_text()
+    state = jax.eval_shape(lambda: init_state(tiny_cfg, frames.shape[1:3], len(frames), "int8"))
+    assert f"s8[{','.join(map(str, state.k.shape))}]" in text  # the cache is in the program, as int8
+    assert not widened_copies(text, "s8", {state.k.size, state.v.size})
 
 
 @pytest.mark.slow
-def test_an_int8_state_saves_and_restores_bit_for_bit(small_model, tmp_path):
+def test_an_int8_state_saves_and_restores_bit_for_bit(fixture_prefix, tiny_cfg, tiny_params, tmp_path):
     """A saved int8 state (codes and scales) restores leaf for leaf, bit for bit (a resumed
     stream then continues exactly: the step is deterministic, test_cli's resume test)."""
     from rvggt_jax.app.state_io import load_state, save_state
 
-    cfg, params = small_model
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention="xla", cache_dtype="int8")
-    state, _ = rvggt_jax.stream(params, random_frames(3, 28, 28), cfg=cfg, options=options, capacity=6)
-    save_state(tmp_path / "s.npz", state, {"image_hw": [28, 28], "capacity": 6, "kv_dtype": str(state.k.dtype)})
-    loaded, _ = load_state(tmp_path / "s.npz", cfg, {})
+    frames, _, _ = fixture_prefix
+    state, _ = _stream(tiny_params, tiny_cfg, frames, attention="blocked", cache_dtype="int8")
+    meta = {"image_hw": list(frames.shape[1:3]), "capacity": len(frames), "kv_dtype": str(state.k.dtype)}
+    save_state(tmp_path / "s.npz", state, meta)
+    loaded, _ = load_state(tmp_path / "s.npz", tiny_cfg, {})
     assert jax.tree.structure(loaded) == jax.tree.structure(state)
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(state), strict=True):
         assert a.dtype == b.dtype
