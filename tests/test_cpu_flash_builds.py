@@ -124,23 +124,26 @@ def test_neon_kernel_under_qemu(check_binaries):
 
 
 @pytest.fixture(scope="module")
-def built_cache(tmp_path_factory):
-    """A cache folder holding a g++ build of the XLA library (made once: about 10 s)."""
+def built_cache():
+    """The suite's kernel cache (conftest's RVGGT_CACHE_DIR) with its g++ build of the XLA
+    library (the default build: made once for every test that runs cpu-flash)."""
     if not shutil.which("g++"):
         pytest.skip("g++ is not installed")
-    root = tmp_path_factory.mktemp("kernel-cache") / "cache"
+    root = cpu_flash.cache_root().absolute()
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("RVGGT_CACHE_DIR", str(root))
         mp.delenv(cpu_flash.MARCH_ENV, raising=False)
         build = cpu_flash.build(compiler="g++")
     return root, build.path.relative_to(root)
 
 
 def cache_copy(built_cache, tmp_path, monkeypatch) -> Path:
-    """A private copy of the built cache, in use; the library's path in it."""
+    """A private cache folder holding a copy of the built library, in use; its path."""
     root, library = built_cache
     copy = tmp_path / "cache"
-    shutil.copytree(root, copy, symlinks=True)
+    copy.mkdir(mode=0o700)
+    for folder in reversed(library.parents[:-1]):  # kernels, then kernels/<key>
+        (copy / folder).mkdir(mode=0o700)
+    shutil.copy2(root / library, copy / library)
     monkeypatch.setenv("RVGGT_CACHE_DIR", str(copy))
     monkeypatch.delenv(cpu_flash.MARCH_ENV, raising=False)
     monkeypatch.setattr(cpu_flash, "_prepared", {})
@@ -223,21 +226,27 @@ def test_a_library_outside_the_cache_folder_is_refused(built_cache, tmp_path):
 
 @pytest.mark.slow
 def test_processes_building_at_once_leave_one_library_and_no_partial_file(tmp_path):
-    """Several processes' first use at once: each compiles to a temporary name and renames
-    it into place, so the cache ends with exactly one complete library (the default
-    target: the narrowest x86-64 build compiles three times as long, with the same race)."""
+    """Several processes' first use at once: one compiles (to a temporary name, renamed
+    into place) while the others wait at the build folder's lock and then load that
+    build, so the cache ends with exactly one complete library, compiled once (the
+    default target: the narrowest x86-64 build compiles three times as long)."""
     env = dict(os.environ, RVGGT_CACHE_DIR=str(tmp_path))
     env.pop(cpu_flash.MARCH_ENV, None)
-    code = "from rvggt_jax.nn import cpu_flash; print(cpu_flash.prepare().isa)"
+    code = (
+        "from rvggt_jax.nn import cpu_flash; real = cpu_flash._compile\n"
+        "cpu_flash._compile = lambda b: print('compiling', flush=True) or real(b)\n"
+        "print(cpu_flash.prepare().isa)"
+    )
     runs = [
         subprocess.Popen(
             [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-        for _ in range(2)  # two racing first uses (each compile takes a core)
+        for _ in range(2)  # two racing first uses
     ]
     outputs = [r.communicate(timeout=600) for r in runs]
     assert all(r.returncode == 0 for r in runs), [err[-500:] for _, err in outputs]
-    assert len({out.strip() for out, _ in outputs}) == 1
+    assert sorted(out.count("compiling") for out, _ in outputs) == [0, 1], outputs
+    assert len({out.split()[-1] for out, _ in outputs}) == 1
     files = [f for f in tmp_path.rglob("*") if f.is_file()]
     assert [f.name for f in files] == ["cpu_flash.so"], files
 

@@ -14,10 +14,12 @@ Where it is kept: `$RVGGT_CACHE_DIR/kernels/<key>/cpu_flash.so` (default cache f
 flags). Folders are made 0700; a library is loaded only if it and every folder from the
 cache root down are owned by this user and writable by no one else (a shared or
 world-writable cache would be code execution), else the build is refused in one line.
-Concurrent first uses (several processes) compile to temporary names and rename.
+Concurrent first uses (several processes) wait on a lock on the build's folder, so one
+compiles (to a temporary name, renamed into place) and the rest load it.
 `rvggt build-kernels` builds ahead of time.
 """
 
+import contextlib
 import ctypes
 import dataclasses
 import hashlib
@@ -269,24 +271,52 @@ def build(march: str | None = None, compiler: str | None = None) -> Build:
     try:
         _private_folder(b.path.parent)
         check_trusted(b.path.parent, root)
-        if b.path.exists():
-            check_trusted(b.path, root)
-            return b
-        fd, partial_name = tempfile.mkstemp(dir=b.path.parent, suffix=".so")
-        os.close(fd)
-        partial = Path(partial_name)
-        try:
-            done = _run([*b.command, "-o", str(partial)], f"compiling with {Path(b.command[0]).name}")
-            if done.returncode:
-                last = (done.stderr.strip().splitlines() or ["no message"])[-1]
-                raise BuildError(f"attention 'cpu-flash' failed to compile ({Path(b.command[0]).name}): {last}")
-            os.chmod(partial, 0o700)
-            partial.replace(b.path)
-        finally:
-            partial.unlink(missing_ok=True)
+        with _building(b.path.parent):
+            if not b.path.exists():
+                _compile(b)
+        check_trusted(b.path, root)
     except OSError as error:
         raise BuildError(f"attention 'cpu-flash': cannot write its cache ({error.strerror or error})") from None
     return b
+
+
+@contextlib.contextmanager
+def _building(folder: Path):
+    """An exclusive lock on the build's own folder while one process compiles: processes
+    starting at once (a multi-process run's first use) wait and load that one build
+    instead of each compiling it. The folder itself is locked, so no lock file is left.
+    Without locks (no fcntl, a filesystem without them) each process compiles alone; the
+    rename into place keeps the library whole either way."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
+def _compile(b: Build) -> None:
+    """Compiles `b` to a temporary name in its folder, then renames it into place."""
+    fd, partial_name = tempfile.mkstemp(dir=b.path.parent, suffix=".so")
+    os.close(fd)
+    partial = Path(partial_name)
+    try:
+        done = _run([*b.command, "-o", str(partial)], f"compiling with {Path(b.command[0]).name}")
+        if done.returncode:
+            last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+            raise BuildError(f"attention 'cpu-flash' failed to compile ({Path(b.command[0]).name}): {last}")
+        os.chmod(partial, 0o700)
+        partial.replace(b.path)
+    finally:
+        partial.unlink(missing_ok=True)
 
 
 _lock = threading.Lock()
