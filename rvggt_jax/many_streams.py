@@ -16,7 +16,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.params import Params
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import FrameOutputs, _scan_frames, check_fits, resolve_options
+from rvggt_jax.stream import FrameOutputs, _scan_frames, check_fits, own_copy, resolve_options
 
 
 def _scan_batch_frames(params, states, frames, cfg, options, mesh):
@@ -31,8 +31,8 @@ def _scan_batch_frames(params, states, frames, cfg, options, mesh):
 
 
 _STATIC = ("cfg", "options", "mesh")
-_scan_batch = jax.jit(_scan_batch_frames, static_argnames=_STATIC)
-_scan_batch_donating = jax.jit(_scan_batch_frames, static_argnames=_STATIC, donate_argnames=("states",))
+# Takes over its input states, like `stream`'s scan: a caller's states are copied first.
+_scan_batch = jax.jit(_scan_batch_frames, static_argnames=_STATIC, donate_argnames=("states",))
 
 
 def batch_mesh(local_streams: int, devices=None) -> Mesh:
@@ -109,9 +109,10 @@ def stream_batch(
     check_fits(states, t, options)
     options = resolve_options(options, cfg, (h, w), states.capacity)
     states = jax.device_put(states, batched)
+    if not own_states:  # the caller's stay usable
+        states = own_copy(states)
     params = jax.device_put(params, replicated)
-    scan = _scan_batch_donating if own_states else _scan_batch
-    return scan(params, states, frames, cfg=cfg, options=options, mesh=mesh)
+    return _scan_batch(params, states, frames, cfg=cfg, options=options, mesh=mesh)
 
 
 def local_streams(tree):

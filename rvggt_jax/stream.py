@@ -305,11 +305,16 @@ def _scan_frames(params, state, frames, cfg, options, is_frame=None):
     return jax.lax.scan(body, state, (frames, is_frame))
 
 
-_scan = jax.jit(_scan_frames, static_argnames=("cfg", "options"))
-# The same program with the input state's buffers reused for the output state, so a
-# state never lives twice during a call (a full-size state is several GB). The caller
-# must not touch the state it passed in afterwards (the chunk driver owns its states).
-_scan_donating = jax.jit(_scan_frames, static_argnames=("cfg", "options"), donate_argnames=("state",))
+# The input state's buffers become the output state's, so a state never lives twice
+# during a call (a full-size state is several GB). A state the caller keeps is copied
+# first (`own_copy`), so there is one program a shape, not a donating and a keeping one:
+# a kept input costs that copy either way (the scan's carry cannot live in it).
+_scan = jax.jit(_scan_frames, static_argnames=("cfg", "options"), donate_argnames=("state",))
+
+
+def own_copy(state):
+    """A copy of `state` (any pytree of arrays) that a donating call may take over."""
+    return jax.tree.map(jnp.copy, state)
 
 
 def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> None:
@@ -349,7 +354,7 @@ def stream(
       CapacityError: if the state cannot hold all T frames (full-cache semantics never
         drop history silently).
     """
-    program, args = _stream_call(params, frames, cfg, options, state, capacity, check=True)
+    program, args = _stream_call(params, frames, cfg, options, state, capacity, run=True)
     return program(*args)
 
 
@@ -365,25 +370,28 @@ def compiled_stream(
     """The compiled program `stream` runs for these arguments, not run (`frames` may be
     a `jax.ShapeDtypeStruct`): its `as_text()`, `memory_analysis()`. Compiling costs
     nothing more where the process, or JAX's persistent compilation cache, holds it."""
-    program, args = _stream_call(params, frames, cfg, options, state, capacity, check=False)
+    program, args = _stream_call(params, frames, cfg, options, state, capacity, run=False)
     return program.lower(*args).compile()
 
 
-def _stream_call(params, frames, cfg, options, state, capacity, check: bool):
-    """(the jitted scan, its arguments) of `stream`; `check`: refuse frames an unbounded
-    state cannot hold (before the backend is chosen: "auto" may measure)."""
+def _stream_call(params, frames, cfg, options, state, capacity, run: bool):
+    """(the jitted scan, its arguments) of `stream`. `run`: the call will run, so refuse
+    frames an unbounded state cannot hold (before the backend is chosen: "auto" may
+    measure) and hand the scan a copy of a caller's state (it takes over its input)."""
     if not isinstance(frames, jax.ShapeDtypeStruct):
         frames = jnp.asarray(frames, jnp.float32)
     if len(frames.shape) != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be [T, H, W, 3], got {tuple(frames.shape)}")
     t, h, w, _ = frames.shape
-    own_state = state is None  # a state made here is donated; a caller's stays usable
-    if own_state:
+    kept = state is not None  # a caller's state stays usable; one made here is taken over
+    if not kept:
         state = init_state(cfg, (h, w), capacity if capacity is not None else t, options.kv_dtype)
-    if check:
+    if run:
         check_fits(state, t, options)
+        if kept:
+            state = own_copy(state)
     options = resolve_options(options, cfg, (h, w), state.capacity)
-    return (_scan_donating if own_state else _scan), (params, state, frames, cfg, options, jnp.ones((t,), bool))
+    return _scan, (params, state, frames, cfg, options, jnp.ones((t,), bool))
 
 
 def stream_padded(
@@ -403,7 +411,7 @@ def stream_padded(
     frames = jnp.asarray(frames, jnp.float32)
     is_frame = jnp.arange(frames.shape[0]) < num_frames
     options = resolve_options(options, cfg, frames.shape[1:3], state.capacity)
-    return (_scan_donating if donate else _scan)(params, state, frames, cfg, options, is_frame)
+    return _scan(params, state if donate else own_copy(state), frames, cfg, options, is_frame)
 
 
 def localize_padded(

@@ -1,13 +1,16 @@
 // The cpu-flash kernel alone (no XLA), against a double-precision reference: every
 // head dim and frame size of the suite, float32, bfloat16 and int8 caches, every valid count,
 // one and several threads. Built by tests/test_cpu_flash_builds.py for each ISA this
-// machine runs (native, AVX2, under AddressSanitizer + UndefinedBehaviorSanitizer, with
+// machine runs (native, AVX2 where native is wider, x86-64, under AddressSanitizer + UndefinedBehaviorSanitizer, with
 // g++ and clang++, and for aarch64 NEON run under qemu-user).
 //
 //   cpu_flash_check              the full check; prints "N passed, M failed", exit 1 on a failure
 //   cpu_flash_check quick        fewer head dims and frame sizes (emulated and sanitized runs);
 //                                built with -D RVGGT_QUICK_ONLY the kernel has code for those
 //                                head dims alone (a quarter of the compile) and only this runs
+//   cpu_flash_check emulated     quick, with several threads only (under qemu-user: how the
+//                                rows are split over threads is the same C++ on every ISA,
+//                                checked one-thread and several by the native builds)
 //   cpu_flash_check bench P H DH N THREADS REPS
 //                                milliseconds per call, float32 cache (tuning the blocks)
 
@@ -232,7 +235,7 @@ std::vector<int64_t> rows_to_check(int64_t P) {
   return rows;
 }
 
-int check(bool quick) {
+int check(bool quick, bool one_thread_too) {
   // quick (emulated or instrumented runs): head dims below one vector, not a multiple of
   // the lanes, and the full model's; frame sizes of one token, below one tile, past the
   // query tiles' edges, and two whole key chunks with a packed tail.
@@ -241,6 +244,8 @@ int check(bool quick) {
   const std::vector<int64_t> sizes =
       quick ? std::vector<int64_t>{1, 7, 129, 300} : std::vector<int64_t>{1, 7, 127, 128, 129, 300, 1041};
   Pool one(1), several(3);
+  std::vector<Pool*> pools{&several};
+  if (one_thread_too) pools.insert(pools.begin(), &one);
   int passed = 0, failed = 0;
   std::vector<float> out;
   for (int64_t Dh : dims)
@@ -255,7 +260,7 @@ int check(bool quick) {
             const Keys keys = gather_keys(c, kind, layer, count, h);
             for (size_t r = 0; r < rows.size(); ++r) reference(c, keys, rows[r], h, &want[(r * c.H + h) * Dh]);
           }
-          for (Pool* pool : {&one, &several}) {
+          for (Pool* pool : pools) {
             const bool ran = kind == Cache::kBF16   ? run_kernel(*pool, c, c.kc16.data(), c.vc16.data(), layer, count, out)
                              : kind == Cache::kInt8 ? run_kernel(*pool, c, c.kc8.data(), c.vc8.data(), layer, count, out)
                                                     : run_kernel(*pool, c, c.kc.data(), c.vc.data(), layer, count, out);
@@ -309,7 +314,8 @@ int bench(int64_t P, int64_t H, int64_t Dh, int64_t N, int threads, int reps) {
 }
 
 int main(int argc, char** argv) {
-  const bool quick = argc >= 2 && std::string(argv[1]) == "quick";
+  const std::string mode = argc >= 2 ? argv[1] : "";
+  const bool quick = mode == "quick" || mode == "emulated";
 #ifdef RVGGT_QUICK_ONLY
   if (!quick) {
     std::fprintf(stderr, "built with RVGGT_QUICK_ONLY: only `cpu_flash_check quick` runs\n");
@@ -319,5 +325,5 @@ int main(int argc, char** argv) {
   if (argc >= 8 && std::string(argv[1]) == "bench")
     return bench(std::atoll(argv[2]), std::atoll(argv[3]), std::atoll(argv[4]), std::atoll(argv[5]), std::atoi(argv[6]),
                  std::atoi(argv[7]));
-  return check(quick);
+  return check(quick, mode != "emulated");
 }

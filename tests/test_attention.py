@@ -205,7 +205,7 @@ def test_bfloat16_cache_is_never_copied_to_float32_whole(small_model):
 def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     """The C++ kernel alone, through XLA, against the "xla" form for every valid count (0 =
     the frame's own keys only), padded entries pointing at slots full of large values,
-    and under vmap; the native build and the AVX2 build (both run on this machine), each
+    and under vmap; the native build and, where native is wider, the AVX2 build, each
     registered under its own target. (tests/cpu_flash_check.cc covers every shape.)"""
     import functools
 
@@ -218,9 +218,11 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     from rvggt_jax.nn.kv_layout import dequantise, quantise
 
     flags = cpu_flash.cpu_features()
+    native = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else None
     if march == "haswell" and not {"avx2", "fma", "bmi2", "f16c", "movbe"} <= flags:
         pytest.skip("this CPU cannot run -march=haswell code")
-    native = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else None
+    if march == "haswell" and native == "avx2":
+        pytest.skip("on an AVX2 CPU the native build is the AVX2 build")
     expected = "avx2" if march == "haswell" else native
     assert expected is None or cpu_flash.prepare(march).isa == expected
 

@@ -22,11 +22,27 @@ FLAGS = ["-std=c++17", "-pthread", "-I", str(cpu_flash.HERE)]
 HASWELL = {"avx2", "fma", "bmi2", "f16c", "movbe"}  # what -march=haswell code needs
 
 
-X86 = [("native", "-march=native"), ("avx2", "-march=haswell"), ("sse2", "-march=x86-64")]
+def native_isa() -> str:
+    flags = cpu_flash.cpu_features()
+    if os.uname().machine == "aarch64":
+        return "neon"
+    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "generic"
+
+
+def targets() -> list[tuple[str, str]]:
+    """(name, -march) of each vector ISA this machine runs, each built once: the native
+    build, the AVX2 build where native is wider (on an AVX2 CPU the native build is the
+    AVX2 one), and x86-64's SSE2."""
+    if os.uname().machine != "x86_64":
+        return [("native", "-march=native")]
+    avx2 = [("avx2", "-march=haswell")] if native_isa() == "avx512" and HASWELL <= cpu_flash.cpu_features() else []
+    return [("native", "-march=native"), *avx2, ("sse2", "-march=x86-64")]
+
+
 needs_gxx = pytest.mark.skipif(not shutil.which("g++"), reason="g++ is not installed")
 
 
-QUICK = ("sse2", "sanitized", "clang", "neon")  # the builds that run `cpu_flash_check quick`
+QUICK = ("sse2", "sanitized", "clang")  # the builds that run `cpu_flash_check quick` (neon: `emulated`)
 # ...and of those, the ones built with kernel code for the quick head dims alone. The x86-64
 # (4-lane) build keeps every head dim: the one build here that compiles the whole 4-lane kernel.
 QUICK_ONLY = ("sanitized", "clang", "neon")
@@ -38,7 +54,7 @@ def _builds() -> dict[str, tuple[str, list[str]]]:
     (-DRVGGT_QUICK_ONLY: 3 instantiations instead of up to 32, a quarter of the compile)."""
     builds = {}
     if shutil.which("g++"):
-        for isa, march in X86 if os.uname().machine == "x86_64" else [("native", "-march=native")]:
+        for isa, march in targets():
             builds[isa] = ("g++", ["-O3", march])
         march = "-march=haswell" if HASWELL <= cpu_flash.cpu_features() else "-march=native"
         sanitize = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
@@ -79,19 +95,10 @@ def run_check(check_binaries, name: str, mode: str = "", runner: list[str] = ())
     return done.stdout.strip().splitlines()[-1]
 
 
-def native_isa() -> str:
-    flags = cpu_flash.cpu_features()
-    if os.uname().machine == "aarch64":
-        return "neon"
-    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "generic"
-
-
 @pytest.mark.slow
 @needs_gxx
-@pytest.mark.parametrize("isa, march", X86 if os.uname().machine == "x86_64" else [("native", "-march=native")])
+@pytest.mark.parametrize("isa, march", targets())
 def test_kernel_for_each_isa_this_machine_runs(isa, march, check_binaries):
-    if isa == "avx2" and not HASWELL <= cpu_flash.cpu_features():
-        pytest.skip("this CPU cannot run -march=haswell code")
     last = run_check(check_binaries, isa, mode="quick" if isa in QUICK else "")
     lanes = {"avx512": 16, "avx2": 8, "neon": 4, "generic": 4}
     expected = native_isa() if isa == "native" else {"avx2": "avx2", "sse2": "generic"}[isa]
@@ -118,8 +125,9 @@ def test_kernel_with_clang(check_binaries):
     reason="needs Debian's g++-aarch64-linux-gnu and qemu-user",
 )
 def test_neon_kernel_under_qemu(check_binaries):
-    """Correctness only: emulated time says nothing about a real ARM core."""
-    last = run_check(check_binaries, "neon", mode="quick", runner=["qemu-aarch64"])
+    """Correctness only: emulated time says nothing about a real ARM core. The quick
+    cases on several threads (the split over threads is checked by the native builds)."""
+    last = run_check(check_binaries, "neon", mode="emulated", runner=["qemu-aarch64"])
     assert last.startswith("isa neon lanes 4"), last
 
 
@@ -224,37 +232,51 @@ def test_a_library_outside_the_cache_folder_is_refused(built_cache, tmp_path):
         cpu_flash.check_trusted(root / library, tmp_path)
 
 
+# A compiler double for the race: `--version` answers, a build logs itself, takes a
+# second (so the racers overlap) and writes the suite's real build to its -o.
+FAKE_CXX = """#!/bin/sh
+[ "$1" = --version ] && { echo "fake-c++ 1.0"; exit 0; }
+echo compiling >> "$FAKE_CXX_LOG"
+sleep 1
+while [ $# -gt 0 ]; do [ "$1" = -o ] && out="$2"; shift; done
+cp "$FAKE_CXX_BUILT" "$out"
+"""
+
+
 @pytest.mark.slow
-def test_processes_building_at_once_leave_one_library_and_no_partial_file(tmp_path):
+def test_processes_building_at_once_leave_one_library_and_no_partial_file(built_cache, tmp_path):
     """Several processes' first use at once: one compiles (to a temporary name, renamed
     into place) while the others wait at the build folder's lock and then load that
-    build, so the cache ends with exactly one complete library, compiled once (the
-    default target: the narrowest x86-64 build compiles three times as long)."""
-    env = dict(os.environ, RVGGT_CACHE_DIR=str(tmp_path))
+    build, so the cache ends with exactly one complete library, compiled once."""
+    root, library = built_cache
+    fake = tmp_path / "fake-c++"
+    fake.write_text(FAKE_CXX)
+    fake.chmod(0o700)
+    cache, log = tmp_path / "cache", tmp_path / "compiles.log"
+    env = dict(os.environ, RVGGT_CACHE_DIR=str(cache), CXX=str(fake), FAKE_CXX_LOG=str(log))
+    env["FAKE_CXX_BUILT"] = str(root / library)
     env.pop(cpu_flash.MARCH_ENV, None)
-    code = (
-        "from rvggt_jax.nn import cpu_flash; real = cpu_flash._compile\n"
-        "cpu_flash._compile = lambda b: print('compiling', flush=True) or real(b)\n"
-        "print(cpu_flash.prepare().isa)"
-    )
+    code = "from rvggt_jax.nn import cpu_flash; print(cpu_flash.prepare().isa)"
     runs = [
         subprocess.Popen(
             [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-        for _ in range(2)  # two racing first uses
+        for _ in range(3)  # three racing first uses
     ]
     outputs = [r.communicate(timeout=600) for r in runs]
     assert all(r.returncode == 0 for r in runs), [err[-500:] for _, err in outputs]
-    assert sorted(out.count("compiling") for out, _ in outputs) == [0, 1], outputs
-    assert len({out.split()[-1] for out, _ in outputs}) == 1
-    files = [f for f in tmp_path.rglob("*") if f.is_file()]
+    assert log.read_text().splitlines() == ["compiling"]
+    assert len({out.split()[-1] for out, _ in outputs}) == 1  # each loaded the library and read its ISA
+    files = [f for f in cache.rglob("*") if f.is_file()]
     assert [f.name for f in files] == ["cpu_flash.so"], files
 
 
 @pytest.mark.slow
-def test_build_kernels_builds_ahead_of_time_and_measures_auto(tmp_path):
-    env = dict(os.environ, RVGGT_CACHE_DIR=str(tmp_path))
-    env.pop(cpu_flash.MARCH_ENV, None)
+def test_build_kernels_readies_the_library_and_measures_auto(built_cache, tmp_path, monkeypatch):
+    """On a cache that holds the library (built by `built_cache`, copied: how a cold
+    cache compiles it is the tests above) and no measurement yet."""
+    cache = cache_copy(built_cache, tmp_path, monkeypatch).parents[2]
+    env = dict(os.environ, RVGGT_CACHE_DIR=str(cache))
     command = [sys.executable, "-m", "rvggt_jax.cli", "build-kernels", "--measure", "small", "--top-k", "3"]
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr

@@ -8,7 +8,7 @@ import pytest
 import rvggt_jax
 from rvggt_jax.driver import stream_all, stream_chunks
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import FIELDS, _scan_donating, resolve_options, scan_traces, stream_padded
+from rvggt_jax.stream import FIELDS, _scan, resolve_options, scan_traces, stream_padded
 from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
 
 OPTIONS = small_options()  # the canonical small stream (rvggt_jax.testing): programs shared with other tests
@@ -32,10 +32,13 @@ def test_chunks_equal_one_scan_and_compile_once(small_model):
 
 @pytest.mark.slow
 def test_padding_frames_leave_the_state_untouched(small_model):
+    """...and a state the caller passes in stays usable, through the same program as a
+    state the stream makes (and takes over) itself."""
     cfg, params = small_model
-    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
-    state, _ = rvggt_jax.stream(params, random_frames(4, 28, 28), cfg=cfg, options=OPTIONS, state=state)  # full
+    state, _ = rvggt_jax.stream(params, random_frames(4, 28, 28), cfg=cfg, options=OPTIONS, capacity=SMALL_CAPACITY)
+    traced = scan_traces()
     padded, _ = stream_padded(params, random_frames(4, 28, 28, seed=5), 0, cfg=cfg, options=OPTIONS, state=state)
+    assert scan_traces() == traced
     for a, b in zip(jax.tree.leaves(padded), jax.tree.leaves(state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -71,7 +74,7 @@ def test_the_driver_donates_each_state_and_stops_between_chunks(small_model):
     state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
     options = resolve_options(OPTIONS, cfg, SMALL_HW, SMALL_CAPACITY)
     chunk = SMALL_CHUNK
-    lowered = _scan_donating.lower(params, state, random_frames(chunk, 28, 28), cfg, options, np.ones(chunk, bool))
+    lowered = _scan.lower(params, state, random_frames(chunk, 28, 28), cfg, options, np.ones(chunk, bool))
     assert lowered.compile().memory_analysis().alias_size_in_bytes >= state.nbytes
     asked = []
     results = []

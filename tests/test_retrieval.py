@@ -11,8 +11,8 @@ import rvggt_jax
 from rvggt_jax.parity import max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig, select_mask
 from rvggt_jax.state import init_state
-from rvggt_jax.stream import PREDICTIONS, _scan, resolve_options
-from rvggt_jax.testing import random_frames
+from rvggt_jax.stream import PREDICTIONS, _scan, own_copy, resolve_options
+from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
 
 RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1, threshold="mean+0.3std")
 
@@ -104,20 +104,20 @@ def _primitives(jaxpr, seen):
 @pytest.mark.slow
 def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
     cfg, params = small_model
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1))
-    options = resolve_options(options, cfg, (28, 28), 6)
-    frames = jnp.asarray(random_frames(6, 28, 28))
-    state = init_state(cfg, (28, 28), 6)
-    closed = jax.make_jaxpr(lambda p, s, f: _scan(p, s, f, cfg, options))(params, state, frames)
+    options = resolve_options(small_options(), cfg, SMALL_HW, SMALL_CAPACITY)  # the canonical stream's program
+    frames, real = jnp.asarray(random_frames(SMALL_CHUNK, *SMALL_HW)), jnp.ones(SMALL_CHUNK, bool)
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
+    closed = jax.make_jaxpr(lambda p, s, f, r: _scan(p, s, f, cfg, options, r))(params, state, frames, real)
     prims = _primitives(closed.jaxpr, set())
     assert "scan" in prims
     assert not [p for p in prims if "callback" in p or "feed" in p], prims
     # And at run time: no device-to-host transfer once inputs are on the device.
-    _scan(params, state, frames, cfg, options)  # compile outside the guard
+    _scan(params, own_copy(state), frames, cfg, options, real)  # compile outside the guard (the scan takes its state)
+    state = own_copy(state)
     with jax.transfer_guard("disallow"):
-        new_state, out = _scan(params, state, frames, cfg, options)
+        new_state, out = _scan(params, state, frames, cfg, options, real)
         jax.block_until_ready(out)
-    assert np.asarray(out["selected"]).shape == (6, 3)
+    assert np.asarray(out["selected"]).shape == (SMALL_CHUNK, 3)
 
 
 @pytest.mark.slow
