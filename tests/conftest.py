@@ -130,9 +130,11 @@ def images(tmp_path_factory):
 
 
 # The tool's canonical small run in the tests: a budget of 3 (anchor 1 + top-k 2) in 6
-# slots. Runs that use it share their compiled programs and attention "auto"'s measured
+# slots, 2 frames a chunk (so a few frames make several chunks: resumes, signals between
+# chunks). Runs that use it share one compiled program (in-process and, through the
+# persistent cache, in the CLI processes tests start) and attention "auto"'s measured
 # shape class; a test that needs other values names them after these (the last wins).
-CANONICAL_RUN = ["--top-k", "2", "--capacity", "6"]
+CANONICAL_RUN = ["--top-k", "2", "--capacity", "6", "--chunk", "2"]
 
 
 @pytest.fixture(scope="session")

@@ -41,7 +41,7 @@ def _poses(out: Path) -> list:
 
 def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_path):
     good, empty = inputs
-    common = [*weights, "--top-k", "2", "--capacity", "8", "--chunk", "2"]
+    common = weights  # the canonical run (conftest)
     one = tmp_path / "one"
     # One process: this one (only the two-process run needs processes of its own).
     assert main(["batch", *map(str, good), str(empty), *common, "--out", str(one)]) == 1  # one input failed
@@ -77,7 +77,7 @@ def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_p
 def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path):
     good, _ = inputs
     out = tmp_path / "o"
-    p = _batch([*map(str, good), *weights, "--chunk", "2", "--out", out])
+    p = _batch([*map(str, good), *weights, "--out", out])
     deadline = time.time() + 300
     while time.time() < deadline and not (out / good[0].name / "run.json").exists():
         time.sleep(0.05)

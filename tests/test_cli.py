@@ -12,11 +12,6 @@ from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
 
 
-def rvggt(*args):
-    r = subprocess.run([sys.executable, "-m", "rvggt_jax.cli", *map(str, args)], capture_output=True, text=True)
-    return r.returncode, r.stdout, r.stderr
-
-
 @pytest.mark.slow
 def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path):
     out = tmp_path / "out"
@@ -144,9 +139,9 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_runs_without_download(tmp_path):
-    code, stdout, _ = rvggt("demo", "--out", tmp_path / "demo", "--frames", "6")
-    assert code == 0 and "RANDOM" in stdout
+def test_demo_runs_without_download(tmp_path, capsys):
+    code = main(["demo", "--out", str(tmp_path / "demo"), "--frames", "6"])
+    assert code == 0 and "RANDOM" in capsys.readouterr().out
     assert (tmp_path / "demo" / "points.ply").is_file()
 
 
@@ -196,7 +191,17 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     nbytes = lambda c: jax.eval_shape(lambda: init_state(cfg, (56, 70), c, jnp.float32)).nbytes  # noqa: E731
     per_slot, fixed = nbytes(2) - nbytes(1), 2 * nbytes(1) - nbytes(2)
     flags = ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"), "--config"]
-    flags += [str(reference_dir / "tiny_config.json"), "--size", "70", "--top-k", "2", "--max-frames", "3"]
+    flags += [
+        str(reference_dir / "tiny_config.json"),
+        "--size",
+        "70",
+        "--top-k",
+        "2",
+        "--chunk",
+        "2",
+        "--max-frames",
+        "3",
+    ]
 
     def run(limit, *extra):
         monkeypatch.setattr(rec, "memory_limit_bytes", lambda: limit)
@@ -210,8 +215,10 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     stream = json.loads((out / "run.json").read_text())["stream"]
     assert stream["capacity"] == 6 and stream["capacity_from"].startswith("fitted to half of the")
     assert "stream memory: 6 history slots" in printed.out
-    code, _, out = run(2**50)
-    assert code == 0 and json.loads((out / "run.json").read_text())["stream"]["capacity"] == 128
+    with monkeypatch.context() as m:  # the most is 128: printed before the stream, which is not run here
+        m.setattr(rec, "stream_chunks", lambda *args, **kwargs: iter(()))  # (no other test's 128-slot program)
+        code, printed, _ = run(2**50, "--attention", "blocked")
+    assert code == 2 and "stream memory: 128 history slots" in printed.out and "no frames were finished" in printed.err
     code, printed, _ = run(2 * (fixed + 3 * per_slot))  # the budget of 3 fits, budget + 1 does not
     assert code == 2 and printed.err.count("\n") == 1 and "the smallest stream (4 slots" in printed.err
     assert "--size" in printed.err and "--cache-dtype int8" in printed.err

@@ -173,7 +173,7 @@ CASES = {
     "fps on a folder": lambda d, a, r: (a.extra("--fps", "5"), "--fps applies to a video"),
     "capacity beyond memory": lambda d, a, r: (a.extra("--capacity", "100000000"), "stream memory"),
     "unbounded capacity too small": lambda d, a, r: (
-        a.extra("--no-bound", "--capacity", "4", "--top-k", "2"),
+        a.extra("--no-bound"),  # the canonical 6 slots: 8 frames do not fit
         "do not fit",
     ),
     # known intrinsics
@@ -352,7 +352,7 @@ def test_hostile_input_gives_one_line_and_exit_2(case, tmp_path, images, weights
     before, images_before = _snapshot(tmp_path), _snapshot(images)
     code = main(args)
     err = capsys.readouterr().err
-    lines = [line for line in err.splitlines() if line and not line.startswith("warning:")]
+    lines = [line for line in err.splitlines() if line and not line.startswith(("warning:", "frames "))]  # not progress
     assert code == 2, err
     assert len(lines) == 1 and lines[0].startswith("error:") and expect in lines[0], err
     assert "Traceback" not in err

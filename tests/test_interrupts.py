@@ -66,7 +66,7 @@ def _frames(out: Path) -> list[int]:
 
 
 def _common(images, weights, out):
-    return [images, *weights, "--out", out, "--chunk", "2", "--top-k", "2", "--capacity", "8"]
+    return [images, *weights, "--out", out]  # the canonical run (conftest): 2 frames a chunk
 
 
 @pytest.fixture(scope="module")

@@ -12,15 +12,22 @@ from rvggt_jax.testing import MJPEGServer, texture_jpegs
 
 
 @pytest.fixture
+def live_flags(weights):
+    """The canonical run's flags less its chunk length: a live source's own default (1)."""
+    at = weights.index("--chunk")
+    return weights[:at] + weights[at + 2 :]
+
+
+@pytest.fixture
 def mjpeg_server():
     with MJPEGServer(texture_jpegs(30, (140, 80)), fps=30) as camera:  # a 30 frames/s camera
         yield camera
 
 
 @pytest.mark.slow
-def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights, tmp_path, capsys):
+def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, live_flags, tmp_path, capsys):
     out = tmp_path / "live"
-    code = main(["reconstruct", mjpeg_server.url, *weights, "--out", str(out), "--max-frames", "6"])
+    code = main(["reconstruct", mjpeg_server.url, *live_flags, "--out", str(out), "--max-frames", "6"])
     err = capsys.readouterr().err
     assert code == 0, err
     record = json.loads((out / "run.json").read_text())
@@ -35,10 +42,10 @@ def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, weights,
 
 
 @pytest.mark.slow
-def test_a_live_camera_is_tracked_against_a_saved_map(mjpeg_server, weights, tmp_path):
+def test_a_live_camera_is_tracked_against_a_saved_map(mjpeg_server, live_flags, weights, tmp_path):
     """`rvggt localize MAP http://...`: a live source localised against a map saved from the
     same camera; every frame it took is exported, the map file is left as it was."""
-    assert main(["reconstruct", mjpeg_server.url, *weights, "--out", str(tmp_path / "map"), "--max-frames", "3",
+    assert main(["reconstruct", mjpeg_server.url, *live_flags, "--out", str(tmp_path / "map"), "--max-frames", "3",
                  "--save-state", str(tmp_path / "map.npz")]) == 0  # fmt: skip
     before = (tmp_path / "map.npz").read_bytes()
     model = weights[: weights.index("--size") + 2]
@@ -87,7 +94,7 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
         options = StreamOptions(retrieval=RetrievalConfig(top_k=2), bounded=True)  # the canonical run's
         source = FrameSource(str(images), target_width=70)
         record = reconstruct(
-            source, cfg, params, tmp_path / "o", options, 6, OutputSettings(chunk=3), view=scene, log=lambda m: None
+            source, cfg, params, tmp_path / "o", options, 6, OutputSettings(chunk=2), view=scene, log=lambda m: None
         )
         assert record["frames"] == 8 and counts == list(range(1, 9))
         # The status names the frames shown (numbered from 0) and those it cannot draw.
@@ -311,13 +318,13 @@ def test_a_peer_that_takes_the_rerun_connection_but_never_reads_cannot_hold_the_
 
 
 @pytest.mark.slow
-def test_a_live_stream_that_stalls_ends_the_run_and_says_so(weights, tmp_path, capsys, monkeypatch):
+def test_a_live_stream_that_stalls_ends_the_run_and_says_so(live_flags, tmp_path, capsys, monkeypatch):
     from rvggt_jax.app import frames
 
     monkeypatch.setattr(frames, "STALL_SECONDS", 0.5)
     with MJPEGServer(texture_jpegs(4, (140, 80)), fps=30, limit=2) as camera:  # two frames, then silence
         out = tmp_path / "live"
-        assert main(["reconstruct", camera.url, *weights, "--out", str(out), "--max-frames", "5"]) == 0
+        assert main(["reconstruct", camera.url, *live_flags, "--out", str(out), "--max-frames", "5"]) == 0
     err = capsys.readouterr().err
     record = json.loads((out / "run.json").read_text())
     assert 1 <= record["frames"] <= 2 and record["status"] == "done"

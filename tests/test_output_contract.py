@@ -125,7 +125,7 @@ def test_no_output_is_ever_written_over_an_input(target, world, capsys):
 )
 def test_a_refused_overwrite_keeps_the_previous_outputs_bit_for_bit(bad, world, capsys):
     out = world / "out"
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--max-frames", "3")
+    code, err = rvggt(world, capsys, "--out", str(out), "--max-frames", "3")
     assert code == 0, err
     before = snapshot(world)
     code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", *bad)
@@ -135,9 +135,9 @@ def test_a_refused_overwrite_keeps_the_previous_outputs_bit_for_bit(bad, world, 
 
 def test_an_overwrite_removes_the_previous_run_only_once_it_works(world, capsys):
     out = world / "out"
-    assert rvggt(world, capsys, "--out", str(out), "--capacity", "6")[0] == 0
+    assert rvggt(world, capsys, "--out", str(out))[0] == 0
     assert (out / "depth" / "000003.png").is_file()
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--overwrite", "--max-frames", "2")
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", "--max-frames", "2")
     assert code == 0, err
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "done" and not (out / "depth" / "000003.png").exists()
@@ -158,7 +158,7 @@ def test_a_symlink_planted_in_out_is_never_followed(link, world, capsys):
     (out / "run.json").write_text(json.dumps({"status": "done", "written": written, "owned": ["depth"]}))
     (out / link).symlink_to(elsewhere if link == "depth" else elsewhere / "points.ply")
     before = snapshot(world)
-    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", "--capacity", "6")
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
     refused(code, err, "symbolic link")
     assert snapshot(world) == before
 
@@ -170,7 +170,7 @@ def test_a_symlink_planted_in_out_is_never_followed(link, world, capsys):
 def test_a_second_run_on_a_folder_in_use_is_refused_with_the_holders_pid(world, reference_dir):
     write_images(world / "long", 40)
     out = world / "out"
-    common = [*flags(world), "--size", "70", "--top-k", "2", "--capacity", "8", "--chunk", "2", "--out", str(out)]
+    common = [*flags(world), "--size", "70", *CANONICAL_RUN, "--out", str(out)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     first = subprocess.Popen(
         [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", str(world / "long"), *common],
@@ -227,7 +227,7 @@ def test_a_full_disk_is_one_line_and_a_failed_run_json(world, capsys, monkeypatc
     monkeypatch.setattr(sinks, "atomic_write", full_disk)
     out = world / "out"
     before = {k: v for k, v in snapshot(world).items() if not k.startswith("out")}
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6")
+    code, err = rvggt(world, capsys, "--out", str(out))
     refused(code, err, "no space left")
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "failed" and "no space left" in record["reason"]
@@ -240,7 +240,7 @@ def test_a_bug_of_ours_is_one_line_exit_1_and_a_failed_run_json(world, capsys, m
 
     monkeypatch.setattr(exports, "ply_bytes", lambda *a: 1 / 0)
     out = world / "out"
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6")
+    code, err = rvggt(world, capsys, "--out", str(out))
     assert code == 1 and len(err) == 1 and "internal error" in err[0] and "ZeroDivisionError" in err[0], err
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "failed" and record["traceback"]
@@ -250,7 +250,7 @@ def test_a_bug_of_ours_is_one_line_exit_1_and_a_failed_run_json(world, capsys, m
 def test_an_unreadable_frame_mid_folder_fails_the_record(world, capsys):
     (world / "inputs" / "imgs" / "img_002.png").write_bytes(b"\x89PNG damaged")
     out = world / "out"
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--chunk", "2")
+    code, err = rvggt(world, capsys, "--out", str(out))
     refused(code, err, "img_002.png")
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "failed" and "img_002.png" in record["reason"]
@@ -399,9 +399,7 @@ def test_every_flag_an_error_message_names_exists():
 
 def test_a_state_resumes_only_with_the_weights_that_made_it(world, capsys):
     out, state = world / "a", world / "s.npz"
-    code, err = rvggt(
-        world, capsys, "--out", str(out), "--capacity", "6", "--max-frames", "2", "--save-state", str(state)
-    )
+    code, err = rvggt(world, capsys, "--out", str(out), "--max-frames", "2", "--save-state", str(state))
     assert code == 0, err
     other = world / "other.safetensors"
     data = bytearray((world / "inputs" / "tiny_checkpoint.safetensors").read_bytes())
@@ -425,7 +423,7 @@ def test_the_write_probe_never_opens_a_file_already_there(world, capsys):
     out = world / "out"
     out.mkdir()
     os.link(victim, out / ".rvggt-write-test")
-    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", "--capacity", "6", "--attention", "cudnn")
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", "--attention", "cudnn")
     refused(code, err, "cudnn")
     assert victim.read_text() == "precious"
 
@@ -454,7 +452,7 @@ def test_a_named_output_is_never_an_input_an_own_output_or_behind_a_link(case, w
         target = world / "real" / "lnk" / "st.npz"
     before = {k: v for k, v in snapshot(world).items() if not k.startswith(("out", "real"))}
     code = main(
-        ["reconstruct", source, *flags(world), "--size", "70", "--top-k", "2", "--capacity", "6"]
+        ["reconstruct", source, *flags(world), "--size", "70", *CANONICAL_RUN]
         + ["--out", str(out), "--overwrite", "--save-state", str(target)]
     )
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
@@ -465,12 +463,12 @@ def test_a_named_output_is_never_an_input_an_own_output_or_behind_a_link(case, w
 @pytest.mark.parametrize("planted", ["depth", "points.ply"])
 def test_a_dangling_link_on_an_output_name_is_refused_before_any_compute(planted, world, capsys):
     out = world / "out"
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--no-depth", "--max-frames", "2")
+    code, err = rvggt(world, capsys, "--out", str(out), "--no-depth", "--max-frames", "2")
     assert code == 0, err
     (out / planted).unlink(missing_ok=True)
     (out / planted).symlink_to(world / "nowhere")
     before = snapshot(world)
-    code, err = rvggt(world, capsys, "--out", str(out), "--capacity", "6", "--overwrite")
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
     refused(code, err, planted)
     assert snapshot(world) == before  # the previous run.json too
 
@@ -482,8 +480,8 @@ def test_a_batch_input_spelled_with_dotdot_stays_inside_out(world, capsys):
     (world / "deep" / "user.txt").write_text("keep")
     before = {k: v for k, v in snapshot(world).items() if not k.startswith("deep/bo")}
     code = main(
-        ["batch", str(imgs / "sub" / ".."), *flags(world), "--size", "70", "--top-k", "2"]
-        + ["--capacity", "6", "--out", str(world / "deep" / "bo")]
+        ["batch", str(imgs / "sub" / ".."), *flags(world), "--size", "70", *CANONICAL_RUN]
+        + ["--out", str(world / "deep" / "bo")]
     )
     capsys.readouterr()
     assert code == 0
