@@ -61,8 +61,10 @@ def test_evaluation_grid_over_two_processes_equals_one(reference_dir, tmp_path, 
     assert "--width is deprecated; use --size 70" in capsys.readouterr().err
     port = free_port()
     logs = _run_together([[*grid, "--out", tmp_path / "two", *process_flags(port, 2, i)] for i in range(2)], tmp_path)
-    # 2 policies x 2 sequences: each process scored two cells of its own.
-    assert [log.count("rgbd_dataset_freiburg3_") for log in logs] == [2, 2], logs
+    # 2 policies x 2 sequences: each process scored two cells of its own, both of one
+    # policy (neighbouring cells: one stream program a process).
+    scored = [[line.split()[0] for line in log.splitlines() if "rgbd_dataset_freiburg3_" in line] for log in logs]
+    assert scored == [["segment", "segment"], ["window", "window"]], logs
     one = json.loads((tmp_path / "one/results.json").read_text())
     two = json.loads((tmp_path / "two/results.json").read_text())
     assert two["results"] == one["results"]

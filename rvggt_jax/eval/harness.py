@@ -148,8 +148,10 @@ def run_grid(
     """Every policy x sequence length x sequence: stream, score, average.
 
     The grid's cells are listed in one fixed order; as one of N processes (the
-    --coordinator/--num-processes/--process-id or --cluster flags), process i scores cells
-    i, i + N, ... and process 0 gathers every cell's score through files in OUT/.grid/.
+    --coordinator/--num-processes/--process-id or --cluster flags), process i scores the
+    i-th of N contiguous, near-equal runs of them (cells of one policy and length are
+    neighbours, so each process compiles as few stream programs as it can) and process 0
+    gathers every cell's score through files in OUT/.grid/.
     Every score goes through JSON before it is averaged, alone or not, so the results are
     the same bits whatever the number of processes.
 
@@ -171,7 +173,7 @@ def run_grid(
     ]
     cfg, params = load_model(args)
     mine = {}
-    for policy, n, seq in cells[process::count]:
+    for policy, n, seq in _share(cells, process, count):
         options = stream_options(args, policy)
         out, truth, _ = stream_sequence(params, cfg, options, seq, args.capacity, args.chunk, keep=keep)
         scored = evaluate(out, truth)
@@ -189,6 +191,14 @@ def run_grid(
     for (policy, n), rows in per_seq.items():
         results.setdefault(policy, {})[str(n)] = {"mean": summarize(list(rows.values())), "sequences": rows}
     return results
+
+
+def _share(cells: list, process: int, count: int) -> list:
+    """Process `process`'s contiguous run of `cells` (of `count` runs whose sizes differ
+    by at most one)."""
+    size, extra = divmod(len(cells), count)
+    start = process * size + min(process, extra)
+    return cells[start : start + size + (process < extra)]
 
 
 def _cell_key(policy: str, n: int, name: str) -> str:
