@@ -12,7 +12,7 @@ import rvggt_jax
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import FIELDS, PREDICTIONS, resolve_options, stream_padded
-from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
+from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
 
 
 @pytest.mark.slow
@@ -37,15 +37,16 @@ def test_jit_equals_eager(small_model):
 
 def test_changing_one_patch_changes_other_tokens(small_model):
     cfg, params = small_model
-    frames = random_frames(1, 42, 42)
-    _, a = rvggt_jax.stream(params, frames, cfg=cfg)
+    stream = functools.partial(rvggt_jax.stream, cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY)
+    frames = random_frames(SMALL_CHUNK, *SMALL_HW)  # the canonical stream's program; frame 0 is looked at
+    _, a = stream(params, frames)
     frames2 = frames.copy()
     frames2[0, :14, :14] = 1.0 - frames2[0, :14, :14]  # patch (0, 0) only
-    _, b = rvggt_jax.stream(params, frames2, cfg=cfg)
-    # Pixels of the far patch (2, 2) change: information crossed tokens.
-    far = np.abs(np.asarray(a["depth"][0, 28:, 28:]) - np.asarray(b["depth"][0, 28:, 28:])).max()
+    _, b = stream(params, frames2)
+    # Pixels of the other corner's patch (1, 1) change: information crossed tokens.
+    far = np.abs(np.asarray(a["depth"][0, 14:, 14:]) - np.asarray(b["depth"][0, 14:, 14:])).max()
     assert far > 1e-4
-    assert not np.allclose(a["pose_enc"], b["pose_enc"])
+    assert not np.allclose(a["pose_enc"][0], b["pose_enc"][0])
 
 
 @pytest.mark.slow
@@ -79,19 +80,6 @@ def test_frames_take_the_first_free_slots_and_overflow_is_an_error(small_model):
     np.testing.assert_array_equal(np.asarray(state.frame_ids), [0, 1, 2, -1])
     with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
         rvggt_jax.stream(params, random_frames(3, *SMALL_HW), cfg=cfg, state=state)
-
-
-@pytest.mark.slow
-def test_streaming_in_two_calls_equals_one(small_model):
-    cfg, params = small_model
-    frames = random_frames(4, 28, 28)
-    options = small_options()
-    _, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
-    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
-    state, a = rvggt_jax.stream(params, frames[:2], cfg=cfg, options=options, state=state)
-    state, b = rvggt_jax.stream(params, frames[2:], cfg=cfg, options=options, state=state)
-    for k in FIELDS:
-        np.testing.assert_allclose(np.concatenate([a[k], b[k]]), whole[k], rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.slow

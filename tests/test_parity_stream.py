@@ -67,6 +67,7 @@ def test_parity_command_writes_the_outputs_and_fails_on_a_mismatch(reference_dir
     np.savez(bad, **ref)
     out = tmp_path / "o.npz"
     config = ["--config", str(reference_dir / "tiny_config.json"), "--frames", str(bad), "--out", str(out)]
+    config += ["--top-k", "2"]  # FULL_PAST_THE_BUDGET: the program of the parity test above
     rc = main(["stream", "--checkpoint", str(reference_dir / "tiny_checkpoint.safetensors"), *config])
     assert rc == 1
     got = np.load(out)
@@ -79,24 +80,23 @@ def test_parity_command_writes_the_outputs_and_fails_on_a_mismatch(reference_dir
 @pytest.mark.slow
 def test_layer_diagnostic_names_the_first_departing_layer_and_frame(reference_dir, tiny_cfg, tmp_path, capsys):
     """`parity layers` against a dump in the official runner's format: our own layers
-    (4 frames of the fixture: streaming is causal, so a prefix is a fixture too) with
-    layer 2 moved from frame 3 on, then the layers intact and the depth moved."""
+    with layer 2 moved from frame 3 on, then the layers intact and the depth moved."""
     from rvggt_jax.parity import layer_tokens, main
 
     cfg, params = rvggt_jax.load(reference_dir / "tiny_checkpoint.safetensors", tiny_cfg)
-    frames = np.load(reference_dir / "tiny_stream_full.npz")["frames"][:4]
+    frames = np.load(reference_dir / "tiny_stream_full.npz")["frames"]
     np.savez(tmp_path / "frames.npz", frames=frames)
-    options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="full"))  # the command's default: one program
-    layers, outputs = layer_tokens(params, frames.transpose(0, 2, 3, 1), cfg=cfg, options=options)
-    assert layers.shape == (4, cfg.depth, cfg.tokens_per_frame(56, 70), 2 * cfg.embed_dim)
+    # The command given --top-k 2 streams as the parity test above: its program, and the
+    # layer program this test compiles is the command's too.
+    layers, outputs = layer_tokens(params, frames.transpose(0, 2, 3, 1), cfg=cfg, options=FULL_PAST_THE_BUDGET)
+    assert layers.shape == (8, cfg.depth, cfg.tokens_per_frame(56, 70), 2 * cfg.embed_dim)
     # Keeping every layer changes nothing the step computes: its outputs bit for bit.
-    np.testing.assert_array_equal(
-        outputs["pose_enc"], np.asarray(rvggt_jax.stream(params, frames.transpose(0, 2, 3, 1), cfg=cfg)[1]["pose_enc"])
-    )
+    _, streamed = rvggt_jax.stream(params, frames.transpose(0, 2, 3, 1), cfg=cfg, options=FULL_PAST_THE_BUDGET)
+    np.testing.assert_array_equal(outputs["pose_enc"], np.asarray(streamed["pose_enc"]))
     moved = layers.copy()
     moved[3:, 2] *= 1.001
     np.savez(tmp_path / "official.npz", layer_tokens=moved, **outputs)
-    args = ["layers", "--checkpoint", str(reference_dir / "tiny_checkpoint.safetensors")]
+    args = ["layers", "--checkpoint", str(reference_dir / "tiny_checkpoint.safetensors"), "--top-k", "2"]
     args += ["--config", str(reference_dir / "tiny_config.json"), "--frames"]
     args += [str(tmp_path / "frames.npz"), "--official", str(tmp_path / "official.npz")]
     assert main(args) == 1
