@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
-    synthetic.write_7scenes(root / "7scenes", n=6)
+    synthetic.write_7scenes(root / "7scenes", n=10)  # every 2nd frame: 5
     synthetic.write_bonn(root / "bonn", n=4)
     synthetic.write_tum(root / "tum", n=6)
     return root
@@ -72,43 +72,15 @@ def _script(name, *args):
 @pytest.mark.slow
 def test_eval_scripts_run_end_to_end(scene, reference_dir, tmp_path):
     w = ["--weights", reference_dir / "tiny_checkpoint.safetensors", "--config", reference_dir / "tiny_config.json"]
-    _script(
-        "eval_recon",
-        "--dataset",
-        "7scenes",
-        "--root",
-        scene / "7scenes",
-        *w,
-        "--frames",
-        "3",
-        "--policy",
-        "segment",
-        "--top-k",
-        "1",
-        "--size",
-        "56x70",
-        "--out",
-        tmp_path / "recon",
-    )
-    _script(
-        "eval_depth",
-        "--dataset",
-        "bonn",
-        "--root",
-        scene / "bonn",
-        *w,
-        "--frames",
-        "4",
-        "--top-k",
-        "2",
-        "--size",
-        "70",
-        "--out",
-        tmp_path / "depth",
-    )
+    # 5 frames at 56x70, top-k 2, "blocked": the stream program of the evaluation grid in
+    # test_processes.py (its own frames, the same compiled program).
+    grid = ["--frames", "5", "--top-k", "2", "--size", "56x70", "--attention", "blocked"]
+    _script("eval_recon", "--dataset", "7scenes", "--root", scene / "7scenes", *w, *grid, "--out", tmp_path / "recon")
+    depth = ["--dataset", "bonn", "--root", scene / "bonn", *w, "--frames", "4", "--top-k", "2", "--size", "70"]
+    _script("eval_depth", *depth, "--out", tmp_path / "depth")
     recon = json.loads((tmp_path / "recon/results.json").read_text())["results"]
     assert set(recon) == {"segment"}  # several policies in one grid: test_processes.py
-    assert np.isfinite(recon["segment"]["3"]["mean"]["acc"])
+    assert np.isfinite(recon["segment"]["5"]["mean"]["acc"])
     depth = json.loads((tmp_path / "depth/results.json").read_text())["results"]["segment"]["4"]["mean"]
     assert 0 <= depth["δ < 1.25"] <= 1 and depth["valid_pixels"] == 4 * 480 * 640
     # eval_pose runs in test_processes.py (alone and over two processes).

@@ -1,12 +1,14 @@
 """Batched streams in one process, and compile counts."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
 
 import rvggt_jax
 from rvggt_jax.state import init_state
-from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
+from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
 
 
 @pytest.mark.slow
@@ -37,19 +39,21 @@ def test_batched_streams_equal_single_streams(small_model):
 
 @pytest.mark.slow
 def test_one_compile_per_chunk_shape(small_model):
+    """Chunks of the canonical stream's shape at later frame numbers, and a new stream,
+    run the program the first chunk traced."""
     from rvggt_jax.stream import scan_traces
 
     cfg, params = small_model
-    frames = random_frames(9, 28, 28)
-    state = init_state(cfg, (28, 28), 9)
+    stream = functools.partial(rvggt_jax.stream, cfg=cfg, options=small_options())
+    frames = random_frames(3 * SMALL_CHUNK, *SMALL_HW)
+    state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
     jax.clear_caches()  # nothing traced yet in this process's memory: the first call must trace, once
     before = scan_traces()
-    state, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state)
+    state, _ = stream(params, frames[:SMALL_CHUNK], state=state)
     compiled = scan_traces()
     assert compiled == before + 1
-    for start in (3, 6):  # more chunks of the same shape, at later frame numbers
-        state, _ = rvggt_jax.stream(params, frames[start : start + 3], cfg=cfg, state=state)
-    state2 = init_state(cfg, (28, 28), 9)
-    state2, _ = rvggt_jax.stream(params, frames[:3], cfg=cfg, state=state2)  # a new stream reuses it too
+    for start in (SMALL_CHUNK, 2 * SMALL_CHUNK):  # more chunks of the same shape, at later frame numbers
+        state, _ = stream(params, frames[start : start + SMALL_CHUNK], state=state)
+    stream(params, frames[:SMALL_CHUNK], capacity=SMALL_CAPACITY)  # a new stream reuses it too
     assert scan_traces() == compiled
-    np.testing.assert_array_equal(np.asarray(state.frame_ids), np.arange(9))
+    assert int(state.num_frames) == 3 * SMALL_CHUNK
