@@ -191,6 +191,7 @@ def test_dpt_heads_read_a_repeated_layer_at_every_index(repeated):
     hands the DPT heads that layer's tokens at each index, as the official head reads
     them; the direct per-layer reference is the same model with four distinct layers."""
     import dataclasses
+    import functools
 
     import jax
     import jax.numpy as jnp
@@ -206,12 +207,13 @@ def test_dpt_heads_read_a_repeated_layer_at_every_index(repeated):
     image = jnp.asarray(random_frames(1, 28, 28)[0])
     history = init_state(distinct, (28, 28), 2).history(jnp.zeros((2,), jnp.int32), jnp.zeros((2,), bool))
 
+    @functools.partial(jax.jit, static_argnums=0)  # one compile a config (op by op: hundreds)
     def dpt_tokens(cfg):
         first = aggregator.first_layer(params, cfg, image, is_first=True)
-        return np.asarray(aggregator.finish(params, cfg, first, history).dpt_tokens)
+        return aggregator.finish(params, cfg, first, history).dpt_tokens
 
-    per_layer = dpt_tokens(distinct)  # [4, P, 2C]: layers 0..3
-    got = dpt_tokens(dataclasses.replace(distinct, dpt_layers=repeated))
+    per_layer = np.asarray(dpt_tokens(distinct))  # [4, P, 2C]: layers 0..3
+    got = np.asarray(dpt_tokens(dataclasses.replace(distinct, dpt_layers=repeated)))
     assert np.all(np.abs(per_layer).max(axis=(1, 2)) > 0)
     for row, layer in enumerate(repeated):
         np.testing.assert_array_equal(got[row], per_layer[layer], err_msg=f"row {row} = layer {layer}")

@@ -114,9 +114,10 @@ def _changed_pixels(first: np.ndarray, second: np.ndarray) -> int:
 def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_path):
     import websockets
 
+    from rvggt_jax.cli import main
+
     demo = tmp_path / "demo"
-    r = subprocess.run([sys.executable, "-m", "rvggt_jax.cli", "demo", "--out", str(demo)], capture_output=True)
-    assert r.returncode == 0, r.stderr.decode()[-2000:]
+    assert main(["demo", "--out", str(demo)]) == 0  # in this process: `rvggt view` is the real process here
     port = _free_port()
     viewer = subprocess.Popen(
         [sys.executable, "-m", "rvggt_jax.cli", "view", str(demo), "--port", str(port)],
