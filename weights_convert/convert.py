@@ -168,11 +168,15 @@ def empty_leaf(shape) -> np.ndarray:
     private anonymous mapping of its own. Not np.empty there: numpy asks the kernel for huge
     pages on large arrays, and where memory is fragmented each first touch then waits for
     compaction (the full model loaded in 10-21 s instead of 4-6 s on a 2-core VM with
-    transparent huge pages on "madvise", BENCHMARKS.md)."""
+    transparent huge pages on "madvise", BENCHMARKS.md). Pre-faulted where Linux can
+    (MAP_POPULATE: the kernel maps every page in one call, not one fault a page as the
+    copy first touches it; the full model's bfloat16 file loaded in a median 6.3 s instead
+    of 7.9 s on a 2-core AVX2 EPYC VM, BENCHMARKS.md)."""
     count = math.prod(shape)
     if count * TARGET_DTYPE.itemsize < _HUGE_PAGE_REQUEST_BYTES:
         return np.empty(shape, TARGET_DTYPE)
-    buffer = mmap.mmap(-1, count * TARGET_DTYPE.itemsize, flags=mmap.MAP_PRIVATE)
+    populate = getattr(mmap, "MAP_POPULATE", 0)  # Linux only
+    buffer = mmap.mmap(-1, count * TARGET_DTYPE.itemsize, flags=mmap.MAP_PRIVATE | populate)
     return np.frombuffer(buffer, TARGET_DTYPE, count=count).reshape(shape)
 
 
