@@ -172,9 +172,9 @@ CASES = {
     "fps nan": lambda d, a, r: (a.extra("--fps", "nan"), "--fps"),
     "fps on a folder": lambda d, a, r: (a.extra("--fps", "5"), "--fps applies to a video"),
     "capacity beyond memory": lambda d, a, r: (a.extra("--capacity", "100000000"), "stream memory"),
-    "unbounded capacity too small": lambda d, a, r: (
-        a.extra("--no-bound"),  # the canonical 6 slots: 8 frames do not fit
-        "do not fit",
+    "unbounded capacity too small": lambda d, a, r: (  # 8 frames, the canonical 6 slots: before any compute
+        a.extra("--no-bound"),
+        "8 frames do not fit an unbounded stream of 6 slots (--no-bound): use --capacity 8 or more",
     ),
     # known intrinsics
     "intrinsics not four numbers": lambda d, a, r: (a.extra("--intrinsics", "80,80,35"), "--intrinsics must be"),
@@ -337,12 +337,7 @@ def _snapshot(root: Path) -> dict[str, str]:
     }
 
 
-STREAMING_CASES = {"unbounded capacity too small"}  # refused only once frames have streamed: a compile
-
-
-@pytest.mark.parametrize(
-    "case", [pytest.param(c, marks=pytest.mark.slow) if c in STREAMING_CASES else c for c in CASES]
-)
+@pytest.mark.parametrize("case", CASES)
 def test_hostile_input_gives_one_line_and_exit_2(case, tmp_path, images, weights, reference_dir, capsys):
     inputs = tmp_path / "inputs"
     inputs.mkdir()
@@ -352,7 +347,7 @@ def test_hostile_input_gives_one_line_and_exit_2(case, tmp_path, images, weights
     before, images_before = _snapshot(tmp_path), _snapshot(images)
     code = main(args)
     err = capsys.readouterr().err
-    lines = [line for line in err.splitlines() if line and not line.startswith(("warning:", "frames "))]  # not progress
+    lines = [line for line in err.splitlines() if line and not line.startswith("warning:")]
     assert code == 2, err
     assert len(lines) == 1 and lines[0].startswith("error:") and expect in lines[0], err
     assert "Traceback" not in err

@@ -319,9 +319,33 @@ def _start(run: Run) -> _Start:
             f"stream memory: {capacity} history slots at {image_hw[1]}x{image_hw[0]}, cache in {run.options.kv_dtype}, "
             f"{_size(_state_bytes(run, image_hw, capacity))} ({how}; set with --capacity)"
         )
+    _check_unbounded_room(run, state, capacity, skip)
     saved_backend = (meta or {}).get("attention")
     return _Start(
         state, skip, first_number, itertools.chain([first], frames), image_hw, capacity, how, expect, saved_backend
+    )
+
+
+def _check_unbounded_room(run: Run, state, capacity: int, skip: int) -> None:
+    """An unbounded stream (--no-bound) of an image list too long for its free slots:
+    refused before any compute, naming the flags (the chunk driver would refuse it only
+    when the slots ran out, after the frames before had streamed). A video's frame count
+    is the container's estimate and a live source's unknown: the driver refuses those."""
+    files = getattr(run.source, "files", None)
+    if run.options.bounded or run.localize_map is not None or files is None:
+        return
+    frames = run.source.expected_frames - skip
+    free = capacity if state is None else int(np.sum(np.asarray(state.free)))
+    if frames <= free:
+        return
+    if state is None:
+        raise UserError(
+            f"{frames} frames do not fit an unbounded stream of {capacity} slots (--no-bound): "
+            f"use --capacity {frames} or more, or leave out --no-bound"
+        )
+    raise UserError(
+        f"{frames} more frames do not fit: the {'map' if run.map_from else 'saved state'} has {free} free of its "
+        f"{capacity} slots and an unbounded stream (--no-bound) drops none"
     )
 
 
