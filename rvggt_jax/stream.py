@@ -91,7 +91,7 @@ def attention_shape(
         tokens=cfg.tokens_per_frame(*image_hw),
         history=history,
         dtype=options.dtype,
-        cache_dtype=options.cache_dtype or "",
+        cache_dtype="" if options.kv_dtype == options.dtype else options.kv_dtype,
     )
 
 
@@ -107,10 +107,12 @@ def choose_attention(
 def resolve_options(
     options: StreamOptions, cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, platform: str | None = None
 ) -> StreamOptions:
-    """`options` with `attention` resolved to the backend that runs (see `choose_attention`);
+    """`options` with `attention` resolved to the backend that runs (see `choose_attention`)
+    and the cache dtype spelled out (None is the compute dtype: one program either way);
     the options a step is traced with. Resolved options come back unchanged."""
     backend = choose_attention(options, cfg, image_hw, capacity, platform).backend
-    return options if backend == options.attention else dataclasses.replace(options, attention=backend)
+    resolved = dataclasses.replace(options, attention=backend, cache_dtype=options.kv_dtype)
+    return options if resolved == options else resolved
 
 
 def step(

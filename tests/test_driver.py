@@ -46,14 +46,14 @@ def test_padding_frames_leave_the_state_untouched(small_model):
 @pytest.mark.slow
 def test_unbounded_overflow_is_refused_before_the_chunk_runs(small_model):
     cfg, params = small_model
-    options = small_options(bounded=False)
+    options = small_options(bounded=False)  # 8 slots, chunks of 4: test_retrieval's budget test's program
     done = []
     with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
-        for r in stream_chunks(params, random_frames(7, 28, 28), cfg=cfg, options=options, capacity=4, chunk=4):
+        for r in stream_chunks(params, random_frames(11, 28, 28), cfg=cfg, options=options, capacity=8, chunk=4):
             done.append(r.first_frame)
-    assert done == [0]  # frames 0-3 ran and were handed over; 4-6 would not fit and never ran
-    state, out = stream_all(params, random_frames(4, 28, 28), cfg=cfg, options=options, capacity=4, chunk=4)
-    assert out["depth"].shape[0] == 4 and np.asarray(state.frame_ids).tolist() == [0, 1, 2, 3]
+    assert done == [0, 4]  # frames 0-7 ran and were handed over; 8-10 would not fit and never ran
+    state, out = stream_all(params, random_frames(4, 28, 28), cfg=cfg, options=options, capacity=8, chunk=4)
+    assert out["depth"].shape[0] == 4 and np.asarray(state.frame_ids).tolist() == [0, 1, 2, 3, -1, -1, -1, -1]
 
 
 def test_frames_of_another_size_are_refused(small_model):

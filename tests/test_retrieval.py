@@ -1,5 +1,6 @@
 """RetrieveVGGT selection: official cases, retrieval stream parity, on-device scan."""
 
+import functools
 import json
 
 import jax
@@ -122,20 +123,23 @@ def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
 
 @pytest.mark.slow
 def test_budget_reached_only_after_history_exceeds_it(small_model):
+    """A budget of 3 (anchor 1 + top-k 2) in 8 unbounded slots, chunks of 4 (the program of
+    test_driver's overflow test), against the same stream with policy "full"."""
+    from rvggt_jax.driver import stream_all
+
     cfg, params = small_model
-    frames = random_frames(9, 28, 28)
-    full_opts = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="full"))
-    seg_opts = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(policy="segment", top_k=3, anchor=1))
-    _, full = rvggt_jax.stream(params, frames, cfg=cfg, options=full_opts)
-    _, seg = rvggt_jax.stream(params, frames, cfg=cfg, options=seg_opts)
-    # Frames 0..4 have at most anchor + top_k = 4 history frames: the same as full (up
+    frames = random_frames(2 * SMALL_CHUNK, *SMALL_HW)
+    stream = functools.partial(stream_all, params, frames, cfg=cfg, capacity=8, chunk=SMALL_CHUNK)
+    _, seg = stream(options=small_options(bounded=False))
+    _, full = stream(options=small_options(bounded=False, retrieval=RetrievalConfig(policy="full", top_k=2, anchor=1)))
+    # Frames 0..3 have at most anchor + top_k = 3 history frames: the same as full (up
     # to summation order: the gather widths differ).
     for k in PREDICTIONS:
-        assert max_relative_error(seg[k][:5], full[k][:5]) < 1e-5, k
-        assert not np.allclose(np.asarray(seg[k][5:]), np.asarray(full[k][5:]))
+        assert max_relative_error(seg[k][:4], full[k][:4]) < 1e-5, k
+        assert not np.allclose(np.asarray(seg[k][4:]), np.asarray(full[k][4:]))
     sel = np.asarray(seg["selected"])
-    assert sel.shape == (9, 4)
-    assert ((sel[5:] >= 0).sum(axis=1) == 4).all() and (sel[5:, 0] == 0).all()  # anchor kept
+    assert sel.shape == (8, 3)
+    assert ((sel[4:] >= 0).sum(axis=1) == 3).all() and (sel[4:, 0] == 0).all()  # anchor kept
 
 
 def _mask(cfg, scores, n_hist=None, deleted=()):
