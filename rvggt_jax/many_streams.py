@@ -16,7 +16,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.params import Params
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import FrameOutputs, _scan_frames, check_fits, own_copy, resolve_options
+from rvggt_jax.stream import FrameOutputs, _scan_frames, check_fits, resolve_options
 
 
 def _scan_batch_frames(params, states, frames, cfg, options, mesh):
@@ -108,9 +108,8 @@ def stream_batch(
         states = jax.jit(make, out_shardings=batched)()
     check_fits(states, t, options)
     options = resolve_options(options, cfg, (h, w), states.capacity)
-    states = jax.device_put(states, batched)
-    if not own_states:  # the caller's stay usable
-        states = own_copy(states)
+    # The scan takes its states over: a caller's are copied (once, by this put), so they stay usable.
+    states = jax.device_put(states, batched, may_alias=own_states)
     params = jax.device_put(params, replicated)
     return _scan_batch(params, states, frames, cfg=cfg, options=options, mesh=mesh)
 

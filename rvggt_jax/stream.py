@@ -371,7 +371,9 @@ def compiled_stream(
 ) -> jax.stages.Compiled:
     """The compiled program `stream` runs for these arguments, not run (`frames` may be
     a `jax.ShapeDtypeStruct`): its `as_text()`, `memory_analysis()`. Compiling costs
-    nothing more where the process, or JAX's persistent compilation cache, holds it."""
+    nothing more where the process, or JAX's persistent compilation cache, holds it.
+    The program takes over (donates) the state it is called with: `stream` hands it a
+    copy of a caller's state, so a caller running it directly should do the same."""
     program, args = _stream_call(params, frames, cfg, options, state, capacity, run=False)
     return program.lower(*args).compile()
 
@@ -390,9 +392,9 @@ def _stream_call(params, frames, cfg, options, state, capacity, run: bool):
         state = init_state(cfg, (h, w), capacity if capacity is not None else t, options.kv_dtype)
     if run:
         check_fits(state, t, options)
-        if kept:
-            state = own_copy(state)
     options = resolve_options(options, cfg, (h, w), state.capacity)
+    if run and kept:  # after "auto"'s measurement, so the state is not held twice through it
+        state = own_copy(state)
     return _scan, (params, state, frames, cfg, options, jnp.ones((t,), bool))
 
 

@@ -38,9 +38,13 @@ def _stream(params, cfg, frames, **options):
 
 @pytest.mark.slow
 def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tiny_cfg, tiny_params):
+    from rvggt_jax.stream import scan_traces
+
     frames, _, _ = fixture_prefix
     state, out = _stream(tiny_params, tiny_cfg, frames, attention="xla")
+    traced = scan_traces()
     named_state, named = _stream(tiny_params, tiny_cfg, frames, attention="xla", cache_dtype="float32")
+    assert scan_traces() == traced  # the default is spelled out as the compute dtype: one program
     assert state.k.dtype == jnp.float32 and state.k_scale is None
     for name in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(named[name]), np.asarray(out[name]), err_msg=name)

@@ -215,10 +215,14 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     stream = json.loads((out / "run.json").read_text())["stream"]
     assert stream["capacity"] == 6 and stream["capacity_from"].startswith("fitted to half of the")
     assert "stream memory: 6 history slots" in printed.out
-    with monkeypatch.context() as m:  # the most is 128: printed before the stream, which is not run here
-        m.setattr(rec, "stream_chunks", lambda *args, **kwargs: iter(()))  # (no other test's 128-slot program)
+    asked = {}
+    with monkeypatch.context() as m:  # the most is 128, handed to the driver, which is not run here
+        m.setattr(
+            rec, "stream_chunks", lambda *args, **kwargs: asked.update(kwargs) or iter(())
+        )  # (no 128-slot compile)
         code, printed, _ = run(2**50, "--attention", "blocked")
     assert code == 2 and "stream memory: 128 history slots" in printed.out and "no frames were finished" in printed.err
+    assert asked["capacity"] == 128 and asked["state"] is None
     code, printed, _ = run(2 * (fixed + 3 * per_slot))  # the budget of 3 fits, budget + 1 does not
     assert code == 2 and printed.err.count("\n") == 1 and "the smallest stream (4 slots" in printed.err
     assert "--size" in printed.err and "--cache-dtype int8" in printed.err

@@ -38,7 +38,9 @@ def test_padding_frames_leave_the_state_untouched(small_model):
     state, _ = rvggt_jax.stream(params, random_frames(4, 28, 28), cfg=cfg, options=OPTIONS, capacity=SMALL_CAPACITY)
     traced = scan_traces()
     padded, _ = stream_padded(params, random_frames(4, 28, 28, seed=5), 0, cfg=cfg, options=OPTIONS, state=state)
+    rvggt_jax.stream(params, random_frames(4, 28, 28, seed=6), cfg=cfg, options=OPTIONS, state=state)  # kept too
     assert scan_traces() == traced
+    assert not any(a.is_deleted() for a in jax.tree.leaves(state))
     for a, b in zip(jax.tree.leaves(padded), jax.tree.leaves(state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

@@ -24,7 +24,9 @@ def test_batched_streams_equal_single_streams(small_model):
     # 8 frames in 4 slots, 4 a call: the second call's frames evict (the bounded memory's
     # selects run for real inside the batch).
     states, first = rvggt_jax.stream_batch(params, frames[:, :4], cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+    after_4 = states
     states, second = rvggt_jax.stream_batch(params, frames[:, 4:], cfg=cfg, options=options, states=states)
+    assert np.asarray(after_4.num_frames).tolist() == [4, 4]  # a caller's states stay usable (the scan took a copy)
     assert states.k.shape[0] == 2 and np.asarray(states.num_frames).tolist() == [8, 8]
     # Frame 7 holds a slot in each stream: the 4 slots were full after frame 3, so frames were evicted.
     assert (np.asarray(states.frame_ids) == 7).any(axis=1).all()

@@ -331,10 +331,12 @@ def _check_unbounded_room(run: Run, state, capacity: int, skip: int) -> None:
     refused before any compute, naming the flags (the chunk driver would refuse it only
     when the slots ran out, after the frames before had streamed). A video's frame count
     is the container's estimate and a live source's unknown: the driver refuses those."""
-    files = getattr(run.source, "files", None)
-    if run.options.bounded or run.localize_map is not None or files is None:
+    expected = getattr(run.source, "expected_frames", None)
+    if run.options.bounded or run.localize_map is not None or getattr(run.source, "files", None) is None:
         return
-    frames = run.source.expected_frames - skip
+    if expected is None:
+        return
+    frames = expected - skip
     free = capacity if state is None else int(np.sum(np.asarray(state.free)))
     if frames <= free:
         return

@@ -150,8 +150,9 @@ def run_grid(
     The grid's cells are listed in one fixed order; as one of N processes (the
     --coordinator/--num-processes/--process-id or --cluster flags), process i scores the
     i-th of N contiguous, near-equal runs of them (cells of one policy and length are
-    neighbours, so each process compiles as few stream programs as it can) and process 0
-    gathers every cell's score through files in OUT/.grid/.
+    neighbours, so each process compiles as few stream programs as it can; the runs are
+    equal in cells, not in frames, so with several lengths the last process streams the
+    longest) and process 0 gathers every cell's score through files in OUT/.grid/.
     Every score goes through JSON before it is averaged, alone or not, so the results are
     the same bits whatever the number of processes.
 
