@@ -319,13 +319,18 @@ def own_copy(state):
     return jax.tree.map(jnp.copy, state)
 
 
+def free_slots(state: StreamState) -> int:
+    """The fewest free slots of any stream in `state` (one host read; a batch's: of this
+    process's streams, read shard by shard, as a state sharded over many hosts is)."""
+    return min(int(jnp.min(jnp.sum(shard.data, axis=-1))) for shard in jnp.asarray(state.free).addressable_shards)
+
+
 def check_fits(state: StreamState, num_frames: int, options: StreamOptions) -> None:
     """Raises CapacityError if an unbounded stream of `num_frames` more frames would not
     fit the state's free slots (one host read, before the scan)."""
     if options.bounded:
         return
-    # This process's streams only: a state sharded over many hosts is read shard by shard.
-    free = min(int(jnp.min(jnp.sum(shard.data, axis=-1))) for shard in jnp.asarray(state.free).addressable_shards)
+    free = free_slots(state)
     if num_frames > free:
         raise CapacityError(
             f"{num_frames} frames do not fit: the state has {free} free of {state.capacity} slots "

@@ -139,6 +139,12 @@ def images(tmp_path_factory):
 CANONICAL_RUN = ["--top-k", "2", "--capacity", "6", "--chunk", "2"]
 
 
+def without_flag(flags: list[str], name: str) -> list[str]:
+    """`flags` less the flag `name` and its value (a test that needs that value left to the tool)."""
+    at = flags.index(name)
+    return flags[:at] + flags[at + 2 :]
+
+
 @pytest.fixture(scope="session")
 def weights(reference_dir):
     """`rvggt reconstruct` flags of the fixtures' tiny model at 70-pixel-wide frames,

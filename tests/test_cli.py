@@ -7,6 +7,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from conftest import CANONICAL_RUN, without_flag
 
 from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
@@ -191,17 +192,8 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     nbytes = lambda c: jax.eval_shape(lambda: init_state(cfg, (56, 70), c, jnp.float32)).nbytes  # noqa: E731
     per_slot, fixed = nbytes(2) - nbytes(1), 2 * nbytes(1) - nbytes(2)
     flags = ["--weights", str(reference_dir / "tiny_checkpoint.safetensors"), "--config"]
-    flags += [
-        str(reference_dir / "tiny_config.json"),
-        "--size",
-        "70",
-        "--top-k",
-        "2",
-        "--chunk",
-        "2",
-        "--max-frames",
-        "3",
-    ]
+    flags += [str(reference_dir / "tiny_config.json"), "--size", "70", *without_flag(CANONICAL_RUN, "--capacity")]
+    flags += ["--max-frames", "3"]
 
     def run(limit, *extra):
         monkeypatch.setattr(rec, "memory_limit_bytes", lambda: limit)
@@ -217,9 +209,7 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     assert "stream memory: 6 history slots" in printed.out
     asked = {}
     with monkeypatch.context() as m:  # the most is 128, handed to the driver, which is not run here
-        m.setattr(
-            rec, "stream_chunks", lambda *args, **kwargs: asked.update(kwargs) or iter(())
-        )  # (no 128-slot compile)
+        m.setattr(rec, "stream_chunks", lambda *args, **kwargs: asked.update(kwargs) or iter(()))
         code, printed, _ = run(2**50, "--attention", "blocked")
     assert code == 2 and "stream memory: 128 history slots" in printed.out and "no frames were finished" in printed.err
     assert asked["capacity"] == 128 and asked["state"] is None

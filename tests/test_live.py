@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import without_flag
 
 from rvggt_jax.cli import main
 from rvggt_jax.testing import MJPEGServer, texture_jpegs
@@ -14,8 +15,7 @@ from rvggt_jax.testing import MJPEGServer, texture_jpegs
 @pytest.fixture
 def live_flags(weights):
     """The canonical run's flags less its chunk length: a live source's own default (1)."""
-    at = weights.index("--chunk")
-    return weights[:at] + weights[at + 2 :]
+    return without_flag(weights, "--chunk")
 
 
 @pytest.fixture

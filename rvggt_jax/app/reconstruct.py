@@ -44,7 +44,7 @@ from rvggt_jax.driver import stream_chunks
 from rvggt_jax.files import make_dirs, write_json
 from rvggt_jax.resources import device_memory, host_rss_mib, memory_limit_bytes, peak_host_rss_mib
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import CapacityError, choose_attention
+from rvggt_jax.stream import CapacityError, choose_attention, free_slots
 
 
 @dataclasses.dataclass(frozen=True)
@@ -331,13 +331,11 @@ def _check_unbounded_room(run: Run, state, capacity: int, skip: int) -> None:
     refused before any compute, naming the flags (the chunk driver would refuse it only
     when the slots ran out, after the frames before had streamed). A video's frame count
     is the container's estimate and a live source's unknown: the driver refuses those."""
-    expected = getattr(run.source, "expected_frames", None)
-    if run.options.bounded or run.localize_map is not None or getattr(run.source, "files", None) is None:
-        return
-    if expected is None:
+    expected = getattr(run.source, "expected_frames", None) if getattr(run.source, "files", None) else None
+    if run.options.bounded or run.localize_map is not None or expected is None:
         return
     frames = expected - skip
-    free = capacity if state is None else int(np.sum(np.asarray(state.free)))
+    free = capacity if state is None else free_slots(state)
     if frames <= free:
         return
     if state is None:
