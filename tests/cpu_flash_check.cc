@@ -8,9 +8,10 @@
 //   cpu_flash_check quick        fewer head dims and frame sizes (emulated and sanitized runs);
 //                                built with -D RVGGT_QUICK_ONLY the kernel has code for those
 //                                head dims alone (a quarter of the compile) and only this runs
-//   cpu_flash_check emulated     quick, with several threads only (under qemu-user: how the
-//                                rows are split over threads is the same C++ on every ISA,
-//                                checked one-thread and several by the native builds)
+//   cpu_flash_check emulated     quick, with several threads only and no 300-token frame
+//                                (under qemu-user: how rows are split over threads and keys
+//                                over chunks is the same C++ on every ISA, checked by the
+//                                native builds)
 //   cpu_flash_check bench P H DH N THREADS REPS
 //                                milliseconds per call, float32 cache (tuning the blocks)
 
@@ -235,17 +236,22 @@ std::vector<int64_t> rows_to_check(int64_t P) {
   return rows;
 }
 
-int check(bool quick, bool one_thread_too) {
+int check(bool quick, bool emulated) {
   // quick (emulated or instrumented runs): head dims below one vector, not a multiple of
   // the lanes, and the full model's; frame sizes of one token, below one tile, past the
-  // query tiles' edges, and two whole key chunks with a packed tail.
+  // query tiles' edges, and two whole key chunks with a packed tail. Emulated (qemu, where
+  // a P x P frame costs about 30x native) leaves out the 300-token frame: what it adds is
+  // the chunk and tail logic, the same C++ on every ISA (checked by the native builds),
+  // while 129 tokens still run every vector path (whole and partial query tiles, whole
+  // and partial key chunks: its history makes 5 chunks and a tail).
   const std::vector<int64_t> dims =
       quick ? std::vector<int64_t>{RVGGT_QUICK_HEAD_DIMS} : std::vector<int64_t>{8, 16, 24, 32, 48, 64, 128};
-  const std::vector<int64_t> sizes =
-      quick ? std::vector<int64_t>{1, 7, 129, 300} : std::vector<int64_t>{1, 7, 127, 128, 129, 300, 1041};
+  const std::vector<int64_t> sizes = emulated ? std::vector<int64_t>{1, 7, 129}
+                                     : quick  ? std::vector<int64_t>{1, 7, 129, 300}
+                                              : std::vector<int64_t>{1, 7, 127, 128, 129, 300, 1041};
   Pool one(1), several(3);
   std::vector<Pool*> pools{&several};
-  if (one_thread_too) pools.insert(pools.begin(), &one);
+  if (!emulated) pools.insert(pools.begin(), &one);
   int passed = 0, failed = 0;
   std::vector<float> out;
   for (int64_t Dh : dims)
@@ -325,5 +331,5 @@ int main(int argc, char** argv) {
   if (argc >= 8 && std::string(argv[1]) == "bench")
     return bench(std::atoll(argv[2]), std::atoll(argv[3]), std::atoll(argv[4]), std::atoll(argv[5]), std::atoi(argv[6]),
                  std::atoi(argv[7]));
-  return check(quick, mode != "emulated");
+  return check(quick, mode == "emulated");
 }

@@ -43,9 +43,9 @@ needs_gxx = pytest.mark.skipif(not shutil.which("g++"), reason="g++ is not insta
 
 
 QUICK = ("sse2", "sanitized", "clang")  # the builds that run `cpu_flash_check quick` (neon: `emulated`)
-# ...and of those, the ones built with kernel code for the quick head dims alone. The x86-64
-# (4-lane) build keeps every head dim: the one build here that compiles the whole 4-lane kernel.
-QUICK_ONLY = ("sanitized", "clang", "neon")
+# ...and of those, the ones built with kernel code for the quick head dims alone (every
+# head dim's 4-lane code is compiled by test_every_head_dims_4_lane_code_compiles).
+QUICK_ONLY = ("sse2", "sanitized", "clang", "neon")
 
 
 def _builds() -> dict[str, tuple[str, list[str]]]:
@@ -103,6 +103,17 @@ def test_kernel_for_each_isa_this_machine_runs(isa, march, check_binaries):
     lanes = {"avx512": 16, "avx2": 8, "neon": 4, "generic": 4}
     expected = native_isa() if isa == "native" else {"avx2": "avx2", "sse2": "generic"}[isa]
     assert last.startswith(f"isa {expected} lanes {lanes[expected]}"), last
+
+
+@needs_gxx
+@pytest.mark.skipif(os.uname().machine != "x86_64", reason="x86-64's 4-lane build stands for NEON's here")
+def test_every_head_dims_4_lane_code_compiles():
+    """The 4 lanes of x86-64 and NEON, every head dim (up to 32 vector counts): the
+    builds that run have code for the quick head dims alone, and -fsyntax-only instantiates
+    every head dim's templates (each one's errors are reported) in a twentieth of the
+    time a full -O3 build takes."""
+    done = subprocess.run(["g++", "-march=x86-64", "-fsyntax-only", *FLAGS, str(CHECK)], capture_output=True, text=True)
+    assert done.returncode == 0 and not done.stderr, done.stderr[-3000:]
 
 
 @pytest.mark.slow
