@@ -170,6 +170,8 @@ def init_params(cfg: ModelConfig, key: jax.Array, dtype: jnp.dtype = jnp.float32
     # power-of-two length, finished in NumPy, so a model costs a few dozen small compiles
     # instead of several per distinct leaf shape (which dominated the tests' start-up).
     xp = jnp if isinstance(key, jax.core.Tracer) else np
+    if xp is np and not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        keys = np.asarray(keys)  # raw uint32 keys, rows read on the host (a device array's rows: a 1 s compile)
 
     def normal(k, shape):
         if xp is jnp:
