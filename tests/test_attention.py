@@ -28,33 +28,88 @@ RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1)  # the retrieval
 # (streaming is causal, so a prefix is a fixture too): past frame 5 the budget of 5 is
 # reached and every frame retrieves.
 PREFIX = {b: 12 for b in RUN_HERE if b.endswith("-interpret")}
+SPARE = 3  # empty slots past the fixture's frames
+
+
+@pytest.fixture(scope="module")
+def backend_streams(reference_dir, tiny_cfg, tiny_params):
+    """backend -> (state, outputs, the outputs from a noisy state) of the retrieval fixture
+    (its first PREFIX frames), in a state of its 24 frames and SPARE empty slots; the noisy
+    state has its empty slots and every cache entry no frame has written set to large
+    values. "xla" streams through `rvggt_jax.stream` (the parity command test's program);
+    the other backends' scans are one jitted program, called for the clean and the noisy
+    states: their steps differ only in the history attention, and XLA compiles each
+    distinct kernel once (the five alone: 50 s of compile on 2 cores, together 22 s)."""
+    import jax
+
+    from rvggt_jax.stream import _scan_frames, resolve_options
+
+    ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
+    frames = ref["frames"].transpose(0, 2, 3, 1)
+    hw, capacity = frames.shape[1:3], len(frames) + SPARE
+    state = init_state(tiny_cfg, hw, capacity)
+    noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
+    options = {b: rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=b) for b in RUN_HERE}
+    runs = {}
+    for start in (state, noisy):
+        runs.setdefault("xla", []).append(
+            rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options["xla"], state=start)
+        )
+    together = [b for b in RUN_HERE if b != "xla"]
+    resolved = {b: resolve_options(options[b], tiny_cfg, hw, capacity) for b in together}
+
+    @jax.jit
+    def scans(params, start, frames):
+        prefix = {b: frames[: PREFIX.get(b, len(frames))] for b in together}
+        return {b: _scan_frames(params, start, prefix[b], tiny_cfg, resolved[b]) for b in together}
+
+    for start in (state, noisy):
+        for b, run in scans(tiny_params, start, frames).items():
+            runs.setdefault(b, []).append(run)
+    return {b: (clean[0], clean[1], again[1]) for b, (clean, again) in runs.items()}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", RUN_HERE)
 def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(
-    backend, reference_dir, tiny_cfg, tiny_params
+    backend, backend_streams, reference_dir
 ):
     """The retrieval fixture through `backend`: every output within the parity
-    tolerances, every selection exact; then the same state with its empty slots (3
-    spare) and every cache entry no frame has written set to large values: the outputs
-    are the same bits (padded entries and empty slots contribute nothing). One compiled
-    program serves both runs. Policy "full" (every slot valid) is test_parity_stream's."""
+    tolerances, the retrieval descriptors within the fixtures' 1e-4, every selection
+    exact; from the noisy state the outputs are the same bits (padded entries and empty
+    slots contribute nothing). Policy "full" (every slot valid) is test_parity_stream's."""
     ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
+    state, out, again = backend_streams[backend]
     t = PREFIX.get(backend, len(ref["frames"]))
-    frames = ref["frames"][:t].transpose(0, 2, 3, 1)
-    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=backend)
-    state = init_state(tiny_cfg, frames.shape[1:3], t + 3)
-    _, out = rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options, state=state)
     failures = compare_outputs(out, {name: ref[name][:t] for name in PREDICTIONS}, PREDICTIONS)
     assert not failures, (backend, failures)
+    assert max_relative_error(state.key_desc[:t], ref["key_descriptors"][:t]) < 1e-4
     record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
-    rows = [[int(f) for f in row if f >= 0] for row in np.asarray(out.selected)[1:]]
+    selected = np.asarray(out.selected)
+    assert selected.shape == (t, 5) and (selected[0] == -1).all()
+    rows = [[int(f) for f in row if f >= 0] for row in selected[1:]]
     assert rows == record["selected_history_indices_per_frame_from_frame_1"][: t - 1]
-    noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
-    _, again = rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options, state=noisy)
+    assert np.isfinite(np.asarray(out.selected_scores)[6]).all()  # a full budget: every entry scored
     for name in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(out[name]), err_msg=f"{backend} {name}")
+
+
+def test_parity_stream_command_writes_selected(reference_dir, tmp_path, backend_streams):
+    """The parity command with the retrieval flags: the retrieval fixture's selections,
+    int32, ascending with -1 padding (the program of backend_streams' "xla" stream)."""
+    from rvggt_jax.parity import main
+
+    out = tmp_path / "o.npz"
+    flags = ["--policy", "segment", "--top-k", "4", "--anchor", "1", "--threshold", "mean+0.3std"]
+    flags += ["--capacity", str(24 + SPARE), "--attention", "xla"]
+    checkpoint = ["--checkpoint", str(reference_dir / "tiny_checkpoint.pth")]
+    checkpoint += ["--config", str(reference_dir / "tiny_config.json")]
+    frames = ["--frames", str(reference_dir / "tiny_stream_retrieve.npz"), "--out", str(out)]
+    assert main(["stream", *checkpoint, *frames, *flags]) == 0
+    sel = np.load(out)["selected"]
+    assert sel.dtype == np.int32 and sel.shape == (24, 5)
+    np.testing.assert_array_equal(sel, np.asarray(backend_streams["xla"][1].selected))
+    assert (np.diff(np.where(sel[10] < 0, 10**6, sel[10])) > 0).all()  # ascending
 
 
 def test_backend_names_are_checked_not_replaced():

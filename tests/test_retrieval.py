@@ -42,54 +42,6 @@ def test_selection_command_fails_on_wrong_answer(reference_dir, tmp_path, capsys
     assert "0 passed, 1 failed" in capsys.readouterr().out
 
 
-def test_retrieval_stream_matches_official(reference_dir, tiny_cfg, tiny_params):
-    ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
-    record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
-    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE)
-    state, out = rvggt_jax.stream(tiny_params, ref["frames"].transpose(0, 2, 3, 1), cfg=tiny_cfg, options=options)
-    for name in PREDICTIONS:
-        assert max_relative_error(out[name], ref[name]) < 1e-4, name
-    assert max_relative_error(state.key_desc, ref["key_descriptors"]) < 1e-4
-    selected = np.asarray(out["selected"])
-    assert selected.shape == (24, 5) and (selected[0] == -1).all()
-    rows = [[int(f) for f in row if f >= 0] for row in selected[1:]]
-    assert rows == record["selected_history_indices_per_frame_from_frame_1"]
-    assert np.isfinite(np.asarray(out["selected_scores"])[6]).all()
-
-
-def test_parity_stream_command_writes_selected(reference_dir, tmp_path):
-    from rvggt_jax.parity import main
-
-    out = tmp_path / "o.npz"
-    rc = main(
-        [
-            "stream",
-            "--checkpoint",
-            str(reference_dir / "tiny_checkpoint.pth"),
-            "--config",
-            str(reference_dir / "tiny_config.json"),
-            "--frames",
-            str(reference_dir / "tiny_stream_retrieve.npz"),
-            "--out",
-            str(out),
-            "--policy",
-            "segment",
-            "--top-k",
-            "4",
-            "--anchor",
-            "1",
-            "--threshold",
-            "mean+0.3std",
-            "--capacity",
-            "24",
-        ]
-    )
-    assert rc == 0
-    sel = np.load(out)["selected"]
-    assert sel.dtype == np.int32 and sel.shape == (24, 5)
-    assert (np.diff(np.where(sel[10] < 0, 10**6, sel[10])) > 0).all()  # ascending
-
-
 def _primitives(jaxpr, seen):
     for eqn in jaxpr.eqns:
         seen.add(eqn.primitive.name)
