@@ -51,20 +51,50 @@ def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tin
     assert jax.tree.structure(named_state) == jax.tree.structure(state)
 
 
-# The stream through the CPU's default backend ("auto" picks cpu-flash here); every
-# backend's reading of the cache is the layer-level test below.
-STREAM_BACKENDS = {"bfloat16": ("cpu-flash",), "int8": ("cpu-flash",)}
+# The compact caches streamed, as (cache dtype, backend): through the CPU's default backend
+# ("auto" picks cpu-flash here), and int8 through "blocked" too (the widening check's two
+# ways of reading a compact cache); every backend's reading of the cache is the
+# layer-level test below.
+COMPACT_STREAMS = (("bfloat16", "cpu-flash"), ("int8", "cpu-flash"), ("int8", "blocked"))
+
+
+@pytest.fixture(scope="module")
+def compact_streams(fixture_prefix, tiny_cfg, tiny_params):
+    """(the compiled program, {(cache dtype, backend): (state, outputs)}): the fixture
+    prefix through each of COMPACT_STREAMS, the scans of one jitted program (they differ
+    only in the cache's reading and writing, and XLA compiles each distinct kernel once)."""
+    from rvggt_jax.stream import _scan_frames, resolve_options
+
+    frames, _, _ = fixture_prefix
+    hw = frames.shape[1:3]
+    options = {
+        (dtype, backend): resolve_options(
+            rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=backend, cache_dtype=dtype), tiny_cfg, hw, PREFIX
+        )
+        for dtype, backend in COMPACT_STREAMS
+    }
+
+    def scans(params, frames):
+        def scan(dtype, backend):
+            start = init_state(tiny_cfg, hw, PREFIX, dtype)
+            return _scan_frames(params, start, frames, tiny_cfg, options[dtype, backend])
+
+        return {run: scan(*run) for run in COMPACT_STREAMS}
+
+    program = jax.jit(scans).lower(tiny_params, frames).compile()
+    return program, program(tiny_params, frames)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cache_dtype", ["bfloat16", "int8"])
-def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, fixture_prefix, tiny_cfg, tiny_params):
+def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, fixture_prefix, compact_streams):
     """Float32 compute over a bfloat16 or int8 cache: the retrieval descriptors stay float32
     (they come from the frame's own first layer, before any history is read), so every
     selection is the official one; each output within CACHE_TOLERANCE of the official."""
-    frames, ref, selections = fixture_prefix
-    for backend in STREAM_BACKENDS[cache_dtype]:
-        state, out = _stream(tiny_params, tiny_cfg, frames, attention=backend, cache_dtype=cache_dtype)
+    _, ref, selections = fixture_prefix
+    for (dtype, backend), (state, out) in compact_streams[1].items():
+        if dtype != cache_dtype:
+            continue
         assert state.k.dtype == cache_dtype and state.key_desc.dtype == jnp.float32
         assert (state.k_scale is not None) == (cache_dtype == "int8")
         rows = [[int(f) for f in row if f >= 0] for row in np.asarray(out.selected)[1:]]
@@ -128,31 +158,27 @@ def test_slot_bytes_follow_the_cache_dtype(tiny_cfg):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["blocked", "cpu-flash"])
-def test_an_int8_cache_is_never_copied_to_float32_whole(backend, fixture_prefix, tiny_cfg, tiny_params):
+def test_an_int8_cache_is_never_copied_to_float32_whole(fixture_prefix, tiny_cfg, compact_streams):
     """Structural (no run): only the selected frames are dequantised (blocked: one block;
     cpu-flash: inside the kernel), so no `convert` of a cache-sized int8 array is in the
-    program. The programs are the ones the tests around run (cpu-flash: the compact-cache
-    test's; blocked: the save-and-restore test's), compiled once for both."""
+    compiled program of the int8 streams (`compact_streams`: both backends)."""
     from rvggt_jax.resources import widened_copies
-    from rvggt_jax.stream import compiled_stream
 
     frames, _, _ = fixture_prefix
-    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=backend, cache_dtype="int8")
-    text = compiled_stream(tiny_params, frames, cfg=tiny_cfg, options=options).as_text()
-    state = jax.eval_shape(lambda: init_state(tiny_cfg, frames.shape[1:3], len(frames), "int8"))
+    text = compact_streams[0].as_text()
+    state = jax.eval_shape(lambda: init_state(tiny_cfg, frames.shape[1:3], PREFIX, "int8"))
     assert f"s8[{','.join(map(str, state.k.shape))}]" in text  # the cache is in the program, as int8
     assert not widened_copies(text, "s8", {state.k.size, state.v.size})
 
 
 @pytest.mark.slow
-def test_an_int8_state_saves_and_restores_bit_for_bit(fixture_prefix, tiny_cfg, tiny_params, tmp_path):
+def test_an_int8_state_saves_and_restores_bit_for_bit(fixture_prefix, tiny_cfg, compact_streams, tmp_path):
     """A saved int8 state (codes and scales) restores leaf for leaf, bit for bit (a resumed
     stream then continues exactly: the step is deterministic, test_cli's resume test)."""
     from rvggt_jax.app.state_io import load_state, save_state
 
     frames, _, _ = fixture_prefix
-    state, _ = _stream(tiny_params, tiny_cfg, frames, attention="blocked", cache_dtype="int8")
+    state, _ = compact_streams[1][("int8", "blocked")]
     meta = {"image_hw": list(frames.shape[1:3]), "capacity": len(frames), "kv_dtype": str(state.k.dtype)}
     save_state(tmp_path / "s.npz", state, meta)
     loaded, _ = load_state(tmp_path / "s.npz", tiny_cfg, {})
