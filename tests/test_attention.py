@@ -352,21 +352,27 @@ def test_cpu_flash_is_refused_off_the_cpu():
 def test_cpu_flash_runs_the_full_models_head_dim_through_the_step():
     """The full architecture's head dim (64, in the global, frame and DINOv2 blocks: the
     kernel's own template and register blocks) through whole steps with history, against
-    the reference backend."""
+    the reference backend (the two scans one jitted program: they share every kernel but
+    the history attention's)."""
     import dataclasses
 
     import jax
 
     from rvggt_jax.params import init_params
+    from rvggt_jax.stream import _scan_frames, resolve_options
     from rvggt_jax.testing import small_config
 
     cfg = dataclasses.replace(small_config(), embed_dim=128, num_heads=2, vit_dim=128, vit_heads=2)
     assert cfg.head_dim == 64
     params = init_params(cfg, jax.random.PRNGKey(1))
     frames = random_frames(3, 28, 42, seed=2)
-    outs = {}
-    for backend in ("xla", "cpu-flash"):
-        options = rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention=backend)
-        _, outs[backend] = rvggt_jax.stream(params, frames, cfg=cfg, options=options)
+    options = {
+        b: resolve_options(
+            rvggt_jax.StreamOptions(retrieval=RetrievalConfig(top_k=2, anchor=1), attention=b), cfg, (28, 42), 3
+        )
+        for b in ("xla", "cpu-flash")
+    }
+    scans = jax.jit(lambda p, s, f: {b: _scan_frames(p, s, f, cfg, o)[1] for b, o in options.items()})
+    outs = scans(params, init_state(cfg, (28, 42), 3), frames)
     for name in PREDICTIONS:
         assert max_relative_error(outs["cpu-flash"][name], outs["xla"][name]) < 1e-4, name
