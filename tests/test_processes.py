@@ -82,10 +82,11 @@ HOST = textwrap.dedent("""
     import jax, numpy as np
     jax.distributed.initialize(sys.argv[1], 2, int(sys.argv[2]), initialization_timeout=120)
     import rvggt_jax
-    from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_model, small_options
+    from rvggt_jax.params import unflatten
+    from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_config, small_options
     me = jax.process_index()
     assert len(jax.devices()) == 4 and len(jax.local_devices()) == 2, jax.devices()
-    cfg, params = small_model()
+    cfg, params = small_config(), unflatten(dict(np.load(sys.argv[4])))  # the test's model, not drawn again
     options = small_options()
     # This host's two streams: global streams 2 * me and 2 * me + 1.
     frames = np.stack([random_frames(4, *SMALL_HW, seed=10 + 2 * me + j) for j in range(2)])
@@ -110,6 +111,7 @@ HOST = textwrap.dedent("""
 
 def test_stream_batch_over_two_hosts_equals_each_stream_alone(small_model, tmp_path):
     import rvggt_jax
+    from rvggt_jax.params import flatten
     from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
 
     cfg, params = small_model
@@ -117,8 +119,9 @@ def test_stream_batch_over_two_hosts_equals_each_stream_alone(small_model, tmp_p
     alone = [stream(params, random_frames(4, *SMALL_HW, seed=10 + i))[1] for i in range(4)]  # the canonical program
     keys = ("pose_enc", "depth", "world_points_conf", "selected")
     np.savez(tmp_path / "alone.npz", **{k: np.stack([np.asarray(a[k]) for a in alone]) for k in keys})
+    np.savez(tmp_path / "params.npz", **{k: np.asarray(v) for k, v in flatten(params).items()})
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     coordinator = f"127.0.0.1:{free_port()}"
-    argv = [["-c", HOST, coordinator, str(i), tmp_path / "alone.npz"] for i in range(2)]
+    argv = [["-c", HOST, coordinator, str(i), tmp_path / "alone.npz", tmp_path / "params.npz"] for i in range(2)]
     logs = _run_together(argv, tmp_path, env=env)
     assert ["OK host 0" in logs[0], "OK host 1" in logs[1]] == [True, True], logs
