@@ -31,55 +31,60 @@ PREFIX = {b: 12 for b in RUN_HERE if b.endswith("-interpret")}
 SPARE = 3  # empty slots past the fixture's frames
 
 
+def _fixture_starts(reference_dir, tiny_cfg):
+    """(frames [24, H, W, 3] of the retrieval fixture, a state of its 24 frames and SPARE
+    empty slots, the same state with its empty slots and every cache entry no frame has
+    written set to large values)."""
+    frames = np.load(reference_dir / "tiny_stream_retrieve.npz")["frames"].transpose(0, 2, 3, 1)
+    state = init_state(tiny_cfg, frames.shape[1:3], len(frames) + SPARE)
+    noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
+    return frames, state, noisy
+
+
 @pytest.fixture(scope="module")
-def backend_streams(reference_dir, tiny_cfg, tiny_params):
-    """backend -> (state, outputs, the outputs from a noisy state) of the retrieval fixture
-    (its first PREFIX frames), in a state of its 24 frames and SPARE empty slots; the noisy
-    state has its empty slots and every cache entry no frame has written set to large
-    values. "xla" streams through `rvggt_jax.stream` (the parity command test's program);
-    the other backends' scans are one jitted program, called for the clean and the noisy
-    states: their steps differ only in the history attention, and XLA compiles each
-    distinct kernel once (the five alone: 50 s of compile on 2 cores, together 22 s)."""
+def xla_streams(reference_dir, tiny_cfg, tiny_params):
+    """{"xla": (state, outputs, the outputs from the noisy state)}: the retrieval fixture
+    through `rvggt_jax.stream` (the parity command test's program too)."""
+    frames, state, noisy = _fixture_starts(reference_dir, tiny_cfg)
+    options = rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention="xla")
+    (end, out), (_, again) = (
+        rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options, state=start) for start in (state, noisy)
+    )
+    return {"xla": (end, out, again)}
+
+
+@pytest.fixture(scope="module")
+def other_streams(reference_dir, tiny_cfg, tiny_params):
+    """backend -> (state, outputs, the outputs from the noisy state) for every backend but
+    "xla", of the fixture's first PREFIX frames: their scans are one jitted program, called
+    for both states. Their steps differ only in the history attention, and XLA compiles
+    each distinct kernel once (the five apart: 50 s of compile on 2 cores; together 22 s)."""
     import jax
 
     from rvggt_jax.stream import _scan_frames, resolve_options
 
-    ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
-    frames = ref["frames"].transpose(0, 2, 3, 1)
-    hw, capacity = frames.shape[1:3], len(frames) + SPARE
-    state = init_state(tiny_cfg, hw, capacity)
-    noisy = state.replace(k=state.k + 100.0, v=state.v - 50.0, cam_k=state.cam_k + 9.0, key_desc=state.key_desc + 3.0)
-    options = {b: rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=b) for b in RUN_HERE}
-    runs = {}
-    for start in (state, noisy):
-        runs.setdefault("xla", []).append(
-            rvggt_jax.stream(tiny_params, frames, cfg=tiny_cfg, options=options["xla"], state=start)
-        )
+    frames, state, noisy = _fixture_starts(reference_dir, tiny_cfg)
     together = [b for b in RUN_HERE if b != "xla"]
-    resolved = {b: resolve_options(options[b], tiny_cfg, hw, capacity) for b in together}
+    options = {b: rvggt_jax.StreamOptions(retrieval=RETRIEVE, attention=b) for b in together}
+    resolved = {b: resolve_options(options[b], tiny_cfg, frames.shape[1:3], state.capacity) for b in together}
 
     @jax.jit
     def scans(params, start, frames):
         prefix = {b: frames[: PREFIX.get(b, len(frames))] for b in together}
         return {b: _scan_frames(params, start, prefix[b], tiny_cfg, resolved[b]) for b in together}
 
-    for start in (state, noisy):
-        for b, run in scans(tiny_params, start, frames).items():
-            runs.setdefault(b, []).append(run)
-    return {b: (clean[0], clean[1], again[1]) for b, (clean, again) in runs.items()}
+    clean, noisy_runs = scans(tiny_params, state, frames), scans(tiny_params, noisy, frames)
+    return {b: (*clean[b], noisy_runs[b][1]) for b in together}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", RUN_HERE)
-def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(
-    backend, backend_streams, reference_dir
-):
+@pytest.mark.parametrize("backend", [b if b == "xla" else pytest.param(b, marks=pytest.mark.slow) for b in RUN_HERE])
+def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(backend, reference_dir, request):
     """The retrieval fixture through `backend`: every output within the parity
     tolerances, the retrieval descriptors within the fixtures' 1e-4, every selection
     exact; from the noisy state the outputs are the same bits (padded entries and empty
     slots contribute nothing). Policy "full" (every slot valid) is test_parity_stream's."""
     ref = np.load(reference_dir / "tiny_stream_retrieve.npz")
-    state, out, again = backend_streams[backend]
+    state, out, again = request.getfixturevalue("xla_streams" if backend == "xla" else "other_streams")[backend]
     t = PREFIX.get(backend, len(ref["frames"]))
     failures = compare_outputs(out, {name: ref[name][:t] for name in PREDICTIONS}, PREDICTIONS)
     assert not failures, (backend, failures)
@@ -94,9 +99,9 @@ def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(
         np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(out[name]), err_msg=f"{backend} {name}")
 
 
-def test_parity_stream_command_writes_selected(reference_dir, tmp_path, backend_streams):
+def test_parity_stream_command_writes_selected(reference_dir, tmp_path, xla_streams):
     """The parity command with the retrieval flags: the retrieval fixture's selections,
-    int32, ascending with -1 padding (the program of backend_streams' "xla" stream)."""
+    int32, ascending with -1 padding (the program of xla_streams' stream)."""
     from rvggt_jax.parity import main
 
     out = tmp_path / "o.npz"
@@ -108,7 +113,7 @@ def test_parity_stream_command_writes_selected(reference_dir, tmp_path, backend_
     assert main(["stream", *checkpoint, *frames, *flags]) == 0
     sel = np.load(out)["selected"]
     assert sel.dtype == np.int32 and sel.shape == (24, 5)
-    np.testing.assert_array_equal(sel, np.asarray(backend_streams["xla"][1].selected))
+    np.testing.assert_array_equal(sel, np.asarray(xla_streams["xla"][1].selected))
     assert (np.diff(np.where(sel[10] < 0, 10**6, sel[10])) > 0).all()  # ascending
 
 
