@@ -31,21 +31,20 @@ def test_official_metric_values(official_rows):
     assert [r[0] for r in rows if "eps" in r[4]] == ["depth0.Log RMSE"]
 
 
-def test_metrics_command(reference_dir, official_rows, capsys, monkeypatch):
-    """The command's plumbing (files, report, exit code) on the rows computed above."""
+def test_metrics_command(reference_dir, capsys, monkeypatch):
+    """The command's plumbing (files, report, exit code) on rows of the checker's shape (the
+    official values themselves are test_official_metric_values': computing them is slow)."""
     from rvggt_jax import parity
 
-    monkeypatch.setattr(parity, "check_metrics", lambda inputs, expected: official_rows)
-    rc = parity.main(
-        [
-            "metrics",
-            "--inputs",
-            str(reference_dir / "metrics_inputs.npz"),
-            "--expected",
-            str(reference_dir / "metrics_expected.json"),
-        ]
-    )
-    assert rc == 0 and "60 passed, 0 failed" in capsys.readouterr().out
+    rows = [(f"metric{i}", 1.0, 1.0, True, "rel <= 1e-06") for i in range(60)]
+    files = ["--inputs", str(reference_dir / "metrics_inputs.npz")]
+    files += ["--expected", str(reference_dir / "metrics_expected.json")]
+    monkeypatch.setattr(parity, "check_metrics", lambda inputs, expected: rows)
+    assert parity.main(["metrics", *files]) == 0 and "60 passed, 0 failed" in capsys.readouterr().out
+    rows[7] = ("depth1.AbsRel", 0.5, 0.25, False, "rel <= 1e-06")
+    assert parity.main(["metrics", *files]) == 1
+    printed = capsys.readouterr().out
+    assert "depth1.AbsRel" in printed and "FAIL" in printed and "59 passed, 1 failed" in printed
 
 
 def _plane_scene(t=2, h=240, w=248):
