@@ -32,18 +32,19 @@ def fixture_prefix(reference_dir):
     return ref["frames"][:PREFIX].transpose(0, 2, 3, 1), {k: ref[k][:PREFIX] for k in PREDICTIONS}, selections
 
 
-def _stream(params, cfg, frames, **options):
-    return rvggt_jax.stream(params, frames, cfg=cfg, options=rvggt_jax.StreamOptions(retrieval=RETRIEVE, **options))
-
-
 @pytest.mark.slow
-def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(fixture_prefix, tiny_cfg, tiny_params):
+def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(small_model):
+    """On the canonical small stream (the program most tests compile): the default cache
+    and a cache named float32 trace one program and give the same bits."""
     from rvggt_jax.stream import scan_traces
+    from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
 
-    frames, _, _ = fixture_prefix
-    state, out = _stream(tiny_params, tiny_cfg, frames, attention="xla")
+    cfg, params = small_model
+    frames = random_frames(4, *SMALL_HW)
+    stream = lambda **o: rvggt_jax.stream(params, frames, cfg=cfg, options=small_options(**o), capacity=SMALL_CAPACITY)  # noqa: E731
+    state, out = stream()
     traced = scan_traces()
-    named_state, named = _stream(tiny_params, tiny_cfg, frames, attention="xla", cache_dtype="float32")
+    named_state, named = stream(cache_dtype="float32")
     assert scan_traces() == traced  # the default is spelled out as the compute dtype: one program
     assert state.k.dtype == jnp.float32 and state.k_scale is None
     for name in PREDICTIONS:

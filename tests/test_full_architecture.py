@@ -24,7 +24,9 @@ def test_the_full_architecture_runs_end_to_end_in_the_cli(reference_dir, tmp_pat
     frames = write_images(tmp_path / "frames", 3, size=(56, 42))
     out = tmp_path / "out"
     command = [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", frames, "--weights", checkpoint]
-    done = subprocess.run([*map(str, command), "--size", "28", "--out", str(out)], capture_output=True, text=True)
+    # One chunk of the 3 frames (the default 8 would pad them to 8 full-model steps).
+    command += ["--size", "28", "--chunk", "3", "--out", out]
+    done = subprocess.run([*map(str, command)], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "Traceback" not in done.stderr
 

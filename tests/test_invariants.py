@@ -1,5 +1,6 @@
-"""Properties that need no reference: jit == eager, attention mixes tokens, causality,
-slot filling, capacity errors, full-size shapes without allocation."""
+"""Properties that need no reference: a step by hand == the stream's frame, attention
+mixes tokens, causality, slot filling, capacity errors, full-size shapes without
+allocation."""
 
 import functools
 
@@ -16,23 +17,24 @@ from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_fram
 
 
 @pytest.mark.slow
-def test_jit_equals_eager(small_model):
+def test_one_step_by_hand_from_the_saved_state_equals_the_streams_frame(small_model):
     cfg, params = small_model
     frames = random_frames(4, *SMALL_HW)
     options = small_options()
     # The canonical 4-frame stream jitted (the program the tests below compile too), then
-    # its last frame op by op from the state after frames 0-2 (the same program, the last
-    # frame padding): it attends to cached K/V and runs the bounded memory's bookkeeping
-    # (eager steps are slow: one is enough to run every op of a step with history).
-    _, jitted = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
+    # its last frame as one `step` from the state after frames 0-2 (the same program, the
+    # last frame padding): it attends to cached K/V and runs the bounded memory's
+    # bookkeeping. The step is jitted too: that tracing and eager execution agree is
+    # JAX's guarantee (an eager step took 30 s: some 750 per-primitive compiles).
+    _, streamed = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
     state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
     state, _ = stream_padded(params, frames, 3, cfg=cfg, options=options, state=state, donate=True)
     resolved = resolve_options(options, cfg, SMALL_HW, SMALL_CAPACITY)  # what stream ran
-    with jax.disable_jit():
-        state, out = rvggt_jax.step(params, state, jnp.asarray(frames[3]), cfg=cfg, options=resolved)
+    one_step = jax.jit(functools.partial(rvggt_jax.step, cfg=cfg, options=resolved))
+    state, out = one_step(params, state, jnp.asarray(frames[3]))
     assert int(state.num_frames) == 4
     for k in FIELDS:
-        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(jitted[k][3]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(streamed[k][3]), rtol=1e-5, atol=1e-5)
 
 
 def test_changing_one_patch_changes_other_tokens(small_model):

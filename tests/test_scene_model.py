@@ -101,40 +101,46 @@ def _colmap_text_model(folder, cameras, images):
 
 
 @pytest.mark.slow
-def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(images, weights, tmp_path):
+def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(weights, tmp_path):
     """Two cameras in a binary COLMAP model (written by pycolmap from a text one), mapped to
     the frames by image name through images.bin; the second camera calibrated at twice the
     frames' resolution (scaled to it). The exported model, read back by pycolmap, carries
     each frame's camera mapped through the preprocessing."""
     from rvggt_jax.pose import intrinsics_after_preprocess
+    from rvggt_jax.testing import write_images
 
-    names = sorted(p.name for p in images.iterdir())[:4]
+    # 140x100 frames at the canonical 70-px width: resized to 70x56 (the height rounded to
+    # the patch grid: x by 1/2, y by 0.56), so the mapping is no identity, and the run is
+    # the canonical run's program.
+    images = write_images(tmp_path / "frames", 4, size=(140, 100))
+    names = sorted(p.name for p in images.iterdir())
     text = _colmap_text_model(
         tmp_path / "calib_txt",
-        {1: ("PINHOLE", 70, 56, [81.0, 79.0, 35.25, 27.75]), 2: ("SIMPLE_PINHOLE", 140, 112, [150.0, 69.5, 55.5])},
+        {1: ("PINHOLE", 140, 100, [162.0, 158.0, 70.25, 50.25]), 2: ("SIMPLE_PINHOLE", 280, 200, [300.0, 139.5, 99.5])},
         {name: 1 + i % 2 for i, name in enumerate(names)},
     )
     (tmp_path / "calib").mkdir()
     pycolmap.Reconstruction(str(text)).write_binary(str(tmp_path / "calib"))
     out = tmp_path / "out"
-    # 42 px wide: the 70x56 frames are resized and cropped (28x42), so the mapping is no identity
-    args = ["reconstruct", str(images), *weights, "--size", "42", "--max-frames", "4", "--out", str(out)]
+    args = ["reconstruct", str(images), *weights, "--out", str(out)]
     assert main([*args, "--intrinsics-file", str(tmp_path / "calib" / "cameras.bin")]) == 0
 
     # OpenCV's convention (pixel centres at integers: COLMAP's c - 0.5); camera 2 at the
-    # frames' 70x56: f 150 / 2, c as COLMAP scales it (69.5 / 2, 55.5 / 2) - 0.5
-    given = {1: (81.0, 79.0, 34.75, 27.25), 2: (75.0, 75.0, 34.25, 27.25)}
+    # frames' 140x100: f 300 / 2, c as COLMAP scales it (139.5 / 2, 99.5 / 2) - 0.5
+    given = {1: (162.0, 158.0, 69.75, 49.75), 2: (150.0, 150.0, 69.25, 49.25)}
     rec = pycolmap.Reconstruction(str(out / "colmap/sparse/0"))
     by_name = {img.name: img for img in rec.images.values()}
     frames = _cameras(out)["frames"]
     assert _cameras(out)["intrinsics"] == "given" and [f["name"] for f in frames] == names
+    # frame 0 by hand: f (162 / 2, 158 * 0.56), c ((69.75 + 0.5) / 2 - 0.5, (49.75 + 0.5) * 0.56 - 0.5)
+    np.testing.assert_allclose(frames[0]["intrinsics"], [[81, 0, 34.625], [0, 88.48, 27.64], [0, 0, 1]], rtol=1e-12)
     checked = 0
     for i, f in enumerate(frames):
-        k = intrinsics_after_preprocess(given[1 + i % 2], (56, 70), (28, 42))
+        k = intrinsics_after_preprocess(given[1 + i % 2], (100, 140), (56, 70))
         np.testing.assert_allclose(f["intrinsics"], k, rtol=1e-12)
         if np.isfinite(f["w2c"]).all():
             camera = rec.cameras[by_name[colmap_image_name(f["name"])].camera_id]
-            assert (camera.width, camera.height) == (42, 28)
+            assert (camera.width, camera.height) == (70, 56)
             want = [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5]  # back in COLMAP's convention
             np.testing.assert_allclose(camera.params, want, rtol=1e-12)
             checked += 1
