@@ -52,11 +52,9 @@ def test_a_resumed_auto_run_keeps_the_saved_states_backend(images, weights, tmp_
 
     monkeypatch.setattr(attention_choice, "_known", {})
     monkeypatch.setattr(attention_choice, "_read_cache", lambda machine: EveryShape())
-    # A new stream of the run's shape class reads that cache (asked as a run asks, without
-    # streaming: its program would be one more compile).
-    shape = json.loads((tmp_path / "a/run.json").read_text())["stream"]["attention_choice"]["shape"]
-    fresh = attention_choice.choose("auto", attention_choice.AttentionShape(**shape))
-    assert (fresh.backend, fresh.how) == (other, "cached")
+    assert rvggt(images, weights, tmp_path / "fresh", "--max-frames", 3) == 0
+    fresh = json.loads((tmp_path / "fresh/run.json").read_text())["stream"]
+    assert fresh["attention"] == other and fresh["attention_choice"]["how"] == "cached"  # a new run reads the cache
     assert rvggt(images, weights, tmp_path / "b", "--resume", state) == 0
     resumed = json.loads((tmp_path / "b/run.json").read_text())["stream"]
     assert resumed["attention"] == saved and resumed["attention_choice"]["how"] == "saved"
