@@ -152,6 +152,8 @@ def test_blocked_matches_the_reference_for_any_block_size(block):
     normal = lambda *shape: jnp.asarray(rng.standard_normal(shape, np.float32))  # noqa: E731
     q, k, v = normal(P, H, Dh), normal(P, H, Dh), normal(P, H, Dh)
     qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+    reference = jax.jit(lambda h: ha.attend_history(qkv, h, 1, backend="xla"))
+    blocked = jax.jit(lambda h: ha._blocked(qkv, h, 1, jnp.float32, block))
     for count in range(N + 1):
         history = ha.History(
             k=normal(L, H, Dh, C, P) * 3,
@@ -159,8 +161,7 @@ def test_blocked_matches_the_reference_for_any_block_size(block):
             slots=jnp.asarray([4, 0, 2, 5, 1], jnp.int32),
             valid=jnp.arange(N) < count,
         )
-        ref = ha.attend_history(qkv, history, 1, backend="xla")
-        got = jax.jit(lambda h: ha._blocked(qkv, h, 1, jnp.float32, block))(history)
+        ref, got = reference(history), blocked(history)
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-6, atol=2e-6, err_msg=f"count {count}")
 
 
@@ -304,9 +305,11 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
         k_float, v_float = k_cache.astype(jnp.float32), v_cache.astype(jnp.float32)
     slots = jnp.asarray([4, 0, 5, 2], jnp.int32)
     kernel = jax.jit(functools.partial(cpu_flash.history_attention, march=march))
+    # The reference jitted too: op by op it compiled some 30 small programs a shape.
+    reference = jax.jit(lambda qkv, history, layer: ha.attend_history(qkv, history, layer, backend="xla"))
     for count in range(N + 1):
         history = ha.History(k=k_float, v=v_float, slots=slots.at[count:].set(1), valid=jnp.arange(N) < count)
-        ref = np.asarray(ha.attend_history(qkv, history, 1, backend="xla"))
+        ref = np.asarray(reference(qkv, history, 1))
         got = np.asarray(kernel(q, k, v, k_cache, v_cache, history.slots, jnp.int32(count), 1, **scales))
         np.testing.assert_allclose(got, ref, rtol=2e-5, atol=2e-5, err_msg=f"count {count}")
     batched = jax.vmap(lambda q, k, v, count: kernel(q, k, v, k_cache, v_cache, slots, count, 0, **scales))
@@ -314,7 +317,7 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     for i, (sign, count) in enumerate([(1, 1), (-1, 3)]):
         history = ha.History(k=k_float, v=v_float, slots=slots, valid=jnp.arange(N) < count)
         flipped = AttentionInputs(q=sign * q, k=k, v=v, q_normed=q, k_raw=k)
-        ref = np.asarray(ha.attend_history(flipped, history, 0, backend="xla"))
+        ref = np.asarray(reference(flipped, history, 0))
         np.testing.assert_allclose(np.asarray(both[i]), ref, rtol=2e-5, atol=2e-5)
 
 

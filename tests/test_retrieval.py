@@ -94,13 +94,17 @@ def test_budget_reached_only_after_history_exceeds_it(small_model):
     assert ((sel[4:] >= 0).sum(axis=1) == 3).all() and (sel[4:, 0] == 0).all()  # anchor kept
 
 
+# Jitted (a program a policy): op by op, each policy compiled dozens of small programs.
+_select_mask = jax.jit(select_mask, static_argnums=0)
+
+
 def _mask(cfg, scores, n_hist=None, deleted=()):
     n = len(scores)
     live = np.ones(n, bool)
     live[list(deleted)] = False
     return np.nonzero(
         np.asarray(
-            select_mask(
+            _select_mask(
                 cfg,
                 jnp.asarray(scores, jnp.float32),
                 jnp.asarray(live),

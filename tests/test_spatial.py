@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -54,9 +55,10 @@ def test_non_finite_pose_joins_no_region_and_leaves_the_grid_alone():
         jnp.full((9,), jnp.nan),
         _enc([2, 1, 0], [0, 0, 0, 1]),
     ]
+    record = jax.jit(record_pose, static_argnums=1)  # one program, not dozens op by op
     for slot, pose in enumerate(poses):
         stored = stored.at[slot].set(True)
-        mem = record_pose(mem, cfg, slot, pose, stored)
+        mem = record(mem, cfg, slot, pose, stored)
     assert not bool(mem.has_pose[2]) and (np.asarray(mem.cell[2]) == NO_CELL).all()
     assert int(mem.num_poses) == 3
     np.testing.assert_allclose(np.asarray(mem.bbox_min), [0, 0, 0])
