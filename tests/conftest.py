@@ -24,16 +24,33 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 os.environ.setdefault("RVGGT_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "rvggt"))
 
 
+def _memory_mappings() -> int | None:
+    """This process's memory mappings (Linux), or None where it cannot tell."""
+    try:
+        with open("/proc/self/maps", "rb") as maps:
+            return sum(1 for _ in maps)
+    except OSError:
+        return None
+
+
+# Past this many mappings a module's end drops every compiled program (a third of the
+# kernel's usual vm.max_map_count, 65530: a module adds a few thousand at most).
+MAPPINGS_TO_RELEASE = 20_000
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drops every compiled program at the end of each test module. Each loaded XLA:CPU
-    executable holds hundreds of memory mappings; kept for the whole suite they passed
-    the kernel's vm.max_map_count (65530) and the next compile or cache write aborted the
-    run (`Fatal Python error: Aborted`). Later modules reload what they share with
-    earlier ones from the on-disk cache."""
+    """Drops every compiled program at the end of a test module once the process holds
+    many memory mappings. Each loaded XLA:CPU executable holds hundreds of them; kept for
+    the whole suite they passed the kernel's vm.max_map_count (65530) and the next compile
+    or cache write aborted the run (`Fatal Python error: Aborted`). Below the mark the
+    programs stay, so the next module calls what it shares with this one without tracing
+    and loading it again (where the count is unknown, every module's end drops them)."""
     yield
-    jax.clear_caches()
-    gc.collect()
+    mappings = _memory_mappings()
+    if mappings is None or mappings > MAPPINGS_TO_RELEASE:
+        jax.clear_caches()
+        gc.collect()
 
 
 # Seconds each module took in a fresh-clone CI run on 2 cores (tests/*.py; a module not
