@@ -54,34 +54,34 @@ def _release_compiled_programs():
 
 
 # Seconds each module took in a fresh-clone CI run on 2 cores (tests/*.py; a module not
-# listed counts one second a test). Only the workers' schedule reads them: the longest
-# modules start first, so the workers finish together (xdist's own order is by test
-# count, which started the one-test full-architecture and two-test multi-process
-# modules last, one worker idle while the other ran them for a minute).
+# listed counts one second a test; BENCHMARKS.md, "The test suite's time"). Only the
+# workers' schedule reads them: the longest modules start first, so the workers finish
+# together (xdist's own order is by test count, which started the one-test
+# full-architecture and two-test multi-process modules last, one worker idle while the
+# other ran them for a minute).
 MODULE_SECONDS = {
     "test_attention.py": 115,
-    "test_processes.py": 80,
-    "test_full_architecture.py": 71,
-    "test_interrupts.py": 70,
-    "test_cpu_flash_builds.py": 67,
-    "test_retrieval.py": 60,
-    "test_metrics.py": 54,
-    "test_cache_dtype.py": 40,
-    "test_live.py": 38,
-    "test_maps.py": 35,
-    "test_invariants.py": 34,
-    "test_parity_stream.py": 34,
-    "test_regressions.py": 32,
-    "test_batch.py": 27,
-    "test_cli.py": 26,
-    "test_multi_device.py": 18,
-    "test_output_contract.py": 18,
-    "test_eval_harness.py": 18,
-    "test_bounded.py": 16,
-    "test_viewer.py": 15,
-    "test_driver.py": 14,
-    "test_scene_model.py": 13,
-    "test_accelerator_export.py": 12,
+    "test_cpu_flash_builds.py": 74,
+    "test_interrupts.py": 74,
+    "test_processes.py": 73,
+    "test_full_architecture.py": 46,
+    "test_parity_stream.py": 39,
+    "test_retrieval.py": 38,
+    "test_live.py": 37,
+    "test_metrics.py": 37,
+    "test_cache_dtype.py": 36,
+    "test_batch.py": 30,
+    "test_regressions.py": 26,
+    "test_maps.py": 24,
+    "test_eval_harness.py": 22,
+    "test_cli.py": 19,
+    "test_output_contract.py": 16,
+    "test_multi_device.py": 14,
+    "test_invariants.py": 13,
+    "test_bounded.py": 13,
+    "test_viewer.py": 12,
+    "test_driver.py": 10,
+    "test_accelerator_export.py": 9,
 }
 
 
