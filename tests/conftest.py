@@ -24,31 +24,28 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 os.environ.setdefault("RVGGT_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "rvggt"))
 
 
-def _memory_mappings() -> int | None:
-    """This process's memory mappings (Linux), or None where it cannot tell."""
+def _mapping_counts() -> tuple[int, int] | None:
+    """(this process's memory mappings, the kernel's vm.max_map_count) on Linux, else None."""
     try:
         with open("/proc/self/maps", "rb") as maps:
-            return sum(1 for _ in maps)
-    except OSError:
+            held = sum(1 for _ in maps)
+        return held, int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
         return None
-
-
-# Past this many mappings a module's end drops every compiled program (a third of the
-# kernel's usual vm.max_map_count, 65530: a module adds a few thousand at most).
-MAPPINGS_TO_RELEASE = 20_000
 
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drops every compiled program at the end of a test module once the process holds
-    many memory mappings. Each loaded XLA:CPU executable holds hundreds of them; kept for
-    the whole suite they passed the kernel's vm.max_map_count (65530) and the next compile
-    or cache write aborted the run (`Fatal Python error: Aborted`). Below the mark the
-    programs stay, so the next module calls what it shares with this one without tracing
-    and loading it again (where the count is unknown, every module's end drops them)."""
+    """Drops every compiled program at the end of a test module once the process holds a
+    third of the kernel's vm.max_map_count in memory mappings. Each loaded XLA:CPU
+    executable holds hundreds of them; kept for the whole suite they passed 65530 at about
+    the 150th test (some 20 modules: a few thousand a module) and the next compile or cache
+    write aborted the run (`Fatal Python error: Aborted`). Below the mark the programs
+    stay, so the next module calls what it shares with this one without tracing and loading
+    it again (where the counts are unknown, every module's end drops them)."""
     yield
-    mappings = _memory_mappings()
-    if mappings is None or mappings > MAPPINGS_TO_RELEASE:
+    counts = _mapping_counts()
+    if counts is None or counts[0] > counts[1] // 3:
         jax.clear_caches()
         gc.collect()
 

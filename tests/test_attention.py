@@ -24,10 +24,10 @@ RUN_HERE = tuple(b for b in BACKENDS if b not in CHIP_ONLY)
 
 
 RETRIEVE = RetrievalConfig(policy="segment", top_k=4, anchor=1)  # the retrieval fixture's
-# The interpret-mode kernels are slow: they take the first 8 frames of the fixture
+# The interpret-mode kernels are slow: they take the first 12 frames of the fixture
 # (streaming is causal, so a prefix is a fixture too): past frame 5 the budget of 5 is
-# reached, and frames 6 and 7 retrieve from a history larger than the budget.
-PREFIX = {b: 8 for b in RUN_HERE if b.endswith("-interpret")}
+# reached and every frame retrieves.
+PREFIX = {b: 12 for b in RUN_HERE if b.endswith("-interpret")}
 SPARE = 3  # empty slots past the fixture's frames
 
 

@@ -36,7 +36,7 @@ def fixture_prefix(reference_dir):
 def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(small_model):
     """On the canonical small stream (the program most tests compile): the default cache
     and a cache named float32 trace one program and give the same bits."""
-    from rvggt_jax.stream import scan_traces
+    from rvggt_jax.stream import resolve_options, scan_traces
     from rvggt_jax.testing import SMALL_CAPACITY, SMALL_HW, random_frames, small_options
 
     cfg, params = small_model
@@ -46,6 +46,10 @@ def test_the_default_cache_is_the_compute_dtypes_bit_for_bit(small_model):
     traced = scan_traces()
     named_state, named = stream(cache_dtype="float32")
     assert scan_traces() == traced  # the default is spelled out as the compute dtype: one program
+    # ...whatever an earlier module traced (programs stay across modules): the resolved
+    # options, which the program is traced with, are equal.
+    resolve = lambda **o: resolve_options(small_options(**o), cfg, SMALL_HW, SMALL_CAPACITY)  # noqa: E731
+    assert resolve() == resolve(cache_dtype="float32")
     assert state.k.dtype == jnp.float32 and state.k_scale is None
     for name in PREDICTIONS:
         np.testing.assert_array_equal(np.asarray(named[name]), np.asarray(out[name]), err_msg=name)

@@ -20,7 +20,7 @@ def live_flags(weights):
 
 @pytest.fixture
 def mjpeg_server():
-    with MJPEGServer(texture_jpegs(30, (140, 112)), fps=30) as camera:  # 30 frames/s, the canonical 70x56 at --size 70
+    with MJPEGServer(texture_jpegs(30, (140, 80)), fps=30) as camera:  # a 30 frames/s camera
         yield camera
 
 
@@ -42,15 +42,13 @@ def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, live_fla
 
 
 @pytest.mark.slow
-def test_a_live_camera_is_tracked_against_a_saved_map(mjpeg_server, weights, tmp_path):
+def test_a_live_camera_is_tracked_against_a_saved_map(mjpeg_server, live_flags, weights, tmp_path):
     """`rvggt localize MAP http://...`: a live source localised against a map saved from the
-    same camera; every frame it took is exported, the map file is left as it was. Both runs
-    name the canonical chunk (2), so they are the programs of the file runs and of
-    test_maps' localize; the live default chunk is the test above's."""
-    assert main(["reconstruct", mjpeg_server.url, *weights, "--out", str(tmp_path / "map"), "--max-frames", "3",
+    same camera; every frame it took is exported, the map file is left as it was."""
+    assert main(["reconstruct", mjpeg_server.url, *live_flags, "--out", str(tmp_path / "map"), "--max-frames", "3",
                  "--save-state", str(tmp_path / "map.npz")]) == 0  # fmt: skip
     before = (tmp_path / "map.npz").read_bytes()
-    model = without_flag(without_flag(weights, "--top-k"), "--capacity")  # the sampling and slots: the map's
+    model = weights[: weights.index("--size") + 2]
     out = tmp_path / "tracked"
     code = main(
         ["localize", str(tmp_path / "map.npz"), mjpeg_server.url, *model, "--out", str(out), "--max-frames", "4"]
@@ -324,7 +322,7 @@ def test_a_live_stream_that_stalls_ends_the_run_and_says_so(live_flags, tmp_path
     from rvggt_jax.app import frames
 
     monkeypatch.setattr(frames, "STALL_SECONDS", 0.5)
-    with MJPEGServer(texture_jpegs(4, (140, 112)), fps=30, limit=2) as camera:  # two frames, then silence
+    with MJPEGServer(texture_jpegs(4, (140, 80)), fps=30, limit=2) as camera:  # two frames, then silence
         out = tmp_path / "live"
         assert main(["reconstruct", camera.url, *live_flags, "--out", str(out), "--max-frames", "5"]) == 0
     err = capsys.readouterr().err

@@ -8,7 +8,6 @@ import shutil
 import jax
 import numpy as np
 import pytest
-from conftest import without_flag
 
 import rvggt_jax
 from rvggt_jax.cli import main
@@ -124,7 +123,7 @@ def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, r
     retrieved, and the map file is byte for byte what it was."""
     _run("reconstruct", walks / "a", *weights, "--out", tmp_path / "a", "--save-state", tmp_path / "a.npz")
     before = (tmp_path / "a.npz").read_bytes()
-    model = without_flag(without_flag(weights, "--top-k"), "--capacity")  # the sampling and slots: the map's
+    model = weights[: weights.index("--size") + 2]  # weights, config and size: the rest comes from the map
     _run("localize", tmp_path / "a.npz", walks / "b", *model, "--out", tmp_path / "loc")
     _run("reconstruct", walks / "b", *weights, "--out", tmp_path / "b", "--map", tmp_path / "a.npz")
     assert (tmp_path / "a.npz").read_bytes() == before

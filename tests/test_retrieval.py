@@ -132,6 +132,20 @@ def test_baseline_policies():
 
 
 @pytest.mark.slow
+def test_policies_select_the_same_op_by_op_as_jitted():
+    """Every policy's selection outside jit (op by op, as a caller without jit runs it)
+    equals the jitted one the tests here and the stream use: logic that read concrete
+    values would differ."""
+    n = 20
+    scores = jnp.asarray(np.sin(np.arange(n) / 2.0), jnp.float32)
+    live = jnp.asarray(np.arange(n) != 17)
+    args = (scores, live, jnp.arange(n, dtype=jnp.int32), jnp.int32(n))
+    for policy in ("segment", "segment-paper", "window", "uniform", "topk", "random", "full"):
+        cfg = RetrievalConfig(policy=policy, top_k=4, anchor=1)
+        np.testing.assert_array_equal(np.asarray(select_mask(cfg, *args)), np.asarray(_select_mask(cfg, *args)), policy)
+
+
+@pytest.mark.slow
 def test_segment_paper_variant():
     # Two bumps: the paper's variant takes each bump's peak and fills by score.
     scores = np.full(30, -1.0)

@@ -55,10 +55,14 @@ def test_non_finite_pose_joins_no_region_and_leaves_the_grid_alone():
         jnp.full((9,), jnp.nan),
         _enc([2, 1, 0], [0, 0, 0, 1]),
     ]
-    record = jax.jit(record_pose, static_argnums=1)  # one program, not dozens op by op
+    record = jax.jit(record_pose, static_argnums=1)  # as the stream runs it
+    eager = mem
     for slot, pose in enumerate(poses):
         stored = stored.at[slot].set(True)
         mem = record(mem, cfg, slot, pose, stored)
+        eager = record_pose(eager, cfg, slot, pose, stored)  # op by op: the same memory
+    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(mem), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not bool(mem.has_pose[2]) and (np.asarray(mem.cell[2]) == NO_CELL).all()
     assert int(mem.num_poses) == 3
     np.testing.assert_allclose(np.asarray(mem.bbox_min), [0, 0, 0])
