@@ -24,8 +24,9 @@ def test_one_step_by_hand_from_the_saved_state_equals_the_streams_frame(small_mo
     # The canonical 4-frame stream jitted (the program the tests below compile too), then
     # its last frame as one `step` from the state after frames 0-2 (the same program, the
     # last frame padding): it attends to cached K/V and runs the bounded memory's
-    # bookkeeping. The step is jitted too: that tracing and eager execution agree is
-    # JAX's guarantee (an eager step took 30 s: some 750 per-primitive compiles).
+    # bookkeeping. The step is jitted too (an eager step took 30 s: some 750 single-op
+    # compiles); op by op against jitted is checked where Python-level logic lives: the
+    # selection policies (test_retrieval) and the spatial memory's pose record (test_spatial).
     _, streamed = rvggt_jax.stream(params, frames, cfg=cfg, options=options, capacity=SMALL_CAPACITY)
     state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
     state, _ = stream_padded(params, frames, 3, cfg=cfg, options=options, state=state, donate=True)
