@@ -27,11 +27,8 @@ def inputs(tmp_path_factory):
     return good, root / "empty"
 
 
-_count = iter(range(1000))
-
-
-def _batch(args):
-    log = Path(os.environ.get("TMPDIR", "/tmp")) / f"rvggt-batch-{os.getpid()}-{next(_count)}.log"
+def _batch(args, log: Path):
+    """`rvggt batch args` as a process of its own, its output going to `log`."""
     return Run(["-m", "rvggt_jax.cli", "batch", *args], log)
 
 
@@ -61,7 +58,10 @@ def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_p
     two = tmp_path / "two"
     port = free_port()
     procs = [
-        _batch([*map(str, good), str(empty), *common, "--out", two] + [*process_flags(port, 2, i), "--timeout", "120"])
+        _batch(
+            [*map(str, good), str(empty), *common, "--out", two] + [*process_flags(port, 2, i), "--timeout", "120"],
+            tmp_path / f"process-{i}.log",
+        )
         for i in range(2)
     ]
     logs = [pr.communicate(timeout=600)[0] for pr in procs]
@@ -77,7 +77,7 @@ def test_batch_one_process_then_two_give_the_same_results(inputs, weights, tmp_p
 def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path):
     good, _ = inputs
     out = tmp_path / "o"
-    p = _batch([*map(str, good), *weights, "--out", out])
+    p = _batch([*map(str, good), *weights, "--out", out], tmp_path / "batch.log")
     deadline = time.time() + 300
     while time.time() < deadline and not (out / good[0].name / "run.json").exists():
         time.sleep(0.05)

@@ -171,6 +171,23 @@ def test_bfloat16_tensors_read_back_as_their_exact_float32_values(tmp_path):
     assert np.array_equal(got[~finite], values[~finite])
 
 
+def test_a_linear_layers_bfloat16_kernel_transposes_to_its_float32_bits():
+    """The loader's transposed write of a bfloat16 [out, in] tensor into its float32
+    [in, out] leaf equals numpy's cast of the transposed view, bit for bit, for all 65536
+    bit patterns (NaNs, infinities and subnormals among them), at a width that is not a
+    whole number of the write's column bands."""
+    import ml_dtypes
+
+    from weights_convert.mapping import write_transposed
+
+    patterns = np.random.default_rng(0).permutation(np.arange(2**16, dtype=np.uint32)).astype(np.uint16)
+    a = patterns.reshape(512, 128).view(ml_dtypes.bfloat16)[:, :100]  # a strided view, as a .pth member's can be
+    out = np.full((100, 512), np.nan, np.float32)
+    write_transposed(a, out)
+    assert np.array_equal(out.view(np.uint32), a.T.astype(np.float32).view(np.uint32))
+    assert np.array_equal(out.view(np.uint32), (a.view(np.uint16).T.astype(np.uint32) << 16))
+
+
 @pytest.mark.slow
 def test_convert_cli_writes_atomically_and_refuses_overwrite(reference_dir, tmp_path):
     out = tmp_path / "tiny.safetensors"

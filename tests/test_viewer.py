@@ -32,7 +32,7 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def browser():
+def browser(tmp_path_factory):
     if CHROMIUM is None:
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail("chromium is not installed (.ci/run installs Debian's chromium)")
@@ -48,7 +48,7 @@ def browser():
             "--enable-unsafe-swiftshader",
             "--window-size=900,700",
             f"--remote-debugging-port={port}",
-            "--user-data-dir=" + os.path.join(os.environ.get("TMPDIR", "/tmp"), f"rvggt-chromium-{port}"),
+            f"--user-data-dir={tmp_path_factory.mktemp('chromium-profile')}",
             "about:blank",
         ],
         stdout=subprocess.DEVNULL,

@@ -9,6 +9,7 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import ml_dtypes
 import numpy as np
 
 
@@ -29,10 +30,21 @@ class Transform:
         (self.write or (lambda a, out: np.copyto(out, self.apply(a), casting="same_kind")))(a, out)
 
 
+_BFLOAT16 = np.dtype(ml_dtypes.bfloat16)
+
+
 def write_transposed(a: np.ndarray, out: np.ndarray, band: int = 64) -> None:
     """out [n, m] = a.T for a [m, n] (any float dtype into out's), written in bands of
     `band` columns: numpy's whole transposed copy walks one of the two arrays a row of
     the other apart and runs several times slower on the large matrices of the full model."""
+    if a.dtype == _BFLOAT16 and out.dtype == np.float32:
+        # bfloat16 is float32's upper half: a shift of the bits is the exact conversion (all
+        # 65536 patterns, NaNs included) and runs twice as fast as the cast through a
+        # transposed view (BENCHMARKS.md, "Loading the full checkpoint").
+        a, out = a.view(np.uint16), out.view(np.uint32)
+        for i in range(0, a.shape[0], band):
+            np.left_shift(a[i : i + band].T, 16, out=out[:, i : i + band], dtype=np.uint32)
+        return
     for i in range(0, a.shape[0], band):
         np.copyto(out[:, i : i + band], a[i : i + band].T, casting="same_kind")
 
