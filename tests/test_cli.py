@@ -57,8 +57,19 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
     assert "element vertex" in header
     import trimesh
 
-    scene = trimesh.load(out / "scene.glb")
-    assert len(scene.geometry) >= 2
+    scene, cloud = trimesh.load(out / "scene.glb"), trimesh.load(out / "points.ply")
+    np.testing.assert_array_equal(scene.geometry["points"].vertices, cloud.vertices)  # the same capped cloud
+    np.testing.assert_array_equal(np.asarray(scene.geometry["points"].colors), np.asarray(cloud.colors))
+    from rvggt_jax.app.exports import frustum_mesh
+
+    drawn = [  # the cameras with a finite pyramid (random weights give some degenerate ones; null: NaN)
+        f"camera_{i:06d}"
+        for i, c in enumerate(cams)
+        if np.isfinite(
+            frustum_mesh(np.asarray(c["c2w"], float), np.asarray(c["intrinsics"], float), (56, 70), 1)[0]
+        ).all()
+    ]
+    assert drawn and sorted(scene.geometry) == [*drawn, "points"]
     run = json.loads((out / "run.json").read_text())
     assert run["frames"] == 8 and run["timings"]["total_s"] > 0
     assert not list(out.glob("**/*.partial")) and not list(out.glob(".*spool"))

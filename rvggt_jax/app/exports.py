@@ -150,6 +150,10 @@ def colmap_image_name(frame_name: str) -> str:
     return f"{stem}.png"
 
 
+FRUSTUM_FACES = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])  # the apex and the base's sides
+FRUSTUM_COLOUR = (230, 60, 40)
+
+
 def frustum_mesh(
     c2w: np.ndarray, k: np.ndarray, image_hw: tuple[int, int], scale: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -159,28 +163,25 @@ def frustum_mesh(
     rays = np.stack([(corners[:, 0] - k[0, 2]) / k[0, 0], (corners[:, 1] - k[1, 2]) / k[1, 1], np.ones(4)], 1)
     cam_pts = np.concatenate([np.zeros((1, 3)), rays * scale])
     world = cam_pts @ c2w[:3, :3].T + c2w[:3, 3]
-    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
-    return world, faces
+    return world, FRUSTUM_FACES
 
 
 def glb_bytes(
     xyz: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray, image_hw: tuple[int, int]
 ) -> bytes:
-    import trimesh
+    """The scene as .glb: the points (float [P, 3], uint8 RGB [P, 3]) and a red pyramid per
+    camera (c2w [T, 4, 4], intrinsics [T, 3, 3]; node camera_NNNNNN, T its index) whose
+    size is 5 % of the cloud's extent. Points and cameras with non-finite values are left out."""
+    from rvggt_jax.app import gltf
 
-    scene = trimesh.Scene()
-    if len(xyz):
-        colours = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
-        scene.add_geometry(trimesh.PointCloud(xyz, colors=colours), node_name="points")
-    extent = float(np.ptp(xyz, axis=0).max()) if len(xyz) else 1.0
-    for i, (m, k) in enumerate(zip(c2w, intrinsics)):
-        if not np.isfinite(m).all() or not np.isfinite(k).all():
-            continue
-        v, f = frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))
-        mesh = trimesh.Trimesh(v, f, process=False)
-        mesh.visual.face_colors = [230, 60, 40, 255]
-        scene.add_geometry(mesh, node_name=f"camera_{i:06d}")
-    return scene.export(file_type="glb")
+    finite = xyz[np.isfinite(xyz).all(1)]  # what the file holds (gltf leaves the rest out)
+    extent = float(np.ptp(finite, axis=0).max()) if len(finite) else 1.0
+    cameras = [
+        (f"camera_{i:06d}", frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))[0])
+        for i, (m, k) in enumerate(zip(c2w, intrinsics))
+        if np.isfinite(m).all() and np.isfinite(k).all()
+    ]
+    return gltf.scene_glb(xyz, rgb, cameras, FRUSTUM_FACES, FRUSTUM_COLOUR)
 
 
 def preview_png_bytes(
