@@ -79,11 +79,13 @@ def _validate(paths: list[Path]) -> list[dict]:
     return [json.loads(line) for line in done.stdout.splitlines()]
 
 
+@pytest.mark.filterwarnings("error")
 def test_the_khronos_validator_finds_no_error_or_warning(tmp_path):
     xyz, rgb, c2w, k = _scene()
     none, no_cameras = np.zeros((0, 3), np.float32), (c2w[:0], k[:0])
     degenerate = k.copy()
     degenerate[1, 0, 0] = np.nan  # as a random model predicts some (cameras.json's null)
+    degenerate[2, 1, 1] = 0.0  # a zero focal: an infinite pyramid, left out
     cases = {
         "full": (xyz, rgb, c2w, k),
         "a degenerate camera": (xyz, rgb, c2w, degenerate),

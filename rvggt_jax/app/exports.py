@@ -176,11 +176,12 @@ def glb_bytes(
 
     finite = xyz[np.isfinite(xyz).all(1)]  # what the file holds (gltf leaves the rest out)
     extent = float(np.ptp(finite, axis=0).max()) if len(finite) else 1.0
-    cameras = [
-        (f"camera_{i:06d}", frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))[0])
-        for i, (m, k) in enumerate(zip(c2w, intrinsics))
-        if np.isfinite(m).all() and np.isfinite(k).all()
-    ]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero focal: left out below, no warning
+        cameras = [
+            (f"camera_{i:06d}", frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))[0])
+            for i, (m, k) in enumerate(zip(c2w, intrinsics))
+            if np.isfinite(m).all() and np.isfinite(k).all()
+        ]
     return gltf.scene_glb(xyz, rgb, cameras, FRUSTUM_FACES, FRUSTUM_COLOUR)
 
 
