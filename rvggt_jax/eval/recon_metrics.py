@@ -17,6 +17,9 @@ ICP_MAX_ITER = 30
 ICP_REL_FITNESS = 1e-6
 ICP_REL_RMSE = 1e-6
 NORMAL_KNN = 30
+# Nearest-neighbour queries on every core (each point's answer is its own: the same values on
+# any count; Open3D, which the official evaluation uses, searches on every core too).
+KNN_WORKERS = -1
 
 
 def lower_nanmedian(x: np.ndarray, axis: int | None = None) -> np.ndarray:
@@ -107,7 +110,7 @@ def icp_point_to_point(
     pts = source @ trans[:3, :3].T + trans[:3, 3]
 
     def evaluate(pts):
-        d, idx = tree.query(pts, k=1, distance_upper_bound=threshold)
+        d, idx = tree.query(pts, k=1, distance_upper_bound=threshold, workers=KNN_WORKERS)
         ok = d < threshold
         n = ok.sum()
         fitness = n / len(pts) if len(pts) else 0.0
@@ -132,7 +135,7 @@ def estimate_normals(points: np.ndarray, knn: int = NORMAL_KNN, tree: cKDTree | 
     """[N, 3] unit normals: smallest-eigenvalue direction of each point's 30-NN covariance."""
     tree = tree or cKDTree(points)
     k = min(knn, len(points))
-    _, idx = tree.query(points, k=k)
+    _, idx = tree.query(points, k=k, workers=KNN_WORKERS)
     nb = points[idx.reshape(len(points), k)]  # [N, k, 3]
     centred = nb - nb.mean(1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", centred, centred) / k
@@ -151,8 +154,8 @@ def accuracy_completion(
     """Accuracy (pred -> GT) and completion (GT -> pred): distances and |normal dots|."""
     gt_tree = gt_tree or cKDTree(gt)
     pred_tree = pred_tree or cKDTree(pred)
-    d_acc, i_acc = gt_tree.query(pred)
-    d_comp, i_comp = pred_tree.query(gt)
+    d_acc, i_acc = gt_tree.query(pred, workers=KNN_WORKERS)
+    d_comp, i_comp = pred_tree.query(gt, workers=KNN_WORKERS)
     nc1 = np.abs(np.sum(gt_normals[i_acc] * pred_normals, -1))
     nc2 = np.abs(np.sum(gt_normals * pred_normals[i_comp], -1))
     return {
