@@ -63,24 +63,52 @@ def remove(path: str | Path) -> None:
         path.unlink(missing_ok=True)
 
 
+def _new_temporary(path: Path, mode: int = 0o666) -> tuple[int, Path]:
+    """(fd, name) of a new file beside `path` under a random name: O_EXCL, so an existing
+    file or a symbolic link planted under that name is never opened or written through."""
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.partial"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode), tmp
+        except FileExistsError:
+            continue
+
+
+def _commit(tmp: Path, path: Path) -> None:
+    """Renames the finished `tmp` to `path` (a link there is replaced, never followed); if
+    that fails, `tmp` is removed and the error names `path`, not the temporary name."""
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise type(e)(e.errno, f"cannot write {path}: {e.strerror or e}") from None
+
+
+def new_temporary(path: str | Path) -> Path:
+    """For a writer that opens files by name (the Rerun SDK): an empty new file beside the
+    guarded `path`, to be finished with `commit` (or removed)."""
+    fd, tmp = _new_temporary(checked(path))
+    os.close(fd)
+    return tmp
+
+
+def commit(tmp: Path, path: str | Path) -> None:
+    """`tmp` (from `new_temporary`) becomes the guarded `path`."""
+    _commit(tmp, checked(path))
+
+
 def atomic_write(path: str | Path, data: bytes | str, mode: int = 0o666) -> None:
     """Writes `data` to `path` atomically, with the usual file mode (`mode`, default 0666,
     less the process umask, which is applied by the kernel and never changed here)."""
     path = checked(path)
-    while True:
-        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.partial"
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-            break
-        except FileExistsError:
-            continue
+    fd, tmp = _new_temporary(path, mode)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    _commit(tmp, path)
 
 
 def write_json(path: str | Path, obj: Any) -> None:
@@ -119,18 +147,18 @@ class atomic_open:
         self.path = checked(path)
 
     def __enter__(self):
-        while True:
-            self.tmp = self.path.parent / f".{self.path.name}.{secrets.token_hex(4)}.partial"
-            try:
-                self.file = os.fdopen(os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb")
-                return self.file
-            except FileExistsError:
-                continue
+        fd, self.tmp = _new_temporary(self.path)
+        self.file = os.fdopen(fd, "wb")
+        return self.file
 
     def __exit__(self, exc_type, exc, tb):
-        self.file.close()
-        if exc_type is None:
-            os.replace(self.tmp, self.path)
-        else:
+        try:
+            self.file.close()  # its last write can fail here (a full disk)
+        except BaseException:
             self.tmp.unlink(missing_ok=True)
+            raise
+        if exc_type is not None:
+            self.tmp.unlink(missing_ok=True)
+        else:
+            _commit(self.tmp, self.path)
         return False

@@ -28,9 +28,24 @@ def long_images(tmp_path_factory):
     return write_images(tmp_path_factory.mktemp("long"), FRAMES)
 
 
-def _start(args, **env_vars):
+# `rvggt reconstruct ARGS` with the signals it handles at their defaults, whatever this
+# process inherited (a runner started under nohup ignores SIGHUP, and the tool keeps an
+# ignored signal ignored), but those named before "--" ignored. Set in the child, not by
+# Popen's preexec_fn (a fork of this multithreaded process).
+LAUNCH = """
+import runpy, signal, sys
+split = sys.argv.index("--")
+for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+    default = signal.default_int_handler if name == "SIGINT" else signal.SIG_DFL
+    signal.signal(getattr(signal, name), signal.SIG_IGN if name in sys.argv[1:split] else default)
+sys.argv = ["rvggt", "reconstruct", *sys.argv[split + 1 :]]
+runpy.run_module("rvggt_jax.cli", run_name="__main__")
+"""
+
+
+def _start(args, ignored=(), **env_vars):
     env = dict(os.environ, PYTHONUNBUFFERED="1", **env_vars)
-    cmd = [sys.executable, "-m", "rvggt_jax.cli", "reconstruct", *map(str, args)]
+    cmd = [sys.executable, "-c", LAUNCH, *(signal.Signals(s).name for s in ignored), "--", *map(str, args)]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 
@@ -159,8 +174,28 @@ def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights,
     code, log = _run_until(proc, "frames/s", twice)
     assert code == 130 and "Traceback" not in log, log[-3000:]
     assert not _leftovers(out)
-    if (out / "cameras.json").exists():  # aborted during the stream: the finished frames were exported
-        assert len(list((out / "depth").glob("*.png"))) >= len(_frames(out))
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "interrupted" and record["signal"] == "SIGINT", record
+    # run.json lists exactly what the folder holds, however far the export got
+    held = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
+    assert set(record["written"]) == held, (record, held)
+    if record["frames"]:  # the second signal stopped the stream: its whole chunks were exported
+        frames = _frames(out)
+        assert record["frames"] == len(frames) and record["interrupted_after_frame"] == frames[-1], record
+        assert {"cameras.json", "points.ply", "scene.glb"} <= held and record["state_saved_to"] is None
+        assert len(list((out / "depth").glob("*.png"))) >= len(frames)
+    else:  # it landed in the export (signals reach Python late while it waits on the device): cut there
+        assert record["reason"] == "aborted by a second SIGINT", record
+
+
+def test_a_signal_the_caller_ignores_stays_ignored(long_images, weights, tmp_path):
+    """`nohup` (SIGHUP ignored) and a script's background job (SIGINT ignored): the run goes on."""
+    out = tmp_path / "a"
+    proc = _start([*_common(long_images, weights, out), "--max-frames", "10"], ignored=(signal.SIGHUP, signal.SIGINT))
+    code, log = _run_until(proc, "frames/s", lambda p: (p.send_signal(signal.SIGHUP), p.send_signal(signal.SIGINT)))
+    assert code == 0, log[-3000:]
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "done" and not record["interrupted"] and _frames(out) == list(range(10))
 
 
 def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, weights, tmp_path):
@@ -171,3 +206,30 @@ def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, wei
     assert not _leftovers(out), _leftovers(out)  # no spool, no .partial
     assert main(["reconstruct", *map(str, _common(long_images, weights, out)), "--overwrite", "--max-frames", "4"]) == 0
     assert _frames(out) == [0, 1, 2, 3] and not _leftovers(out)
+
+
+def test_a_second_signal_mid_stream_exports_the_whole_chunks_and_says_so(long_images, weights, tmp_path, monkeypatch):
+    """Two signals delivered while frame 5's outputs are written (in this process, so they
+    land there: a process of its own gets them wherever Python next runs): the stream
+    stops at once, chunks 0-1 and 2-3 are exported (frame 4-5's chunk is cut), and
+    run.json says interrupted with those 4 frames, no state saved, exit 130."""
+    from rvggt_jax.app import sinks
+
+    real = sinks.DepthSink.add
+
+    def add(self, frame):
+        real(self, frame)
+        if frame.number == 5:
+            signal.raise_signal(signal.SIGINT)  # finish the chunk in flight ...
+            signal.raise_signal(signal.SIGINT)  # ... no: at once
+
+    monkeypatch.setattr(sinks.DepthSink, "add", add)
+    out, state = tmp_path / "a", tmp_path / "s.npz"
+    code = main(["reconstruct", *map(str, _common(long_images, weights, out)), "--save-state", str(state)])
+    assert code == 130
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "interrupted" and record["signal"] == "SIGINT", record
+    assert record["frames"] == 4 and _frames(out) == [0, 1, 2, 3] and record["interrupted_after_frame"] == 3
+    assert record["state_saved_to"] is None and not state.exists()
+    held = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
+    assert set(record["written"]) == held and not _leftovers(out)

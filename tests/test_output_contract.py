@@ -487,3 +487,119 @@ def test_a_batch_input_spelled_with_dotdot_stays_inside_out(world, capsys):
     assert code == 0
     assert (world / "deep" / "bo" / "imgs" / "run.json").is_file()
     assert {k: v for k, v in snapshot(world).items() if not k.startswith("deep/bo")} == before
+
+
+# ---- the kinds a hostile-user probe found (2026-12-20) -----------------------------------
+
+
+@pytest.mark.parametrize("case", ["the-globs-folder", "in-the-globs-folder", "in-the-input-folder"])
+def test_out_in_a_folder_of_input_frames_is_refused_before_anything_is_made(case, world, capsys):
+    """A glob's folder holds input frames as a folder argument's does: --out may not be it
+    nor lie in it (a later run's glob would read the run's PNGs as frames)."""
+    imgs = world / "inputs" / "imgs"
+    source = str(imgs) if case == "in-the-input-folder" else str(imgs / "*.png")
+    out = imgs if case == "the-globs-folder" else imgs / "sub"
+    before = snapshot(world)
+    code = main(
+        ["reconstruct", source, *flags(world), "--size", "70", *CANONICAL_RUN, "--out", str(out), "--overwrite"]
+    )
+    refused(code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], "must be outside the input")
+    assert snapshot(world) == before  # no folder made
+
+
+def test_a_run_refused_once_its_folder_is_locked_leaves_no_folder(world, capsys):
+    (world / "not-a-state.npz").write_bytes(b"PK not a saved state")
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(world / "out"), "--resume", str(world / "not-a-state.npz"))
+    refused(code, err)
+    assert snapshot(world) == before
+
+
+@pytest.mark.parametrize("spelling", ["same", "hardlink"])
+def test_two_named_outputs_on_one_file_are_refused(spelling, world, capsys):
+    (world / "old.npz").write_bytes(b"an earlier state")
+    os.link(world / "old.npz", world / "old.rrd")
+    state, recording = world / "old.npz", world / ("old.npz" if spelling == "same" else "old.rrd")
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(world / "out"), "--save-state", str(state), "--rerun", str(recording))
+    refused(code, err, "name the same file")
+    assert snapshot(world) == before
+
+
+def test_the_rerun_recording_never_writes_through_a_planted_link(world, capsys):
+    pytest.importorskip("rerun")
+    victim = world / "victim.txt"
+    victim.write_text("precious")
+    (world / ".rec.rrd.partial").symlink_to(victim)  # the fixed name an earlier release wrote through
+    code, err = rvggt(
+        world, capsys, "--out", str(world / "out"), "--rerun", str(world / "rec.rrd"), "--max-frames", "2"
+    )
+    assert code == 0, err
+    assert victim.read_text() == "precious"
+    recording = world / "rec.rrd"
+    assert recording.is_file() and not recording.is_symlink() and recording.stat().st_size > 0
+    assert sorted(p.name for p in world.glob(".rec.rrd*")) == [".rec.rrd.partial"]  # the plant alone: no temporary left
+
+
+def test_convert_onto_a_folder_is_one_line_and_leaves_no_temporary(world, capsys):
+    i, dst = world / "inputs", world / "cdir"
+    dst.mkdir()
+    before = snapshot(world)
+    code = main(
+        ["convert", str(i / "tiny_checkpoint.pth"), str(dst), "--config", str(i / "tiny_config.json")]
+        + ["--overwrite", "--quiet"]
+    )
+    refused(code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], str(dst))
+    assert snapshot(world) == before  # no .cdir.*.partial beside it
+
+
+def test_a_batch_into_its_input_folder_is_refused_before_anything_is_made(world, capsys):
+    imgs = world / "inputs" / "imgs"
+    before = snapshot(world)
+    code = main(["batch", str(imgs), *flags(world), "--size", "70", *CANONICAL_RUN, "--out", str(imgs)])
+    refused(code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], "must be outside the input")
+    assert snapshot(world) == before
+
+
+def test_a_batch_input_named_like_the_batchs_own_files_fails_alone(world, capsys):
+    imgs = world / "inputs" / "imgs"
+    shutil.copytree(imgs, world / "inputs" / "batch.json")
+    out = world / "bo"
+    code = main(
+        ["batch", str(imgs), str(world / "inputs" / "batch.json"), *flags(world), "--size", "70"]
+        + [*CANONICAL_RUN, "--out", str(out)]
+    )
+    capsys.readouterr()
+    assert code == 1
+    summary = json.loads((out / "batch.json").read_text())
+    assert (summary["done"], summary["failed"]) == (1, 1), summary
+    failed = next(r for r in summary["inputs"] if r["status"] == "failed")
+    assert failed["input"].endswith("batch.json") and "a name the batch writes" in failed["error"]
+    assert (out / "imgs" / "run.json").is_file() and sorted(p.name for p in out.iterdir()) == [
+        ".batch",
+        "batch.json",
+        "imgs",
+    ]
+
+
+def test_a_chunk_longer_than_the_input_is_cut_to_it(world, capsys, monkeypatch):
+    """--chunk 100000 on 2 frames pads no further than the default chunk would (2 here, so
+    the canonical program runs): before, all 100000 steps ran (minutes for nothing)."""
+    from rvggt_jax.app import reconstruct
+
+    monkeypatch.setattr(reconstruct, "DEFAULT_CHUNK", 2)
+    out = world / "out"
+    code, err = rvggt(world, capsys, "--out", str(out), "--max-frames", "2", "--chunk", "100000")
+    assert code == 0, err
+    record = json.loads((out / "run.json").read_text())
+    assert record["stream"]["chunk"] == 2 and record["frames"] == 2
+
+
+def test_a_chunk_whose_buffers_exceed_the_memory_is_refused_before_anything_is_made(world, capsys, monkeypatch):
+    from rvggt_jax.app import reconstruct
+
+    monkeypatch.setattr(reconstruct, "memory_limit_bytes", lambda: 2 * 2**20)  # 2 MiB: the 8 frames' buffers are 2.2
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(world / "out"), "--chunk", "1000")
+    refused(code, err, "--chunk 8 needs", "use a smaller --chunk")
+    assert snapshot(world) == before

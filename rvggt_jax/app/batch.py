@@ -19,7 +19,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rvggt_jax.app import UserError
-from rvggt_jax.files import write_json
+from rvggt_jax.files import make_dirs, write_json
+
+BATCH_FILES = ("batch.json", ".batch")  # the batch's own names in --out: no input's folder
 
 
 def list_inputs(specs: list[str]) -> list[str]:
@@ -108,7 +110,7 @@ def run_share(
     names = output_names(inputs)  # of all inputs: the same in every process
     statuses = []
     status_file = out_root / ".batch" / f"process-{process_id}.json"
-    status_file.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(status_file.parent)
     for spec in share(inputs, process_id, num_processes):
         out_dir = _folder_of(out_root, spec, names[spec])
         done = finished(out_dir)

@@ -137,13 +137,14 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
-    inputs = [*input_paths(args), *(getattr(source, "files", None) or [])]
+    inputs = input_paths(args)
     from rvggt_jax.app.rerun_log import is_viewer_address
 
     rerun_file = None if is_viewer_address(args.rerun) else args.rerun  # an address is no file of ours
     output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", rerun_file))
-    with output_folder.owning(out, inputs, targets=[args.save_state, rerun_file]):
-        previous = output_folder.prepare(out, args.overwrite, args.input)
+    frames = getattr(source, "files", None) or []
+    with output_folder.owning(out, inputs, [args.save_state, rerun_file], source=args.input, frames=frames):
+        previous = output_folder.prepare(out, args.overwrite)
         scene = _start_view(args) if args.view else None
         try:
             record = reconstruct(
@@ -281,7 +282,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     from rvggt_jax import processes
     from rvggt_jax.app import UserError
-    from rvggt_jax.app.batch import list_inputs, merge, run_share
+    from rvggt_jax.app.batch import BATCH_FILES, list_inputs, merge, run_share
     from rvggt_jax.app.frames import FrameSource
     from rvggt_jax.app.reconstruct import reconstruct
     from rvggt_jax.arguments import input_paths, parse_size
@@ -295,6 +296,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if height is not None:
         raise UserError("rvggt batch takes the model input width (--size W)")
     out_root = Path(args.out)
+    root_folder = output_folder.OutputFolder(out_root, inputs=[*inputs, *input_paths(args)])  # batch.json, the statuses
+    root_folder.check_root()  # before anything is made: not in an input folder, holding none
     try:
         out_root.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -309,8 +312,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
         record = {**_settings_record(args), "input": spec}  # which of the inputs (a re-run finds it by this)
         if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
             raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
-        with output_folder.owning(out_dir, [spec, *(getattr(source, "files", None) or []), *input_paths(args)]):
-            previous = output_folder.prepare(out_dir, True, spec)  # our own files of an unfinished earlier try go
+        if out_dir.name in BATCH_FILES:
+            raise UserError(f"input {spec!r} would get the output folder {out_dir}, a name the batch writes; rename it")
+        frames = getattr(source, "files", None) or []
+        with output_folder.owning(out_dir, input_paths(args), source=spec, frames=frames):
+            previous = output_folder.prepare(out_dir, True)  # our own files of an unfinished earlier try go
             return reconstruct(
                 source,
                 cfg,
@@ -326,7 +332,6 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     from rvggt_jax.files import guarded_by
 
-    root_folder = output_folder.OutputFolder(out_root, inputs=[*inputs, *input_paths(args)])  # batch.json, the statuses
     with guarded_by(root_folder.check):
         statuses = run_share(inputs, out_root, process, count, one)
     processes.barrier("rvggt-batch-shares-finished")

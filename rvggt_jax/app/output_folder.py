@@ -42,14 +42,26 @@ def _identity(path: Path) -> tuple[int, int] | None:
 
 class OutputFolder:
     """`root`: the output folder; `inputs`: every path the run reads (missing ones are
-    ignored); `targets`: files outside `root` the user named for writing."""
+    ignored); `targets`: files outside `root` the user named for writing; `source`: the
+    input the frames come from (a video, an image folder or a glob's pattern) and `frames`:
+    its image files. The folders holding image frames are inputs as a whole (nothing is
+    written in them: a later run's glob would read it as a frame), and --out may neither
+    lie in one nor hold the source."""
 
-    def __init__(self, root: str | Path, inputs: Iterable[str | Path | None] = (), targets: Iterable = ()):
+    def __init__(
+        self,
+        root: str | Path,
+        inputs: Iterable[str | Path | None] = (),
+        targets: Iterable = (),
+        source: str | Path | None = None,
+        frames: Iterable[Path] = (),
+    ):
         self.given = Path(root)
         self.root = Path(os.path.realpath(root))
         self._input_files: set[tuple[int, int]] = set()
         self._input_dirs: list[Path] = []
-        for p in inputs:
+        frames = list(frames)
+        for p in [*inputs, source, *frames, *{f.parent for f in frames}]:
             if p is None or not Path(p).exists():
                 continue
             if Path(p).is_dir():  # the folder by its path, its files by identity (a hard link elsewhere too)
@@ -58,11 +70,22 @@ class OutputFolder:
                     self._input_files |= {_identity(Path(e.path)) for e in entries if e.is_file()}
             else:
                 self._input_files.add(_identity(Path(p)))
+        self._source = (str(source), Path(os.path.realpath(source))) if source and Path(source).exists() else None
         self._targets = {Path(os.path.realpath(t)) for t in targets if t is not None}
         for t in targets:
             if t is not None:
                 self.check(t, "write")
         self._lock_fd: int | None = None
+
+    def check_root(self) -> None:
+        """--out itself, before anything is made: a folder (or to be made), not an input,
+        not in an input folder, and not holding the source (one-line UserError)."""
+        if self.given.exists() and not self.given.is_dir():
+            raise UserError(f"--out {self.given} exists and is not a folder")
+        inputs = [(str(d), d) for d in self._input_dirs] + ([self._source] if self._source else [])
+        for name, real in inputs:
+            if self.root == real or real in self.root.parents or self.root in real.parents:
+                raise UserError(f"--out {self.given} must be outside the input {name}")
 
     # ---- the rule ------------------------------------------------------------------
     def check(self, path: str | Path, action: str = "write") -> Path:
@@ -101,7 +124,9 @@ class OutputFolder:
         """Takes the folder's lock (the folder made if missing) or refuses in one line with
         the pid of the run that holds it. The lock is an advisory `flock` on the folder
         itself: nothing is left in it, and the kernel drops it when the process dies."""
+        self.check_root()
         try:
+            self.made = not os.path.lexists(self.root)
             self.root.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.root, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as e:
@@ -133,11 +158,17 @@ class OutputFolder:
 
     @contextlib.contextmanager
     def owning(self) -> Iterator["OutputFolder"]:
-        """Locked, and the guard of every write, mkdir and removal, for the block."""
+        """Locked, and the guard of every write, mkdir and removal, for the block. A block
+        that fails before writing anything leaves no folder behind that it made."""
         self.lock()
         try:
             with files.guarded_by(self.check):
                 yield self
+        except BaseException:
+            with contextlib.suppress(OSError):
+                if self.made and not any(self.root.iterdir()):
+                    self.root.rmdir()
+            raise
         finally:
             self.unlock()
 
@@ -186,19 +217,13 @@ def earlier_run_files(out: Path) -> tuple[list[Path], set[str]]:
     return found, {Path(w).parts[0] for w in written} | set(owned) | {"run.json"}
 
 
-def prepare(out: Path, overwrite: bool, input_path: str | None = None) -> list[Path]:
-    """Checks `--out` before any compute (under the run's lock, through its guard): a
-    folder that can be written, not the input nor one of its parents; a non-empty one
-    needs --overwrite, and then holds only files an earlier rvggt run recorded in its
-    run.json besides names we would never write (a name we write that no run of ours
-    wrote is refused). Nothing is removed here: the earlier run's files are returned, for
-    the new run to remove once its first chunk is done."""
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a folder")
-    if input_path is not None and Path(input_path).exists():
-        src, dst = Path(input_path).resolve(), out.resolve()
-        if dst == src or dst in src.parents or (src.is_dir() and src in dst.parents):
-            raise UserError(f"--out {out} must be outside the input {input_path}")
+def prepare(out: Path, overwrite: bool) -> list[Path]:
+    """Checks `--out` before any compute (under the run's lock, through its guard, which
+    has checked the folder against the inputs: `OutputFolder.check_root`): a folder that
+    can be written; a non-empty one needs --overwrite, and then holds only files an
+    earlier rvggt run recorded in its run.json besides names we would never write (a name
+    we write that no run of ours wrote is refused). Nothing is removed here: the earlier
+    run's files are returned, for the new run to remove once its first chunk is done."""
     previous: list[Path] = []
     if out.is_dir() and any(out.iterdir()):
         if not overwrite:
@@ -222,20 +247,28 @@ def prepare(out: Path, overwrite: bool, input_path: str | None = None) -> list[P
 
 
 def refuse_output_names(out: Path, *named) -> None:
-    """A file named for writing (--save-state, --rerun) may lie inside --out, but not on a
-    name the run writes itself (run.json, points.ply, depth/...): one would replace the other."""
+    """A file named for writing (`named`: (flag, path or None) pairs: --save-state, --rerun)
+    may lie inside --out, but not on a name the run writes itself (run.json, points.ply,
+    depth/...), nor on another named file, however spelled (a link, a hard link): one would
+    replace the other."""
     root = Path(os.path.realpath(out))
+    seen: dict = {}
     for flag, path in named:
         if path is None:
             continue
         real = Path(os.path.realpath(path))
         if root in real.parents and real.relative_to(root).parts[0] in (*RUN_FILES, *RUN_FOLDERS):
             raise UserError(f"{flag} {path} is one of the run's own outputs in --out; choose another name")
+        for key in (real, _identity(real)):
+            if key is not None and key in seen:
+                first = " ".join(map(str, seen[key]))
+                raise UserError(f"{first} and {flag} {path} name the same file; give each its own")
+        seen |= {key: (flag, path) for key in (real, _identity(real)) if key is not None}
 
 
-def owning(out: Path, inputs, targets=()):
+def owning(out: Path, inputs, targets=(), source=None, frames=()):
     """The run's output folder: locked, guarding every write (a context manager)."""
-    return OutputFolder(out, inputs=inputs, targets=targets).owning()
+    return OutputFolder(out, inputs=inputs, targets=targets, source=source, frames=frames).owning()
 
 
 def check_state_file(path: str | None):

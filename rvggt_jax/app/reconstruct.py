@@ -259,6 +259,7 @@ class _Start:
     capacity_from: str
     expect: dict
     saved_backend: str | None = None
+    chunk: int = DEFAULT_CHUNK
 
 
 def _start(run: Run) -> _Start:
@@ -321,9 +322,44 @@ def _start(run: Run) -> _Start:
         )
     _check_unbounded_room(run, state, capacity, skip)
     saved_backend = (meta or {}).get("attention")
+    chunk = _fit_chunk(run, image_hw, skip)
     return _Start(
-        state, skip, first_number, itertools.chain([first], frames), image_hw, capacity, how, expect, saved_backend
+        state,
+        skip,
+        first_number,
+        itertools.chain([first], frames),
+        image_hw,
+        capacity,
+        how,
+        expect,
+        saved_backend,
+        chunk,
     )
+
+
+# Floats a frame holds in a chunk's buffers: its image (3) and its outputs (depth, its
+# confidence, the world points (3), theirs).
+_CHUNK_FLOATS_PER_PIXEL = 3 + 6
+
+
+def _fit_chunk(run: Run, image_hw: tuple[int, int], skip: int) -> int:
+    """Frames per scan call: --chunk, but never padding the input past what the default
+    chunk would (an image list's count, a video's estimate: a longer chunk is compute for
+    nothing), and refused where its frame buffers (images and outputs, on the host and
+    the device) would take more than half the memory here."""
+    chunk = run.settings.chunk
+    expected = getattr(run.source, "expected_frames", None)
+    if expected is not None:
+        chunk = min(chunk, max(expected - skip, DEFAULT_CHUNK))
+    h, w = image_hw
+    nbytes = 2 * chunk * h * w * _CHUNK_FLOATS_PER_PIXEL * 4
+    limit = memory_limit_bytes()
+    if limit is not None and nbytes > limit / 2:
+        raise UserError(
+            f"--chunk {chunk} needs {_size(nbytes)} of frame buffers at {w}x{h}, more than half of the "
+            f"{_size(limit)} here; use a smaller --chunk"
+        )
+    return chunk
 
 
 def _check_unbounded_room(run: Run, state, capacity: int, skip: int) -> None:
@@ -463,17 +499,19 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         streamed, last = _stream(run, start, options, frame_sinks, stop, written, left, progress)
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
-        stop.check()  # two signals during the export: abort (the one swallowed in a callback too)
+        # A second signal swallowed in a callback during the export, found only now: every
+        # file is written, so the record says so (interrupted), but no state is saved.
+        aborted, stop.aborted = stop.aborted, False
         held = start.first_number + start.skip + len(streamed.names)  # frames the saved state holds
-        saved_state = _save_state(run, start, last, held, choice.backend)
+        saved_state = not aborted and _save_state(run, start, last, held, choice.backend)
         close = getattr(run.source, "close", None)  # a source holding a camera or a connection (live)
         if close is not None:  # closed before its counts are read: a run stopped early leaves a frame pending
             close()
         _, peak_dev = device_memory()
         record.update(
             {
-                "interrupted": last.interrupted,
-                "interrupted_after_frame": streamed.numbers[-1] if last.interrupted else None,
+                "interrupted": last.interrupted or aborted,
+                "interrupted_after_frame": streamed.numbers[-1] if last.interrupted or aborted else None,
                 "signal": stop.signal_name if stop.signum else None,
                 "settings": run.settings_record,
                 "model": {**run.cfg.to_dict(), "parameters": sum(int(x.size) for x in jax.tree.leaves(run.params))},
@@ -481,6 +519,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
                     "capacity": last.state.capacity,
                     "state_bytes": last.state.nbytes,
                     "capacity_from": start.capacity_from,
+                    "chunk": start.chunk,
                     "dtype": options.dtype,
                     "cache_dtype": options.kv_dtype,
                     "policy": options.retrieval.policy,
@@ -511,10 +550,13 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
             written.names.append(Path(os.path.realpath(run.rerun_to)).relative_to(os.path.realpath(out_dir)).as_posix())
         record["written"] = sorted({*written.names, "run.json"})
         record["owned"] = owned
-        record["status"] = "interrupted" if last.interrupted else "done"
+        record["status"] = "interrupted" if last.interrupted or aborted else "done"
         write_json(out_dir / "run.json", record)
         return record
     except BaseException as error:
+        if spool is not None:  # its disk space back first: a full disk must still take run.json
+            spool.close()
+            spool = None
         failure = _record_failure(
             out_dir,
             error,
@@ -565,7 +607,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         options=options,
         state=start.state,
         capacity=start.capacity,
-        chunk=run.settings.chunk,
+        chunk=start.chunk,
         image_of=lambda f: f.image,
         stop=stop,
         # A live frame's outputs go out as soon as they are done: overlapping would hold them
@@ -625,6 +667,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         stop.check()
     except KeyboardInterrupt:
         aborted = True
+        stop.aborted = False  # handled here: the export goes on (one more signal aborts it)
         whole = sum(len(p) for p in pose_enc)  # an abort inside a chunk's frames: export whole chunks only
         del numbers[whole:], names[whole:]
         run.log("\naborted: exporting the frames finished so far (no state is saved)")
@@ -748,6 +791,7 @@ def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop
         "frames": 0,  # none exported as a whole (cameras, points): the depth maps streamed are in `written`
         "frames_streamed": frames,
         "first_frame": skip,
+        "signal": stop.signal_name if stop.signum else None,
         "owned": owned,
         "written": sorted({*written, "run.json"}),
         "previous": previous,
@@ -764,7 +808,8 @@ def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop
 class _StopOnInterrupt:
     """The first SIGINT, SIGTERM or SIGHUP (Ctrl-C; what SLURM, `timeout`, `docker stop`
     and systemd send; a closed terminal) asks the chunk driver to stop after the chunk in
-    flight (called as the driver's `stop`); a second raises KeyboardInterrupt. `signum`
+    flight (called as the driver's `stop`); a second raises KeyboardInterrupt (the stream
+    stops at once and its whole chunks are exported; one more aborts the export). `signum`
     is the first one (the exit code is 128 + it). Installed only in the main thread
     (signal handlers cannot be set elsewhere)."""
 
@@ -780,7 +825,10 @@ class _StopOnInterrupt:
         self._previous = {}
         self._unraisable = None
         if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+            # A signal the caller ignores stays ignored: `nohup` (SIGHUP), a script's
+            # background job (SIGINT) must not stop the run.
+            taken = [s for s in self.SIGNALS if signal.getsignal(s) is not signal.SIG_IGN]
+            self._previous = {s: signal.signal(s, self._handle) for s in taken}
             # A signal that lands in a garbage-collection or __del__ callback has its
             # KeyboardInterrupt swallowed there ("Exception ignored in ...", a traceback on
             # stderr): say nothing, and `check` raises it again at the next safe point.

@@ -9,7 +9,6 @@ to a temporary name and renamed when the run ends, so an aborted run leaves no
 half-written .rrd (optional extra: `pip install 'rvggt-jax[rerun]'`).
 """
 
-import os
 import re
 import sys
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rvggt_jax.app import UserError
-from rvggt_jax.files import checked
+from rvggt_jax.files import checked, commit, new_temporary
 
 CLOSE_SECONDS = 10.0  # how long the end of a run waits for a viewer to take the rest of the recording
 VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
@@ -62,7 +61,7 @@ class RerunLog:
             self.path = checked(Path(target))  # the output guard
             if not self.path.parent.is_dir():
                 raise UserError(f"--rerun {target}: folder {self.path.parent} does not exist")
-            self._partial = self.path.with_name(f".{self.path.name}.partial")
+            self._partial = new_temporary(self.path)  # a fresh name: never an existing file or link
             self.rec.save(str(self._partial))
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)  # OpenCV camera axes: x right, y down, z forward
 
@@ -123,6 +122,6 @@ class RerunLog:
         self.rec.flush()
         self.rec.disconnect()
         if keep:
-            os.replace(self._partial, self.path)
+            commit(self._partial, self.path)
         else:
             self._partial.unlink(missing_ok=True)
