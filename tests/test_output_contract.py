@@ -553,6 +553,20 @@ def test_convert_onto_a_folder_is_one_line_and_leaves_no_temporary(world, capsys
     assert snapshot(world) == before  # no .cdir.*.partial beside it
 
 
+@pytest.mark.parametrize("writer", ["atomic_write", "atomic_open"])
+def test_a_write_whose_rename_fails_leaves_no_temporary_and_names_the_file(writer, tmp_path):
+    from rvggt_jax import files
+
+    (tmp_path / "taken").mkdir()  # a folder where the file should go: the rename fails
+    with pytest.raises(IsADirectoryError, match=f"cannot write {tmp_path / 'taken'}"):
+        if writer == "atomic_write":
+            files.atomic_write(tmp_path / "taken", b"data")
+        else:
+            with files.atomic_open(tmp_path / "taken") as f:
+                f.write(b"data")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"] and not any((tmp_path / "taken").iterdir())
+
+
 def test_a_batch_into_its_input_folder_is_refused_before_anything_is_made(world, capsys):
     imgs = world / "inputs" / "imgs"
     before = snapshot(world)

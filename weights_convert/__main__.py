@@ -36,11 +36,15 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
 
     dst = Path(args.dst)
     try:
+        if dst.is_dir():
+            raise ValueError(f"{dst} is a folder; give the converted file's name")
         if dst.exists() and not args.overwrite:
             raise ValueError(f"{dst} exists (pass --overwrite to replace it)")
         cfg = config_from_file(args.config) if args.config else None
         if not Path(args.src).is_file():
-            raise ValueError(f"checkpoint {args.src} does not exist")
+            raise ValueError(
+                f"checkpoint {args.src} " + ("is a folder" if Path(args.src).is_dir() else "does not exist")
+            )
         # The destination goes through the tool's output guard: never the checkpoint or the
         # config themselves, whatever the spelling (sub/../X), link or hard link.
         folder = OutputFolder(dst.parent, inputs=input_paths(args))

@@ -133,7 +133,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         raise UserError("give --resume (the same input, continued) or --map (another input after a map), not both")
     for flag, path in (("--resume", args.resume), ("--map", args.map), ("the map", getattr(args, "map_file", None))):
         if path and not Path(path).is_file():
-            raise UserError(f"{flag} {path} does not exist")
+            raise UserError(
+                f"{flag} {path} " + ("is a folder, not a saved state" if Path(path).is_dir() else "does not exist")
+            )
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")

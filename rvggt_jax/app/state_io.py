@@ -41,6 +41,8 @@ def _open(path: Path):
         meta = json.loads(str(data["__meta__"]))
     except Exception as e:  # noqa: BLE001 - zero bytes, truncated zip, CRC, not an npz: all "not a state"
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if "pickle" in detail:  # numpy's advice to load pickles: not for a file that is no archive
+            detail = "not an .npz archive"
         raise UserError(f"{path} is not a saved rvggt state ({detail})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise UserError(f"{path} is not a saved rvggt state")
