@@ -612,7 +612,7 @@ def test_a_chunk_longer_than_the_input_is_cut_to_it(world, capsys, monkeypatch):
 def test_a_chunk_whose_buffers_exceed_the_memory_is_refused_before_anything_is_made(world, capsys, monkeypatch):
     from rvggt_jax.app import reconstruct
 
-    monkeypatch.setattr(reconstruct, "memory_limit_bytes", lambda: 2 * 2**20)  # 2 MiB: the 8 frames' buffers are 2.2
+    monkeypatch.setattr(reconstruct, "memory_limit_bytes", lambda: 2**20)  # 1 MiB: the 8 frames' buffers are 1.1
     before = snapshot(world)
     code, err = rvggt(world, capsys, "--out", str(world / "out"), "--chunk", "1000")
     refused(code, err, "--chunk 8 needs", "use a smaller --chunk")

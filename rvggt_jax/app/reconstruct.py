@@ -345,18 +345,18 @@ _CHUNK_FLOATS_PER_PIXEL = 3 + 6
 def _fit_chunk(run: Run, image_hw: tuple[int, int], skip: int) -> int:
     """Frames per scan call: --chunk, but never padding the input past what the default
     chunk would (an image list's count, a video's estimate: a longer chunk is compute for
-    nothing), and refused where its frame buffers (images and outputs, on the host and
-    the device) would take more than half the memory here."""
+    nothing), and refused where its frame buffers on the device alone (its images and
+    their outputs) would take more than the memory here."""
     chunk = run.settings.chunk
     expected = getattr(run.source, "expected_frames", None)
     if expected is not None:
         chunk = min(chunk, max(expected - skip, DEFAULT_CHUNK))
     h, w = image_hw
-    nbytes = 2 * chunk * h * w * _CHUNK_FLOATS_PER_PIXEL * 4
+    nbytes = chunk * h * w * _CHUNK_FLOATS_PER_PIXEL * 4
     limit = memory_limit_bytes()
-    if limit is not None and nbytes > limit / 2:
+    if limit is not None and nbytes > limit:
         raise UserError(
-            f"--chunk {chunk} needs {_size(nbytes)} of frame buffers at {w}x{h}, more than half of the "
+            f"--chunk {chunk} needs {_size(nbytes)} of frame buffers at {w}x{h}, more than the "
             f"{_size(limit)} here; use a smaller --chunk"
         )
     return chunk
