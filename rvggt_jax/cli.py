@@ -300,5 +300,17 @@ def main(argv: list[str] | None = None) -> int:
         raise
 
 
+def run() -> None:
+    """The `rvggt` program: `main`, then exit with its code. A Ctrl-C that Python handles
+    only once the command is done (a signal is handled where Python next runs, which can be
+    the interpreter's shutdown) is ignored then: the files are written, and it would only
+    print a traceback from an exit handler."""
+    import signal
+
+    code = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -156,7 +156,9 @@ class atomic_open:
             self.file.close()  # its last write can fail here (a full disk)
         except BaseException:
             self.tmp.unlink(missing_ok=True)
-            raise
+            if exc_type is None:
+                raise
+            return False  # the block's own error is the one to report
         if exc_type is not None:
             self.tmp.unlink(missing_ok=True)
         else:

@@ -66,6 +66,80 @@ def test_the_scene_reads_back_as_its_points_colours_and_cameras(tmp_path):
         assert list(mesh.visual.material.baseColorFactor) == [*FRUSTUM_COLOUR, 255]
 
 
+_SIZES = {5126: 4, 5125: 4, 5121: 1}  # componentType -> bytes
+_COMPONENTS = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}
+
+
+def _check_structure(data: bytes) -> dict:
+    """The GLB container and every view and accessor against glTF 2.0's layout rules (what
+    the Khronos validator checks first), in Python: the document, parsed strictly."""
+    import struct
+
+    magic, version, length = struct.unpack_from("<III", data)
+    assert (magic, version, length) == (0x46546C67, 2, len(data))
+    json_length, json_type = struct.unpack_from("<II", data, 12)
+    assert json_type == 0x4E4F534A and json_length % 4 == 0
+    document = json.loads(data[20 : 20 + json_length], parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    at = 20 + json_length
+    if at == len(data):  # no binary chunk: nothing may refer to one
+        assert "buffers" not in document and "accessors" not in document
+        return document
+    bin_length, bin_type = struct.unpack_from("<II", data, at)
+    assert bin_type == 0x004E4942 and bin_length % 4 == 0 and at + 8 + bin_length == len(data)
+    size = document["buffers"][0]["byteLength"]
+    assert size <= bin_length <= size + 3
+    for view in document["bufferViews"]:
+        assert view["byteOffset"] % 4 == 0 and view["byteOffset"] + view["byteLength"] <= size
+    for accessor in document["accessors"]:
+        view = document["bufferViews"][accessor["bufferView"]]
+        element = _SIZES[accessor["componentType"]] * _COMPONENTS[accessor["type"]]
+        stride = view.get("byteStride", element)
+        assert accessor["byteOffset"] % _SIZES[accessor["componentType"]] == 0 and accessor["count"] >= 1
+        assert accessor["byteOffset"] + stride * (accessor["count"] - 1) + element <= view["byteLength"]
+    for mesh in document.get("meshes", []):
+        position = document["accessors"][mesh["primitives"][0]["attributes"]["POSITION"]]
+        assert len(position["min"]) == len(position["max"]) == 3
+    return document
+
+
+def _cases() -> dict:
+    xyz, rgb, c2w, k = _scene()
+    none, no_cameras = np.zeros((0, 3), np.float32), (c2w[:0], k[:0])
+    degenerate = k.copy()
+    degenerate[1, 0, 0] = np.nan  # as a random model predicts some (cameras.json's null)
+    degenerate[2, 1, 1] = 0.0  # a zero focal: an infinite pyramid, left out
+    degenerate[3, 0, 0] = 1e-40  # finite in float64, an infinite pyramid in float32
+    overflow = xyz.astype(np.float64)
+    overflow[7] = [1e39, 0, 0]  # finite in float64, not in float32
+    return {
+        "full": (xyz, rgb, c2w, k),
+        "degenerate cameras": (xyz, rgb, c2w, degenerate),
+        "a point past float32": (overflow, rgb, c2w, k),
+        "no points": (none, rgb[:0], c2w, k),
+        "no cameras": (xyz, rgb, *no_cameras),
+        "nothing": (none, rgb[:0], *no_cameras),
+        "one point of three": (np.array([[0, 0, np.inf], [1, 2, 3], [np.nan, 0, 0]], np.float32), rgb[:3], *no_cameras),
+    }
+
+
+@pytest.mark.filterwarnings("error")
+def test_every_case_keeps_the_layout_rules_and_leaves_out_what_is_not_finite():
+    counts = {}
+    for name, (points, colours, poses, intrinsics) in _cases().items():
+        document = _check_structure(glb_bytes(points, colours, poses, intrinsics, (56, 70)))
+        nodes = [n["name"] for n in document.get("nodes", [])]
+        counts[name] = (nodes.count("points"), sum(n.startswith("camera_") for n in nodes))
+    assert counts == {
+        "full": (1, 5),
+        "degenerate cameras": (1, 2),  # cameras 1, 2 and 3 left out
+        "a point past float32": (1, 5),
+        "no points": (0, 5),
+        "no cameras": (1, 0),
+        "nothing": (0, 0),
+        "one point of three": (1, 0),
+    }
+
+
 def _validate(paths: list[Path]) -> list[dict]:
     node = shutil.which("node")
     if node is None or not VALIDATOR.is_dir():
@@ -81,19 +155,7 @@ def _validate(paths: list[Path]) -> list[dict]:
 
 @pytest.mark.filterwarnings("error")
 def test_the_khronos_validator_finds_no_error_or_warning(tmp_path):
-    xyz, rgb, c2w, k = _scene()
-    none, no_cameras = np.zeros((0, 3), np.float32), (c2w[:0], k[:0])
-    degenerate = k.copy()
-    degenerate[1, 0, 0] = np.nan  # as a random model predicts some (cameras.json's null)
-    degenerate[2, 1, 1] = 0.0  # a zero focal: an infinite pyramid, left out
-    cases = {
-        "full": (xyz, rgb, c2w, k),
-        "a degenerate camera": (xyz, rgb, c2w, degenerate),
-        "no points": (none, rgb[:0], c2w, k),
-        "no cameras": (xyz, rgb, *no_cameras),
-        "nothing": (none, rgb[:0], *no_cameras),
-        "one point of three": (np.array([[0, 0, np.inf], [1, 2, 3], [np.nan, 0, 0]], np.float32), rgb[:3], *no_cameras),
-    }
+    cases = _cases()
     paths = []
     for i, (points, colours, poses, intrinsics) in enumerate(cases.values()):
         paths.append(tmp_path / f"{i}.glb")

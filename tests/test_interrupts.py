@@ -191,11 +191,19 @@ def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights,
 def test_a_signal_the_caller_ignores_stays_ignored(long_images, weights, tmp_path):
     """`nohup` (SIGHUP ignored) and a script's background job (SIGINT ignored): the run goes on."""
     out = tmp_path / "a"
-    proc = _start([*_common(long_images, weights, out), "--max-frames", "10"], ignored=(signal.SIGHUP, signal.SIGINT))
-    code, log = _run_until(proc, "frames/s", lambda p: (p.send_signal(signal.SIGHUP), p.send_signal(signal.SIGINT)))
-    assert code == 0, log[-3000:]
+    proc = _start([*_common(long_images, weights, out), "--max-frames", "20"], ignored=(signal.SIGHUP, signal.SIGINT))
+    running = []
+
+    def signals(p):
+        running.append(p.poll() is None)  # the signals reach a run that is still streaming
+        p.send_signal(signal.SIGHUP)
+        p.send_signal(signal.SIGINT)
+
+    code, log = _run_until(proc, "frames/s", signals)
+    assert running == [True] and code == 0, log[-3000:]
+    assert "SIGHUP" not in log and "SIGINT" not in log  # not even "finishing the chunk in flight"
     record = json.loads((out / "run.json").read_text())
-    assert record["status"] == "done" and not record["interrupted"] and _frames(out) == list(range(10))
+    assert record["status"] == "done" and not record["interrupted"] and _frames(out) == list(range(20))
 
 
 def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, weights, tmp_path):
@@ -211,8 +219,9 @@ def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, wei
 def test_a_second_signal_mid_stream_exports_the_whole_chunks_and_says_so(long_images, weights, tmp_path, monkeypatch):
     """Two signals delivered while frame 5's outputs are written (in this process, so they
     land there: a process of its own gets them wherever Python next runs): the stream
-    stops at once, chunks 0-1 and 2-3 are exported (frame 4-5's chunk is cut), and
-    run.json says interrupted with those 4 frames, no state saved, exit 130."""
+    stops at once, chunks 0-1 and 2-3 are exported (frame 4-5's chunk is cut, its points
+    too: the cloud is a 4-frame run's, byte for byte), and run.json says interrupted with
+    those 4 frames, no state saved, exit 130."""
     from rvggt_jax.app import sinks
 
     real = sinks.DepthSink.add
@@ -227,6 +236,10 @@ def test_a_second_signal_mid_stream_exports_the_whole_chunks_and_says_so(long_im
     out, state = tmp_path / "a", tmp_path / "s.npz"
     code = main(["reconstruct", *map(str, _common(long_images, weights, out)), "--save-state", str(state)])
     assert code == 130
+    monkeypatch.undo()
+    four = tmp_path / "four"  # frames 0-3 alone: the cloud must be theirs, frame 4's points left out
+    assert main(["reconstruct", *map(str, _common(long_images, weights, four)), "--max-frames", "4"]) == 0
+    assert (out / "points.ply").read_bytes() == (four / "points.ply").read_bytes()
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "interrupted" and record["signal"] == "SIGINT", record
     assert record["frames"] == 4 and _frames(out) == [0, 1, 2, 3] and record["interrupted_after_frame"] == 3

@@ -492,19 +492,32 @@ def test_a_batch_input_spelled_with_dotdot_stays_inside_out(world, capsys):
 # ---- the kinds a hostile-user probe found (2026-12-20) -----------------------------------
 
 
-@pytest.mark.parametrize("case", ["the-globs-folder", "in-the-globs-folder", "in-the-input-folder"])
-def test_out_in_a_folder_of_input_frames_is_refused_before_anything_is_made(case, world, capsys):
-    """A glob's folder holds input frames as a folder argument's does: --out may not be it
-    nor lie in it (a later run's glob would read the run's PNGs as frames)."""
+@pytest.mark.parametrize("case", ["the-globs-folder", "in-the-input-folder"])
+def test_out_on_a_folder_of_input_frames_is_refused_before_anything_is_made(case, world, capsys):
+    """--out may not be the folder a glob reads (the run's PNGs would be the next run's
+    frames), nor lie in an image folder given as the input."""
     imgs = world / "inputs" / "imgs"
-    source = str(imgs) if case == "in-the-input-folder" else str(imgs / "*.png")
-    out = imgs if case == "the-globs-folder" else imgs / "sub"
+    source, out = (str(imgs / "*.png"), imgs) if case == "the-globs-folder" else (str(imgs), imgs / "sub")
     before = snapshot(world)
     code = main(
         ["reconstruct", source, *flags(world), "--size", "70", *CANONICAL_RUN, "--out", str(out), "--overwrite"]
     )
-    refused(code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], "must be outside the input")
+    refused(code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], "--out")
     assert snapshot(world) == before  # no folder made
+
+
+def test_a_glob_run_may_write_beside_and_below_its_frames(world, capsys):
+    """A glob is not recursive: --out in the frames' folder and --save-state beside them are fine."""
+    imgs = world / "inputs" / "imgs"
+    frames = {k: v for k, v in snapshot(imgs).items()}
+    code = main(
+        ["reconstruct", str(imgs / "*.png"), *flags(world), "--size", "70", *CANONICAL_RUN, "--max-frames", "2"]
+        + ["--out", str(imgs / "recon"), "--save-state", str(imgs / "state.npz")]
+    )
+    assert code == 0, capsys.readouterr().err
+    after = snapshot(imgs)
+    assert {k: v for k, v in after.items() if k in frames} == frames  # every frame as it was
+    assert (imgs / "recon" / "run.json").is_file() and (imgs / "state.npz").is_file()
 
 
 def test_a_run_refused_once_its_folder_is_locked_leaves_no_folder(world, capsys):
@@ -596,15 +609,21 @@ def test_a_batch_input_named_like_the_batchs_own_files_fails_alone(world, capsys
     ]
 
 
-def test_a_chunk_longer_than_the_input_is_cut_to_it(world, capsys, monkeypatch):
-    """--chunk 100000 on 2 frames pads no further than the default chunk would (2 here, so
-    the canonical program runs): before, all 100000 steps ran (minutes for nothing)."""
+def test_a_chunk_longer_than_the_image_list_is_cut_to_it(world, capsys, monkeypatch):
+    """--chunk 100000 on 2 images pads no further than the power of two from the default
+    chunk up that holds them (2 here, so the canonical program runs): before, all 100000
+    steps ran (minutes for nothing)."""
     from rvggt_jax.app import reconstruct
 
     monkeypatch.setattr(reconstruct, "DEFAULT_CHUNK", 2)
     out = world / "out"
-    code, err = rvggt(world, capsys, "--out", str(out), "--max-frames", "2", "--chunk", "100000")
-    assert code == 0, err
+    code = main(
+        ["reconstruct", str(world / "inputs" / "imgs"), *flags(world), "--size", "70", *CANONICAL_RUN]
+        + ["--out", str(out), "--max-frames", "2", "--chunk", "100000"]
+    )
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "chunk: 2 frames (--chunk 100000 would pad the 2 frames" in printed.out
     record = json.loads((out / "run.json").read_text())
     assert record["stream"]["chunk"] == 2 and record["frames"] == 2
 
@@ -615,5 +634,5 @@ def test_a_chunk_whose_buffers_exceed_the_memory_is_refused_before_anything_is_m
     monkeypatch.setattr(reconstruct, "memory_limit_bytes", lambda: 2**20)  # 1 MiB: the 8 frames' buffers are 1.1
     before = snapshot(world)
     code, err = rvggt(world, capsys, "--out", str(world / "out"), "--chunk", "1000")
-    refused(code, err, "--chunk 8 needs", "use a smaller --chunk")
+    refused(code, err, "a chunk of 8 frames (cut from --chunk 1000 to fit the input) needs", "use a smaller --chunk")
     assert snapshot(world) == before

@@ -107,6 +107,13 @@ class PointSpool:
         rec = np.concatenate(parts) if parts else np.zeros((0,), POINT_RECORD)
         return rec["xyz"], rec["rgb"]
 
+    def truncate(self, count: int) -> None:
+        """Keeps the first `count` points only."""
+        self._file.flush()
+        self._file.truncate(count * POINT_RECORD.itemsize)
+        self._file.seek(0, os.SEEK_END)
+        self.count = count
+
     def close(self) -> None:
         self._file.close()
 
@@ -172,17 +179,20 @@ def glb_bytes(
     """The scene as .glb: the points (float [P, 3], uint8 RGB [P, 3]) and a red pyramid per
     camera (c2w [T, 4, 4], intrinsics [T, 3, 3]; node camera_NNNNNN, T its index) whose
     size is 5 % of the cloud's extent. Points and cameras with non-finite values are left out."""
-    from rvggt_jax.app import gltf
+    from rvggt_jax.app import UserError, gltf
 
-    finite = xyz[np.isfinite(xyz).all(1)]  # what the file holds (gltf leaves the rest out)
-    extent = float(np.ptp(finite, axis=0).max()) if len(finite) else 1.0
+    xyz, rgb = gltf.finite_points(xyz, rgb)  # what the file holds
+    extent = float(np.ptp(xyz, axis=0).max()) if len(xyz) else 1.0
     with np.errstate(divide="ignore", invalid="ignore"):  # a zero focal: left out below, no warning
         cameras = [
             (f"camera_{i:06d}", frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))[0])
             for i, (m, k) in enumerate(zip(c2w, intrinsics))
             if np.isfinite(m).all() and np.isfinite(k).all()
         ]
-    return gltf.scene_glb(xyz, rgb, cameras, FRUSTUM_FACES, FRUSTUM_COLOUR)
+    try:
+        return gltf.scene_glb(xyz, rgb, cameras, FRUSTUM_FACES, FRUSTUM_COLOUR)
+    except ValueError as e:  # too large for the format
+        raise UserError(f"scene.glb: {e}; lower --max-points") from None
 
 
 def preview_png_bytes(

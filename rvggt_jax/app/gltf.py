@@ -4,8 +4,9 @@ per camera, every array in the file's one binary chunk.
 Written to the Khronos glTF 2.0 specification (the GLB container: a 12-byte header, a JSON
 chunk padded with spaces and a BIN chunk padded with zeros, each to 4 bytes; accessors
 aligned to their component size). Our own writer rather than trimesh's scene export: that
-import alone costs about a second of every run (it pulls in scipy.spatial), and its export
-of the default 5,000,000 points takes seconds where this one copies the arrays once.
+import alone costs about half a second of every run (it pulls in scipy.spatial), and its
+export of the default 5,000,000 points takes about 3 s where this one takes about 1.3 s
+(BENCHMARKS.md, "The scene's .glb").
 """
 
 import json
@@ -49,6 +50,15 @@ class _Buffer:
         return len(self.accessors) - 1
 
 
+def finite_points(points: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 [P', 3], uint8 [P', 3]): the rows a .glb can hold, finite once in float32
+    (a value finite in float64 can overflow there)."""
+    with np.errstate(over="ignore"):  # an overflow is left out just below
+        xyz = np.asarray(points, np.float32)
+    finite = np.isfinite(xyz).all(1)
+    return xyz[finite], np.asarray(colours, np.uint8)[finite]
+
+
 def _bounds(xyz: np.ndarray) -> dict:
     """POSITION's required min and max, per axis."""
     return {"min": xyz.min(0).tolist(), "max": xyz.max(0).tolist()}
@@ -72,8 +82,7 @@ def scene_glb(
       mesh_colour: the meshes' RGB (0-255), their material's base colour.
     """
     buffer, nodes, gltf_meshes = _Buffer(), [], []
-    finite = np.isfinite(points).all(1)
-    xyz, rgb = np.asarray(points[finite], np.float32), np.asarray(colours[finite], np.uint8)
+    xyz, rgb = finite_points(points, colours)
     if len(xyz):
         rgba = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
         position = buffer.accessor(buffer.view(xyz, _ARRAY_BUFFER), _FLOAT, len(xyz), "VEC3", **_bounds(xyz))
@@ -86,7 +95,9 @@ def scene_glb(
         )
         nodes.append({"name": "points", "mesh": 0})
     materials = []
-    meshes = [(name, np.asarray(v, np.float32)) for name, v in meshes if np.isfinite(v).all()]
+    with np.errstate(over="ignore"):  # an overflow is left out just below
+        meshes = [(name, np.asarray(v, np.float32)) for name, v in meshes]
+    meshes = [(name, v) for name, v in meshes if np.isfinite(v).all()]
     if meshes:
         vertices = np.stack([v for _, v in meshes])  # [M, V, 3]
         indices = buffer.accessor(
@@ -139,4 +150,6 @@ def _container(document: bytes, binary: list[bytes | memoryview], size: int) -> 
     if size:
         chunks += [struct.pack("<II", size + len(pad), _BIN), *binary, pad]
     total = 12 + sum(map(len, chunks))
+    if total >= 2**32:  # the header's length is 32 bits
+        raise ValueError(f"the scene is {total / 2**30:.1f} GiB, more than a .glb holds (4 GiB)")
     return b"".join([struct.pack("<III", _MAGIC, _VERSION, total), *chunks])

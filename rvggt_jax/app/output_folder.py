@@ -44,9 +44,9 @@ class OutputFolder:
     """`root`: the output folder; `inputs`: every path the run reads (missing ones are
     ignored); `targets`: files outside `root` the user named for writing; `source`: the
     input the frames come from (a video, an image folder or a glob's pattern) and `frames`:
-    its image files. The folders holding image frames are inputs as a whole (nothing is
-    written in them: a later run's glob would read it as a frame), and --out may neither
-    lie in one nor hold the source."""
+    its image files. --out may not hold the source, lie in a source folder, nor be a folder
+    that holds image frames (a glob's too: the run's PNGs would be read as frames by the
+    next run of that glob)."""
 
     def __init__(
         self,
@@ -61,7 +61,8 @@ class OutputFolder:
         self._input_files: set[tuple[int, int]] = set()
         self._input_dirs: list[Path] = []
         frames = list(frames)
-        for p in [*inputs, source, *frames, *{f.parent for f in frames}]:
+        self._frame_dirs = {Path(os.path.realpath(f.parent)) for f in frames}
+        for p in [*inputs, source, *frames]:
             if p is None or not Path(p).exists():
                 continue
             if Path(p).is_dir():  # the folder by its path, its files by identity (a hard link elsewhere too)
@@ -86,6 +87,8 @@ class OutputFolder:
         for name, real in inputs:
             if self.root == real or real in self.root.parents or self.root in real.parents:
                 raise UserError(f"--out {self.given} must be outside the input {name}")
+        if self.root in self._frame_dirs:
+            raise UserError(f"--out {self.given} holds the input frames; choose another folder")
 
     # ---- the rule ------------------------------------------------------------------
     def check(self, path: str | Path, action: str = "write") -> Path:

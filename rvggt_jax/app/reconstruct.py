@@ -343,20 +343,24 @@ _CHUNK_FLOATS_PER_PIXEL = 3 + 6
 
 
 def _fit_chunk(run: Run, image_hw: tuple[int, int], skip: int) -> int:
-    """Frames per scan call: --chunk, but never padding the input past what the default
-    chunk would (an image list's count, a video's estimate: a longer chunk is compute for
-    nothing), and refused where its frame buffers on the device alone (its images and
-    their outputs) would take more than the memory here."""
-    chunk = run.settings.chunk
-    expected = getattr(run.source, "expected_frames", None)
-    if expected is not None:
-        chunk = min(chunk, max(expected - skip, DEFAULT_CHUNK))
+    """Frames per scan call: --chunk, but for an image list (whose count is exact) at most
+    the power of two (from the default chunk up) that holds its frames: a longer chunk
+    pads the list with compute for nothing, and inputs of similar lengths share a
+    program. Refused where its frame buffers on the device alone (its images and their
+    outputs) would take more than the memory here."""
+    asked = chunk = run.settings.chunk
+    if getattr(run.source, "files", None) is not None:
+        frames = run.source.expected_frames - skip
+        chunk = min(chunk, max(DEFAULT_CHUNK, 1 << max(frames - 1, 0).bit_length()))
+        if chunk < asked:
+            run.log(f"chunk: {chunk} frames (--chunk {asked} would pad the {frames} frames with steps for nothing)")
     h, w = image_hw
     nbytes = chunk * h * w * _CHUNK_FLOATS_PER_PIXEL * 4
     limit = memory_limit_bytes()
     if limit is not None and nbytes > limit:
+        cut = f" (cut from --chunk {asked} to fit the input)" if chunk < asked else ""
         raise UserError(
-            f"--chunk {chunk} needs {_size(nbytes)} of frame buffers at {w}x{h}, more than the "
+            f"a chunk of {chunk} frames{cut} needs {_size(nbytes)} of frame buffers at {w}x{h}, more than the "
             f"{_size(limit)} here; use a smaller --chunk"
         )
     return chunk
@@ -670,6 +674,9 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
         stop.aborted = False  # handled here: the export goes on (one more signal aborts it)
         whole = sum(len(p) for p in pose_enc)  # an abort inside a chunk's frames: export whole chunks only
         del numbers[whole:], names[whole:]
+        for sink in frame_sinks:  # the cut chunk's points are not in the cloud either
+            if hasattr(sink, "keep_first"):
+                sink.keep_first(whole)
         run.log("\naborted: exporting the frames finished so far (no state is saved)")
     finally:
         bar.close()

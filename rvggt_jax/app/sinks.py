@@ -117,6 +117,10 @@ class Written:
 
 
 class Sink(Protocol):
+    """Where each finished frame goes. A sink that keeps what it was given for the end of
+    the run also has `keep_first(n)`: forget all but the first n frames (an abort cut the
+    chunk in flight, whose frames are not exported)."""
+
     def add(self, frame: FinishedFrame) -> None: ...
 
 
@@ -125,9 +129,15 @@ class PointSink:
 
     def __init__(self, spool: exports.PointSpool):
         self.spool = spool
+        self._after: list[int] = []  # the spool's count after each frame
 
     def add(self, frame: FinishedFrame) -> None:
         self.spool.add(frame.points, frame.colors)
+        self._after.append(self.spool.count)
+
+    def keep_first(self, n: int) -> None:
+        self.spool.truncate(self._after[n - 1] if n else 0)
+        del self._after[n:]
 
 
 class _FolderSink:

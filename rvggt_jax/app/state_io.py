@@ -36,13 +36,14 @@ def save_state(path: Path, state: StreamState, meta: dict) -> None:
 
 def _open(path: Path):
     """The archive and its meta; a UserError line if it is no saved state."""
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":  # an .npz is a zip archive
+            raise UserError(f"{path} is not a saved rvggt state (not an .npz archive)")
     try:
         data = np.load(path, allow_pickle=False)
         meta = json.loads(str(data["__meta__"]))
     except Exception as e:  # noqa: BLE001 - zero bytes, truncated zip, CRC, not an npz: all "not a state"
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
-        if "pickle" in detail:  # numpy's advice to load pickles: not for a file that is no archive
-            detail = "not an .npz archive"
         raise UserError(f"{path} is not a saved rvggt state ({detail})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise UserError(f"{path} is not a saved rvggt state")
