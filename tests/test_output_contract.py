@@ -636,3 +636,81 @@ def test_a_chunk_whose_buffers_exceed_the_memory_is_refused_before_anything_is_m
     code, err = rvggt(world, capsys, "--out", str(world / "out"), "--chunk", "1000")
     refused(code, err, "a chunk of 8 frames (cut from --chunk 1000 to fit the input) needs", "use a smaller --chunk")
     assert snapshot(world) == before
+
+
+def test_a_glob_that_would_read_the_runs_images_next_time_is_refused(world, capsys, monkeypatch):
+    """'*/*.png' with --out frames_out would read frames_out/preview.png as a frame in its
+    next run; --out . would read depth/*.png."""
+    monkeypatch.chdir(world / "inputs")
+    for out in ("frames_out", "."):
+        before = snapshot(world)
+        code = main(
+            ["reconstruct", "*/*.png", *flags(world), "--size", "70", *CANONICAL_RUN, "--out", out, "--overwrite"]
+        )
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        refused(code, err, "as a frame next time")
+        assert snapshot(world) == before
+
+
+def test_a_refused_run_removes_every_folder_it_made(world, capsys):
+    (world / "not-a-state.npz").write_bytes(b"PK\\x03\\x04 not a saved state")
+    code, err = rvggt(world, capsys, "--out", str(world / "n1" / "a" / "b"), "--resume", str(world / "not-a-state.npz"))
+    refused(code, err)
+    assert not (world / "n1").exists()
+
+
+def test_a_batch_rerun_whose_glob_finds_its_own_out_resumes(world, capsys, monkeypatch):
+    scenes = world / "scenes"
+    shutil.copytree(world / "inputs" / "imgs", scenes / "A")
+    monkeypatch.chdir(scenes)
+    common = [*flags(world), "--size", "70", *CANONICAL_RUN, "--max-frames", "2", "--out", "results"]
+    assert main(["batch", "A", *common]) == 0
+    capsys.readouterr()
+    assert main(["batch", "A", "results", *common]) == 0  # what `*/` gives the second time
+    printed = capsys.readouterr()
+    assert "results is this batch's --out" in printed.err
+    summary = json.loads((scenes / "results" / "batch.json").read_text())
+    assert [r["input"] for r in summary["inputs"]] == ["A"] and summary["skipped"] == 1
+
+
+def test_one_batch_input_under_two_spellings_runs_once(world, capsys, monkeypatch):
+    monkeypatch.chdir(world / "inputs")
+    (world / "inputs" / "link").symlink_to(world / "inputs" / "imgs")
+    common = [*flags(world), "--size", "70", *CANONICAL_RUN, "--max-frames", "2", "--out", str(world / "bo")]
+    assert main(["batch", "imgs", "./imgs", "link", *common]) == 0
+    capsys.readouterr()
+    assert [r["input"] for r in json.loads((world / "bo" / "batch.json").read_text())["inputs"]] == ["./imgs"]
+
+
+def test_out_holding_a_video_is_refused_in_words_that_say_so(world, capsys):
+    import cv2
+    import numpy as np
+
+    video = world / "vids" / "clip.avi"
+    video.parent.mkdir()
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (70, 56))
+    for _ in range(3):
+        writer.write(np.zeros((56, 70, 3), np.uint8))
+    writer.release()
+    before = snapshot(world)
+    code = main(["reconstruct", str(video), *flags(world), "--size", "70", *CANONICAL_RUN, "--out", str(video.parent)])
+    refused(
+        code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], "holds the input", "beside it"
+    )
+    assert snapshot(world) == before
+
+
+def test_a_bind_mount_of_the_input_folder_is_that_folder(world, capsys):
+    """Folders are compared by identity: a second mount of the input folder (Docker's
+    `-v /data:/data -v /data/imgs:/in`) is refused as --out like the folder itself."""
+    imgs, bound = world / "inputs" / "imgs", world / "bound"
+    bound.mkdir()
+    if subprocess.run(["mount", "--bind", str(imgs), str(bound)], capture_output=True).returncode != 0:
+        pytest.skip("cannot bind-mount here (needs root and mount rights)")
+    try:
+        before = snapshot(imgs)
+        code = main(["reconstruct", str(imgs), *flags(world), "--size", "70", *CANONICAL_RUN, "--out", str(bound)])
+        refused(code, [line for line in capsys.readouterr().err.splitlines() if line.strip()], "outside the input")
+        assert snapshot(imgs) == before
+    finally:
+        subprocess.run(["umount", str(bound)], check=True)

@@ -12,6 +12,7 @@ OUT/.batch/process-I.json; after a barrier, process 0 writes OUT/batch.json.
 
 import glob as globlib
 import json
+import os
 import re
 import time
 from collections import Counter
@@ -39,7 +40,10 @@ def list_inputs(specs: list[str]) -> list[str]:
             found.append(spec)
     if not found:
         raise UserError(f"no inputs in {' '.join(specs)}")
-    return sorted(dict.fromkeys(found))
+    unique: dict[str, str] = {}  # one input under two spellings (a link, ./A and A) is one
+    for spec in sorted(found):
+        unique.setdefault(os.path.realpath(spec) if os.path.exists(spec) else spec, spec)
+    return sorted(unique.values())
 
 
 def _folder_names(spec: str) -> tuple[str, str]:

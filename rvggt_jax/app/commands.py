@@ -139,13 +139,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
-    inputs = input_paths(args)
+    inputs = [*input_paths(args), *(getattr(source, "files", None) or [])]  # each frame by identity
     from rvggt_jax.app.rerun_log import is_viewer_address
 
     rerun_file = None if is_viewer_address(args.rerun) else args.rerun  # an address is no file of ours
     output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", rerun_file))
-    frames = getattr(source, "files", None) or []
-    with output_folder.owning(out, inputs, [args.save_state, rerun_file], source=args.input, frames=frames):
+    with output_folder.owning(out, inputs, [args.save_state, rerun_file], source=args.input):
         previous = output_folder.prepare(out, args.overwrite)
         scene = _start_view(args) if args.view else None
         try:
@@ -298,14 +297,27 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if height is not None:
         raise UserError("rvggt batch takes the model input width (--size W)")
     out_root = Path(args.out)
-    root_folder = output_folder.OutputFolder(out_root, inputs=[*inputs, *input_paths(args)])  # batch.json, the statuses
+    import sys
+
+    real_out = Path(os.path.realpath(out_root))
+    earlier = any((out_root / name).exists() for name in BATCH_FILES)  # an earlier batch's --out
+    dropped = []
+    for spec in [s for s in inputs if real_out in (Path(os.path.realpath(s)), *Path(os.path.realpath(s)).parents)]:
+        if earlier:  # a re-run's shell glob (`*/`) found the batch's own --out: no input
+            print(f"note: {spec} is this batch's --out {out_root} (or in it): not an input", file=sys.stderr)
+            inputs.remove(spec)
+            dropped.append(spec)
+    if not inputs:
+        raise UserError("no inputs outside --out")
+    named = [p for p in input_paths(args) if p not in dropped]
+    root_folder = output_folder.OutputFolder(out_root, inputs=[*inputs, *named])  # batch.json, the statuses
     root_folder.check_root()  # before anything is made: not in an input folder, holding none
+    cfg, params = _load_weights(args.weights, args.config)  # once per process, before --out is made
+    settings = _settings(args)
     try:
-        out_root.mkdir(parents=True, exist_ok=True)
+        output_folder.make_folders(out_root)
     except OSError as e:
         raise UserError(f"cannot make --out {out_root}: {e.strerror or e}") from None
-    cfg, params = _load_weights(args.weights, args.config)  # once per process
-    settings = _settings(args)
 
     def one(spec: str, out_dir: Path) -> dict:
         source = FrameSource(
@@ -316,8 +328,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
             raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
         if out_dir.name in BATCH_FILES:
             raise UserError(f"input {spec!r} would get the output folder {out_dir}, a name the batch writes; rename it")
-        frames = getattr(source, "files", None) or []
-        with output_folder.owning(out_dir, input_paths(args), source=spec, frames=frames):
+        frames = getattr(source, "files", None) or []  # each frame by identity
+        with output_folder.owning(out_dir, [*named, *frames], source=spec):
             previous = output_folder.prepare(out_dir, True)  # our own files of an unfinished earlier try go
             return reconstruct(
                 source,

@@ -26,7 +26,7 @@ import stat
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
-from pathlib import Path
+from pathlib import Path, PurePath
 
 from rvggt_jax import files
 from rvggt_jax.app import UserError
@@ -43,10 +43,12 @@ def _identity(path: Path) -> tuple[int, int] | None:
 class OutputFolder:
     """`root`: the output folder; `inputs`: every path the run reads (missing ones are
     ignored); `targets`: files outside `root` the user named for writing; `source`: the
-    input the frames come from (a video, an image folder or a glob's pattern) and `frames`:
-    its image files. --out may not hold the source, lie in a source folder, nor be a folder
-    that holds image frames (a glob's too: the run's PNGs would be read as frames by the
-    next run of that glob)."""
+    input the frames come from (a video, an image folder or a glob's pattern).
+
+    Folders are compared by identity (device and inode) as files are, so another spelling,
+    a symlink or a bind mount of an input folder is that folder. --out may not hold the
+    source nor lie in a source folder, and where the source is a glob, the run may write
+    nothing the glob would read as a frame next time (its preview.png, depth/*.png)."""
 
     def __init__(
         self,
@@ -54,41 +56,60 @@ class OutputFolder:
         inputs: Iterable[str | Path | None] = (),
         targets: Iterable = (),
         source: str | Path | None = None,
-        frames: Iterable[Path] = (),
     ):
         self.given = Path(root)
         self.root = Path(os.path.realpath(root))
         self._input_files: set[tuple[int, int]] = set()
-        self._input_dirs: list[Path] = []
-        frames = list(frames)
-        self._frame_dirs = {Path(os.path.realpath(f.parent)) for f in frames}
-        for p in [*inputs, source, *frames]:
+        self._input_dirs: dict[tuple[int, int], str] = {}  # identity -> the name given
+        for p in [*inputs, source]:
             if p is None or not Path(p).exists():
                 continue
-            if Path(p).is_dir():  # the folder by its path, its files by identity (a hard link elsewhere too)
-                self._input_dirs.append(Path(os.path.realpath(p)))
+            if Path(p).is_dir():  # the folder by identity, its files by identity (a hard link elsewhere too)
+                self._input_dirs[_identity(Path(p))] = str(p)
                 with os.scandir(p) as entries:
                     self._input_files |= {_identity(Path(e.path)) for e in entries if e.is_file()}
             else:
                 self._input_files.add(_identity(Path(p)))
         self._source = (str(source), Path(os.path.realpath(source))) if source and Path(source).exists() else None
+        is_glob = source is not None and not Path(source).exists() and any(c in str(source) for c in "*?[")
+        self._pattern = os.path.abspath(source) if is_glob else None
+        self._given_source = str(source)
         self._targets = {Path(os.path.realpath(t)) for t in targets if t is not None}
         for t in targets:
             if t is not None:
                 self.check(t, "write")
         self._lock_fd: int | None = None
+        self.made: list[Path] = []
+
+    def _input_folder_of(self, real: Path) -> str | None:
+        """The input folder `real` (resolved) is or lies in, by identity, else None."""
+        for folder in (real, *real.parents):
+            name = self._input_dirs.get(_identity(folder))
+            if name is not None:
+                return name
+        return None
 
     def check_root(self) -> None:
-        """--out itself, before anything is made: a folder (or to be made), not an input,
-        not in an input folder, and not holding the source (one-line UserError)."""
+        """--out itself, before anything is made: a folder (or to be made), not in an input
+        folder, not holding the source, and not where the source's glob would read the
+        run's images (one-line UserError)."""
         if self.given.exists() and not self.given.is_dir():
             raise UserError(f"--out {self.given} exists and is not a folder")
-        inputs = [(str(d), d) for d in self._input_dirs] + ([self._source] if self._source else [])
-        for name, real in inputs:
-            if self.root == real or real in self.root.parents or self.root in real.parents:
-                raise UserError(f"--out {self.given} must be outside the input {name}")
-        if self.root in self._frame_dirs:
-            raise UserError(f"--out {self.given} holds the input frames; choose another folder")
+        inside = self._input_folder_of(self.root)
+        if inside is not None:
+            raise UserError(f"--out {self.given} must be outside the input {inside}")
+        if self._source and (self.root == self._source[1] or self.root in self._source[1].parents):
+            raise UserError(f"--out {self.given} holds the input {self._source[0]}; choose a folder beside it")
+        held = [name for name in self._input_dirs.values() if self.root in Path(os.path.realpath(name)).parents]
+        if held:
+            raise UserError(f"--out {self.given} holds the input {held[0]}; choose a folder beside it")
+        if self._pattern is not None:
+            for name in ("preview.png", "depth/000000.png", "colmap/images/frame.png"):  # images a run writes
+                if PurePath(self.root / name).match(self._pattern):
+                    raise UserError(
+                        f"--out {self.given}: the input {self._given_source} would read the run's {name} "
+                        "as a frame next time; choose another folder"
+                    )
 
     # ---- the rule ------------------------------------------------------------------
     def check(self, path: str | Path, action: str = "write") -> Path:
@@ -99,7 +120,7 @@ class OutputFolder:
         inside = real == self.root or self.root in real.parents
         if not inside and real not in self._targets:
             raise UserError(f"refusing to {action} {path}: it is outside --out {self.given}")
-        if _identity(real) in self._input_files or any(real == d or d in real.parents for d in self._input_dirs):
+        if _identity(real) in self._input_files or self._input_folder_of(real) is not None:
             raise UserError(f"refusing to {action} {path}: it is an input of this run")
         return path
 
@@ -129,8 +150,7 @@ class OutputFolder:
         itself: nothing is left in it, and the kernel drops it when the process dies."""
         self.check_root()
         try:
-            self.made = not os.path.lexists(self.root)
-            self.root.mkdir(parents=True, exist_ok=True)
+            self.made = make_folders(self.root)
             fd = os.open(self.root, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as e:
             raise UserError(f"cannot use --out {self.given}: {e.strerror or e}") from None
@@ -168,12 +188,27 @@ class OutputFolder:
             with files.guarded_by(self.check):
                 yield self
         except BaseException:
-            with contextlib.suppress(OSError):
-                if self.made and not any(self.root.iterdir()):
-                    self.root.rmdir()
+            remove_empty(self.made)
             raise
         finally:
             self.unlock()
+
+
+def make_folders(path: Path) -> list[Path]:
+    """mkdir -p `path`; the folders it made, outermost first (for `remove_empty`)."""
+    missing = [p for p in (path, *path.parents) if not os.path.lexists(p)]
+    path.mkdir(parents=True, exist_ok=True)
+    return missing[::-1]
+
+
+def remove_empty(made: list[Path]) -> None:
+    """Removes the folders `make_folders` made, innermost first, while they are empty
+    (a run refused before it wrote anything leaves no folder behind)."""
+    for folder in reversed(made):
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 # ---- the contract between runs on one folder ------------------------------------
@@ -269,9 +304,9 @@ def refuse_output_names(out: Path, *named) -> None:
         seen |= {key: (flag, path) for key in (real, _identity(real)) if key is not None}
 
 
-def owning(out: Path, inputs, targets=(), source=None, frames=()):
+def owning(out: Path, inputs, targets=(), source=None):
     """The run's output folder: locked, guarding every write (a context manager)."""
-    return OutputFolder(out, inputs=inputs, targets=targets, source=source, frames=frames).owning()
+    return OutputFolder(out, inputs=inputs, targets=targets, source=source).owning()
 
 
 def check_state_file(path: str | None):
