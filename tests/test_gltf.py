@@ -109,6 +109,7 @@ def _cases() -> dict:
     degenerate[1, 0, 0] = np.nan  # as a random model predicts some (cameras.json's null)
     degenerate[2, 1, 1] = 0.0  # a zero focal: an infinite pyramid, left out
     degenerate[3, 0, 0] = 1e-40  # finite in float64, an infinite pyramid in float32
+    degenerate[4, 1, 1] = np.inf  # an infinite focal: a flat, finite pyramid, left out as non-finite
     overflow = xyz.astype(np.float64)
     overflow[7] = [1e39, 0, 0]  # finite in float64, not in float32
     return {
@@ -131,7 +132,7 @@ def test_every_case_keeps_the_layout_rules_and_leaves_out_what_is_not_finite():
         counts[name] = (nodes.count("points"), sum(n.startswith("camera_") for n in nodes))
     assert counts == {
         "full": (1, 5),
-        "degenerate cameras": (1, 2),  # cameras 1, 2 and 3 left out
+        "degenerate cameras": (1, 1),  # cameras 1 to 4 left out
         "a point past float32": (1, 5),
         "no points": (0, 5),
         "no cameras": (1, 0),

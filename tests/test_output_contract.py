@@ -509,7 +509,7 @@ def test_out_on_a_folder_of_input_frames_is_refused_before_anything_is_made(case
 def test_a_glob_run_may_write_beside_and_below_its_frames(world, capsys):
     """A glob is not recursive: --out in the frames' folder and --save-state beside them are fine."""
     imgs = world / "inputs" / "imgs"
-    frames = {k: v for k, v in snapshot(imgs).items()}
+    frames = snapshot(imgs)
     code = main(
         ["reconstruct", str(imgs / "*.png"), *flags(world), "--size", "70", *CANONICAL_RUN, "--max-frames", "2"]
         + ["--out", str(imgs / "recon"), "--save-state", str(imgs / "state.npz")]
@@ -653,7 +653,7 @@ def test_a_glob_that_would_read_the_runs_images_next_time_is_refused(world, caps
 
 
 def test_a_refused_run_removes_every_folder_it_made(world, capsys):
-    (world / "not-a-state.npz").write_bytes(b"PK\\x03\\x04 not a saved state")
+    (world / "not-a-state.npz").write_bytes(b"PK\x03\x04 not a saved state")  # a zip's magic: read further
     code, err = rvggt(world, capsys, "--out", str(world / "n1" / "a" / "b"), "--resume", str(world / "not-a-state.npz"))
     refused(code, err)
     assert not (world / "n1").exists()

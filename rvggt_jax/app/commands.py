@@ -280,6 +280,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_batch(args: argparse.Namespace) -> int:
     import os
+    import sys
 
     from rvggt_jax import processes
     from rvggt_jax.app import UserError
@@ -297,16 +298,15 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if height is not None:
         raise UserError("rvggt batch takes the model input width (--size W)")
     out_root = Path(args.out)
-    import sys
-
     real_out = Path(os.path.realpath(out_root))
-    earlier = any((out_root / name).exists() for name in BATCH_FILES)  # an earlier batch's --out
     dropped = []
-    for spec in [s for s in inputs if real_out in (Path(os.path.realpath(s)), *Path(os.path.realpath(s)).parents)]:
-        if earlier:  # a re-run's shell glob (`*/`) found the batch's own --out: no input
-            print(f"note: {spec} is this batch's --out {out_root} (or in it): not an input", file=sys.stderr)
-            inputs.remove(spec)
-            dropped.append(spec)
+    if any((out_root / name).exists() for name in BATCH_FILES):  # an earlier batch's --out
+        for spec in list(inputs):
+            real = Path(os.path.realpath(spec))
+            if real == real_out or real_out in real.parents:  # a re-run's shell glob (`*/`) found it
+                print(f"note: {spec} is this batch's --out {out_root} (or in it): not an input", file=sys.stderr)
+                inputs.remove(spec)
+                dropped.append(spec)
     if not inputs:
         raise UserError("no inputs outside --out")
     named = [p for p in input_paths(args) if p not in dropped]

@@ -183,7 +183,9 @@ def glb_bytes(
 
     xyz, rgb = gltf.finite_points(xyz, rgb)  # what the file holds
     extent = float(np.ptp(xyz, axis=0).max()) if len(xyz) else 1.0
-    with np.errstate(divide="ignore", invalid="ignore"):  # a zero focal: left out below, no warning
+    # A camera with a non-finite value is left out here (an infinite focal would draw a flat,
+    # finite pyramid); a zero focal gives an infinite one, which scene_glb leaves out.
+    with np.errstate(divide="ignore", invalid="ignore"):
         cameras = [
             (f"camera_{i:06d}", frustum_mesh(m, k, image_hw, 0.05 * max(extent, 1e-3))[0])
             for i, (m, k) in enumerate(zip(c2w, intrinsics))

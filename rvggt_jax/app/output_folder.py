@@ -70,7 +70,8 @@ class OutputFolder:
                     self._input_files |= {_identity(Path(e.path)) for e in entries if e.is_file()}
             else:
                 self._input_files.add(_identity(Path(p)))
-        self._source = (str(source), Path(os.path.realpath(source))) if source and Path(source).exists() else None
+        # What --out may not hold: the input folders, and a video given as the source.
+        self._holdable = [*self._input_dirs.values(), *([str(source)] if source and Path(source).is_file() else [])]
         is_glob = source is not None and not Path(source).exists() and any(c in str(source) for c in "*?[")
         self._pattern = os.path.abspath(source) if is_glob else None
         self._given_source = str(source)
@@ -98,9 +99,7 @@ class OutputFolder:
         inside = self._input_folder_of(self.root)
         if inside is not None:
             raise UserError(f"--out {self.given} must be outside the input {inside}")
-        if self._source and (self.root == self._source[1] or self.root in self._source[1].parents):
-            raise UserError(f"--out {self.given} holds the input {self._source[0]}; choose a folder beside it")
-        held = [name for name in self._input_dirs.values() if self.root in Path(os.path.realpath(name)).parents]
+        held = [name for name in self._holdable if self.root in Path(os.path.realpath(name)).parents]
         if held:
             raise UserError(f"--out {self.given} holds the input {held[0]}; choose a folder beside it")
         if self._pattern is not None:
