@@ -122,7 +122,7 @@ def _add_output_options(p, state_files: bool = True):
     g.add_argument(
         "--no-colmap-images",
         action="store_true",
-        help="do not write the input frames into colmap/images/ (the COLMAP model then names images it lacks)",
+        help="do not write the input frames into images/ (the COLMAP model and transforms.json then name absent files)",
     )
     g.add_argument(
         "--colmap-text",
@@ -272,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(c)
     c.set_defaults(run=lambda a: convert_main(args=a))
     args = ap.parse_args(argv)
+    from rvggt_jax import reading
+
+    reading.forget_inputs()  # this command's inputs are what it reads from here on
     from rvggt_jax.app import InternalError, UserError
     from rvggt_jax.stream import CapacityError
 

@@ -7,7 +7,6 @@ network is a Python int derived from it. Two sources: the full-size preset
 """
 
 import dataclasses
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -239,16 +238,21 @@ class StreamOptions:
         )
 
 
+MAX_CONFIG_BYTES = 1 << 20  # a model config is a few hundred bytes
+
+
 def config_from_file(path: str | Path) -> ModelConfig:
-    """A `ModelConfig` from a JSON file; every problem is a one-line ValueError naming
-    the file (missing, not JSON, not an object, wrong keys or value types)."""
+    """A `ModelConfig` from a JSON file, read through `rvggt_jax.reading` (bounded; a FIFO
+    or device is refused, never waited on); every problem is a one-line ValueError naming
+    the file (missing, not a regular file, not JSON, not an object, wrong keys or value types)."""
+    from rvggt_jax import reading
+    from rvggt_jax.errors import UserError
+
     path = Path(path)
     try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"config file {path} does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"config file {path} is not readable JSON ({e})") from None
+        d = reading.read_json(path, "config file", max_bytes=MAX_CONFIG_BYTES)
+    except UserError as e:
+        raise ValueError(str(e)) from None
     if not isinstance(d, dict):
         raise ValueError(f"config file {path} must hold a JSON object, got {type(d).__name__}")
     try:

@@ -11,11 +11,14 @@ import io
 import json
 import os
 import secrets
+import stat
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rvggt_jax.errors import UserError
 
 # (path, action) -> path, raising where the action is not allowed; None: no run owns a folder.
 _guard: contextvars.ContextVar[Callable[[Path, str], Path] | None] = contextvars.ContextVar("guard", default=None)
@@ -41,10 +44,74 @@ def unguarded() -> Iterator[None]:
         _guard.reset(token)
 
 
+# Called with each file's path just before it is renamed into place (`recording_commits`).
+_on_commit: contextvars.ContextVar[Callable[[Path], None] | None] = contextvars.ContextVar("commits", default=None)
+
+
+@contextlib.contextmanager
+def recording_commits(record: Callable[[Path], None]) -> Iterator[None]:
+    """For the block, `record(path)` is called before every file is renamed to `path`:
+    first, so that no interrupt between the rename and the record can leave a file the
+    record lacks (a record of a file not yet there is found missing and left out)."""
+    token = _on_commit.set(record)
+    try:
+        yield
+    finally:
+        _on_commit.reset(token)
+
+
 def checked(path: str | Path, action: str = "write") -> Path:
-    """`path`, once the active guard (if any) allows `action` on it."""
+    """`path`, once the active guard (if any) allows `action` on it, and, for a write,
+    once it can be written (`check_target`)."""
     guard = _guard.get()
-    return guard(Path(path), action) if guard is not None else Path(path)
+    path = guard(Path(path), action) if guard is not None else Path(path)
+    if action == "write":
+        check_target(path)
+    return path
+
+
+# A temporary is ".NAME.XXXXXXXX.part" beside NAME (8 random hex digits): 15 bytes more than
+# NAME, whose front is cut where NAME is near the folder's NAME_MAX.
+TEMPORARY_SUFFIX = ".part"
+_TEMPORARY_EXTRA = 1 + 1 + 8 + len(TEMPORARY_SUFFIX)
+
+
+def name_max(folder: str | Path) -> int:
+    """The longest file name (bytes) the filesystem of `folder` (or its nearest existing
+    parent) takes."""
+    folder = Path(os.path.abspath(folder))
+    while not folder.is_dir() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        return os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return 255
+
+
+def check_target(path: str | Path) -> None:
+    """A file can be written to `path` atomically, or UserError (one line): its name fits
+    the folder's NAME_MAX, an existing file there is a regular file or a symbolic link
+    (the rename replaces either; a folder, device, FIFO or socket is never replaced), and
+    an existing folder holding it is one this process may write in."""
+    path = Path(path)
+    if len(os.fsencode(path.name)) > name_max(path.parent):
+        raise UserError(f"cannot write {path}: its name is longer than the {name_max(path.parent)} bytes allowed")
+    try:
+        info = os.lstat(path)
+    except FileNotFoundError:
+        pass
+    except OSError as e:
+        raise UserError(f"cannot write {path}: {e.strerror or e}") from None
+    else:
+        if stat.S_ISDIR(info.st_mode):
+            raise UserError(f"refusing to write {path}: it is a folder; give a file name")
+        if not (stat.S_ISREG(info.st_mode) or stat.S_ISLNK(info.st_mode)):
+            from rvggt_jax.reading import kind_of
+
+            raise UserError(f"refusing to write {path}: it is {kind_of(info.st_mode)}, not a regular file")
+    folder = path.parent
+    if folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write {path}: folder {folder} is not writable")
 
 
 def make_dirs(path: str | Path) -> Path:
@@ -66,8 +133,9 @@ def remove(path: str | Path) -> None:
 def _new_temporary(path: Path, mode: int = 0o666) -> tuple[int, Path]:
     """(fd, name) of a new file beside `path` under a random name: O_EXCL, so an existing
     file or a symbolic link planted under that name is never opened or written through."""
+    name = os.fsencode(path.name)[: max(1, name_max(path.parent) - _TEMPORARY_EXTRA)]  # a long name's fits too
     while True:
-        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.partial"
+        tmp = path.parent / f".{os.fsdecode(name)}.{secrets.token_hex(4)}{TEMPORARY_SUFFIX}"
         try:
             return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode), tmp
         except FileExistsError:
@@ -77,7 +145,10 @@ def _new_temporary(path: Path, mode: int = 0o666) -> tuple[int, Path]:
 def _commit(tmp: Path, path: Path) -> None:
     """Renames the finished `tmp` to `path` (a link there is replaced, never followed); if
     that fails, `tmp` is removed and the error names `path`, not the temporary name."""
+    record = _on_commit.get()
     try:
+        if record is not None:
+            record(path)
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)

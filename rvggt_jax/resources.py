@@ -42,7 +42,7 @@ def memory_limit_bytes() -> int | None:
             text = Path(cgroup).read_text().strip()
         except OSError:
             continue
-        if text.isdigit() and int(text) < 2**60:  # "max" or a huge number: no limit
+        if text.isascii() and text.isdigit() and int(text) < 2**60:  # "max" or a huge number: no limit
             limits.append(int(text))
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft not in (resource.RLIM_INFINITY, -1) and soft > 0:

@@ -43,7 +43,9 @@ class SafetensorsFile:
     """Lazy reader: tensors are memory-mapped on access, one at a time."""
 
     def __init__(self, path: str | Path):
-        self.path = Path(path)
+        from rvggt_jax.reading import check_regular
+
+        self.path = check_regular(path, "weights file")  # a FIFO or device: one line, never a wait
         size = self.path.stat().st_size
         with open(self.path, "rb") as f:
             head = f.read(8)

@@ -171,3 +171,20 @@ def weights(reference_dir):
         "70",
         *CANONICAL_RUN,
     ]
+
+
+@pytest.fixture
+def world(tmp_path, reference_dir):
+    """A private copy of everything a run reads (the shared fixtures are never a target):
+    tmp_path/inputs with the tiny weights (.safetensors, .pth), their config and 4 frames
+    in imgs/ (the output-contract tests' world)."""
+    import shutil
+
+    from rvggt_jax.testing import write_images
+
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    for name in ("tiny_checkpoint.safetensors", "tiny_config.json", "tiny_checkpoint.pth"):
+        shutil.copy(reference_dir / name, inputs / name)
+    write_images(inputs / "imgs", 4)
+    return tmp_path

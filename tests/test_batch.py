@@ -14,6 +14,7 @@ import pytest
 from process_runs import Run, free_port, process_flags
 
 from rvggt_jax.cli import main
+from rvggt_jax.files import TEMPORARY_SUFFIX
 from rvggt_jax.testing import write_images
 
 pytestmark = pytest.mark.slow
@@ -91,7 +92,7 @@ def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path
     os.kill(p.pid, signal.SIGKILL)
     p.wait(timeout=30)
     for folder in out.iterdir():
-        assert not [f.name for f in folder.rglob("*") if f.name.endswith(".partial")], folder
+        assert not [f.name for f in folder.rglob("*") if f.name.endswith(TEMPORARY_SUFFIX)], folder
         record = json.loads((folder / "run.json").read_text()) if (folder / "run.json").exists() else {}
         if record.get("status") == "done":  # a finished input: every file it lists is there, whole
             for rel in record["written"]:

@@ -72,7 +72,7 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
     assert drawn and sorted(scene.geometry) == [*drawn, "points"]
     run = json.loads((out / "run.json").read_text())
     assert run["frames"] == 8 and run["timings"]["total_s"] > 0
-    assert not list(out.glob("**/*.partial")) and not list(out.glob(".*spool"))
+    assert not list(out.glob("**/*.part")) and not list(out.glob(".*spool"))
 
 
 @pytest.mark.slow

@@ -138,7 +138,7 @@ CASES = {
     ),
     # configs
     "config missing": lambda d, a, r: (a.config(d / "nope.json"), "config file"),
-    "config not JSON": lambda d, a, r: (a.config(_write(d / "c.json", "{nope")), "not readable JSON"),
+    "config not JSON": lambda d, a, r: (a.config(_write(d / "c.json", "{nope")), "not valid JSON"),
     "config of wrong value types": lambda d, a, r: (
         a.config(_write(d / "c.json", json.dumps({**json.loads((r / "tiny_config.json").read_text()), "depth": "4"}))),
         "must be a positive integer",
@@ -183,7 +183,10 @@ CASES = {
         "not both",
     ),
     "intrinsics file missing": lambda d, a, r: (a.extra("--intrinsics-file", d / "k.json"), "does not exist"),
-    "intrinsics file not JSON": lambda d, a, r: (a.extra("--intrinsics-file", _write(d / "k.json", "{")), "not JSON"),
+    "intrinsics file not JSON": lambda d, a, r: (
+        a.extra("--intrinsics-file", _write(d / "k.json", "{")),
+        "not valid JSON",
+    ),
     "intrinsics file of another kind": lambda d, a, r: (
         a.extra("--intrinsics-file", _write(d / "k.yaml", "fx: 1")),
         "expected a COLMAP",
@@ -394,7 +397,7 @@ def test_overwrite_removes_only_what_rvggt_wrote(tmp_path, images, weights):
     common = ["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "2"]
     assert main(common) == 0
     record = json.loads((out / "run.json").read_text())
-    assert "depth/000000.png" in record["written"] and "colmap/images/img_000.png" in record["written"]
+    assert "depth/000000.png" in record["written"] and "images/img_000.png" in record["written"]
     (out / "notes.txt").write_text("mine")
     (out / "depth" / "mine.txt").write_text("mine too")
     assert main([*common, "--overwrite"]) == 0

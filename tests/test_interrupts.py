@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rvggt_jax.cli import main
+from rvggt_jax.files import TEMPORARY_SUFFIX
 from rvggt_jax.testing import write_images
 
 pytestmark = pytest.mark.slow
@@ -73,7 +74,7 @@ def _run_until(proc, marker: str, then, timeout: float = 240.0) -> tuple[int, st
 
 
 def _leftovers(out: Path) -> list[str]:
-    return [p.name for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(".partial")]
+    return [p.name for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(TEMPORARY_SUFFIX)]
 
 
 def _frames(out: Path) -> list[int]:
@@ -211,9 +212,18 @@ def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, wei
     proc = _start(_common(long_images, weights, out))
     code, log = _run_until(proc, "frames/s", lambda p: p.send_signal(signal.SIGKILL))
     assert code == -signal.SIGKILL
-    assert not _leftovers(out), _leftovers(out)  # no spool, no .partial
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "running" and _leftovers(out) == [record["journal"]]  # no spool, no temporary
+    # The journal the running run.json names lists every file the killed run left (and at
+    # most one more: a file recorded just before its rename, which the kill cut short).
+    journal = {json.loads(line) for line in (out / record["journal"]).read_text().splitlines()}
+    held = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()} - {"run.json", record["journal"]}
+    assert held and held <= journal and len(journal - held) <= 1, (held, journal)
+    (out / "depth" / "000000_gt.png").write_bytes(b"mine")  # a file of the user's: never the run's to remove
     assert main(["reconstruct", *map(str, _common(long_images, weights, out)), "--overwrite", "--max-frames", "4"]) == 0
     assert _frames(out) == [0, 1, 2, 3] and not _leftovers(out)
+    assert (out / "depth" / "000000_gt.png").read_bytes() == b"mine"
+    assert "depth/000000_gt.png" not in json.loads((out / "run.json").read_text())["written"]
 
 
 def test_a_second_signal_mid_stream_exports_the_whole_chunks_and_says_so(long_images, weights, tmp_path, monkeypatch):

@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -36,20 +37,11 @@ def snapshot(root: Path) -> dict[str, str]:
             out[key] = "-> " + os.readlink(p)
         elif p.is_dir():
             out[key] = "dir"
+        elif not p.is_file():  # a FIFO or a device: its kind (reading one would block or never end)
+            out[key] = f"mode {stat.S_IFMT(p.lstat().st_mode):o}"
         else:
             out[key] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
-
-
-@pytest.fixture
-def world(tmp_path, reference_dir):
-    """A private copy of everything a run reads (the shared fixtures are never a target)."""
-    inputs = tmp_path / "inputs"
-    inputs.mkdir()
-    for name in ("tiny_checkpoint.safetensors", "tiny_config.json", "tiny_checkpoint.pth"):
-        shutil.copy(reference_dir / name, inputs / name)
-    write_images(inputs / "imgs", 4)
-    return tmp_path
 
 
 def flags(world: Path) -> list[str]:
@@ -567,17 +559,22 @@ def test_convert_onto_a_folder_is_one_line_and_leaves_no_temporary(world, capsys
 
 
 @pytest.mark.parametrize("writer", ["atomic_write", "atomic_open"])
-def test_a_write_whose_rename_fails_leaves_no_temporary_and_names_the_file(writer, tmp_path):
+def test_a_write_whose_rename_fails_leaves_no_temporary_and_names_the_file(writer, tmp_path, monkeypatch):
+    import errno
+
     from rvggt_jax import files
 
-    (tmp_path / "taken").mkdir()  # a folder where the file should go: the rename fails
-    with pytest.raises(IsADirectoryError, match=f"cannot write {tmp_path / 'taken'}"):
+    def fails(src, dst):
+        raise OSError(errno.EXDEV, "Invalid cross-device link")
+
+    monkeypatch.setattr(files.os, "replace", fails)
+    with pytest.raises(OSError, match=f"cannot write {tmp_path / 'out.bin'}: Invalid cross-device link"):
         if writer == "atomic_write":
-            files.atomic_write(tmp_path / "taken", b"data")
+            files.atomic_write(tmp_path / "out.bin", b"data")
         else:
-            with files.atomic_open(tmp_path / "taken") as f:
+            with files.atomic_open(tmp_path / "out.bin") as f:
                 f.write(b"data")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"] and not any((tmp_path / "taken").iterdir())
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_batch_into_its_input_folder_is_refused_before_anything_is_made(world, capsys):

@@ -1,7 +1,9 @@
 """The scene folder as the 3D tools read it: the COLMAP model read back by pycolmap (the
-real client), binary and text, against cameras.json; nerfstudio's transforms.json
-against cameras.json through the OpenCV -> OpenGL axis change; and given intrinsics
-carried, mapped through the preprocessing, by every export."""
+real client), binary and text, against cameras.json, where each reader looks for it
+(sparse/0 for COLMAP and gsplat, colmap/sparse/0 for nerfstudio, images/ beside both);
+nerfstudio's transforms.json against cameras.json through the OpenCV -> OpenGL axis
+change; and given intrinsics carried, mapped through the preprocessing, by every export
+(one given camera: one COLMAP camera). The tracks themselves: tests/test_scene_tracks.py."""
 
 import json
 
@@ -35,7 +37,7 @@ def test_pycolmap_reads_the_model_back_with_the_exported_cameras(given_run, imag
     from rvggt_jax.pose import intrinsics_after_preprocess
 
     out = given_run / model
-    rec = pycolmap.Reconstruction(str(out / "colmap/sparse/0"))
+    rec = pycolmap.Reconstruction(str(out / "sparse/0"))
     cams = _cameras(out)
     assert cams["intrinsics"] == "given"
     frames = cams["frames"]
@@ -44,6 +46,20 @@ def test_pycolmap_reads_the_model_back_with_the_exported_cameras(given_run, imag
     finite = [f for f in frames if np.isfinite(f["w2c"]).all()]
     assert rec.num_reg_images() == len(finite) == 4 - record["colmap_cameras_left_out"]
     assert rec.num_points3D() == record["points"]
+    assert rec.num_cameras() == record["colmap_cameras"] == 1  # --intrinsics: one camera, shared
+    assert rec.compute_num_observations() == record["colmap_observations"] > 0
+    for image in rec.images.values():  # every points2D names its point, whose track names it back
+        for j, p in enumerate(image.points2D):
+            assert any(
+                e.image_id == image.image_id and e.point2D_idx == j for e in rec.points3D[p.point3D_id].track.elements
+            )
+    tracked = [p for p in rec.points3D.values() if p.track.length()]
+    assert tracked and all(p.track.length() >= 2 for p in tracked)  # COLMAP's bundle adjustment needs two
+    suffix = "bin" if model == "bin" else "txt"
+    for name in ("cameras", "images", "points3D"):  # nerfstudio's colmap/sparse/0: the same files
+        assert (out / f"colmap/sparse/0/{name}.{suffix}").read_bytes() == (
+            out / f"sparse/0/{name}.{suffix}"
+        ).read_bytes()
     by_name = {img.name: img for img in rec.images.values()}
     for f in finite:
         image = by_name[colmap_image_name(f["name"])]
@@ -59,7 +75,8 @@ def test_pycolmap_reads_the_model_back_with_the_exported_cameras(given_run, imag
         np.testing.assert_allclose(f["intrinsics"], k, rtol=1e-12)  # cameras.json carries them too
         w2c = image.cam_from_world().matrix()
         np.testing.assert_allclose(w2c, np.asarray(f["w2c"]), rtol=1e-5, atol=1e-6)
-        assert (out / "colmap/images" / image.name).is_file()
+        assert (out / "images" / image.name).is_file()
+    pycolmap.bundle_adjustment(pycolmap.Reconstruction(str(out / "sparse/0")))  # runs on the model as written
 
 
 def test_transforms_json_is_cameras_json_in_nerfstudios_convention(given_run):
@@ -67,10 +84,13 @@ def test_transforms_json_is_cameras_json_in_nerfstudios_convention(given_run):
     cams = _cameras(out)["frames"]
     transforms = json.loads((out / "transforms.json").read_text())
     assert transforms["camera_model"] == "PINHOLE" and (out / transforms["ply_file_path"]).is_file()
+    # The identity, as nerfstudio writes it: else, with colmap/sparse/0 beside it, nerfstudio's
+    # NerfstudioDataParser applies its old COLMAP axis swap to every pose.
+    assert transforms["applied_transform"] == [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]
     finite = [f for f in cams if np.isfinite(f["w2c"]).all()]
     assert len(transforms["frames"]) == len(finite)
     for f, t in zip(finite, transforms["frames"]):
-        assert (out / t["file_path"]).is_file()
+        assert t["file_path"].startswith("images/") and (out / t["file_path"]).is_file()
         c2w_gl = np.asarray(t["transform_matrix"])
         c2w_cv = c2w_gl @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL (y up, z back) back to OpenCV
         np.testing.assert_allclose(c2w_cv[:3], np.asarray(f["c2w"]), rtol=1e-5, atol=1e-6)
@@ -128,7 +148,8 @@ def test_an_intrinsics_file_gives_each_frame_its_camera_in_every_export(weights,
     # OpenCV's convention (pixel centres at integers: COLMAP's c - 0.5); camera 2 at the
     # frames' 140x100: f 300 / 2, c as COLMAP scales it (139.5 / 2, 99.5 / 2) - 0.5
     given = {1: (162.0, 158.0, 69.75, 49.75), 2: (150.0, 150.0, 69.25, 49.25)}
-    rec = pycolmap.Reconstruction(str(out / "colmap/sparse/0"))
+    rec = pycolmap.Reconstruction(str(out / "sparse/0"))
+    assert rec.num_cameras() == rec.num_reg_images()  # two cameras given: one COLMAP camera per image
     by_name = {img.name: img for img in rec.images.values()}
     frames = _cameras(out)["frames"]
     assert _cameras(out)["intrinsics"] == "given" and [f["name"] for f in frames] == names

@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     from rvggt_jax.app import UserError
     from rvggt_jax.app.output_folder import OutputFolder
     from rvggt_jax.files import guarded_by
+    from rvggt_jax.reading import check_regular
     from weights_convert.convert import ConversionError, convert_file
     from weights_convert.torch_pickle import UnsafeCheckpointError
 
@@ -41,10 +42,7 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
         if dst.exists() and not args.overwrite:
             raise ValueError(f"{dst} exists (pass --overwrite to replace it)")
         cfg = config_from_file(args.config) if args.config else None
-        if not Path(args.src).is_file():
-            raise ValueError(
-                f"checkpoint {args.src} " + ("is a folder" if Path(args.src).is_dir() else "does not exist")
-            )
+        check_regular(args.src, "checkpoint")  # missing, a folder, a FIFO: one line (a UserError), never a wait
         # The destination goes through the tool's output guard: never the checkpoint or the
         # config themselves, whatever the spelling (sub/../X), link or hard link.
         folder = OutputFolder(dst.parent, inputs=input_paths(args))

@@ -17,6 +17,7 @@ import numpy as np
 
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.params import flatten, param_shapes, unflatten
+from rvggt_jax.reading import check_regular
 from rvggt_jax.safetensors_io import SafetensorsError, SafetensorsFile, write_streaming
 from weights_convert.mapping import BLOCK_STACKS, IDENTITY, skip_reason, target_of
 from weights_convert.torch_pickle import TorchCheckpoint
@@ -33,10 +34,10 @@ class ConversionError(ValueError):
 
 
 def read_checkpoint(path: str | Path) -> TorchCheckpoint | SafetensorsFile:
-    """Opens an official `.pth` / `.safetensors` (or our converted) file for lazy reading."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    """Opens an official `.pth` / `.safetensors` (or our converted) file for lazy reading;
+    one that is missing or not a regular file (a folder, a FIFO) is a UserError, checked
+    without blocking (`rvggt_jax.reading.check_regular`) before anything opens it."""
+    path = check_regular(path, "weights file")
     with open(path, "rb") as f:
         magic = f.read(4)
     if magic[:2] == b"PK":

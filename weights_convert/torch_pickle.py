@@ -98,7 +98,9 @@ class TorchCheckpoint:
     """A torch zip checkpoint opened for lazy, per-tensor reading."""
 
     def __init__(self, path: str | Path):
-        self.path = Path(path)
+        from rvggt_jax.reading import check_regular
+
+        self.path = check_regular(path, "weights file")  # a FIFO or device: one line, never a wait
         try:
             self._zip = zipfile.ZipFile(self.path)
         except zipfile.BadZipFile as e:

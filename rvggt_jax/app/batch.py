@@ -11,7 +11,6 @@ OUT/.batch/process-I.json; after a barrier, process 0 writes OUT/batch.json.
 """
 
 import glob as globlib
-import json
 import os
 import re
 import time
@@ -19,6 +18,7 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
+from rvggt_jax import reading
 from rvggt_jax.app import UserError
 from rvggt_jax.files import make_dirs, write_json
 
@@ -32,7 +32,7 @@ def list_inputs(specs: list[str]) -> list[str]:
     for spec in specs:
         path = Path(spec)
         if path.is_file() and path.suffix == ".txt":
-            lines = [ln.strip() for ln in path.read_text().splitlines()]
+            lines = [ln.strip() for ln in reading.read_text(path, "the input list").splitlines()]
             found += [ln for ln in lines if ln and not ln.startswith("#")]
         elif not path.exists() and any(c in spec for c in "*?["):
             found += sorted(globlib.glob(spec))
@@ -93,12 +93,21 @@ def share(inputs: list[str], process_id: int, num_processes: int) -> list[str]:
 
 
 def finished(out_dir: Path) -> dict | None:
-    """The run record of a finished (not interrupted) run in `out_dir`, or None."""
-    try:
-        record = json.loads((out_dir / "run.json").read_text())
-    except (OSError, ValueError):
+    """The run record of a finished (not interrupted) run in `out_dir`, or None (none
+    there, another status, or a damaged record: that input runs again, and its run's
+    --overwrite then says what is wrong with the folder)."""
+    if not (out_dir / "run.json").is_file():
         return None
-    return record if record.get("status") == "done" else None
+    try:
+        record = reading.read_json(out_dir / "run.json", "run.json", as_input=False)
+    except UserError:
+        return None
+    if not isinstance(record, dict) or record.get("status") != "done":
+        return None
+    for key in ("settings", "timings"):  # what the batch reads of it
+        if not isinstance(record.get(key) or {}, dict):
+            return None
+    return record
 
 
 def run_share(
@@ -145,11 +154,12 @@ def merge(out_root: Path, inputs: list[str], num_processes: int) -> dict:
     """batch.json from every process's status file (process 0, after the barrier)."""
     by_input = {}
     for i in range(num_processes):
+        status_file = out_root / ".batch" / f"process-{i}.json"
         try:
-            part = json.loads((out_root / ".batch" / f"process-{i}.json").read_text())
-            by_input.update({s["input"]: s for s in part["inputs"]})
-        except (OSError, ValueError, KeyError):
-            pass
+            part = reading.read_json(status_file, "a process's statuses", as_input=False)
+            by_input.update({s["input"]: s for s in part["inputs"] if isinstance(s.get("status"), str)})
+        except (UserError, KeyError, TypeError, AttributeError):
+            pass  # its inputs show as missing
     rows = [by_input.get(s, {"input": s, "status": "missing (its process did not report)"}) for s in inputs]
     summary = {
         "inputs": rows,

@@ -87,8 +87,9 @@ def _load_weights(path, config_path):
         cfg = config_from_file(config_path) if config_path else None
     except ValueError as e:
         raise UserError(str(e)) from None
-    if not Path(path).is_file():
-        raise UserError(f"weights file {path} does not exist" + (" (it is a folder)" if Path(path).is_dir() else ""))
+    from rvggt_jax import reading
+
+    reading.check_regular(path, "weights file")  # missing, a folder, a FIFO: one line
     try:
         return rvggt_jax.load(path, cfg)
     except (ConversionError, UnsafeCheckpointError) as e:
@@ -129,13 +130,14 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         )
     out = Path(args.out)
     output_folder.check_state_file(args.save_state)
+    _check_export_names(source, out)
     if args.resume and args.map:
         raise UserError("give --resume (the same input, continued) or --map (another input after a map), not both")
+    from rvggt_jax import reading
+
     for flag, path in (("--resume", args.resume), ("--map", args.map), ("the map", getattr(args, "map_file", None))):
-        if path and not Path(path).is_file():
-            raise UserError(
-                f"{flag} {path} " + ("is a folder, not a saved state" if Path(path).is_dir() else "does not exist")
-            )
+        if path:
+            reading.check_regular(path, flag)  # missing, a folder, a FIFO: one line, before the weights load
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
@@ -144,7 +146,10 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
     rerun_file = None if is_viewer_address(args.rerun) else args.rerun  # an address is no file of ours
     output_folder.refuse_output_names(out, ("--save-state", args.save_state), ("--rerun", rerun_file))
-    with output_folder.owning(out, inputs, [args.save_state, rerun_file], source=args.input):
+    # A state continued into its own file (--resume X --save-state X) is read whole at the
+    # start and replaced by a rename at the end.
+    continued = [args.resume, args.map]
+    with output_folder.owning(out, inputs, [args.save_state, rerun_file], source=args.input, replaceable=continued):
         previous = output_folder.prepare(out, args.overwrite)
         scene = _start_view(args) if args.view else None
         try:
@@ -180,6 +185,17 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             if scene is not None:
                 scene.close()
     return _exit_code(record)
+
+
+def _check_export_names(source, out: Path) -> None:
+    """Each frame's export name fits the filesystem (an image list's names, a video's
+    stem with the frame number): before any compute."""
+    from rvggt_jax.app.exports import colmap_image_name
+
+    if getattr(source, "files", None) is not None:
+        output_folder.check_export_names(out, (colmap_image_name(f.name) for f in source.files))
+    elif getattr(source, "kind", None) == "video":
+        output_folder.check_export_names(out, [colmap_image_name(f"{source.video.stem}_{0:06d}")])
 
 
 def cmd_localize(args: argparse.Namespace) -> int:

@@ -29,27 +29,40 @@ def ply_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
     return header + rec.tobytes()
 
 
-def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per occupied voxel (the mean position and colour of its points)."""
+def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One point per occupied voxel: (the mean position float32 [K, 3] and colour uint8 [K, 3]
+    of its points, and first int64 [K]: the index into xyz [N, 3] of its first point, whose
+    source observation the merged point keeps in the COLMAP model). voxel <= 0: every point
+    as is (first = arange(N))."""
+    every = (xyz, rgb, np.arange(len(xyz)))
     if voxel <= 0 or len(xyz) == 0:
-        return xyz, rgb
+        return every
     cells = np.floor((xyz - xyz.min(axis=0)) / voxel)
     if not np.all(cells < 2**40):  # finer than float32 resolves (or inf): downsampling would be noise
         print(
             f"warning: --voxel {voxel:g} is too fine for this cloud's extent; points not downsampled", file=sys.stderr
         )
-        return xyz, rgb
+        return every
     keys = cells.astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     mean_xyz = np.zeros((len(counts), 3))
     mean_rgb = np.zeros((len(counts), 3))
     np.add.at(mean_xyz, inverse, xyz)
     np.add.at(mean_rgb, inverse, rgb)
-    return (mean_xyz / counts[:, None]).astype(np.float32), np.round(mean_rgb / counts[:, None]).astype(np.uint8)
+    merged_xyz = (mean_xyz / counts[:, None]).astype(np.float32)
+    return merged_xyz, np.round(mean_rgb / counts[:, None]).astype(np.uint8), first.astype(np.int64)
 
 
-POINT_RECORD = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
+# A spooled point: its position and colour, and where it came from: its frame's index in the
+# stream (`NO_FRAME`: not known) and pixel (u, v) there (OpenCV: column, row). 23 bytes.
+POINT_RECORD = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3), ("frame", "<u4"), ("u", "<u2"), ("v", "<u2")])
+NO_FRAME = 0xFFFFFFFF
+# Depth is spooled as float16: its relative rounding (2**-11, 0.05 %) is a fortieth of the
+# tracks' depth tolerance (`scene_tracks.DEPTH_TOLERANCE`, 2 %), at half float32's disk (a
+# 518x392 frame: 406 KB). A depth float16 cannot hold as a normal number (non-finite, below
+# 2**-14 or above 65504) is stored as NaN: no observation, never a wrong one.
+DEPTH_DTYPE = np.dtype("<f2")
 
 
 def _random_subset(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -64,30 +77,75 @@ def _random_subset(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     return np.sort(rng.choice(idx, k, replace=False))
 
 
+def _spooled_depth(depth: np.ndarray) -> np.ndarray:
+    """depth float [H, W] as `DEPTH_DTYPE`, NaN where float16 cannot hold it as a normal number."""
+    info = np.finfo(np.float16)
+    ok = np.isfinite(depth) & (depth >= info.tiny) & (depth <= info.max)
+    return np.where(ok, depth, np.nan).astype(DEPTH_DTYPE)
+
+
 class PointSpool:
     """Accumulates coloured points on disk chunk by chunk, so the whole video's points
-    are never in memory; `sample` reads back at most a given number of them."""
+    are never in memory; `sample` reads back at most a given number of them. Beside them,
+    every frame's depth map (`add_depth`, `depth`), which the COLMAP tracks are checked
+    against at export: one frame in memory at a time."""
 
     def __init__(self, folder: Path):
-        # An anonymous file (unlinked at once on POSIX) on the output's disk: a killed
+        # Anonymous files (unlinked at once on POSIX) on the output's disk: a killed
         # run leaves nothing behind for a rerun to trip on.
         self._file = tempfile.TemporaryFile(dir=folder, prefix=".points.", suffix=".spool")
+        self._depths = tempfile.TemporaryFile(dir=folder, prefix=".depths.", suffix=".spool")
         self.count = 0
+        self.frames = 0  # depth maps spooled
+        self.depth_hw: tuple[int, int] | None = None
 
-    def add(self, xyz: np.ndarray, rgb: np.ndarray) -> None:
-        """xyz float32 [N, 3], rgb uint8 [N, 3]."""
-        rec = np.empty(len(xyz), dtype=POINT_RECORD)
+    def add(self, xyz: np.ndarray, rgb: np.ndarray, frame: int = NO_FRAME, pixels: np.ndarray | None = None) -> None:
+        """xyz float32 [N, 3], rgb uint8 [N, 3]; frame: their frame's index in the stream
+        (the index `add_depth` gave its depth map), pixels int [N, 2]: each point's (u, v)
+        there (None: not known, and then no frame either)."""
+        rec = np.zeros(len(xyz), dtype=POINT_RECORD)
         rec["xyz"], rec["rgb"] = xyz, rgb
+        rec["frame"] = NO_FRAME
+        if pixels is not None and frame != NO_FRAME:
+            pixels = np.asarray(pixels)
+            if len(pixels) and not (0 <= pixels.min() and pixels.max() < 2**16):
+                raise ValueError("a point's pixel is outside 0..65535")
+            rec["frame"], rec["u"], rec["v"] = frame, pixels[:, 0], pixels[:, 1]
         self._file.write(rec.tobytes())
         self._file.flush()
         self.count += len(xyz)
 
-    def sample(self, max_points: int, seed: int = 0, block: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
-        """(xyz float32 [M, 3], rgb uint8 [M, 3]) with M = min(count, max_points): every
-        point, or a uniform random subset without replacement (seeded). Memory is
-        O(max_points + block) whatever the count: the indices are drawn without a
-        permutation of all points and the spool is read a block at a time.
-        max_points 0 = every point."""
+    def add_depth(self, depth: np.ndarray) -> int:
+        """Spools a frame's depth float [H, W] (every frame the same size); returns the
+        frame's index (0, 1, ...), which its points are then added with."""
+        hw = tuple(depth.shape)
+        if self.depth_hw is None:
+            self.depth_hw = hw
+        elif hw != self.depth_hw:
+            raise ValueError(f"depth map of {hw}, the spool's are {self.depth_hw}")
+        self._depths.seek(self.frames * self._depth_bytes)
+        self._depths.write(_spooled_depth(depth).tobytes())
+        self._depths.flush()
+        self.frames += 1
+        return self.frames - 1
+
+    @property
+    def _depth_bytes(self) -> int:
+        return int(np.prod(self.depth_hw or (0,))) * DEPTH_DTYPE.itemsize
+
+    def depth(self, frame: int) -> np.ndarray | None:
+        """Frame `frame`'s depth float32 [H, W] (NaN where none), read from the spool; None
+        for a frame it has not (no depth was spooled)."""
+        if not 0 <= frame < self.frames:
+            return None
+        data = os.pread(self._depths.fileno(), self._depth_bytes, frame * self._depth_bytes)
+        return np.frombuffer(data, DEPTH_DTYPE).reshape(self.depth_hw).astype(np.float32)
+
+    def sample_records(self, max_points: int, seed: int = 0, block: int = 1 << 20) -> np.ndarray:
+        """`POINT_RECORD` [M], M = min(count, max_points): every point, or a uniform random
+        subset without replacement (seeded), in spool order. Memory is O(max_points +
+        block) whatever the count: the indices are drawn without a permutation of all
+        points and the spool is read a block at a time. max_points 0 = every point."""
         self._file.flush()
         n = self.count
         if max_points and n > max_points:
@@ -95,27 +153,35 @@ class PointSpool:
         else:
             keep = None
         parts = []
-        f = self._file
-        f.seek(0)
+        fd = self._file.fileno()
         for start in range(0, n, block):
-            rec = np.frombuffer(f.read(min(block, n - start) * POINT_RECORD.itemsize), dtype=POINT_RECORD)
+            size = min(block, n - start) * POINT_RECORD.itemsize
+            rec = np.frombuffer(os.pread(fd, size, start * POINT_RECORD.itemsize), dtype=POINT_RECORD)
             if keep is not None:
                 lo, hi = np.searchsorted(keep, [start, start + len(rec)])
                 rec = rec[keep[lo:hi] - start]
             parts.append(rec)
-        f.seek(0, os.SEEK_END)
-        rec = np.concatenate(parts) if parts else np.zeros((0,), POINT_RECORD)
+        return np.concatenate(parts) if parts else np.zeros((0,), POINT_RECORD)
+
+    def sample(self, max_points: int, seed: int = 0, block: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+        """(xyz float32 [M, 3], rgb uint8 [M, 3]) of `sample_records`."""
+        rec = self.sample_records(max_points, seed, block)
         return rec["xyz"], rec["rgb"]
 
-    def truncate(self, count: int) -> None:
-        """Keeps the first `count` points only."""
+    def truncate(self, count: int, frames: int | None = None) -> None:
+        """Keeps the first `count` points only, and the first `frames` depth maps (None:
+        all): an abort's cut chunk leaves neither its points nor its depth behind."""
         self._file.flush()
         self._file.truncate(count * POINT_RECORD.itemsize)
         self._file.seek(0, os.SEEK_END)
         self.count = count
+        if frames is not None and frames < self.frames:
+            self._depths.truncate(frames * self._depth_bytes)
+            self.frames = frames
 
     def close(self) -> None:
         self._file.close()
+        self._depths.close()
 
 
 def rgb_png_bytes(image: np.ndarray) -> bytes:
@@ -149,12 +215,46 @@ def tum_lines(frame_numbers: Sequence[int], c2w: np.ndarray) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Kept as they are in an export name: printable characters (non-ASCII UTF-8 too: é, 日本)
+# but these, which split a COLMAP images.txt field (space), make a folder ("/", a backslash) or
+# start an escape ("%"). Python's str.isprintable() is False for every other whitespace
+# (tab, newline, U+00A0, U+3000, ...), which Python-side readers split text lines at.
+_NAME_ESCAPED = frozenset(" %/\\")
+
+
+def _name_bytes(name: str) -> bytes:
+    """The file name's raw bytes: os.fsencode turns the surrogate escapes Python gives an
+    undecodable name back into its bytes (any other lone surrogate is encoded as is)."""
+    try:
+        return os.fsencode(name)
+    except UnicodeEncodeError:
+        return name.encode("utf-8", "surrogatepass")
+
+
+def escaped_name(name: str) -> str:
+    """`name` as valid UTF-8 that is one field of COLMAP's text format: every byte of a
+    character outside the safe set (controls, whitespace, "%", "/", "\\"), and every byte
+    that is not UTF-8, as %XX (upper-case hex). "%" itself is escaped, so the mapping is
+    injective: unquoting the result gives the name's bytes back."""
+    out = []
+    for ch in _name_bytes(name).decode("utf-8", "surrogateescape"):
+        if "\udc80" <= ch <= "\udcff":  # a byte that is not UTF-8, surrogate-escaped by decode
+            out.append(f"%{ord(ch) - 0xDC00:02X}")
+        elif ch.isprintable() and ch not in _NAME_ESCAPED:
+            out.append(ch)
+        else:
+            out.append("".join(f"%{b:02X}" for b in ch.encode("utf-8", "surrogatepass")))
+    return "".join(out)
+
+
 def colmap_image_name(frame_name: str) -> str:
-    """The file name of a frame's image in colmap/images/: the frame name with its image
-    suffix replaced by .png (never "x.png.png"); video frames get ".png" appended."""
+    """The one name of a frame's image in every export (images/, images.bin, images.txt,
+    transforms.json): the frame name with its image suffix replaced by .png (never
+    "x.png.png"; video frames get ".png" appended), `escaped_name` (valid UTF-8, no
+    whitespace or control characters: safe in COLMAP's text format and as a file name)."""
     path = Path(frame_name)
     stem = path.stem if path.suffix.lower() in IMAGE_SUFFIXES else frame_name
-    return f"{stem}.png"
+    return f"{escaped_name(stem)}.png"
 
 
 FRUSTUM_FACES = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])  # the apex and the base's sides

@@ -2,11 +2,18 @@
 
 Frames are decoded one at a time, so the length of the input never costs memory, and
 preprocessed as the official code does (`rvggt_jax.preprocess`).
+
+Every file is read through `rvggt_jax.reading`: an image's bytes with `read_bytes`, a video
+checked with `check_regular` before OpenCV opens it by name, so a FIFO or a device named as
+the input, or sitting in an image folder under an image's name, is one line, never a hang.
 """
 
 import glob as globlib
+import io
 import math
 import os
+import re
+import stat
 import sys
 import threading
 import time
@@ -23,6 +30,7 @@ import cv2  # noqa: E402
 import numpy as np
 from PIL import Image  # noqa: E402
 
+from rvggt_jax import reading
 from rvggt_jax.app import UserError
 from rvggt_jax.preprocess import TARGET_WIDTH, preprocess
 
@@ -32,6 +40,7 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 # Larger images are refused before they are decoded (a 20000x20000 PNG would need
 # 1.2 GB as RGB and is resized to 518 pixels wide anyway).
 MAX_IMAGE_PIXELS = 100_000_000
+MAX_IMAGE_BYTES = 1 << 31  # an image file's bytes (read whole, then decoded)
 
 
 def _to_uint8_rgb(img: Image.Image) -> np.ndarray:
@@ -57,8 +66,9 @@ def _to_uint8_rgb(img: Image.Image) -> np.ndarray:
 
 
 def _read_image(path: Path) -> np.ndarray:
+    data = reading.read_bytes(path, "image", MAX_IMAGE_BYTES)  # not a regular file (a FIFO): one line
     try:
-        with Image.open(path) as img:
+        with Image.open(io.BytesIO(data)) as img:
             if img.width * img.height > MAX_IMAGE_PIXELS:
                 raise UserError(
                     f"image {path} is {img.width}x{img.height}, over the limit of {MAX_IMAGE_PIXELS:,} pixels"
@@ -66,6 +76,19 @@ def _read_image(path: Path) -> np.ndarray:
             return _to_uint8_rgb(img)
     except (OSError, ValueError, Image.DecompressionBombError) as e:
         raise UserError(f"cannot read image {path}: {e}") from None
+
+
+def _check_image_files(files: list[Path]) -> None:
+    """Before any frame is read: an image name that is not a regular file (a FIFO, a device,
+    a folder named x.png) is one line now, not a failure (or a wait) at its turn. One stat
+    each; a file that cannot be stat'ed is left to its read, which says why."""
+    for f in files:
+        try:
+            mode = os.stat(f).st_mode
+        except OSError:
+            continue
+        if not stat.S_ISREG(mode):
+            raise UserError(f"image {f} is {reading.kind_of(mode)}, not a regular file")
 
 
 @dataclass
@@ -115,12 +138,14 @@ class FrameSource:
             self.files = sorted(Path(p) for p in globlib.glob(spec) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
             if not self.files:
                 raise UserError(f"no images match {spec!r}")
+            _check_image_files(self.files)
         elif path.is_dir():
             self.files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             if not self.files:
                 raise UserError(f"folder {path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
-        elif path.is_file():
-            self.video = path
+            _check_image_files(self.files)
+        elif path.exists():
+            self.video = reading.check_regular(path, "input")  # a FIFO or device: one line, before OpenCV waits on it
             cap = cv2.VideoCapture(str(path))
             ok = cap.isOpened() and cap.read()[0]
             self.native_fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
@@ -174,7 +199,7 @@ class FrameSource:
                 if i % self.every == 0:
                     yield i, f.name, None  # decoded lazily below
             return
-        cap = cv2.VideoCapture(str(self.video))
+        cap = cv2.VideoCapture(str(reading.check_regular(self.video, "input")))
         step_s = 1.0 / self.fps if self.fps else None
         next_t, i = 0.0, 0
         try:
@@ -242,6 +267,12 @@ STALL_SECONDS = 5.0  # a live source that sends nothing this long after its firs
 LIVE_PREFIXES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://")
 
 
+def camera_index(text: str) -> bool:
+    """Whether `text` is a camera number: ASCII digits only (str.isdigit() also takes "²",
+    which int() refuses)."""
+    return re.fullmatch(r"[0-9]+", text) is not None
+
+
 def is_live(spec: str) -> bool:
     """A camera: an index with no such path ("0"; "camera:0" always), a video device
     (/dev/video0), or a network stream URL. A path that exists is always a path (a folder
@@ -250,7 +281,7 @@ def is_live(spec: str) -> bool:
         return True
     if Path(spec).exists() and not spec.startswith("/dev/video"):
         return False
-    return spec.isdigit() or spec.startswith("/dev/video")
+    return camera_index(spec) or spec.startswith("/dev/video")
 
 
 class LiveSource:
@@ -281,9 +312,9 @@ class LiveSource:
         self.every, self.fps = 1, None
         self.received = self.dropped = 0
         index = spec.removeprefix("camera:")
-        if spec.startswith("camera:") and not index.isdigit():
+        if spec.startswith("camera:") and not camera_index(index):
             raise UserError(f"a camera is camera:N with N a number, got {spec!r}")
-        self._cap = cv2.VideoCapture(int(index) if index.isdigit() else spec)
+        self._cap = cv2.VideoCapture(int(index) if camera_index(index) else spec)
         if not self._cap.isOpened():
             raise UserError(f"cannot open the live source {spec}")
         self._latest: tuple[float, np.ndarray] | None = None

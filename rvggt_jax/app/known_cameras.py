@@ -18,16 +18,24 @@ A camera that records its image size (COLMAP always, JSON with `w`, `h`) is scal
 frame of another size with the same aspect ratio (calibrated at 1920x1080, a 960x540
 video); another aspect ratio is an error. Lens distortion cannot be honoured on frames
 that are not undistorted: it is ignored with a warning, fisheye models are refused.
+
+Every file is read through `rvggt_jax.reading` (a FIFO, device or folder is one line, never
+a hang; JSON is bounded in size and depth), the images file beside a COLMAP cameras file
+too, so both are inputs of the run that no output may replace.
 """
 
 import dataclasses
-import json
 import math
+import os
 import struct
 import sys
 from pathlib import Path
 
+from rvggt_jax import reading
 from rvggt_jax.app import UserError
+
+MAX_CAMERAS_BYTES = reading.MAX_JSON_BYTES  # a cameras.txt/.bin or JSON file
+MAX_IMAGES_BYTES = 1 << 34  # an images.txt/.bin holds every image's 2D points: it can be large
 
 Pinhole = tuple[float, float, float, float]  # fx, fy, cx, cy in input pixels
 
@@ -64,7 +72,11 @@ class Camera:
         if self.size_hw is None or tuple(self.size_hw) == tuple(input_hw):
             return self.pinhole
         (h, w), (ch, cw) = input_hw, self.size_hw
-        if abs(w / h - cw / ch) > 0.005 * (cw / ch):
+        try:
+            ratio = cw / ch
+        except OverflowError:  # a JSON size of hundreds of digits
+            raise UserError(f"{where}: the camera's size {cw}x{ch} is no image size") from None
+        if abs(w / h - ratio) > 0.005 * ratio:
             raise UserError(
                 f"{where}: the camera is {cw}x{ch} but the frames are {w}x{h}, another aspect ratio "
                 "(intrinsics can be scaled to another resolution, not to a crop)"
@@ -142,9 +154,7 @@ def from_flag(text: str) -> KnownIntrinsics:
 def read_file(path: str | Path) -> KnownIntrinsics:
     """`--intrinsics-file`: COLMAP cameras.txt / cameras.bin, or JSON (see the module doc)."""
     path = Path(path)
-    if not path.is_file():
-        what = "is a folder" if path.is_dir() else "is not a regular file" if path.exists() else "does not exist"
-        raise UserError(f"--intrinsics-file {path} {what}")
+    reading.check_regular(path, "--intrinsics-file")  # missing, a folder, a FIFO: one line, never a hang
     try:
         if path.suffix.lower() == ".json":
             return _from_json(path)
@@ -187,11 +197,8 @@ _JSON_DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio's names
 
 
 def _from_json(path: Path) -> KnownIntrinsics:
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise UserError(f"--intrinsics-file {path}: not JSON ({e})") from None
     where = f"--intrinsics-file {path}"
+    data = reading.read_json(path, "--intrinsics-file", MAX_CAMERAS_BYTES)  # not JSON, too deep: one line
     if isinstance(data, list):
         if not data or not all(isinstance(e, dict) for e in data):
             raise UserError(f"{where}: a list must hold one {{fx, fy, cx, cy}} object per frame")
@@ -271,7 +278,8 @@ def _colmap_camera(model: str, width: int, height: int, params: list[float], whe
 
 def _colmap_cameras_text(path: Path) -> dict[int, Camera]:
     cameras = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    text = reading.read_text(path, "--intrinsics-file", MAX_CAMERAS_BYTES)
+    for n, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         parts = line.split()
@@ -285,7 +293,7 @@ def _colmap_cameras_text(path: Path) -> dict[int, Camera]:
 
 
 def _colmap_cameras_binary(path: Path) -> dict[int, Camera]:
-    data, cameras = path.read_bytes(), {}
+    data, cameras = reading.read_bytes(path, "--intrinsics-file", MAX_CAMERAS_BYTES), {}
     (count,), at = struct.unpack_from("<Q", data, 0), 8
     for _ in range(count):
         camera_id, model_id, width, height = struct.unpack_from("<iiQQ", data, at)
@@ -302,10 +310,12 @@ def _colmap_cameras_binary(path: Path) -> dict[int, Camera]:
 
 
 def _colmap_image_cameras(folder: Path, binary: bool) -> dict[str, int] | None:
-    """image name -> camera id from the images file beside the cameras file (None: none there)."""
+    """image name -> camera id from the images file beside the cameras file (None: none there;
+    one that is there but not a regular file: UserError). Read as an input of the run."""
     text, bin_ = folder / "images.txt", folder / "images.bin"
-    if binary and bin_.is_file():
-        data, names = bin_.read_bytes(), {}
+    what = "--intrinsics-file's images file"
+    if binary and os.path.lexists(bin_):
+        data, names = reading.read_bytes(bin_, what, MAX_IMAGES_BYTES), {}
         (count,), at = struct.unpack_from("<Q", data, 0), 8
         for _ in range(count):
             camera_id = struct.unpack_from("<i", data, at + 4 + 56)[0]
@@ -318,8 +328,10 @@ def _colmap_image_cameras(folder: Path, binary: bool) -> dict[str, int] | None:
         if at != len(data):
             raise UserError(f"--intrinsics-file: {bin_} is not a COLMAP images.bin ({len(data) - at} bytes off)")
         return names
-    if text.is_file():
-        lines = [line for line in text.read_text().splitlines() if not line.startswith("#")]
+    if os.path.lexists(text):
+        lines = [
+            line for line in reading.read_text(text, what, MAX_IMAGES_BYTES).splitlines() if not line.startswith("#")
+        ]
         names, at = {}, 0
         while at < len(lines):  # each image: its pose line, then its 2D points line (empty if none)
             if not lines[at].strip():

@@ -22,13 +22,14 @@ import contextlib
 import fcntl
 import json
 import os
+import secrets
 import stat
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path, PurePath
 
-from rvggt_jax import files
+from rvggt_jax import files, reading
 from rvggt_jax.app import UserError
 
 
@@ -56,6 +57,7 @@ class OutputFolder:
         inputs: Iterable[str | Path | None] = (),
         targets: Iterable = (),
         source: str | Path | None = None,
+        replaceable: Iterable[str | Path | None] = (),
     ):
         self.given = Path(root)
         self.root = Path(os.path.realpath(root))
@@ -76,9 +78,13 @@ class OutputFolder:
         self._pattern = os.path.abspath(source) if is_glob else None
         self._given_source = str(source)
         self._targets = {Path(os.path.realpath(t)) for t in targets if t is not None}
+        # Inputs read whole before the run that it may then replace, by a rename (a state
+        # continued into its own file: --resume X --save-state X).
+        self._replaceable = {_identity(Path(p)) for p in replaceable if p is not None} - {None}
         for t in targets:
             if t is not None:
                 self.check(t, "write")
+                files.check_target(t)
         self._lock_fd: int | None = None
         self.made: list[Path] = []
 
@@ -103,7 +109,7 @@ class OutputFolder:
         if held:
             raise UserError(f"--out {self.given} holds the input {held[0]}; choose a folder beside it")
         if self._pattern is not None:
-            for name in ("preview.png", "depth/000000.png", "colmap/images/frame.png"):  # images a run writes
+            for name in ("preview.png", "depth/000000.png", "images/frame.png"):  # images a run writes
                 if PurePath(self.root / name).match(self._pattern):
                     raise UserError(
                         f"--out {self.given}: the input {self._given_source} would read the run's {name} "
@@ -119,28 +125,24 @@ class OutputFolder:
         inside = real == self.root or self.root in real.parents
         if not inside and real not in self._targets:
             raise UserError(f"refusing to {action} {path}: it is outside --out {self.given}")
-        if _identity(real) in self._input_files or self._input_folder_of(real) is not None:
+        identity = _identity(real)
+        replacing = action == "write" and identity in self._replaceable and real in self._targets
+        is_input = identity in self._input_files or identity in reading.inputs_read()  # named or implied
+        if (is_input and not replacing) or self._input_folder_of(real) is not None:
             raise UserError(f"refusing to {action} {path}: it is an input of this run")
         return path
 
     def _no_links_inside(self, path: Path, action: str) -> None:
-        """Walks `path` component by component, resolving as the kernel would: a symbolic
-        link met once the walk is inside --out is refused, however the path is spelled
-        (through --out as given, its resolved form, or links outside it)."""
-        current = Path("/")
-        for part in Path(os.path.abspath(path)).parts[1:]:
-            step = current / part
-            try:
-                is_link = stat.S_ISLNK(os.lstat(step).st_mode)
-            except FileNotFoundError:
-                return  # the rest does not exist yet: nothing to follow
-            except OSError:
-                return  # unreadable: the write itself will say why
-            if is_link:
-                if current == self.root or self.root in current.parents:
-                    raise UserError(f"refusing to {action} {path}: {step} inside --out is a symbolic link")
-                step = Path(os.path.realpath(step))
-            current = step
+        """Walks `path` as the kernel resolves it (`walk_as_kernel`: a link's target before a
+        ".." after it): a symbolic link met once the walk is inside --out is refused,
+        however the path is spelled (through --out as given, its resolved form, links
+        outside it, "lnk/.." inside it)."""
+
+        def refuse(step: Path, current: Path) -> None:
+            if current == self.root or self.root in current.parents:
+                raise UserError(f"refusing to {action} {path}: {step} inside --out is a symbolic link")
+
+        walk_as_kernel(path, refuse)
 
     # ---- the lock ------------------------------------------------------------------
     def lock(self) -> None:
@@ -168,8 +170,8 @@ class OutputFolder:
     def _holder(self) -> str:
         """The pid in the folder's run.json (the running run writes it first), or "unknown"."""
         try:
-            pid = json.loads((self.root / "run.json").read_text()).get("pid")
-        except (OSError, ValueError, AttributeError):
+            pid = reading.read_json(self.root / "run.json", "run.json", as_input=False).get("pid")
+        except (UserError, AttributeError):
             pid = None
         return str(pid) if isinstance(pid, int) else "unknown"
 
@@ -191,6 +193,41 @@ class OutputFolder:
             raise
         finally:
             self.unlock()
+
+
+def walk_as_kernel(path: str | Path, on_link=None) -> Path:
+    """`path` resolved component by component as the kernel resolves it: a symbolic link is
+    replaced by its target before the components after it, so "lnk/.." is the parent of
+    the link's target, not the folder holding the link (os.path.abspath collapses ".." as
+    text first). `on_link(link, folder)` is called for each link met, with the resolved
+    folder holding it. Stops where the path does not exist yet (nothing more to follow)."""
+    path = Path(path)
+    pending = list(path.parts[1:]) if path.is_absolute() else [*Path(os.getcwd()).parts[1:], *path.parts]
+    current, hops = Path("/"), 0
+    while pending:
+        part = pending.pop(0)
+        if part in ("", "."):
+            continue
+        if part == "..":
+            current = current.parent
+            continue
+        step = current / part
+        try:
+            is_link = stat.S_ISLNK(os.lstat(step).st_mode)
+        except OSError:  # missing (to be made) or unreadable (the write itself will say why)
+            return Path(step, *pending)
+        if is_link:
+            hops += 1
+            if on_link is not None:
+                on_link(step, current)
+            if hops > 40:  # the kernel's ELOOP
+                return Path(step, *pending)
+            target = Path(os.readlink(step))
+            pending = [*target.parts[1:], *pending] if target.is_absolute() else [*target.parts, *pending]
+            current = Path("/") if target.is_absolute() else current
+            continue
+        current = step
+    return current
 
 
 def make_folders(path: Path) -> list[Path]:
@@ -222,36 +259,105 @@ RUN_FILES = (
     "preview.png",
     "transforms.json",
 )
-RUN_FOLDERS = ("colmap", "depth")
+RUN_FOLDERS = ("colmap", "depth", "images", "sparse")
 
 
-# What a run writes inside the folders it owns (made by it): removable by --overwrite
-# even when the run was killed before its final run.json listed every file.
-OWN_PATTERNS = {
-    "depth": ("[0-9]*.png", "[0-9]*_conf.npy"),
-    "colmap": ("sparse/0/*.bin", "sparse/0/*.txt", "images/*.png", "*.txt"),  # *.txt: the layout before sparse/0
-}
+# While a run streams, each file it writes is appended to this journal (one JSON string a
+# line, before the rename), which its run.json names: a run killed before its final record
+# (kill -9, a power cut) still leaves the exact list of its files for the next --overwrite.
+JOURNAL = ".rvggt-written"
 
 
-def earlier_run_files(out: Path) -> tuple[list[Path], set[str]]:
-    """(the files an earlier run wrote, the top-level names it owns), from its run.json:
-    `written` (the finished run's list) plus, in the folders it recorded making (`owned`,
-    written at its start), the files named as a run names them. ([], {}) if the folder
-    holds no run.json of ours."""
+def _entry(value, out: Path, where: str) -> Path:
+    """The path of one listed file, a plain relative name inside `out` (no "..", ".",
+    absolute or empty part), else RecordError: a forged or damaged record."""
+    name = reading.string(value, where)
+    parts = PurePath(name).parts
+    if not name or "\0" in name or PurePath(name).is_absolute() or any(q in ("..", ".") for q in parts):
+        raise reading.RecordError(f"{where} names {name!r}, not a file inside the folder")
+    if PurePath(*parts).as_posix() != name:
+        raise reading.RecordError(f"{where} names {name!r}, not a plain relative name")
+    return out / name
+
+
+def _journal_entries(out: Path, name: str) -> list[Path]:
+    """The files a journal lists (a missing journal lists none; an unfinished last line is
+    a write that never happened)."""
+    journal = _entry(name, out, "journal")
+    if not os.path.lexists(journal):
+        return []
+    data = reading.read_bytes(journal, "the journal", max_bytes=reading.MAX_JSON_BYTES, as_input=False)
+    lines = data.split(b"\n")[:-1]  # after the last newline: an interrupted append
+    found = [journal]
+    for n, line in enumerate(lines, 1):
+        found.append(_entry(reading.parse_json(line, f"{journal} line {n}"), out, f"{journal.name} line {n}"))
+    return found
+
+
+class Manifest:
+    """Every file a run commits inside its folder, in order (installed with
+    `files.recording_commits(manifest.committed)`: each one is recorded before its rename),
+    appended to the run's journal too once `open_journal` has made it."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir, self._root = Path(out_dir), Path(os.path.realpath(out_dir))
+        self.journal = f"{JOURNAL}.{secrets.token_hex(4)}"  # the running run.json names it before it exists
+        self._names: dict[str, None] = {}
+        self._fd: int | None = None
+
+    def open_journal(self) -> None:
+        path = files.checked(self.out_dir / self.journal)
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | os.O_NOFOLLOW, 0o666)
+
+    def committed(self, path: Path) -> None:
+        real = Path(os.path.realpath(Path(path).parent)) / Path(path).name
+        if self._root not in real.parents:
+            return  # a named file outside --out (--save-state)
+        name = real.relative_to(self._root).as_posix()
+        self._names[name] = None
+        if self._fd is not None:
+            os.write(self._fd, (json.dumps(name) + "\n").encode())
+
+    def names(self) -> list[str]:
+        """The files committed that are there now (one interrupted at its rename is not)."""
+        return [n for n in self._names if os.path.lexists(self.out_dir / n)]
+
+    def close_journal(self) -> None:
+        """Once the final run.json lists every file: the journal goes."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+            files.remove(self.out_dir / self.journal)
+
+
+def earlier_run_files(out: Path) -> tuple[list[Path], set[str]] | None:
+    """(the files an earlier run of ours recorded writing, the top-level names it owns),
+    from its run.json: exactly the files listed under `written` and `previous` (the
+    unfinished predecessor's, not yet removed) and in the `journal` it names, never files
+    found by a pattern. None: no run.json there. A damaged or forged record (not our
+    schema, a name outside the folder) is one UserError line, and nothing is removed."""
+    if not os.path.lexists(out / "run.json"):
+        return None
     try:
-        record = json.loads((out / "run.json").read_text())
-        written, owned = record.get("written", []), record.get("owned", [])
-        written = [*written, *record.get("previous", [])]  # an unfinished run's predecessor's, not yet removed
-        if not all(isinstance(w, str) for w in [*written, *owned]):
-            return [], set()
-    except (OSError, ValueError, AttributeError):
-        return [], set()
-    found = [out / w for w in written]
-    for folder in owned:
-        for pattern in OWN_PATTERNS.get(folder, ()):
-            found += (out / folder).glob(pattern)
+        record = reading.read_json(out / "run.json", "run.json", as_input=False)
+        found = [
+            _entry(w, out, f"{key}[{i}]")
+            for key in ("written", "previous")
+            for i, w in enumerate(reading.strings(record.get(key, []), key) if isinstance(record, dict) else [])
+        ]
+        if not isinstance(record, dict):
+            raise reading.RecordError("it is not an object")
+        owned = reading.strings(record.get("owned", []), "owned")
+        if record.get("journal") is not None:
+            found += _journal_entries(out, record["journal"])
+    except (UserError, reading.RecordError) as e:
+        raise UserError(
+            f"--overwrite: {out / 'run.json'} is damaged or not ours ({e}); nothing was removed: "
+            "move the folder's files or choose another --out"
+        ) from None
     found.append(out / "run.json")
-    return found, {Path(w).parts[0] for w in written} | set(owned) | {"run.json"}
+    names = {PurePath(f.relative_to(out)).parts[0] for f in found} | set(owned) | {"run.json"}
+    return list(dict.fromkeys(found)), names
 
 
 def prepare(out: Path, overwrite: bool) -> list[Path]:
@@ -265,7 +371,7 @@ def prepare(out: Path, overwrite: bool) -> list[Path]:
     if out.is_dir() and any(out.iterdir()):
         if not overwrite:
             raise UserError(f"output folder {out} exists and is not empty (pass --overwrite)")
-        ours, owned = earlier_run_files(out)
+        ours, owned = earlier_run_files(out) or ([], set())
         previous = [files.checked(path, "remove") for path in ours if path.is_file() or path.is_symlink()]
         clash = [n for n in (*RUN_FILES, *RUN_FOLDERS) if os.path.lexists(out / n) and n not in owned]
         if clash:
@@ -303,36 +409,51 @@ def refuse_output_names(out: Path, *named) -> None:
         seen |= {key: (flag, path) for key in (real, _identity(real)) if key is not None}
 
 
-def owning(out: Path, inputs, targets=(), source=None):
+def owning(out: Path, inputs, targets=(), source=None, replaceable=()):
     """The run's output folder: locked, guarding every write (a context manager)."""
-    return OutputFolder(out, inputs=inputs, targets=targets, source=source).owning()
+    return OutputFolder(out, inputs=inputs, targets=targets, source=source, replaceable=replaceable).owning()
+
+
+def check_export_names(out: Path, names) -> None:
+    """The export names of the input's frames (`exports.colmap_image_name`, known up front for
+    an image list) fit the filesystem's NAME_MAX, so a name the export cannot write is
+    refused before any compute, not at the first chunk or at the end."""
+    limit = files.name_max(out)
+    for name in names:
+        if len(os.fsencode(name)) > limit:
+            raise UserError(
+                f"cannot write the frame image {name[:40]}... into {out}: its name is longer than the {limit} "
+                "bytes allowed; rename the input frame"
+            )
 
 
 def check_state_file(path: str | None):
-    """--save-state must name a file in an existing, writable folder (checked before the compute)."""
+    """--save-state must name a file in an existing, writable folder, where a file can be
+    written (`files.check_target`: not a folder, device or FIFO; a name that fits):
+    checked before the compute."""
     if path is None:
         return
     target = Path(path)
-    if target.is_dir():
-        raise UserError(f"--save-state {path} is a folder; give a file name")
+    files.check_target(target)  # first: a name too long makes every other look-up fail
     if not target.parent.is_dir():
         raise UserError(f"--save-state {path}: folder {target.parent} does not exist")
-    if not os.access(target.parent, os.W_OK):
-        raise UserError(f"--save-state {path}: folder {target.parent} is not writable")
 
 
 def remove_previous(out_dir: Path, previous: list[Path], needed: set[str], left: dict, written: list[str]) -> None:
     """Once the new run's first files are written: the earlier run's files (listed by its
     run.json, from `prepare`), then the folders they leave empty that the new run does
-    not write (`needed`: the folders it writes, relative to out_dir). `left["previous"]`
-    keeps the ones not yet removed (a failure midway records them); a file the new run
-    has already written under the same name is its own now and stays."""
+    not write (`needed`: the folders it writes, relative to out_dir), deepest first: a
+    folder still holding anything (a file of yours) stays. `left["previous"]` keeps the
+    files not yet removed (a failure midway records them); a file the new run has already
+    written under the same name is its own now and stays."""
     mine = set(written)
+    folders: set[Path] = set()
     for path in previous:
         if (path.is_file() or path.is_symlink()) and path.relative_to(out_dir).as_posix() not in mine:
             files.remove(path)
+        folders |= {f for f in path.parents if out_dir in f.parents}
         left["previous"] = left["previous"][1:]
-    for name in ("colmap/images", "colmap/sparse/0", "colmap/sparse", *RUN_FOLDERS):
-        folder = out_dir / name
+    for folder in sorted(folders, key=lambda f: len(f.parts), reverse=True):
+        name = folder.relative_to(out_dir).as_posix()
         if name not in needed and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
             files.remove(folder)

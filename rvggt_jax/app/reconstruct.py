@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 import rvggt_jax
+from rvggt_jax import files
 from rvggt_jax.app import InternalError, UserError, exports, output_folder, sinks
 from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.app.scene_files import Streamed, write_scene
@@ -58,7 +59,7 @@ class OutputSettings:
       random subset of all the kept points, seeded; 0 = no cap, memory then grows with
       the video); the voxel downsampling runs on that subset.
     colmap_images: write each input frame (at the model's size, which the cameras
-      describe) into colmap/images/, so COLMAP, nerfstudio or gsplat open the model as is.
+      describe) into images/, so COLMAP, nerfstudio or gsplat open the model as is.
     points: where the exported world points come from: "pointmap" (the point head) or
       "depth" (the depth head unprojected with the camera; VGGT reports this branch as
       the more accurate one).
@@ -236,7 +237,7 @@ def reconstruct(
         ok = True
         return record
     finally:
-        if recording is not None:
+        if recording is not None:  # closed by _run before its final record; else the partial goes
             recording.close(keep=ok)
         stop.restore()
 
@@ -482,17 +483,51 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
     # The folders this run makes are recorded before anything goes in them, so a later
     # --overwrite knows them as ours even if this run is killed.
     owned = [name for name in output_folder.RUN_FOLDERS if not (out_dir / name).exists()]
-    written = sinks.Written(out_dir)  # every file this run writes (run.json's manifest)
+    manifest = output_folder.Manifest(out_dir)  # every file this run commits (run.json's `written`)
     left = {"previous": [p.relative_to(out_dir).as_posix() for p in run.previous]}  # not yet removed
-    spool = None
     frame_sinks: list[sinks.Sink] = []
+    written = sinks.Written(out_dir)
     if settings.depth_maps:  # before run.json: a folder that cannot be made leaves the previous record
         frame_sinks.append(sinks.DepthSink(written))
     if settings.colmap_images:
         frame_sinks.append(sinks.ColmapImageSink(written))
-    write_json(out_dir / "run.json", {"status": "running", "pid": os.getpid(), "owned": owned, "written": [], **left})
+    running = {"status": "running", "pid": os.getpid(), "owned": owned, "written": [], "journal": manifest.journal}
+    write_json(out_dir / "run.json", {**running, **left})
     progress = {"frames": 0}
     try:  # from here every way out finishes run.json
+        with files.recording_commits(manifest.committed):
+            record = _stream_and_export(
+                run, stop, recording, start, choice, options, frame_sinks, manifest, written, left, progress, owned
+            )
+        manifest.close_journal()
+        return record
+    except BaseException as error:
+        failure = _record_failure(
+            out_dir,
+            error,
+            owned,
+            manifest.names(),
+            left["previous"],
+            progress["frames"],
+            start.first_number + start.skip,
+            stop,
+        )
+        try:
+            manifest.close_journal()
+        except OSError:
+            pass  # the record lists every file; a journal left behind is listed nowhere
+        raise failure from None
+
+
+def _stream_and_export(
+    run, stop, recording, start, choice, options, frame_sinks, manifest, written, left, progress, owned
+) -> dict:
+    """`_run` from its running run.json on: streams, exports, saves the state and writes
+    the final run.json (whose `written` is the manifest's: every file committed)."""
+    out_dir, settings = run.out_dir, run.settings
+    manifest.open_journal()
+    spool = None
+    try:
         spool = exports.PointSpool(out_dir)
         frame_sinks.insert(0, sinks.PointSink(spool))
         if run.view is not None:
@@ -500,7 +535,7 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
         if recording is not None:
             frame_sinks.append(sinks.RerunSink(recording))
         t_start = time.perf_counter()
-        streamed, last = _stream(run, start, options, frame_sinks, stop, written, left, progress)
+        streamed, last = _stream(run, start, options, frame_sinks, stop, manifest, left, progress)
         run.log(f"exporting {len(streamed.names)} frames, {spool.count:,} points kept ...")
         record = write_scene(streamed, spool, settings, written)
         # A second signal swallowed in a callback during the export, found only now: every
@@ -550,30 +585,15 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
             }
         )
         record["rerun_recording"] = str(run.rerun_to) if run.rerun_to is not None else None
-        if isinstance(run.rerun_to, Path) and _inside(run.rerun_to, out_dir):  # renamed into place as the run returns
-            written.names.append(Path(os.path.realpath(run.rerun_to)).relative_to(os.path.realpath(out_dir)).as_posix())
-        record["written"] = sorted({*written.names, "run.json"})
+        if recording is not None:  # finished under its name before the record says so
+            recording.close(keep=True)
+        record["written"] = sorted({*manifest.names(), "run.json"})
         record["owned"] = owned
         record["status"] = "interrupted" if last.interrupted or aborted else "done"
         write_json(out_dir / "run.json", record)
         return record
-    except BaseException as error:
-        if spool is not None:  # its disk space back first: a full disk must still take run.json
-            spool.close()
-            spool = None
-        failure = _record_failure(
-            out_dir,
-            error,
-            owned,
-            written.names,
-            left["previous"],
-            progress["frames"],
-            start.first_number + start.skip,
-            stop,
-        )
-        raise failure from None
     finally:
-        if spool is not None:
+        if spool is not None:  # its disk space back first: a full disk must still take run.json
             spool.close()
 
 
@@ -592,7 +612,7 @@ class _Last:
     counts_after_first: tuple[int, int] | None
 
 
-def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> tuple[Streamed, _Last]:
+def _stream(run, start, options, frame_sinks, stop, manifest, left, progress) -> tuple[Streamed, _Last]:
     """Streams every frame through the chunk driver and each finished frame through the
     sinks; the earlier run's files go once the first chunk's are written."""
     numbers, names, pose_enc, selected, scores, cameras, spreads = [], [], [], [], [], [], []
@@ -630,7 +650,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                 steady_s, steady_frames = steady_s + result.seconds, steady_frames + len(result)
             chunk_cams = sinks.chunk_cameras(out["pose_enc"], result.items, run.settings.intrinsics)
             for j, frame in enumerate(result.items):
-                points, colors = sinks.frame_points(out, j, frame, chunk_cams, run.settings.point_choice)
+                points, colors, pixels = sinks.kept_points(out, j, frame, chunk_cams, run.settings.point_choice)
                 finished = sinks.FinishedFrame(
                     number=start.first_number + frame.index,  # the input's frame 0 follows a map's frames
                     source=frame,
@@ -641,6 +661,7 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
                     k=chunk_cams.k[j],
                     points=points,
                     colors=colors,
+                    pixels=pixels,
                 )
                 progress["frames"] += 1  # streamed, whether or not its files can be written
                 for sink in frame_sinks:
@@ -656,8 +677,9 @@ def _stream(run, start, options, frame_sinks, stop, written, left, progress) -> 
             cameras.append(chunk_cams)
             if first_chunk:  # the new run works and its first files are written: the old one's go
                 kept = {"colmap"} | ({"depth"} if run.settings.depth_maps else set())
-                kept |= {"colmap/images"} if run.settings.colmap_images else set()
-                output_folder.remove_previous(run.out_dir, list(run.previous), kept, left, written.names)
+                kept |= {"colmap/sparse", "colmap/sparse/0", "sparse", "sparse/0"}
+                kept |= {"images"} if run.settings.colmap_images else set()
+                output_folder.remove_previous(run.out_dir, list(run.previous), kept, left, manifest.names())
             last_frame, last_state = result.items[-1], result.state
             timings["steady_frames_per_s"] = steady_frames / steady_s if steady_s else None
             live = ""
@@ -738,11 +760,6 @@ def _map_record(run: Run, start: _Start) -> dict | None:
     return None
 
 
-def _inside(path: Path, folder: Path) -> bool:
-    real, root = Path(os.path.realpath(path)), Path(os.path.realpath(folder))
-    return root in real.parents
-
-
 def _live_record(source, last: "_Last") -> dict | None:
     """A live source's counts and its latencies, arrival to outputs: median and p95 of the
     steady frames (after the first chunk; the first chunk's, compile included, apart)."""
@@ -813,14 +830,20 @@ def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop
 
 
 class _StopOnInterrupt:
-    """The first SIGINT, SIGTERM or SIGHUP (Ctrl-C; what SLURM, `timeout`, `docker stop`
-    and systemd send; a closed terminal) asks the chunk driver to stop after the chunk in
-    flight (called as the driver's `stop`); a second raises KeyboardInterrupt (the stream
-    stops at once and its whole chunks are exported; one more aborts the export). `signum`
-    is the first one (the exit code is 128 + it). Installed only in the main thread
-    (signal handlers cannot be set elsewhere)."""
+    """Every signal that asks a process to end (`SIGNALS`: Ctrl-C; SIGTERM from SLURM,
+    `timeout`, `docker stop` and systemd; SIGHUP, a closed terminal; SIGQUIT, Ctrl-\\;
+    SIGUSR1/SIGUSR2, which SLURM's `--signal` sends ahead of a time limit; SIGXCPU, a
+    batch scheduler's CPU limit) ends the run the same clean way. The first asks the
+    chunk driver to stop after the chunk in flight (called as the driver's `stop`); a
+    second raises KeyboardInterrupt (the stream stops at once and its whole chunks are
+    exported; one more aborts the export). `signum` is the first one (the exit code is
+    128 + it). Installed only in the main thread (signal handlers cannot be set elsewhere)."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    SIGNALS = tuple(
+        getattr(signal, name)
+        for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGXCPU")
+        if hasattr(signal, name)
+    )
 
     def __init__(self, log: Callable[[str], None]):
         self.requested = False  # asked while frames were still streaming

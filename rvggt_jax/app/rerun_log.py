@@ -45,11 +45,11 @@ class RerunLog:
             import rerun as rr
         except ImportError:
             raise UserError("--rerun needs the rerun SDK: pip install 'rvggt-jax[rerun]'") from None
-        self.rr, self.points_per_frame = rr, points_per_frame
+        self.rr, self.points_per_frame, self._closed = rr, points_per_frame, False
         self.rec = rr.RecordingStream("rvggt")
         if is_viewer_address(target):
             self.path = self._partial = None
-            found = re.fullmatch(r"rerun(?:\+https?)?://(\[[0-9a-fA-F:.]+\]|[^/\s:\[\]]+):(\d+)/proxy", target)
+            found = re.fullmatch(r"rerun(?:\+https?)?://(\[[0-9a-fA-F:.]+\]|[^/\s:\[\]]+):([0-9]+)/proxy", target)
             if not found:
                 raise UserError(f"--rerun {target}: a viewer's address is rerun+http://HOST:PORT/proxy")
             if not 0 < int(found.group(2)) < 65536:
@@ -115,13 +115,22 @@ class RerunLog:
             print(f"warning: --rerun: the viewer did not take the whole recording{why}", file=sys.stderr)
 
     def close(self, keep: bool = True) -> None:
-        """Finishes the file under its name (keep) or removes the partial one."""
+        """Finishes the file under its name (keep) or removes the partial one; once (a
+        second call does nothing). Whatever the SDK raises while it writes the rest (a full
+        disk) is one UserError line, and no partial file is left."""
+        if self._closed:
+            return
+        self._closed = True
         if self.path is None:  # streamed to a viewer: nothing on disk
             self._close_stream()
             return
-        self.rec.flush()
-        self.rec.disconnect()
-        if keep:
-            commit(self._partial, self.path)
-        else:
-            self._partial.unlink(missing_ok=True)
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+            if keep:
+                commit(self._partial, self.path)
+        except Exception as e:  # noqa: BLE001 - the SDK's errors have no common type
+            detail = (getattr(e, "strerror", None) or str(e) or type(e).__name__).splitlines()[0]
+            raise UserError(f"--rerun {self.path}: the recording could not be written ({detail})") from None
+        finally:
+            self._partial.unlink(missing_ok=True)  # after a commit, nothing is there any more

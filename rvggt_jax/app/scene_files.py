@@ -1,12 +1,14 @@
 """The files written once the stream has ended: cameras, trajectory, retrieval, the
-revisits (loops.json, `revisits`), the capped point cloud, the COLMAP model and
-nerfstudio's transforms.json (`scene_model`), the GLB scene and the preview."""
+revisits (loops.json, `revisits`), the capped point cloud, the COLMAP model with its
+tracks (`scene_model`, `scene_tracks`) and nerfstudio's transforms.json, the GLB scene
+and the preview."""
 
 import dataclasses
 
 import numpy as np
 
-from rvggt_jax.app import exports, revisits, scene_model
+from rvggt_jax.app import exports, revisits, scene_model, scene_tracks
+from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.app.sinks import Cameras, Written
 from rvggt_jax.files import write_json
 
@@ -37,6 +39,14 @@ class Streamed:
     scores: np.ndarray
     score_spread: np.ndarray
     revisits: bool = True
+
+
+def one_camera(known: KnownIntrinsics | None) -> bool:
+    """Whether the given intrinsics are one camera for every frame: the flag or a file with
+    one camera (read as `every_frame`), or a file whose entries all hold the same camera."""
+    if known is None:
+        return False
+    return known.every_frame is not None or len({*known.by_name.values(), *known.in_order}) == 1
 
 
 def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
@@ -79,15 +89,31 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         )
         write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
         written.names.append("loops.json")
-    xyz, rgb = spool.sample(settings.max_points)
-    sampled = len(xyz)
-    xyz, rgb = exports.voxel_downsample(xyz, rgb, settings.voxel)
+    records = spool.sample_records(settings.max_points)
+    sampled = len(records)
+    xyz, rgb, first = exports.voxel_downsample(records["xyz"], records["rgb"], settings.voxel)
+    source = records[first]  # a merged point keeps its first point's source observation
+    points = scene_tracks.TrackPoints.of(xyz, source["frame"], np.stack([source["u"], source["v"]], 1))
+    del records, source
     written.write("points.ply", exports.ply_bytes(xyz, rgb))
     views = [
         scene_model.View(exports.colmap_image_name(n), cams.w2c[i], cams.k[i], s.image_hw)
         for i, n in enumerate(s.names)
     ]
-    written.names += scene_model.write_colmap(written.out_dir, views, xyz, rgb, text=settings.colmap_text)
+
+    def observe(i: int, w2c: np.ndarray) -> scene_tracks.Observations:  # frame i's, its depth from the spool
+        return scene_tracks.image_observations(points, i, w2c, cams.k[i], spool.depth(i))
+
+    model = scene_model.write_colmap(
+        written.out_dir,
+        views,
+        xyz,
+        rgb,
+        observe,
+        text=settings.colmap_text,
+        one_camera=one_camera(settings.intrinsics),
+    )
+    written.names += model.files
     written.write("transforms.json", scene_model.transforms_json(views))
     written.write("scene.glb", exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     written.write("preview.png", exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
@@ -108,5 +134,8 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
         "colmap_cameras_left_out": sum(not v.usable for v in views),
         "colmap_model": scene_model.SPARSE + (" (text)" if settings.colmap_text else " (binary)"),
+        "colmap_cameras": model.cameras,
+        "colmap_observations": model.observations,
+        "colmap_depth_tolerance": scene_tracks.DEPTH_TOLERANCE,
         "loops": len(loops) if loops is not None else None,
     }

@@ -66,6 +66,8 @@ class FinishedFrame:
       depth: float32 [H, W]; depth_conf: float32 [H, W].
       w2c, c2w: float32 [3, 4]; k: float32 [3, 3] its intrinsics (model pixels).
       points: float32 [M, 3] the frame's kept world points; colors: uint8 [M, 3].
+      pixels: int32 [M, 2] each kept point's pixel (u, v) in the frame (`kept_points`);
+        None: not known (the COLMAP tracks then lack the points' source observations).
     """
 
     number: int
@@ -77,6 +79,7 @@ class FinishedFrame:
     k: np.ndarray
     points: np.ndarray
     colors: np.ndarray
+    pixels: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,13 +90,14 @@ class PointChoice:
     conf_percentile: float = 50.0
 
 
-def frame_points(
+def kept_points(
     outputs: dict[str, np.ndarray], j: int, frame, cameras: Cameras, choice: PointChoice
-) -> tuple[np.ndarray, np.ndarray]:
-    """Frame j's kept world points float32 [M, 3] and colours uint8 [M, 3]: the point
-    head's map ("pointmap") or the depth unprojected ("depth") with the frame's camera
-    (its intrinsics the given ones where given: `chunk_cameras`), the finite ones above
-    the frame's confidence percentile."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame j's kept world points float32 [M, 3], colours uint8 [M, 3] and pixels int32
+    [M, 2] (u, v: the column and row each point comes from): the point head's map
+    ("pointmap") or the depth unprojected ("depth") with the frame's camera (its
+    intrinsics the given ones where given: `chunk_cameras`), the finite ones above the
+    frame's confidence percentile."""
     if choice.points == "pointmap":
         world, conf = outputs["world_points"][j], outputs["world_points_conf"][j]
     else:
@@ -102,7 +106,17 @@ def frame_points(
     ok = np.isfinite(conf) & np.isfinite(world).all(-1)
     if choice.conf_percentile > 0 and ok.any():
         ok &= conf >= np.percentile(conf[ok], choice.conf_percentile)
-    return world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8)
+    rows, cols = np.nonzero(ok)  # row-major, the order of world[ok]
+    pixels = np.stack([cols, rows], axis=1).astype(np.int32)
+    return world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8), pixels
+
+
+def frame_points(
+    outputs: dict[str, np.ndarray], j: int, frame, cameras: Cameras, choice: PointChoice
+) -> tuple[np.ndarray, np.ndarray]:
+    """`kept_points` without the pixels (the stream loop's call until it hands the pixels
+    to `FinishedFrame`)."""
+    return kept_points(outputs, j, frame, cameras, choice)[:2]
 
 
 class Written:
@@ -125,18 +139,20 @@ class Sink(Protocol):
 
 
 class PointSink:
-    """Spools each frame's points to disk (`exports.PointSpool`), for the capped cloud."""
+    """Spools each frame's depth map and its points, with each point's frame and pixel
+    (`exports.PointSpool`), for the capped cloud and the COLMAP tracks."""
 
     def __init__(self, spool: exports.PointSpool):
         self.spool = spool
         self._after: list[int] = []  # the spool's count after each frame
 
     def add(self, frame: FinishedFrame) -> None:
-        self.spool.add(frame.points, frame.colors)
+        index = self.spool.add_depth(frame.depth)  # the frame's index in the stream (its depth's)
+        self.spool.add(frame.points, frame.colors, index, frame.pixels)
         self._after.append(self.spool.count)
 
     def keep_first(self, n: int) -> None:
-        self.spool.truncate(self._after[n - 1] if n else 0)
+        self.spool.truncate(self._after[n - 1] if n else 0, frames=n)
         del self._after[n:]
 
 
@@ -162,9 +178,9 @@ class DepthSink(_FolderSink):
 
 
 class ColmapImageSink(_FolderSink):
-    """colmap/images/: each model input frame, which the COLMAP cameras describe."""
+    """images/: each model input frame, which the COLMAP cameras and transforms.json describe."""
 
-    FOLDER = "colmap/images"
+    FOLDER = "images"
 
     def add(self, frame: FinishedFrame) -> None:
         name = exports.colmap_image_name(frame.source.name)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rvggt_jax import reading
 from rvggt_jax.app import UserError
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.files import atomic_write, npz_bytes
@@ -35,14 +36,20 @@ def save_state(path: Path, state: StreamState, meta: dict) -> None:
 
 
 def _open(path: Path):
-    """The archive and its meta; a UserError line if it is no saved state."""
-    with open(path, "rb") as f:
-        if f.read(4) != b"PK\x03\x04":  # an .npz is a zip archive
-            raise UserError(f"{path} is not a saved rvggt state (not an .npz archive)")
+    """The archive and its meta; a UserError line if it is no saved state. The file is
+    opened once (`reading.open_file`: a regular file, recorded as an input) and read from
+    that descriptor, so a --save-state of the same name replaces it by a rename without
+    touching what this run reads."""
+    f = reading.open_file(path, "the saved state")
+    if f.read(4) != b"PK\x03\x04":  # an .npz is a zip archive
+        f.close()
+        raise UserError(f"{path} is not a saved rvggt state (not an .npz archive)")
+    f.seek(0)
     try:
-        data = np.load(path, allow_pickle=False)
+        data = np.load(f, allow_pickle=False)
         meta = json.loads(str(data["__meta__"]))
     except Exception as e:  # noqa: BLE001 - zero bytes, truncated zip, CRC, not an npz: all "not a state"
+        f.close()
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"{path} is not a saved rvggt state ({detail})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:

@@ -1,7 +1,7 @@
 """`rvggt view OUT_DIR`: an output folder in a viser web viewer.
 
 Reads only what `rvggt reconstruct` writes: cameras.json (poses, intrinsics), depth/
-(16-bit depth PNGs and confidence .npy per frame) and colmap/images/ (the frames at the
+(16-bit depth PNGs and confidence .npy per frame) and images/ (the frames at the
 model's size) for the per-frame coloured points; points.ply where no depth maps were
 written. The scene shown is the frames up to the frame slider's value, each frame's points
 above its own confidence percentile of the slider (as the export's --conf), at most
@@ -12,21 +12,31 @@ The viewer can also be fed while a video streams (`rvggt reconstruct --view`): `
 accepts frames as they finish (`add_frame`), from the host side of the chunk driver. Each
 frame is its own node of the scene, so a new frame (or a step of the slider) sends only
 that frame's points: the cost of showing a frame does not grow with the frames before it.
+
+Every file is read through `rvggt_jax.reading` (a FIFO, a device or a folder where a file
+should be is refused without blocking; JSON is bounded in size and depth). A whole-file
+problem of cameras.json is one error line; a frame record that fails `camera_record`, or a
+frame file that cannot be read, costs that frame (one warning); a damaged loops.json or
+revisit costs the revisit lines (one warning), never the viewer.
 """
 
 import bisect
 import dataclasses
-import json
+import io
+import os
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from rvggt_jax import reading
 from rvggt_jax.app import UserError
 from rvggt_jax.app.exports import DEPTH_PNG_SCALE, colmap_image_name
 from rvggt_jax.pose import unproject_depth
+from rvggt_jax.reading import RecordError
 
 
 @dataclasses.dataclass
@@ -57,28 +67,119 @@ def _thumbnail(image: np.ndarray, width: int = 96) -> np.ndarray:
     return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
 
 
-def _read_rgb(path: Path) -> np.ndarray | None:
+MAX_FRAME_FILE_BYTES = 1 << 30  # a frame's image, depth PNG or confidence .npy: far below this at any size
+MAX_SIDE = 1 << 20  # image_size_hw: pixels a side at most (a larger record is damaged)
+MAX_PLY_BYTES = 1 << 33  # points.ply (--max-points 0 keeps every point)
+MAX_WARNINGS = 20  # frames left out, each its own warning; past these one line counts the rest
+
+
+def camera_record(record: Any, from_file: bool = True) -> dict:
+    """THE schema of a cameras.json frame record (also the live viewer's frames): its
+    cleaned fields, or RecordError naming the field that fails.
+
+    frame: int >= 0, the frame number; name: the frame's name, a file name (no "/");
+    image_size_hw: (h, w), ints >= 1; c2w: float64 [3, 4] (a 4x4's top rows); intrinsics:
+    float64 [3, 3]. The matrices may hold null (the tool writes a non-finite value so, and
+    reads it as NaN): such a camera is a frame without a finite camera, not damage. With
+    `from_file=False` (a record the tool made in memory) frame and name may be left out
+    (-1, None).
+    """
+    if not isinstance(record, dict):
+        raise RecordError("the record is not an object")
+    frame, name = -1, None
+    if from_file or "frame" in record:
+        frame = reading.integer(reading.field(record, "frame"), "frame", low=0, high=2**63 - 1)
+    if from_file or "name" in record:
+        name = reading.string(reading.field(record, "name"), "name")
+        if name in ("", ".", "..") or "/" in name or "\0" in name:
+            raise RecordError(f"name is not a file name ({name[:40]!r})")
+    size = reading.field(record, "image_size_hw")
+    if not isinstance(size, list | tuple) or len(size) != 2:
+        raise RecordError("image_size_hw is not two integers [h, w]")
+    h, w = (reading.integer(v, "image_size_hw", low=1, high=MAX_SIDE) for v in size)
+    c2w = reading.matrix(reading.field(record, "c2w"), "c2w", ((3, 4), (4, 4)), finite=False)[:3]
+    k = reading.matrix(reading.field(record, "intrinsics"), "intrinsics", ((3, 3),), finite=False)
+    return {"frame": frame, "name": name, "image_size_hw": (h, w), "c2w": c2w, "intrinsics": k}
+
+
+def loop_record(record: Any) -> tuple[int, int]:
+    """THE schema of a loops.json revisit: (frame, matched), two frame numbers (ints >= 0),
+    or RecordError naming the field that fails."""
+    frame = reading.integer(reading.field(record, "frame"), "frame", low=0)
+    return frame, reading.integer(reading.field(record, "matched"), "matched", low=0)
+
+
+def _decode(data: bytes, flags: int) -> np.ndarray | None:
     import cv2
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error:  # an empty or hostile buffer
+        return None
+
+
+def _read_rgb(path: Path) -> np.ndarray | None:
+    """A frame's image [H, W, 3] uint8; None where there is none or it does not decode (its
+    points are grey); one that is there but not a regular file: UserError."""
+    import cv2
+
+    if not os.path.lexists(path):
+        return None
+    bgr = _decode(reading.read_bytes(path, "frame image", MAX_FRAME_FILE_BYTES), cv2.IMREAD_COLOR)
     return None if bgr is None else bgr[..., ::-1].copy()
+
+
+def _read_depth(folder: Path, stem: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """A frame's depth [H, W] (metres) and confidence [H, W] float32 from depth/: (None,
+    None) without a depth PNG (a run with --no-depth), conf None without a .npy; a file that
+    is there but damaged or not a regular file: ValueError or UserError naming it."""
+    import cv2
+
+    depth_png = folder / f"{stem}.png"
+    if not os.path.lexists(depth_png):
+        return None, None
+    raw = _decode(reading.read_bytes(depth_png, "depth map", MAX_FRAME_FILE_BYTES), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2:
+        raise ValueError(f"{depth_png} is not a 16-bit depth PNG")
+    depth = raw.astype(np.float32) / DEPTH_PNG_SCALE
+    conf_path = folder / f"{stem}_conf.npy"
+    if not os.path.lexists(conf_path):
+        return depth, None
+    data = reading.read_bytes(conf_path, "confidence map", MAX_FRAME_FILE_BYTES)
+    try:
+        conf = np.load(io.BytesIO(data), allow_pickle=False)
+    except (OSError, ValueError, EOFError):
+        raise ValueError(f"{conf_path} is not a readable .npy file") from None
+    if not isinstance(conf, np.ndarray) or conf.dtype.kind not in "biuf":  # a .npz, a string array
+        raise ValueError(f"{conf_path} is not a numeric .npy array")
+    if conf.shape != depth.shape:
+        raise ValueError(f"{conf_path} is {conf.shape}, its depth map {depth.shape}")
+    return depth, conf.astype(np.float32)
+
+
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def frame_from_record(
     camera: dict, depth: np.ndarray | None, conf: np.ndarray | None, image: np.ndarray | None, budget: int, seed: int
 ) -> ViewFrame:
-    """A `ViewFrame` from a cameras.json entry, its depth [H, W] and confidence [H, W]
-    (None: no points) and its image [H, W, 3] uint8 (None: grey), keeping at most
-    `budget` of its points (a seeded random subset of the finite ones)."""
-    c2w = np.asarray(camera["c2w"], np.float64)
-    k = np.asarray(camera["intrinsics"], np.float64)
+    """A `ViewFrame` from a cameras.json entry (checked by `camera_record`, with frame and
+    name optional: a damaged one is a RecordError naming the field), its depth [H, W] and
+    confidence [H, W] (None: no points) and its image [H, W, 3] uint8 (None: grey), keeping
+    at most `budget` of its points (a seeded random subset of the finite ones). A camera
+    that is not finite, or whose focal lengths are not > 0 (a model's prediction can be),
+    gives no points."""
+    camera = camera_record(camera, from_file=False)
+    c2w, k = camera["c2w"], camera["intrinsics"]
     h, w = camera["image_size_hw"]
     fy = k[1, 1]
     fov_y = float(2 * np.arctan2(h / 2, fy)) if np.isfinite(fy) and fy > 0 else 1.0
     points = np.zeros((0, 3), np.float32)
     colors = np.zeros((0, 3), np.uint8)
     confs = np.zeros((0,), np.float32)
-    if depth is not None and np.isfinite(c2w).all() and np.isfinite(k).all():
+    focal_ok = k[0, 0] > 0 and k[1, 1] > 0
+    if depth is not None and np.isfinite(c2w).all() and np.isfinite(k).all() and focal_ok:
         world = unproject_depth(depth, k, c2w).reshape(-1, 3)
         rgb = image.reshape(-1, 3) if image is not None and image.shape[:2] == depth.shape else None
         c = conf.reshape(-1) if conf is not None else np.ones(depth.size, np.float32)
@@ -88,59 +189,81 @@ def frame_from_record(
         points, confs = world[ok], c[ok].astype(np.float32)
         colors = rgb[ok] if rgb is not None else np.full((len(ok), 3), 160, np.uint8)
     thumb = _thumbnail(image) if image is not None else None
-    return ViewFrame(points, colors, confs, c2w, fov_y, w / h, thumb, int(camera.get("frame", -1)))
+    return ViewFrame(points, colors, confs, c2w, fov_y, w / h, thumb, camera["frame"])
 
 
 def load_loops(out_dir: Path, numbers: list[int]) -> list[tuple[int, int]]:
-    """loops.json's revisits as pairs of indices into the frames numbered `numbers` (a
-    pair whose matched frame is not in the folder, e.g. a map's, is left out); [] if
-    there is no readable loops.json."""
-    try:
-        loops = json.loads((Path(out_dir) / "loops.json").read_text())["loops"]
-        at = {int(n): i for i, n in enumerate(numbers)}
-        pairs = [(at.get(int(loop["frame"])), at.get(int(loop["matched"]))) for loop in loops]
-    except (OSError, ValueError, KeyError, TypeError):
+    """loops.json's revisits (each checked by `loop_record`) as pairs of indices into the
+    frames numbered `numbers` (a pair whose matched frame is not in the folder, e.g. a
+    map's, is left out); [] if there is no loops.json. Never an error (`reconstruct --view`
+    calls it after its run): a damaged loops.json is one warning and no revisits, damaged
+    revisits in it are one warning and left out. It is read as the run's own file (not an
+    input: the run that wrote it may write it again)."""
+    path = Path(out_dir) / "loops.json"
+    if not os.path.lexists(path):
         return []
-    return [(a, b) for a, b in pairs if a is not None and b is not None]
+    try:
+        loops = reading.field(reading.read_json(path, "revisits file", as_input=False), "loops")
+        if not isinstance(loops, list):
+            raise RecordError("loops is not a list")
+    except UserError as e:  # not a regular file, too large or deep, not JSON: the message names the file
+        _warn(f"no revisits shown: {e}")
+        return []
+    except RecordError as e:
+        _warn(f"no revisits shown: {path} is damaged ({e})")
+        return []
+    at = {int(n): i for i, n in enumerate(numbers)}
+    pairs, damaged = [], []
+    for j, loop in enumerate(loops):
+        try:
+            frame, matched = loop_record(loop)
+        except RecordError as e:
+            damaged.append(f"loops[{j}]: {e}")
+            continue
+        if frame in at and matched in at:
+            pairs.append((at[frame], at[matched]))
+    if damaged:
+        _warn(f"{len(damaged)} revisit(s) of {path} left out as damaged (first: {damaged[0]})")
+    return pairs
 
 
 def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
-    """The frames of an output folder (see the module docstring)."""
-    import cv2
-
+    """The frames of an output folder (see the module docstring): a whole-file problem of
+    cameras.json is a UserError (one line); a frame whose record fails `camera_record`, or
+    whose depth PNG, confidence or image is there but damaged or not a regular file, is left
+    out with a warning naming the file (and the field), the first MAX_WARNINGS of them one
+    by one, the rest counted."""
     out_dir = Path(out_dir)
-    try:
-        cameras = json.loads((out_dir / "cameras.json").read_text())["frames"]
-    except (OSError, ValueError, KeyError, TypeError):
-        raise UserError(f"{out_dir} is not an rvggt output folder (no readable cameras.json)") from None
-    if not cameras:
-        raise UserError(f"{out_dir}/cameras.json lists no frames")
+    cameras_json = out_dir / "cameras.json"
+    if not os.path.lexists(cameras_json):
+        raise UserError(f"{out_dir} is not an rvggt output folder (no cameras.json)")
+    data = reading.read_json(cameras_json, "camera file")  # not regular, too large or deep, not JSON: one line
+    cameras = data.get("frames") if isinstance(data, dict) else None
+    if cameras is None:
+        raise UserError(f"{cameras_json} is damaged: it is not an object with a frames list")
     if not isinstance(cameras, list):
-        raise UserError(f"{out_dir}/cameras.json is damaged: its frames are not a list")
+        raise UserError(f"{cameras_json} is damaged: its frames are not a list")
+    if not cameras:
+        raise UserError(f"{cameras_json} lists no frames")
     budget = max(1, max_points // len(cameras))
-    frames = []
+    frames, left_out = [], 0
     for i, cam in enumerate(cameras):
         try:  # a damaged entry or file costs its frame (one warning), never the viewer
-            stem = f"{int(cam['frame']):06d}"
-            depth_png = out_dir / "depth" / f"{stem}.png"
-            depth = conf = None
-            if depth_png.is_file():
-                raw = cv2.imread(str(depth_png), cv2.IMREAD_UNCHANGED)
-                if raw is None or raw.ndim != 2:
-                    raise ValueError(f"{depth_png} is not a 16-bit depth PNG")
-                depth = raw.astype(np.float32) / DEPTH_PNG_SCALE
-                conf_path = out_dir / "depth" / f"{stem}_conf.npy"
-                if conf_path.is_file():
-                    try:
-                        conf = np.load(conf_path, allow_pickle=False)
-                    except (OSError, ValueError, EOFError):
-                        raise ValueError(f"{conf_path} is not a readable .npy file") from None
-                    if conf.shape != depth.shape:
-                        raise ValueError(f"{conf_path} is {conf.shape}, its depth map {depth.shape}")
-            image = _read_rgb(out_dir / "colmap" / "images" / colmap_image_name(str(cam["name"])))
+            cam = camera_record(cam)
+            stem = f"{cam['frame']:06d}"
+            depth, conf = _read_depth(out_dir / "depth", stem)
+            image = _read_rgb(out_dir / "images" / colmap_image_name(str(cam["name"])))
             frames.append(frame_from_record(cam, depth, conf, image, budget, seed=i))
-        except (KeyError, TypeError, ValueError, IndexError) as e:
-            print(f"warning: frame {i} of {out_dir} not shown: {e}", file=sys.stderr)
+        except RecordError as e:  # the record: its field
+            left_out += 1
+            if left_out <= MAX_WARNINGS:
+                _warn(f"frame {i} of {cameras_json} not shown: {e}")
+        except (UserError, ValueError) as e:  # one of its files, named in the message
+            left_out += 1
+            if left_out <= MAX_WARNINGS:
+                _warn(f"frame {i} of {out_dir} not shown: {e}")
+    if left_out > MAX_WARNINGS:
+        _warn(f"{left_out - MAX_WARNINGS} more frames of {out_dir} not shown ({left_out} in all)")
     if not frames:
         raise UserError(f"{out_dir}/cameras.json is damaged: no frame of it can be shown")
     if not any(len(f.points) for f in frames):  # written with --no-depth: the exported cloud, on frame 0
@@ -155,15 +278,28 @@ def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
 
 
 def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    if not path.is_file():
+    """points.ply's finite points and their colours (grey where it has none); None without
+    one, and for a damaged one (after one warning)."""
+    if not os.path.lexists(path):
         return None
     import trimesh
 
-    cloud = trimesh.load(path)
-    xyz = np.asarray(cloud.vertices, np.float32)
-    colors = getattr(cloud, "colors", None)
-    rgb = np.asarray(colors)[:, :3].astype(np.uint8) if colors is not None and len(colors) else None
-    return xyz, rgb if rgb is not None else np.full((len(xyz), 3), 160, np.uint8)
+    try:
+        data = reading.read_bytes(path, "point cloud", MAX_PLY_BYTES)
+    except UserError as e:
+        _warn(f"the point cloud is not shown: {e}")
+        return None
+    try:
+        cloud = trimesh.load(io.BytesIO(data), file_type="ply")
+        xyz = np.asarray(cloud.vertices, np.float32).reshape(-1, 3)
+        colors = getattr(cloud, "colors", None)
+        rgb = np.asarray(colors)[:, :3].astype(np.uint8) if colors is not None and len(colors) == len(xyz) else None
+    except Exception as e:  # noqa: BLE001 - whatever a damaged PLY makes trimesh raise: the cloud, not the viewer
+        _warn(f"the point cloud is not shown: {path} is not a readable PLY ({type(e).__name__})")
+        return None
+    rgb = rgb if rgb is not None else np.full((len(xyz), 3), 160, np.uint8)
+    finite = np.isfinite(xyz).all(-1)
+    return xyz[finite], rgb[finite]
 
 
 def _rotation_to_wxyz(r: np.ndarray) -> np.ndarray:

@@ -147,7 +147,7 @@ def seven_scenes(
         split = scene / "TestSplit.txt"
         _need(split, SEVEN_SCENES_LAYOUT)
         for line in split.read_text().splitlines():
-            digits = "".join(ch for ch in line if ch.isdigit())
+            digits = "".join(ch for ch in line if ch in "0123456789")  # ASCII digits (isdigit() also takes "²")
             if not digits:
                 continue
             folder = scene / f"seq-{digits.zfill(2)}"
