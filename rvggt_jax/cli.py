@@ -127,7 +127,8 @@ def _add_output_options(p, state_files: bool = True):
     g.add_argument(
         "--colmap-text",
         action="store_true",
-        help="write the COLMAP model (colmap/sparse/0/) as .txt files instead of COLMAP's binary .bin files",
+        help="write the COLMAP model (sparse/0/, and colmap/sparse/0/ for nerfstudio) as .txt files instead of "
+        "COLMAP's binary .bin files",
     )
     g.add_argument(
         "--loop-gap",

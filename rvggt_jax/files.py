@@ -153,6 +153,9 @@ def _commit(tmp: Path, path: Path) -> None:
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise type(e)(e.errno, f"cannot write {path}: {e.strerror or e}") from None
+    except BaseException:  # a signal's KeyboardInterrupt before the rename: no temporary left
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def new_temporary(path: str | Path) -> Path:

@@ -33,7 +33,7 @@ import numpy as np
 
 from rvggt_jax.errors import UserError
 
-MAX_JSON_BYTES = 256 * 2**20  # a record of ours at 1,000,000 frames is far below this
+MAX_JSON_BYTES = 2 * 2**30  # cameras.json takes about 1.4 KB a frame: some 1.5 million frames
 MAX_JSON_DEPTH = 64  # our records nest 5 deep; CPython's parser recurses per level
 
 _KINDS = {
@@ -50,6 +50,11 @@ _read: set[tuple[int, int]] = set()  # (st_dev, st_ino) of every file read by th
 def inputs_read() -> frozenset[tuple[int, int]]:
     """The identities of every file read so far (through this module) by this process."""
     return frozenset(_read)
+
+
+def is_input(identity: tuple[int, int] | None) -> bool:
+    """Whether the file of this (st_dev, st_ino) was read as an input (no copy of the set)."""
+    return identity in _read
 
 
 def forget_inputs() -> None:
@@ -132,11 +137,17 @@ def read_text(path: str | Path, what: str = "the file", max_bytes: int | None = 
 _STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
-def json_depth(data: bytes) -> int:
-    """The deepest nesting of arrays and objects in JSON `data` (strings skipped)."""
+def json_depth(data: bytes, block: int = 1 << 24) -> int:
+    """The deepest nesting of arrays and objects in JSON `data` (strings skipped), a block
+    at a time (int32 running depth: memory O(block), not 8 bytes a byte of the file)."""
     bare = np.frombuffer(_STRINGS.sub(b'""', data), np.uint8)
-    steps = np.isin(bare, (ord("["), ord("{"))).astype(np.int64) - np.isin(bare, (ord("]"), ord("}")))
-    return int(np.cumsum(steps).max(initial=0))
+    deepest, depth = 0, 0
+    for start in range(0, len(bare), block):
+        part = bare[start : start + block]
+        steps = (part == ord("[")).astype(np.int32) + (part == ord("{")) - (part == ord("]")) - (part == ord("}"))
+        running = np.cumsum(steps, dtype=np.int32) + depth
+        deepest, depth = max(deepest, int(running.max(initial=depth))), int(running[-1])
+    return deepest
 
 
 def _no_constant(name: str):

@@ -7,12 +7,15 @@ a 4.7 GB conversion never holds more than one tensor in memory.
 """
 
 import json
+import os
 import struct
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import ml_dtypes  # installed with jax (its bfloat16): a vectorised, exact bfloat16 <-> float32 cast
 import numpy as np
+
+from rvggt_jax.errors import UserError
 
 _DTYPES = {
     "F64": np.dtype("<f8"),
@@ -43,11 +46,11 @@ class SafetensorsFile:
     """Lazy reader: tensors are memory-mapped on access, one at a time."""
 
     def __init__(self, path: str | Path):
-        from rvggt_jax.reading import check_regular
+        from rvggt_jax.reading import open_file, parse_json
 
-        self.path = check_regular(path, "weights file")  # a FIFO or device: one line, never a wait
-        size = self.path.stat().st_size
-        with open(self.path, "rb") as f:
+        with open_file(path, "weights file") as f:  # a FIFO or device: one line, never a wait
+            self.path = Path(path)
+            size = os.fstat(f.fileno()).st_size
             head = f.read(8)
             if len(head) != 8:
                 raise SafetensorsError(f"{path}: too short to be a safetensors file")
@@ -55,8 +58,8 @@ class SafetensorsFile:
             if n > MAX_HEADER or 8 + n > size:
                 raise SafetensorsError(f"{path}: not a safetensors file (bad header length)")
             try:
-                header = json.loads(f.read(n))
-            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                header = parse_json(f.read(n), f"{path}'s header")  # bounded nesting
+            except UserError as e:
                 raise SafetensorsError(f"{path}: not a safetensors file ({e})") from None
         if not isinstance(header, dict):
             raise SafetensorsError(f"{path}: not a safetensors file (header is not a dict)")

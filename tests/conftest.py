@@ -188,3 +188,13 @@ def world(tmp_path, reference_dir):
         shutil.copy(reference_dir / name, inputs / name)
     write_images(inputs / "imgs", 4)
     return tmp_path
+
+
+@pytest.fixture(autouse=True)
+def _no_inputs_read():
+    """Each test starts with no files read as inputs (`rvggt_jax.reading` remembers them for
+    a process; a later test's new file may take an inode an earlier test's input had)."""
+    from rvggt_jax import reading
+
+    reading.forget_inputs()
+    yield

@@ -12,6 +12,8 @@ import json
 import os
 import signal
 import stat
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -62,6 +64,13 @@ def test_walk_as_kernel_follows_links_before_dotdot(tmp_path):
 def _fifo(path: Path) -> Path:
     os.mkfifo(path)
     return path
+
+
+def _release(fifo: Path, after: float = 10.0) -> None:
+    """Opens `fifo` for writing after `after` s, releasing a reader that blocked on it."""
+    time.sleep(after)
+    with open(fifo, "wb"):
+        pass
 
 
 def _device(path: Path) -> Path:
@@ -148,8 +157,8 @@ def test_a_name_past_the_limit_is_refused_before_any_compute(world, capsys):
 
 
 def test_an_image_name_too_long_for_its_export_is_refused_before_any_compute(world, capsys):
-    """A 253-byte .jpg name is legal; its export name in the images folder is the same
-    length, and a video-frame name grows: checked against NAME_MAX up front."""
+    """A 253-byte .jpg name is legal, and its export name in the images folder is the same
+    length; an escaped name can grow past NAME_MAX: checked up front."""
     from rvggt_jax.app.exports import colmap_image_name
 
     name = "y" * 251 + ".jpg"
@@ -162,6 +171,23 @@ def test_an_image_name_too_long_for_its_export_is_refused_before_any_compute(wor
     code = main(["reconstruct", str(images), *flags(world), "--size", "70", "--out", str(world / "out")])
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     refused(code, err, "longer than")
+    assert snapshot(world) == before
+
+
+def test_two_frames_on_one_export_name_are_refused_before_any_compute(world, capsys):
+    """a.jpg and a.png would both be images/a.png (one would overwrite the other, and the
+    COLMAP model would hold two poses for one image)."""
+    import cv2
+    import numpy as np
+
+    images = world / "twins"
+    images.mkdir()
+    for suffix in (".jpg", ".png"):
+        cv2.imwrite(str(images / f"a{suffix}"), np.full((56, 70, 3), 128, np.uint8))
+    before = snapshot(world)
+    code = main(["reconstruct", str(images), *flags(world), "--size", "70", "--out", str(world / "out")])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    refused(code, err, "a.jpg", "a.png", "both")
     assert snapshot(world) == before
 
 
@@ -192,8 +218,12 @@ def test_reading_records_what_it_reads_and_never_blocks(tmp_path):
     assert reading.read_json(regular) == {"a": 1}
     info = regular.stat()
     assert (info.st_dev, info.st_ino) in reading.inputs_read()
+    fifo = _fifo(tmp_path / "f")
+    opener = threading.Thread(target=_release, args=(fifo,), daemon=True)  # a blocking open would hang: free it
+    opener.start()
     with pytest.raises(reading.UserError, match="FIFO"):
-        reading.read_json(_fifo(tmp_path / "f"))  # no writer: a blocking open would hang here
+        reading.read_json(fifo)
+    assert opener.is_alive()  # read_json returned by itself, not because the opener freed it
     (tmp_path / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(reading.UserError, match="nests deeper"):
         reading.read_json(tmp_path / "deep.json")

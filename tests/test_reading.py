@@ -184,17 +184,13 @@ def test_the_record_checkers():
 
 
 # ---- the viewer ---------------------------------------------------------------------------
-IMAGE_FOLDERS = (("colmap", "images"), ("images",))  # where the frames' images may be (the viewer reads one)
-
-
-def _output(folder: Path, n: int = 3, h: int = 8, w: int = 10) -> Path:
+def _output(folder: Path, n: int = 3, h: int = 8, w: int = 10, images: tuple[str, ...] = ("images",)) -> Path:
     """A minimal output folder of `rvggt reconstruct`: cameras.json, depth/ (16-bit PNG and
     confidence per frame), the frames' images, loops.json."""
     from rvggt_jax.app.exports import DEPTH_PNG_SCALE
 
     (folder / "depth").mkdir(parents=True)
-    for parts in IMAGE_FOLDERS:
-        folder.joinpath(*parts).mkdir(parents=True)
+    folder.joinpath(*images).mkdir(parents=True)
     frames = []
     for i in range(n):
         c2w = np.eye(4)[:3]
@@ -211,8 +207,7 @@ def _output(folder: Path, n: int = 3, h: int = 8, w: int = 10) -> Path:
         )
         cv2.imwrite(str(folder / "depth" / f"{i:06d}.png"), np.full((h, w), 2 * DEPTH_PNG_SCALE, np.uint16))
         np.save(folder / "depth" / f"{i:06d}_conf.npy", np.ones((h, w), np.float32))
-        for parts in IMAGE_FOLDERS:
-            cv2.imwrite(str(folder.joinpath(*parts, f"{name}.png")), np.full((h, w, 3), 99, np.uint8))
+        cv2.imwrite(str(folder.joinpath(*images, f"{name}.png")), np.full((h, w, 3), 99, np.uint8))
     (folder / "cameras.json").write_text(json.dumps({"frames": frames}))
     (folder / "loops.json").write_text(json.dumps({"loops": [{"frame": 2, "matched": 0}]}))
     return folder
@@ -246,30 +241,27 @@ def test_a_good_output_folder_reads_whole(tmp_path):
 def test_a_frame_file_that_is_a_fifo_costs_its_frame_with_one_warning(tmp_path, capsys, where):
     from rvggt_jax.app.viewer import load_output
 
-    out = _output(tmp_path / "out")
+    layout = ("colmap", "images") if where[0] == "colmap" else ("images",)  # a folder of the earlier layout too
+    out = _output(tmp_path / "out", images=layout)
     fifo = out.joinpath(*where)
     fifo.unlink()
     _fifo(fifo)
     frames = _no_hang(lambda: load_output(out, 1000), fifo)
-    read_there = len(frames) == 2  # an image folder the viewer does not read leaves every frame
-    assert len(frames) in (2, 3)
+    assert [f.number for f in frames] == [0, 2]
     lines = _warnings(capsys.readouterr().err)
-    if read_there:
-        assert [f.number for f in frames] == [0, 2]
-        assert len(lines) == 1 and "frame 1 of" in lines[0] and str(fifo) in lines[0] and "FIFO" in lines[0], lines
-    else:
-        assert where[-1].endswith("f_000001.png") and not lines
+    assert len(lines) == 1 and "frame 1 of" in lines[0] and str(fifo) in lines[0] and "FIFO" in lines[0], lines
 
 
-def test_the_viewer_reads_images_from_one_of_the_known_folders(tmp_path):
+@pytest.mark.parametrize("layout", [("images",), ("colmap", "images")])
+def test_the_viewer_colours_each_frame_from_its_image(tmp_path, layout):
+    """images/ (colmap/images/ in a folder of the earlier layout): every frame's points
+    take the image's colour (99), none the grey of a frame without its image."""
     from rvggt_jax.app.viewer import load_output
 
-    out = _output(tmp_path / "out")
-    fifos = [out.joinpath(*parts, "f_000001.png") for parts in IMAGE_FOLDERS]
-    for f in fifos:
-        f.unlink()
-        _fifo(f)
-    assert len(_no_hang(lambda: load_output(out, 1000), *fifos)) == 2
+    frames = load_output(_output(tmp_path / "out", images=layout), 1000)
+    assert len(frames) == 3 and all(len(f.colors) and (f.colors == 99).all() for f in frames), [
+        f.colors[:2] for f in frames
+    ]
 
 
 def test_view_of_a_fifo_cameras_json_is_one_line(tmp_path, capsys):

@@ -451,7 +451,7 @@ def test_colmap_bundle_adjuster_and_point_triangulator_take_the_export(tmp_path)
 
 @pytest.mark.parametrize("points", ["depth", "pointmap"])
 def test_kept_points_name_the_pixel_each_point_comes_from(points):
-    """frame_points' mask, as pixels (u, v): each kept point is its map's value there."""
+    """kept_points' mask, as pixels (u, v): each kept point is its map's value there."""
     from rvggt_jax.pose import unproject_depth
 
     rng = np.random.default_rng(1)
@@ -469,5 +469,3 @@ def test_kept_points_name_the_pixel_each_point_comes_from(points):
     full = unproject_depth(depth[0, ..., 0], K, c2w[0]) if points == "depth" else world[0]
     np.testing.assert_array_equal(xyz, full[pixels[:, 1], pixels[:, 0]].astype(np.float32))
     np.testing.assert_array_equal(rgb, np.round(frame.image[pixels[:, 1], pixels[:, 0]] * 255).astype(np.uint8))
-    pair = sinks.frame_points(outputs, 0, frame, cams, choice)  # the stream loop's current call
-    assert len(pair) == 2 and np.array_equal(pair[0], xyz)

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from rvggt_jax.config import ModelConfig
+from rvggt_jax.errors import UserError
 from rvggt_jax.params import flatten, param_shapes, unflatten
-from rvggt_jax.reading import check_regular
+from rvggt_jax.reading import open_file, parse_json
 from rvggt_jax.safetensors_io import SafetensorsError, SafetensorsFile, write_streaming
 from weights_convert.mapping import BLOCK_STACKS, IDENTITY, skip_reason, target_of
 from weights_convert.torch_pickle import TorchCheckpoint
@@ -37,9 +38,9 @@ def read_checkpoint(path: str | Path) -> TorchCheckpoint | SafetensorsFile:
     """Opens an official `.pth` / `.safetensors` (or our converted) file for lazy reading;
     one that is missing or not a regular file (a folder, a FIFO) is a UserError, checked
     without blocking (`rvggt_jax.reading.check_regular`) before anything opens it."""
-    path = check_regular(path, "weights file")
-    with open(path, "rb") as f:
+    with open_file(path, "weights file") as f:
         magic = f.read(4)
+    path = Path(path)
     if magic[:2] == b"PK":
         return TorchCheckpoint(path)
     try:
@@ -213,10 +214,10 @@ def load_converted(source: SafetensorsFile, config: ModelConfig | None = None) -
     if source.metadata.get("version") != FORMAT_VERSION:
         raise ConversionError(f"{source.path}: unsupported {FORMAT} version {source.metadata.get('version')}")
     try:
-        cfg = ModelConfig.from_dict(json.loads(source.metadata["config"]))
+        cfg = ModelConfig.from_dict(parse_json(source.metadata["config"].encode(), "the config metadata"))
     except KeyError:
         raise ConversionError(f"{source.path}: converted file without its config metadata") from None
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, AttributeError, UserError) as e:
         raise ConversionError(f"{source.path}: unreadable config metadata ({e})") from None
     if config is not None and config != cfg:
         wrong = [

@@ -32,7 +32,7 @@ def list_inputs(specs: list[str]) -> list[str]:
     for spec in specs:
         path = Path(spec)
         if path.is_file() and path.suffix == ".txt":
-            lines = [ln.strip() for ln in reading.read_text(path, "the input list").splitlines()]
+            lines = [ln.strip() for ln in reading.read_text(path, "the input list", max_bytes=64 * 2**20).splitlines()]
             found += [ln for ln in lines if ln and not ln.startswith("#")]
         elif not path.exists() and any(c in spec for c in "*?["):
             found += sorted(globlib.glob(spec))

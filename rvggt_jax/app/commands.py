@@ -149,8 +149,10 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     # A state continued into its own file (--resume X --save-state X) is read whole at the
     # start and replaced by a rename at the end.
     continued = [args.resume, args.map]
-    with output_folder.owning(out, inputs, [args.save_state, rerun_file], source=args.input, replaceable=continued):
-        previous = output_folder.prepare(out, args.overwrite)
+    with output_folder.owning(
+        out, inputs, [args.save_state, rerun_file], source=args.input, replaceable=continued
+    ) as folder:
+        previous = output_folder.prepare(out, args.overwrite, folder)
         scene = _start_view(args) if args.view else None
         try:
             record = reconstruct(
@@ -193,9 +195,10 @@ def _check_export_names(source, out: Path) -> None:
     from rvggt_jax.app.exports import colmap_image_name
 
     if getattr(source, "files", None) is not None:
-        output_folder.check_export_names(out, (colmap_image_name(f.name) for f in source.files))
+        output_folder.check_export_names(out, {str(f): colmap_image_name(f.name) for f in source.files})
     elif getattr(source, "kind", None) == "video":
-        output_folder.check_export_names(out, [colmap_image_name(f"{source.video.stem}_{0:06d}")])
+        name = f"{source.video.stem}_{0:06d}"
+        output_folder.check_export_names(out, {name: colmap_image_name(name)})
 
 
 def cmd_localize(args: argparse.Namespace) -> int:

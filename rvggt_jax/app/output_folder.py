@@ -14,14 +14,19 @@ It enforces, by mechanism rather than case by case:
   lock never blocks a rerun, and no lock file is left behind).
 
 It also holds the contract between runs on one folder (`prepare`): the names a run
-writes, how a later `--overwrite` knows an earlier run's files (its run.json's `written`,
-`owned` and `previous`), and that nothing else is ever removed.
+writes, how a later `--overwrite` knows an earlier run's files (exactly those its run.json
+lists under `written` and `previous`, and in the journal a running run appends each file
+to before its rename: `Manifest`), and that nothing else is ever removed.
+
+Every check of a path walks it as the kernel resolves it (`walk_as_kernel`), and every file
+read by the run, named by a flag or not (`rvggt_jax.reading`), is an input it never writes.
 """
 
 import contextlib
 import fcntl
 import json
 import os
+import re
 import secrets
 import stat
 import tempfile
@@ -125,12 +130,16 @@ class OutputFolder:
         inside = real == self.root or self.root in real.parents
         if not inside and real not in self._targets:
             raise UserError(f"refusing to {action} {path}: it is outside --out {self.given}")
-        identity = _identity(real)
-        replacing = action == "write" and identity in self._replaceable and real in self._targets
-        is_input = identity in self._input_files or identity in reading.inputs_read()  # named or implied
-        if (is_input and not replacing) or self._input_folder_of(real) is not None:
+        replacing = action == "write" and _identity(real) in self._replaceable and real in self._targets
+        if (self.is_input(real) and not replacing) or self._input_folder_of(real) is not None:
             raise UserError(f"refusing to {action} {path}: it is an input of this run")
         return path
+
+    def is_input(self, path: str | Path) -> bool:
+        """Whether `path` is one of this run's input files, named by a flag or read without
+        one (`reading`), by identity."""
+        identity = _identity(Path(path))
+        return identity is not None and (identity in self._input_files or reading.is_input(identity))
 
     def _no_links_inside(self, path: Path, action: str) -> None:
         """Walks `path` as the kernel resolves it (`walk_as_kernel`: a link's target before a
@@ -283,7 +292,9 @@ def _entry(value, out: Path, where: str) -> Path:
 def _journal_entries(out: Path, name: str) -> list[Path]:
     """The files a journal lists (a missing journal lists none; an unfinished last line is
     a write that never happened)."""
-    journal = _entry(name, out, "journal")
+    if not isinstance(name, str) or not re.fullmatch(re.escape(JOURNAL) + r"\.[0-9a-f]{8}", name):
+        raise reading.RecordError(f"journal names {name!r}, not a journal of ours")
+    journal = out / name
     if not os.path.lexists(journal):
         return []
     data = reading.read_bytes(journal, "the journal", max_bytes=reading.MAX_JSON_BYTES, as_input=False)
@@ -360,19 +371,23 @@ def earlier_run_files(out: Path) -> tuple[list[Path], set[str]] | None:
     return list(dict.fromkeys(found)), names
 
 
-def prepare(out: Path, overwrite: bool) -> list[Path]:
+def prepare(out: Path, overwrite: bool, folder: "OutputFolder | None" = None) -> list[Path]:
     """Checks `--out` before any compute (under the run's lock, through its guard, which
     has checked the folder against the inputs: `OutputFolder.check_root`): a folder that
     can be written; a non-empty one needs --overwrite, and then holds only files an
     earlier rvggt run recorded in its run.json besides names we would never write (a name
     we write that no run of ours wrote is refused). Nothing is removed here: the earlier
-    run's files are returned, for the new run to remove once its first chunk is done."""
+    run's files are returned, for the new run to remove once its first chunk is done.
+    `folder`: the run's own (`owning`), whose inputs are never among them."""
     previous: list[Path] = []
     if out.is_dir() and any(out.iterdir()):
         if not overwrite:
             raise UserError(f"output folder {out} exists and is not empty (pass --overwrite)")
         ours, owned = earlier_run_files(out) or ([], set())
-        previous = [files.checked(path, "remove") for path in ours if path.is_file() or path.is_symlink()]
+        # A listed file this run reads (a state saved in --out, resumed from now) stays.
+        reads = folder.is_input if folder is not None else lambda p: False
+        listed = [p for p in ours if (p.is_file() or p.is_symlink()) and not reads(p)]
+        previous = [files.checked(path, "remove") for path in listed]
         clash = [n for n in (*RUN_FILES, *RUN_FOLDERS) if os.path.lexists(out / n) and n not in owned]
         if clash:
             raise UserError(
@@ -414,17 +429,22 @@ def owning(out: Path, inputs, targets=(), source=None, replaceable=()):
     return OutputFolder(out, inputs=inputs, targets=targets, source=source, replaceable=replaceable).owning()
 
 
-def check_export_names(out: Path, names) -> None:
-    """The export names of the input's frames (`exports.colmap_image_name`, known up front for
-    an image list) fit the filesystem's NAME_MAX, so a name the export cannot write is
-    refused before any compute, not at the first chunk or at the end."""
+def check_export_names(out: Path, frames: dict[str, str]) -> None:
+    """The export names of the input's frames (`frames`: input name -> its
+    `exports.colmap_image_name`, known up front for an image list) fit the filesystem's
+    NAME_MAX and are distinct, so a name the export cannot write, or two frames on one image
+    (a.jpg and a.png, or img.png of two folders), is refused before any compute."""
     limit = files.name_max(out)
-    for name in names:
+    seen: dict[str, str] = {}
+    for given, name in frames.items():
         if len(os.fsencode(name)) > limit:
             raise UserError(
                 f"cannot write the frame image {name[:40]}... into {out}: its name is longer than the {limit} "
                 "bytes allowed; rename the input frame"
             )
+        if name in seen:
+            raise UserError(f"the input frames {seen[name]} and {given} would both be exported as {name}; rename one")
+        seen[name] = given
 
 
 def check_state_file(path: str | None):

@@ -499,10 +499,8 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
             record = _stream_and_export(
                 run, stop, recording, start, choice, options, frame_sinks, manifest, written, left, progress, owned
             )
-        manifest.close_journal()
-        return record
     except BaseException as error:
-        failure = _record_failure(
+        failure, recorded = _record_failure(
             out_dir,
             error,
             owned,
@@ -512,11 +510,18 @@ def _run(run: Run, stop: "_StopOnInterrupt", recording) -> dict:
             start.first_number + start.skip,
             stop,
         )
-        try:
-            manifest.close_journal()
-        except OSError:
-            pass  # the record lists every file; a journal left behind is listed nowhere
+        if recorded:  # else the running run.json, naming the journal, is the only list of the files
+            _close_journal(manifest)
         raise failure from None
+    _close_journal(manifest)  # the final run.json lists every file
+    return record
+
+
+def _close_journal(manifest: output_folder.Manifest) -> None:
+    try:
+        manifest.close_journal()
+    except OSError:
+        pass  # a journal left behind is listed nowhere, and harms nothing
 
 
 def _stream_and_export(
@@ -787,10 +792,11 @@ def _steady_drop_rate(source, counts_after_first) -> float | None:
     return dropped / received if received > 0 else None
 
 
-def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop) -> BaseException:
-    """run.json of a run that did not finish, and the error to raise: a signal's abort as
-    it is; the user's input or the machine (OSError: a full disk, a vanished folder) as one
-    UserError line; anything else, a bug of ours, as one InternalError line."""
+def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop) -> tuple[BaseException, bool]:
+    """run.json of a run that did not finish, and (the error to raise, whether run.json was
+    written): a signal's abort as it is; the user's input or the machine (OSError: a full
+    disk, a vanished folder) as one UserError line; anything else, a bug of ours, as one
+    InternalError line."""
     import errno
     import traceback
 
@@ -825,8 +831,8 @@ def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop
     try:
         write_json(out_dir / "run.json", record)
     except OSError:
-        pass  # a full disk may not take even this: the one-line error still says why
-    return raised
+        return raised, False  # a full disk may not take even this: the one-line error still says why
+    return raised, True
 
 
 class _StopOnInterrupt:
@@ -871,6 +877,8 @@ class _StopOnInterrupt:
 
     def _handle(self, signum, frame):
         again = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        if self.signum is not None and signum == getattr(signal, "SIGXCPU", None):
+            return  # the kernel sends it every second past the soft CPU limit: it asks once, never aborts
         if self.signum is None:
             self.signum = signum
         if self.requested or self._asked_during_export:

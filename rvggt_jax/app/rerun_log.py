@@ -124,11 +124,17 @@ class RerunLog:
         if self.path is None:  # streamed to a viewer: nothing on disk
             self._close_stream()
             return
+        if not keep:  # a failed run: the recording goes; an error here must not hide the run's own
+            try:
+                self.rec.disconnect()
+            except Exception:  # noqa: BLE001, S110 - the SDK's errors have no common type
+                pass
+            self._partial.unlink(missing_ok=True)
+            return
         try:
             self.rec.flush()
             self.rec.disconnect()
-            if keep:
-                commit(self._partial, self.path)
+            commit(self._partial, self.path)
         except Exception as e:  # noqa: BLE001 - the SDK's errors have no common type
             detail = (getattr(e, "strerror", None) or str(e) or type(e).__name__).splitlines()[0]
             raise UserError(f"--rerun {self.path}: the recording could not be written ({detail})") from None

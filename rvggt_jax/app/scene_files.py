@@ -50,7 +50,7 @@ def one_camera(known: KnownIntrinsics | None) -> bool:
 
 
 def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
-    """Writes the scene files through `written` (the run's manifest) and returns their
+    """Writes the scene files through `written` (into --out) and returns their
     part of the run record. `settings`: the run's `OutputSettings`."""
     s, cams = streamed, streamed.cameras
     frames = [
@@ -69,7 +69,6 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     write_json(
         written.out_dir / "cameras.json", {"convention": CAMERA_CONVENTION, "intrinsics": intrinsics, "frames": frames}
     )
-    written.names.append("cameras.json")
     written.write("trajectory.txt", exports.tum_lines(s.numbers, cams.c2w))
     retrieval = [
         {
@@ -80,7 +79,6 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         for number, row, scores in zip(s.numbers, s.selected, s.scores)
     ]
     write_json(written.out_dir / "retrieval.json", {"frames": retrieval})
-    written.names.append("retrieval.json")
     loops = None
     if s.revisits:
         mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
@@ -88,7 +86,6 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
             np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
         )
         write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
-        written.names.append("loops.json")
     records = spool.sample_records(settings.max_points)
     sampled = len(records)
     xyz, rgb, first = exports.voxel_downsample(records["xyz"], records["rgb"], settings.voxel)
@@ -113,7 +110,6 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         text=settings.colmap_text,
         one_camera=one_camera(settings.intrinsics),
     )
-    written.names += model.files
     written.write("transforms.json", scene_model.transforms_json(views))
     written.write("scene.glb", exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     written.write("preview.png", exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rvggt_jax import files
+from rvggt_jax import files, reading
 from rvggt_jax.app.scene_tracks import Observations, TrackSpool
 from rvggt_jax.files import atomic_open, atomic_write, make_dirs
 from rvggt_jax.pose import rotation_to_quaternion_wxyz
@@ -176,7 +176,7 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         os.link(src, tmp, follow_symlinks=False)  # fails where the name was taken meanwhile
     except OSError:
         tmp.unlink(missing_ok=True)
-        with open(src, "rb") as source, atomic_open(dst) as f:
+        with reading.open_file(src, "the model file", as_input=False) as source, atomic_open(dst) as f:
             shutil.copyfileobj(source, f, 1 << 20)
         return
     files.commit(tmp, dst)

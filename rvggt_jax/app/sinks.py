@@ -111,23 +111,15 @@ def kept_points(
     return world[ok].astype(np.float32), np.round(frame.image[ok] * 255).astype(np.uint8), pixels
 
 
-def frame_points(
-    outputs: dict[str, np.ndarray], j: int, frame, cameras: Cameras, choice: PointChoice
-) -> tuple[np.ndarray, np.ndarray]:
-    """`kept_points` without the pixels (the stream loop's call until it hands the pixels
-    to `FinishedFrame`)."""
-    return kept_points(outputs, j, frame, cameras, choice)[:2]
-
-
 class Written:
-    """The run's manifest: every file it has written, relative to --out, in order."""
+    """Writes the run's files by their names relative to --out (run.json's list of them is
+    the run's `output_folder.Manifest`, which records every file as it is committed)."""
 
     def __init__(self, out_dir: Path):
-        self.out_dir, self.names = out_dir, []
+        self.out_dir = out_dir
 
     def write(self, relative: str, data: bytes | str) -> None:
         atomic_write(self.out_dir / relative, data)
-        self.names.append(relative)
 
 
 class Sink(Protocol):

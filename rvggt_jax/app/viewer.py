@@ -246,13 +246,15 @@ def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
     if not cameras:
         raise UserError(f"{cameras_json} lists no frames")
     budget = max(1, max_points // len(cameras))
+    # The frames' images: images/ (colmap/images/ in a folder written before that layout, 2026-12)
+    images = next((out_dir / f for f in ("images", "colmap/images") if (out_dir / f).is_dir()), out_dir / "images")
     frames, left_out = [], 0
     for i, cam in enumerate(cameras):
         try:  # a damaged entry or file costs its frame (one warning), never the viewer
             cam = camera_record(cam)
             stem = f"{cam['frame']:06d}"
             depth, conf = _read_depth(out_dir / "depth", stem)
-            image = _read_rgb(out_dir / "images" / colmap_image_name(str(cam["name"])))
+            image = _read_rgb(images / colmap_image_name(str(cam["name"])))
             frames.append(frame_from_record(cam, depth, conf, image, budget, seed=i))
         except RecordError as e:  # the record: its field
             left_out += 1

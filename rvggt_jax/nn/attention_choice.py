@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import jaxlib
 import numpy as np
 
+from rvggt_jax import reading
+from rvggt_jax.errors import UserError
 from rvggt_jax.nn import cpu_flash
 from rvggt_jax.nn.block import AttentionInputs
 from rvggt_jax.nn.history_attention import History, attend_frame, attend_history, resolve_backend
@@ -293,10 +295,10 @@ def _read_cache(machine: dict) -> dict:
     path = _cache_path()
     try:
         cpu_flash.check_trusted(path, cpu_flash.cache_root())
-        data = json.loads(path.read_text())
+        data = reading.read_json(path, "the attention cache", max_bytes=16 * 2**20, as_input=False)
         mine = data.get(_fingerprint_key(machine)) if isinstance(data, dict) else None
         return mine if isinstance(mine, dict) else {}
-    except (cpu_flash.BuildError, OSError, ValueError):
+    except (cpu_flash.BuildError, OSError, ValueError, UserError):
         return {}
 
 
@@ -308,9 +310,9 @@ def _write_cache(machine: dict, shape: AttentionShape, entry: dict) -> None:
     try:
         cpu_flash._private_folder(path.parent)
         try:
-            data = json.loads(path.read_text())
+            data = reading.read_json(path, "the attention cache", max_bytes=16 * 2**20, as_input=False)
             data = data if isinstance(data, dict) else {}
-        except (OSError, ValueError):
+        except (OSError, ValueError, UserError):
             data = {}
         mine = data.get(_fingerprint_key(machine))
         data[_fingerprint_key(machine)] = {**(mine if isinstance(mine, dict) else {}), shape.key(): entry}
