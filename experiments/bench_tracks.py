@@ -6,7 +6,8 @@ A constructed scene, no model: a wall at z = 5 (with a gentle relief) seen by ca
 panning sideways; the points are a random subset of every frame's pixels unprojected
 with the frame's depth. Their depth maps go through the real `PointSpool` (float16 on
 disk, one frame read back at a time). Times (1) the consistency pass alone, every frame
-against every point (`image_observations`), and (2) the whole binary model written
+against the points of the cells it can see (`image_observations`; `--every-point`: against
+every point, as before the cells), and (2) the whole binary model written
 (`scene_model.write_colmap`: images.bin, the track transposition, points3D.bin), and
 prints one JSON line with the observation count, the files' size and the CPU.
 """
@@ -55,6 +56,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--size", type=int, nargs=2, default=[518, 392], metavar=("W", "H"))
     ap.add_argument("--span", type=float, default=20.0, help="camera travel along x (wall units; 5 = its distance)")
+    ap.add_argument(
+        "--every-point",
+        action="store_true",
+        help="visit every point in every frame (no cell culling: the cost before it)",
+    )
     ap.add_argument("--out", default=None, help="folder for the spools and the model (default: a temporary one)")
     args = ap.parse_args(argv)
     w, h = args.size
@@ -72,7 +78,14 @@ def main(argv: list[str] | None = None) -> None:
         z = depth[frame, v, u].astype(np.float64)
         cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], 1)
         xyz = (cam - w2c[frame, :, 3]).astype(np.float32)  # rotation-free cameras: world = cam - t
+        if not args.every_point:  # numbered cell by cell, as the export numbers them
+            order = scene_tracks.cell_order(xyz)
+            xyz, frame, u, v = xyz[order], frame[order], u[order], v[order]
+        t0 = time.perf_counter()
         points = scene_tracks.TrackPoints.of(xyz, frame, np.stack([u, v], 1))
+        cells_s = time.perf_counter() - t0
+        if args.every_point:
+            object.__setattr__(points, "candidates", lambda *a: np.arange(len(points)))
         views = [scene_model.View(f"f{t:05d}.png", w2c[t], k, (h, w)) for t in range(args.frames)]
 
         def observe(t, pose=None):
@@ -92,6 +105,8 @@ def main(argv: list[str] | None = None) -> None:
         "size_wh": [w, h],
         "observations": observations,
         "mean_track_length": observations / args.points,
+        "culling": not args.every_point,
+        "cells_s": round(cells_s, 2),
         "consistency_s": round(consistency_s, 2),
         "consistency_ns_per_point_frame": round(1e9 * consistency_s / (args.points * args.frames), 2),
         "write_colmap_s": round(write_s, 2),

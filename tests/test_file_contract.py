@@ -94,6 +94,17 @@ def test_a_named_output_that_is_no_regular_file_is_refused_before_any_compute(ki
     )
 
 
+def test_a_fifo_where_the_run_writes_in_out_is_refused_before_any_compute(world, capsys):
+    out = world / "out"
+    assert rvggt(world, capsys, "--out", str(out), "--max-frames", "2")[0] == 0
+    (out / "depth" / "000001.png").unlink()
+    _fifo(out / "depth" / "000001.png")
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
+    refused(code, err, "depth/000001.png", "FIFO")
+    assert snapshot(world) == before
+
+
 @pytest.mark.parametrize("where", ["a-folder", "out-itself"])
 def test_a_rerun_recording_on_a_folder_is_refused_before_any_compute(where, world, capsys):
     pytest.importorskip("rerun")

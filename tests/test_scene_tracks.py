@@ -16,7 +16,7 @@ import urllib.parse
 import numpy as np
 import pytest
 
-from rvggt_jax.app import exports, known_cameras, scene_files, scene_model, sinks
+from rvggt_jax.app import exports, known_cameras, scene_files, scene_model, scene_tracks, sinks
 from rvggt_jax.app.frames import Frame
 
 pycolmap = pytest.importorskip("pycolmap", reason="the dev extra installs pycolmap")
@@ -161,11 +161,12 @@ def test_tracks_are_the_true_co_visible_observations(tmp_path, text):
         for e in p.track.elements:
             assert rec.images[e.image_id].points2D[e.point2D_idx].point3D_id == i
 
-    # The points are the spool's, in order: frame by frame, every pixel row-major.
-    source = np.repeat(np.arange(t_count), HW[0] * HW[1])
-    pixel = np.concatenate([f.pixels for f in frames])
-    points = np.concatenate([f.points for f in frames]).astype(np.float64)
-    on_panel = np.concatenate([render(c)[1].ravel() == 1 for c in c2w])
+    # The points are the spool's (frame by frame, every pixel row-major), numbered cell by cell.
+    order = scene_tracks.cell_order(np.concatenate([f.points for f in frames]))
+    source = np.repeat(np.arange(t_count), HW[0] * HW[1])[order]
+    pixel = np.concatenate([f.pixels for f in frames])[order]
+    points = np.concatenate([f.points for f in frames]).astype(np.float64)[order]
+    on_panel = np.concatenate([render(c)[1].ravel() == 1 for c in c2w])[order]
     rows = np.arange(n)
     tracked = seen.any(1)
     assert seen[rows, source][tracked].all()  # its own frame, at the pixel it came from, in COLMAP's centres
@@ -319,7 +320,8 @@ def test_voxel_export_observes_merged_points_at_their_first_source(tmp_path):
     out, record = export(tmp_path, frames, voxel=0.05)
     rec = pycolmap.Reconstruction(str(out / "sparse/0"))
     every = np.concatenate([f.points for f in frames])
-    _, _, first = exports.voxel_downsample(every, np.zeros((len(every), 3), np.uint8), 0.05)
+    merged, _, first = exports.voxel_downsample(every, np.zeros((len(every), 3), np.uint8), 0.05)
+    first = first[scene_tracks.cell_order(merged)]  # the export numbers them cell by cell
     assert rec.num_points3D() == record["points"] == len(first) < len(every)
     source, pixel = first // (HW[0] * HW[1]), np.concatenate([f.pixels for f in frames])[first]
     tracked = 0
@@ -469,3 +471,33 @@ def test_kept_points_name_the_pixel_each_point_comes_from(points):
     full = unproject_depth(depth[0, ..., 0], K, c2w[0]) if points == "depth" else world[0]
     np.testing.assert_array_equal(xyz, full[pixels[:, 1], pixels[:, 0]].astype(np.float32))
     np.testing.assert_array_equal(rgb, np.round(frame.image[pixels[:, 1], pixels[:, 0]] * 255).astype(np.uint8))
+
+
+def test_the_cell_culling_leaves_out_only_points_a_frame_cannot_observe():
+    """A camera panning along a wall sees part of it a frame: the cells it cannot see are
+    skipped (most of the points, most frames), and every observation is still found, the
+    same as visiting every point in every frame."""
+    from experiments.bench_tracks import scene
+
+    frames, hw = 12, (30, 40)
+    k, w2c, depth = scene(frames, hw, span=30.0)
+    rng = np.random.default_rng(0)
+    frame, rest = np.divmod(rng.choice(frames * hw[0] * hw[1], 6000, replace=False), hw[0] * hw[1])
+    v, u = np.divmod(rest, hw[1])
+    z = depth[frame, v, u].astype(np.float64)
+    xyz = (np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], 1) - w2c[frame, :, 3]).astype(
+        np.float32
+    )
+    order = scene_tracks.cell_order(xyz)
+    points = scene_tracks.TrackPoints.of(xyz[order], frame[order], np.stack([u, v], 1)[order])
+    every = scene_tracks.TrackPoints.of(xyz[order], frame[order], np.stack([u, v], 1)[order])
+    object.__setattr__(every, "candidates", lambda *a: np.arange(len(every)))
+    visited = 0
+    for t in range(frames):
+        culled = scene_tracks.image_observations(points, t, w2c[t], k, depth[t])
+        full = scene_tracks.image_observations(every, t, w2c[t], k, depth[t])
+        assert len(full.point) > 0
+        np.testing.assert_array_equal(culled.point, full.point)
+        np.testing.assert_array_equal(culled.xy, full.xy)
+        visited += len(points.candidates(t, w2c[t], k, depth[t], scene_tracks.DEPTH_TOLERANCE))
+    assert visited < 0.5 * frames * len(xyz), visited / (frames * len(xyz))

@@ -371,6 +371,26 @@ def earlier_run_files(out: Path) -> tuple[list[Path], set[str]] | None:
     return list(dict.fromkeys(found)), names
 
 
+def _refuse_special_files(out: Path) -> None:
+    """Where the run writes (its file names, the files in its folders), a FIFO, device or
+    socket is refused before any compute: a write there would fail only once the stream
+    had reached it."""
+    candidates = [out / n for n in RUN_FILES]
+    for name in RUN_FOLDERS:
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            candidates += [Path(root) / f for root, _, found in os.walk(out / name) for f in found]
+    for path in candidates:
+        try:
+            mode = os.lstat(path).st_mode
+        except OSError:
+            continue
+        if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode) or stat.S_ISDIR(mode)):
+            raise UserError(
+                f"--out {out} holds {path.relative_to(out)}, {reading.kind_of(mode)} where the run writes its files; "
+                "move it or choose another --out"
+            )
+
+
 def prepare(out: Path, overwrite: bool, folder: "OutputFolder | None" = None) -> list[Path]:
     """Checks `--out` before any compute (under the run's lock, through its guard, which
     has checked the folder against the inputs: `OutputFolder.check_root`): a folder that
@@ -394,6 +414,7 @@ def prepare(out: Path, overwrite: bool, folder: "OutputFolder | None" = None) ->
                 f"--out {out} holds {', '.join(clash)} that no earlier rvggt run recorded writing; "
                 "move it or choose another --out"
             )
+        _refuse_special_files(out)
     try:  # a new file of a fresh name (O_EXCL): an existing file or link is never opened
         files.checked(out / ".rvggt-write-test")
         fd, probe = tempfile.mkstemp(dir=out, prefix=".rvggt-write-test.")

@@ -89,6 +89,8 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     records = spool.sample_records(settings.max_points)
     sampled = len(records)
     xyz, rgb, first = exports.voxel_downsample(records["xyz"], records["rgb"], settings.voxel)
+    order = scene_tracks.cell_order(xyz)  # numbered cell by cell: each frame's track pass reads runs
+    xyz, rgb, first = xyz[order], rgb[order], first[order]
     source = records[first]  # a merged point keeps its first point's source observation
     points = scene_tracks.TrackPoints.of(xyz, source["frame"], np.stack([source["u"], source["v"]], 1))
     del records, source

@@ -19,11 +19,14 @@ spooled to an anonymous file on the output's disk and turned into each point's t
 the end (`TrackSpool`), so memory is O(points) plus one frame, whatever the number of
 observations.
 
-Cost: every frame against every exported point, O(points x frames), a few float32 passes
-each (`image_observations`), plus O(observations) to spool, transpose and write them.
-Measured (experiments/bench_tracks.py, one AMD EPYC core): 1M points x 200 frames at
-518x392, a quarter of the points in each frame (50M observations): 7.7 s for the checks
-(38 ns a point and frame), 20 s for the whole binary model (1.7 GB).
+Cost: each frame against the exported points of the cells of a coarse grid it can see
+(`TrackPoints.candidates`: frustum and depth range, conservative), a few float32 passes
+each (`image_observations`), plus O(observations) to spool, transpose and write them: at
+worst O(points x frames), where every frame sees the whole cloud. Measured
+(`python -m experiments.bench_tracks`, AMD EPYC Zen 5 guest, 2 cores, another job on the
+second): 1M points x 200 frames at 518x392, a quarter of the points in each frame (50M
+observations): 7.0 s for the checks with the cells, 11.7 s visiting every point
+(`--every-point`); 20.6 s for the whole binary model (1.66 GB).
 
 Pixel conventions: the tool's pixels are OpenCV's (a pixel's centre at integer
 coordinates); the observations are written in COLMAP's (the centre of pixel (u, v) at
@@ -68,9 +71,30 @@ class Observations:
         return Observations(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
 
 
+def _cell_keys(xyz: np.ndarray, n: int) -> np.ndarray:
+    """int64 [N]: each point's cell in an n x n x n grid over the finite points of xyz
+    float [N, 3] (n**3 for a point with a non-finite coordinate)."""
+    xyz = np.asarray(xyz, np.float64)
+    finite = np.isfinite(xyz).all(1)
+    key = np.full(len(xyz), n**3, np.int64)
+    if finite.any():
+        low, high = xyz[finite].min(0), xyz[finite].max(0)
+        size = np.where(high > low, (high - low) / n, 1.0)
+        cell = np.clip(np.floor((xyz[finite] - low) / size), 0, n - 1).astype(np.int64)
+        key[finite] = (cell[:, 0] * n + cell[:, 1]) * n + cell[:, 2]
+    return key
+
+
+def cell_order(xyz: np.ndarray) -> np.ndarray:
+    """int64 [N]: an order of the points xyz float [N, 3] cell by cell (`TrackPoints`' grid):
+    points numbered in it are visited in long contiguous runs by each frame's pass."""
+    return np.argsort(_cell_keys(xyz, TrackPoints.CELLS_PER_AXIS), kind="stable")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrackPoints:
-    """The exported points as the tracks need them.
+    """The exported points as the tracks need them, with a coarse grid of cells over them
+    so a frame's pass visits only the points of the cells it can see (`candidates`).
 
     Attributes:
       columns: float32 [3, N] their world positions, contiguous by axis (x, then y, then z:
@@ -78,20 +102,87 @@ class TrackPoints:
       source_frame: int [N] the frame each was unprojected from (its index in the stream;
         `exports.NO_FRAME` where not known).
       source_pixel: int [N, 2] its pixel (u, v) there.
+      cell_of: int32 [N] each point's cell; cell_centre: float64 [C, 3] and cell_radius:
+        float64 [C] a sphere holding each cell's points (C <= CELLS_PER_AXIS ** 3; -inf:
+        the cell of points with a non-finite coordinate, which no frame sees).
+      by_source: int64 [N] the point indices sorted by source frame; sorted_source: their
+        source frames, ascending (a frame's own points by two binary searches).
     """
 
     columns: np.ndarray
     source_frame: np.ndarray
     source_pixel: np.ndarray
+    cell_of: np.ndarray
+    cell_centre: np.ndarray
+    cell_radius: np.ndarray
+    by_source: np.ndarray
+    sorted_source: np.ndarray
+
+    CELLS_PER_AXIS = 32  # 32,768 cells at most: their test per frame costs far less than one pass
 
     @staticmethod
     def of(xyz: np.ndarray, source_frame: np.ndarray, source_pixel: np.ndarray) -> "TrackPoints":
-        """From xyz float [N, 3], source_frame int [N], source_pixel int [N, 2]."""
-        columns = np.ascontiguousarray(np.asarray(xyz, np.float32).T)
-        return TrackPoints(columns, np.asarray(source_frame), np.asarray(source_pixel))
+        """From xyz float [N, 3] (fastest in `cell_order`), source_frame int [N], source_pixel int [N, 2]."""
+        n = TrackPoints.CELLS_PER_AXIS
+        xyz64 = np.asarray(xyz, np.float64)
+        keys, cell_of = np.unique(_cell_keys(xyz64, n), return_inverse=True)
+        cell_of = cell_of.ravel().astype(np.int32)
+        counts = np.bincount(cell_of, minlength=len(keys))
+        finite = np.where(np.isfinite(xyz64).all(1)[:, None], xyz64, 0.0)
+        centre = (
+            np.stack([np.bincount(cell_of, finite[:, i], len(keys)) for i in range(3)], 1)
+            / np.maximum(counts, 1)[:, None]
+        )
+        radius = np.zeros(len(keys))
+        np.maximum.at(radius, cell_of, np.linalg.norm(finite - centre[cell_of], axis=1))
+        radius = np.where(keys == n**3, -np.inf, radius * (1 + 1e-9) + 1e-9)  # a margin over rounding
+        source_frame = np.asarray(source_frame)
+        by_source = np.argsort(source_frame, kind="stable")
+        return TrackPoints(
+            np.ascontiguousarray(np.asarray(xyz, np.float32).T),
+            source_frame,
+            np.asarray(source_pixel),
+            cell_of,
+            centre,
+            radius,
+            by_source,
+            source_frame[by_source],
+        )
 
     def __len__(self) -> int:
         return self.columns.shape[1]
+
+    def sources_of(self, frame: int) -> np.ndarray:
+        """int64 [m]: the points unprojected from `frame`."""
+        lo, hi = np.searchsorted(self.sorted_source, [frame, frame + 1])
+        return self.by_source[lo:hi]
+
+    def candidates(
+        self, frame: int, w2c: np.ndarray, k: np.ndarray, depth: np.ndarray | None, tolerance: float
+    ) -> np.ndarray:
+        """int64 [m], ascending: every point that could be observed in `frame` (camera
+        w2c [3, 4], k [3, 3], depth float [H, W] or None): its own points, and those of the
+        cells whose sphere meets the view's frustum within its depth range, widened by the
+        tolerance (conservative: a point outside every such cell fails `consistent`)."""
+        mask = np.zeros(len(self), bool)
+        mask[self.sources_of(frame)] = True
+        valid = depth[np.isfinite(depth) & (depth > 0)] if depth is not None else np.zeros(0)
+        fx, fy, cx, cy = (float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
+        if not len(valid):
+            return np.flatnonzero(mask)  # no depth to be consistent with: its own points only
+        if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+            return np.arange(len(self))  # no frustum to cull by
+        h, w = depth.shape
+        near, far = float(valid.min()) * (1 - tolerance), float(valid.max()) * (1 + tolerance)
+        c = self.cell_centre @ np.asarray(w2c[:3, :3], np.float64).T + np.asarray(w2c[:3, 3], np.float64)
+        r = self.cell_radius
+        seen = (c[:, 2] + r >= near) & (c[:, 2] - r <= far)
+        # The four side planes through the centre: u in [-0.5, W - 0.5], v in [-0.5, H - 0.5].
+        for normal in ((fx, 0, cx + 0.5), (-fx, 0, w - 0.5 - cx), (0, fy, cy + 0.5), (0, -fy, h - 0.5 - cy)):
+            unit = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+            seen &= c @ unit >= -r
+        mask |= seen[self.cell_of]
+        return np.flatnonzero(mask)
 
 
 def project_columns(columns: np.ndarray, w2c: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -164,19 +255,22 @@ def image_observations(
     float [H, W], or None: no consistency observations): the points it is the source of,
     at their pixel, where they lie in front of it, and the others it sees consistently
     (`consistent`), at the pixel their projection falls in; each with its reprojection
-    error. O(N) time (a few float32 passes over the points to find the candidates, then
-    float64 for those), O(block) temporaries beyond the result."""
+    error. Only the points of the cells the frame can see are visited (`TrackPoints.
+    candidates`); for those, a few float32 passes find the consistent ones, then float64
+    decides what is written; O(block) temporaries beyond the result."""
     parts = []
-    for start in range(0, len(points), block):
-        stop = min(start + block, len(points))
-        source = points.source_frame[start:stop] == frame
+    chosen = points.candidates(frame, w2c, k, depth, tolerance)  # the cells it can see, and its own points
+    for start in range(0, len(chosen), block):
+        index = chosen[start : start + block]
+        columns = points.columns[:, index]
+        source = points.source_frame[index] == frame
         if depth is not None:
-            u, v, z = project_columns(points.columns[:, start:stop], w2c, k)
+            u, v, z = project_columns(columns, w2c, k)
             candidate = source | consistent(u, v, z, depth, tolerance)
         else:
             candidate = source
         at = np.flatnonzero(candidate)
-        u, v, z = project_columns(points.columns[:, start + at].astype(np.float64), w2c, k)  # what is written
+        u, v, z = project_columns(columns[:, at].astype(np.float64), w2c, k)  # what is written
         own = source[at]
         with np.errstate(invalid="ignore"):
             ok = own & (z > _IN_FRONT) & np.isfinite(u) & np.isfinite(v)  # a source behind its camera: none
@@ -184,9 +278,9 @@ def image_observations(
             ok |= ~own & consistent(u, v, z, depth, tolerance)
         at, u, v, own = at[ok], u[ok], v[ok], own[ok]
         pu, pv = np.floor(u + 0.5), np.floor(v + 0.5)  # the pixel the projection falls in
-        pu[own], pv[own] = points.source_pixel[start:stop][at[own]].T  # the source: the pixel it came from
+        pu[own], pv[own] = points.source_pixel[index[at[own]]].T  # the source: the pixel it came from
         xy = np.stack([pu + 0.5, pv + 0.5], 1)  # to COLMAP's pixel centres
-        parts.append((at + start, xy, np.hypot(u - pu, v - pv)))
+        parts.append((index[at], xy, np.hypot(u - pu, v - pv)))
     if not parts:
         return Observations.none()
     point, xy, error = (np.concatenate(p) for p in zip(*parts))
