@@ -23,8 +23,8 @@ Cost: each frame against the exported points of the cells of a coarse grid it ca
 (`TrackPoints.candidates`: frustum and depth range, conservative), a few float32 passes
 each (`image_observations`), plus O(observations) to spool, transpose and write them: at
 worst O(points x frames), where every frame sees the whole cloud. Measured
-(`python -m experiments.bench_tracks`, AMD EPYC Zen 5 guest, 2 cores, another job on the
-second): 1M points x 200 frames at 518x392, a quarter of the points in each frame (50M
+(`python -m experiments.bench_tracks`, AMD EPYC family 25 model 1 (Zen 3) guest, 2 cores,
+another job on the second; BENCHMARKS.md): 1M points x 200 frames at 518x392, a quarter of the points in each frame (50M
 observations): 7.0 s for the checks with the cells, 11.7 s visiting every point
 (`--every-point`); 20.6 s for the whole binary model (1.66 GB).
 
