@@ -161,6 +161,14 @@ def _add_output_options(p, state_files: bool = True):
     )
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's own errors (a missing or malformed flag) as the tool's: one line, exit 2,
+    pointing at --help (argparse prints the whole usage first)."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """The command line's form of a library warning: "warning: ..." on stderr, one line."""
     print(f"warning: {message}", file=sys.stderr)
@@ -181,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         DEFAULT_MAX_POINTS,
     )
 
-    ap = argparse.ArgumentParser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
+    ap = _Parser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
     ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")

@@ -103,6 +103,11 @@ def check_target(path: str | Path) -> None:
     except OSError as e:
         raise UserError(f"cannot write {path}: {e.strerror or e}") from None
     else:
+        if stat.S_ISLNK(info.st_mode):  # the rename replaces the link: it must stand for a file
+            try:
+                info = os.stat(path)
+            except OSError:
+                pass  # a dangling link: a file to be
         if stat.S_ISDIR(info.st_mode):
             raise UserError(f"refusing to write {path}: it is a folder; give a file name")
         if not (stat.S_ISREG(info.st_mode) or stat.S_ISLNK(info.st_mode)):
@@ -179,6 +184,9 @@ def atomic_write(path: str | Path, data: bytes | str, mode: int = 0o666) -> None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
+    except OSError as e:  # a full disk: the error names the file, not its temporary
+        tmp.unlink(missing_ok=True)
+        raise type(e)(e.errno, e.strerror or str(e), str(path)) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

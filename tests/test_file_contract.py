@@ -371,3 +371,100 @@ def test_resume_into_the_same_state_file_works(world, capsys):
         for key in continued.files:
             if key != "__meta__":
                 assert np.array_equal(continued[key], straight[key]), key
+
+
+# ---- a probe's cases (each failed before its fix) -------------------------------------------
+
+
+def test_a_file_of_yours_under_a_name_the_run_writes_is_refused_before_any_compute(world, capsys):
+    """depth/000007.png that no run listed, in a folder a longer rerun writes into: refused
+    before any compute (never replaced); one in images/ is refused at its write, unreplaced."""
+    out = world / "out"
+    assert rvggt(world, capsys, "--out", str(out), "--max-frames", "2")[0] == 0
+    (out / "depth" / "000007.png").write_bytes(b"MY_GT")
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
+    refused(code, err, "depth/000007.png", "no run of ours wrote")
+    assert snapshot(world) == before
+    (out / "depth" / "000007.png").unlink()
+    (out / "images" / "img_003.png").write_bytes(b"MY_IMG")
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
+    assert code == 2 and "no run of ours wrote it" in err[-1], err
+    assert (out / "images" / "img_003.png").read_bytes() == b"MY_IMG" and _record(out)["status"] == "failed"
+
+
+@pytest.mark.parametrize("entry", [".", "depth/.", "depth//x"])
+def test_a_dot_or_empty_part_in_run_json_is_one_line(entry, world, capsys):
+    out = world / "out"
+    assert rvggt(world, capsys, "--out", str(out), "--max-frames", "2")[0] == 0
+    record = _record(out)
+    (out / "run.json").write_text(json.dumps({**record, "written": [*record["written"], entry]}))
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
+    refused(code, err, "nothing was removed")
+    assert snapshot(world) == before
+
+
+def test_a_folder_on_an_output_file_name_is_refused_before_any_compute(world, capsys):
+    out = world / "out"
+    assert rvggt(world, capsys, "--out", str(out), "--max-frames", "2")[0] == 0
+    (out / "points.ply").unlink()
+    (out / "points.ply").mkdir()
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite")
+    refused(code, err, "points.ply", "folder")
+    assert snapshot(world) == before
+
+
+def test_a_link_named_as_an_output_must_stand_for_a_file(world, capsys):
+    (world / "dd").mkdir()
+    (world / "ldir").symlink_to(world / "dd")
+    before = snapshot(world)
+    code, err = rvggt(world, capsys, "--out", str(world / "out"), "--save-state", str(world / "ldir"))
+    refused(code, err, "folder")
+    assert snapshot(world) == before
+
+
+def test_a_batch_into_a_folder_a_run_holds_is_refused(world, capsys):
+    out = world / "held"
+    holder = output_folder.OutputFolder(out)
+    holder.lock()  # as a running `rvggt reconstruct` holds it
+    try:
+        code = main(["batch", str(world / "inputs" / "imgs"), *flags(world), "--size", "70", "--out", str(out)])
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        refused(code, err, "in use")
+        assert list(out.iterdir()) == []
+    finally:
+        holder.unlock()
+
+
+def test_a_forged_frame_count_in_a_state_is_refused(world, capsys):
+    import numpy as np
+
+    state = world / "s.npz"
+    assert rvggt(world, capsys, "--out", str(world / "a"), "--max-frames", "2", "--save-state", str(state))[0] == 0
+    with np.load(state) as saved:
+        arrays = {k: saved[k] for k in saved.files}
+    key = next(k for k in arrays if k.endswith("num_frames"))
+    arrays[key] = np.array(-3, arrays[key].dtype)
+    np.savez(state, **arrays)
+    code, err = rvggt(world, capsys, "--out", str(world / "b"), "--resume", str(state))
+    refused(code, err, "damaged state")
+
+
+def test_a_malformed_flag_is_one_line(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["reconstruct", "x", "--top-k", "abc"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: "), err
+
+
+def test_a_closed_stderr_costs_only_the_progress_line(world, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys, "stderr", None)
+    code = main(
+        ["reconstruct", str(world / "inputs" / "imgs"), *flags(world), "--size", "70", *CANONICAL_RUN]
+        + ["--out", str(world / "out"), "--max-frames", "2"]
+    )
+    assert code == 0 and _record(world / "out")["status"] == "done"

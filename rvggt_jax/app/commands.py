@@ -258,8 +258,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         "Random weights give no meaningful geometry; this shows the whole pipeline and its outputs."
     )
     out = Path(args.out)
-    with output_folder.owning(out, inputs=[]):
-        previous = output_folder.prepare(out, args.overwrite)
+    with output_folder.owning(out, inputs=[]) as folder:
+        previous = output_folder.prepare(out, args.overwrite, folder)
         t0 = time.perf_counter()
         print("building the tiny random model ...", flush=True)
         cfg, params = small_model()
@@ -333,52 +333,60 @@ def cmd_batch(args: argparse.Namespace) -> int:
     root_folder.check_root()  # before anything is made: not in an input folder, holding none
     cfg, params = _load_weights(args.weights, args.config)  # once per process, before --out is made
     settings = _settings(args)
+    # A shared lock on --out: the batch's processes share it; a `rvggt reconstruct` running
+    # there (an exclusive lock) refuses the batch, and the batch refuses it.
+    root_folder.lock(shared=True)
+    # The batch's own records, which every run of it rewrites.
+    root_folder.allow_replacing(
+        [out_root / "batch.json", *(out_root / ".batch" / f"process-{i}.json" for i in range(count))]
+    )
     try:
-        output_folder.make_folders(out_root)
-    except OSError as e:
-        raise UserError(f"cannot make --out {out_root}: {e.strerror or e}") from None
 
-    def one(spec: str, out_dir: Path) -> dict:
-        source = FrameSource(
-            spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
-        )
-        record = {**_settings_record(args), "input": spec}  # which of the inputs (a re-run finds it by this)
-        if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
-            raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
-        if out_dir.name in BATCH_FILES:
-            raise UserError(f"input {spec!r} would get the output folder {out_dir}, a name the batch writes; rename it")
-        frames = getattr(source, "files", None) or []  # each frame by identity
-        with output_folder.owning(out_dir, [*named, *frames], source=spec):
-            previous = output_folder.prepare(out_dir, True)  # our own files of an unfinished earlier try go
-            return reconstruct(
-                source,
-                cfg,
-                params,
-                out_dir,
-                options,
-                args.capacity,
-                settings,
-                settings_record=record,
-                log=lambda m: None,
-                previous=previous,
+        def one(spec: str, out_dir: Path) -> dict:
+            source = FrameSource(
+                spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
             )
+            record = {**_settings_record(args), "input": spec}  # which of the inputs (a re-run finds it by this)
+            if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
+                raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
+            if out_dir.name in BATCH_FILES:
+                raise UserError(
+                    f"input {spec!r} would get the output folder {out_dir}, a name the batch writes; rename it"
+                )
+            frames = getattr(source, "files", None) or []  # each frame by identity
+            with output_folder.owning(out_dir, [*named, *frames], source=spec) as folder:
+                previous = output_folder.prepare(out_dir, True, folder)  # our own files of an unfinished earlier try go
+                return reconstruct(
+                    source,
+                    cfg,
+                    params,
+                    out_dir,
+                    options,
+                    args.capacity,
+                    settings,
+                    settings_record=record,
+                    log=lambda m: None,
+                    previous=previous,
+                )
 
-    from rvggt_jax.files import guarded_by
+        from rvggt_jax.files import guarded_by
 
-    with guarded_by(root_folder.check):
-        statuses = run_share(inputs, out_root, process, count, one)
-    processes.barrier("rvggt-batch-shares-finished")
-    failed = any(s["status"] == "failed" for s in statuses)
-    if process == 0:
         with guarded_by(root_folder.check):
-            summary = merge(out_root, inputs, count)
-        print(
-            f"wrote {out_root / 'batch.json'}: {summary['done']} done, {summary['skipped']} skipped, "
-            f"{summary['failed']} failed of {len(inputs)} inputs over {count} process(es)",
-            flush=True,
-        )
-        failed = bool(summary["failed"])
-    processes.leave()  # together, after batch.json, before either process exits
+            statuses = run_share(inputs, out_root, process, count, one)
+        processes.barrier("rvggt-batch-shares-finished")
+        failed = any(s["status"] == "failed" for s in statuses)
+        if process == 0:
+            with guarded_by(root_folder.check):
+                summary = merge(out_root, inputs, count)
+            print(
+                f"wrote {out_root / 'batch.json'}: {summary['done']} done, {summary['skipped']} skipped, "
+                f"{summary['failed']} failed of {len(inputs)} inputs over {count} process(es)",
+                flush=True,
+            )
+            failed = bool(summary["failed"])
+        processes.leave()  # together, after batch.json, before either process exits
+    finally:
+        root_folder.unlock()
     return 1 if failed else 0
 
 

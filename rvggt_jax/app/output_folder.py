@@ -92,6 +92,9 @@ class OutputFolder:
                 files.check_target(t)
         self._lock_fd: int | None = None
         self.made: list[Path] = []
+        # Files inside --out this run may replace: an earlier run's, listed in its run.json
+        # (`prepare` adds them), and those this run writes itself.
+        self._ours: set[Path] = set()
 
     def _input_folder_of(self, real: Path) -> str | None:
         """The input folder `real` (resolved) is or lies in, by identity, else None."""
@@ -133,7 +136,18 @@ class OutputFolder:
         replacing = action == "write" and _identity(real) in self._replaceable and real in self._targets
         if (self.is_input(real) and not replacing) or self._input_folder_of(real) is not None:
             raise UserError(f"refusing to {action} {path}: it is an input of this run")
+        if action == "write" and inside and real != self.root and not real.name.startswith(".rvggt-"):
+            if os.path.lexists(real) and real not in self._ours:
+                raise UserError(
+                    f"refusing to replace {path}: no run of ours wrote it (it is not in the earlier run.json); "
+                    "move it or choose another --out"
+                )
+            self._ours.add(real)  # this run's own from now on (run.json, written more than once)
         return path
+
+    def allow_replacing(self, paths: Iterable[Path]) -> None:
+        """The earlier run's files (its run.json's list): this run may write over them."""
+        self._ours |= {Path(os.path.realpath(p.parent)) / p.name for p in paths}
 
     def is_input(self, path: str | Path) -> bool:
         """Whether `path` is one of this run's input files, named by a flag or read without
@@ -154,7 +168,7 @@ class OutputFolder:
         walk_as_kernel(path, refuse)
 
     # ---- the lock ------------------------------------------------------------------
-    def lock(self) -> None:
+    def lock(self, shared: bool = False) -> None:
         """Takes the folder's lock (the folder made if missing) or refuses in one line with
         the pid of the run that holds it. The lock is an advisory `flock` on the folder
         itself: nothing is left in it, and the kernel drops it when the process dies."""
@@ -165,7 +179,7 @@ class OutputFolder:
         except OSError as e:
             raise UserError(f"cannot use --out {self.given}: {e.strerror or e}") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
             raise UserError(
@@ -279,13 +293,11 @@ JOURNAL = ".rvggt-written"
 
 def _entry(value, out: Path, where: str) -> Path:
     """The path of one listed file, a plain relative name inside `out` (no "..", ".",
-    absolute or empty part), else RecordError: a forged or damaged record."""
+    absolute or empty part), else RecordError: a forged or damaged record. (String tests
+    only: a record of millions of names is checked in seconds.)"""
     name = reading.string(value, where)
-    parts = PurePath(name).parts
-    if not name or "\0" in name or PurePath(name).is_absolute() or any(q in ("..", ".") for q in parts):
+    if not name or "\0" in name or name.startswith("/") or any(q in ("", ".", "..") for q in name.split("/")):
         raise reading.RecordError(f"{where} names {name!r}, not a file inside the folder")
-    if PurePath(*parts).as_posix() != name:
-        raise reading.RecordError(f"{where} names {name!r}, not a plain relative name")
     return out / name
 
 
@@ -371,22 +383,35 @@ def earlier_run_files(out: Path) -> tuple[list[Path], set[str]] | None:
     return list(dict.fromkeys(found)), names
 
 
-def _refuse_special_files(out: Path) -> None:
-    """Where the run writes (its file names, the files in its folders), a FIFO, device or
-    socket is refused before any compute: a write there would fail only once the stream
-    had reached it."""
-    candidates = [out / n for n in RUN_FILES]
+_FRAME_FILE = re.compile(r"[0-9]{6,}(\.png|_conf\.npy)")  # depth/'s names, as DepthSink makes them
+
+
+def _refuse_what_the_run_cannot_write(out: Path, ours: set[Path]) -> None:
+    """Before any compute, where the run writes (its file names at the top, the files in
+    its folders) and no earlier run of ours wrote (`ours`, its run.json's list): a FIFO,
+    device, socket, folder or symbolic link at one of its file names, or a file under a
+    name of depth/ (NNNNNN.png, NNNNNN_conf.npy) is refused in one line. A write there
+    would fail (or be refused: no file of yours is replaced) only once the stream reached it."""
+    candidates = [(out / n, True) for n in RUN_FILES]
     for name in RUN_FOLDERS:
         if (out / name).is_dir() and not (out / name).is_symlink():
-            candidates += [Path(root) / f for root, _, found in os.walk(out / name) for f in found]
-    for path in candidates:
+            for root, folders, found in os.walk(out / name):
+                candidates += [(Path(root) / f, False) for f in [*found, *folders] if os.path.islink(Path(root) / f)]
+                candidates += [(Path(root) / f, False) for f in found]
+    for path, run_file in candidates:
         try:
             mode = os.lstat(path).st_mode
         except OSError:
             continue
-        if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode) or stat.S_ISDIR(mode)):
+        plain = stat.S_ISREG(mode) or stat.S_ISLNK(mode) or (stat.S_ISDIR(mode) and not run_file)
+        if plain and path in ours:  # the earlier run's own (a FIFO or device never is: it cannot be replaced)
+            continue
+        frame_file = path.parent == out / "depth" and _FRAME_FILE.fullmatch(path.name)
+        if not (stat.S_ISREG(mode) or (stat.S_ISDIR(mode) and not run_file)) or frame_file:
+            what = "a file no run of ours wrote" if stat.S_ISREG(mode) else reading.kind_of(mode)
+            what = "a symbolic link" if stat.S_ISLNK(mode) else what
             raise UserError(
-                f"--out {out} holds {path.relative_to(out)}, {reading.kind_of(mode)} where the run writes its files; "
+                f"--out {out} holds {path.relative_to(out)}, {what}, where the run writes its files; "
                 "move it or choose another --out"
             )
 
@@ -408,13 +433,15 @@ def prepare(out: Path, overwrite: bool, folder: "OutputFolder | None" = None) ->
         reads = folder.is_input if folder is not None else lambda p: False
         listed = [p for p in ours if (p.is_file() or p.is_symlink()) and not reads(p)]
         previous = [files.checked(path, "remove") for path in listed]
+        if folder is not None:
+            folder.allow_replacing(ours)
         clash = [n for n in (*RUN_FILES, *RUN_FOLDERS) if os.path.lexists(out / n) and n not in owned]
         if clash:
             raise UserError(
                 f"--out {out} holds {', '.join(clash)} that no earlier rvggt run recorded writing; "
                 "move it or choose another --out"
             )
-        _refuse_special_files(out)
+        _refuse_what_the_run_cannot_write(out, set(ours))
     try:  # a new file of a fresh name (O_EXCL): an existing file or link is never opened
         files.checked(out / ".rvggt-write-test")
         fd, probe = tempfile.mkstemp(dir=out, prefix=".rvggt-write-test.")

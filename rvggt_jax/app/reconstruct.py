@@ -116,7 +116,8 @@ class Progress:
 
     def __init__(self, stream=None):
         stream = stream or sys.stderr  # looked up per run, not bound at import
-        self.stream, self.t0, self.tty = stream, time.perf_counter(), stream.isatty()
+        self.stream, self.t0 = stream, time.perf_counter()
+        self.tty = stream is not None and stream.isatty()
 
     def update(self, frames: int, steady_fps: float | None, total: int | None = None, extra: str = "") -> None:
         """frames done; steady-state frames/s (None while only the compiled first chunk
@@ -127,12 +128,18 @@ class Progress:
         done = f"frames {frames}/{total}" if total else f"frames {frames}"
         eta = f" | ETA {max(total - frames, 0) / steady_fps:.0f} s" if total and steady_fps else ""
         line = f"{done} | {fps}{eta}{extra} | host {host_rss_mib():.0f} MiB{dev}"
-        self.stream.write(("\r" + line + "   ") if self.tty else line + "\n")
-        self.stream.flush()
+        try:  # a closed or full stderr (2>&-, 2>/dev/full) costs the progress line, never the run
+            self.stream.write(("\r" + line + "   ") if self.tty else line + "\n")
+            self.stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
 
     def close(self) -> None:
         if self.tty:
-            self.stream.write("\n")
+            try:
+                self.stream.write("\n")
+            except (OSError, ValueError):
+                pass
 
 
 def _sampling(source) -> dict:
@@ -806,8 +813,9 @@ def _record_failure(out_dir, error, owned, written, previous, frames, skip, stop
         status, reason, raised = "failed", str(error), error
     elif isinstance(error, OSError):
         where = f" writing {error.filename}" if error.filename else ""
-        if error.errno == errno.ENOSPC:
-            reason = f"no space left on the device of {out_dir}{where}"
+        if error.errno == errno.ENOSPC:  # the device of the file it was writing, where known
+            folder = Path(error.filename).parent if error.filename else out_dir
+            reason = f"no space left on the device of {folder}{where}"
         else:
             reason = f"{error.strerror or error}{where}"
         status, raised = "failed", UserError(reason)

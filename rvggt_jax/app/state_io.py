@@ -101,5 +101,9 @@ def load_state(path: Path, cfg: ModelConfig, expect: dict) -> tuple[StreamState,
         if a.shape != t.shape:
             raise UserError(f"{path}: field {name} has shape {a.shape}, expected {t.shape}")
         leaves.append(a)
+    counts = {name: a for name, a in zip(_names(template), leaves) if name.endswith("num_frames")}
+    for name, a in counts.items():  # a forged count would stream the input again on top of the state
+        if int(a) < 0 or int(a) != meta.get("frames", int(a)):
+            raise UserError(f"{path}: damaged state ({name} is {int(a)}, the record says {meta.get('frames')} frames)")
     leaves = jax.device_put(leaves)  # one transfer per leaf, no program compiled per shape
     return jax.tree.unflatten(jax.tree.structure(template), leaves), meta
