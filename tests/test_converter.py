@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from rvggt_jax.config import ModelConfig
+from rvggt_jax.files import TEMPORARY_SUFFIX
 from rvggt_jax.params import flatten, init_params
 from weights_convert.convert import ConversionError, infer_config, plan, read_checkpoint
 from weights_convert.mapping import skip_reason, target_of
@@ -202,6 +203,6 @@ def test_convert_cli_writes_atomically_and_refuses_overwrite(reference_dir, tmp_
         "--quiet",
     ]
     assert subprocess.run(cmd, capture_output=True).returncode == 0
-    assert out.is_file() and not list(tmp_path.glob("*.partial"))
+    assert out.is_file() and not [p for p in tmp_path.iterdir() if p.name.endswith(TEMPORARY_SUFFIX)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 2 and "--overwrite" in r.stderr

@@ -9,6 +9,7 @@ import pytest
 from conftest import without_flag
 
 from rvggt_jax.cli import main
+from rvggt_jax.files import TEMPORARY_SUFFIX
 from rvggt_jax.testing import MJPEGServer, texture_jpegs
 
 
@@ -119,7 +120,7 @@ def test_rerun_recording_reads_back_with_every_frame(images, weights, tmp_path):
     assert (
         main(["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "5", "--rerun", str(rrd)]) == 0
     )
-    assert not list(tmp_path.glob(".*.partial"))
+    assert not list(tmp_path.glob(f".*{TEMPORARY_SUFFIX}"))
     assert json.loads((out / "run.json").read_text())["rerun_recording"] == str(rrd)
     inside = out / "rec.rrd"  # inside --out: listed with the run's files, so --overwrite knows it as ours
     assert (

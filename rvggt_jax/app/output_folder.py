@@ -82,6 +82,9 @@ class OutputFolder:
         is_glob = source is not None and not Path(source).exists() and any(c in str(source) for c in "*?[")
         self._pattern = os.path.abspath(source) if is_glob else None
         self._given_source = str(source)
+        # Files inside --out this run may replace: an earlier run's, listed in its run.json
+        # (`prepare` adds them), and those this run writes itself.
+        self._ours: set[Path] = set()
         self._targets = {Path(os.path.realpath(t)) for t in targets if t is not None}
         # Inputs read whole before the run that it may then replace, by a rename (a state
         # continued into its own file: --resume X --save-state X).
@@ -92,9 +95,6 @@ class OutputFolder:
                 files.check_target(t)
         self._lock_fd: int | None = None
         self.made: list[Path] = []
-        # Files inside --out this run may replace: an earlier run's, listed in its run.json
-        # (`prepare` adds them), and those this run writes itself.
-        self._ours: set[Path] = set()
 
     def _input_folder_of(self, real: Path) -> str | None:
         """The input folder `real` (resolved) is or lies in, by identity, else None."""
