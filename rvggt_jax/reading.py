@@ -6,7 +6,7 @@ Every read:
 - refuses what is not a regular file without blocking on it: the file is opened with
   O_NONBLOCK (a FIFO with no writer, a terminal or a device never holds the open), then
   checked with fstat on the open descriptor (so what is checked is what is read);
-- records the file's identity (device, inode) as an input of this process (`inputs_read`),
+- records the file's identity (device, inode) as an input of this process (`is_input`),
   so no later write of the run replaces it (`app.output_folder.OutputFolder.check`);
 - is bounded: in bytes, and for JSON in nesting depth, so a damaged or hostile file is one
   error line, never a stalled process, a memory blow-up or a RecursionError traceback.
@@ -45,11 +45,6 @@ _KINDS = {
 }
 
 _read: set[tuple[int, int]] = set()  # (st_dev, st_ino) of every file read by this process
-
-
-def inputs_read() -> frozenset[tuple[int, int]]:
-    """The identities of every file read so far (through this module) by this process."""
-    return frozenset(_read)
 
 
 def is_input(identity: tuple[int, int] | None) -> bool:

@@ -228,7 +228,7 @@ def test_reading_records_what_it_reads_and_never_blocks(tmp_path):
     regular.write_text('{"a": 1}')
     assert reading.read_json(regular) == {"a": 1}
     info = regular.stat()
-    assert (info.st_dev, info.st_ino) in reading.inputs_read()
+    assert reading.is_input((info.st_dev, info.st_ino))
     fifo = _fifo(tmp_path / "f")
     opener = threading.Thread(target=_release, args=(fifo,), daemon=True)  # a blocking open would hang: free it
     opener.start()

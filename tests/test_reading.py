@@ -90,7 +90,7 @@ def test_a_fifo_is_refused_at_once_by_every_reader(tmp_path):
     for read in (reading.read_bytes, reading.read_text, reading.read_json, reading.check_regular):
         with pytest.raises(UserError, match=r"is a FIFO \(named pipe\), not a regular file"):
             _no_hang(lambda read=read: read(fifo, "the file"), fifo)
-    assert (os.stat(fifo).st_dev, os.stat(fifo).st_ino) not in reading.inputs_read()
+    assert not reading.is_input((os.stat(fifo).st_dev, os.stat(fifo).st_ino))
 
 
 def test_a_device_a_folder_a_socket_and_a_missing_file_are_one_line(tmp_path):
@@ -117,11 +117,11 @@ def test_a_link_to_a_regular_file_is_read_and_recorded_as_an_input(tmp_path):
     link.symlink_to(target)
     assert reading.read_json(link, "x") == {"a": 1}
     info = os.stat(target)
-    assert (info.st_dev, info.st_ino) in reading.inputs_read()
+    assert reading.is_input((info.st_dev, info.st_ino))
     other = tmp_path / "own.json"
     other.write_text("{}")
     reading.read_json(other, "x", as_input=False)  # the tool's own record: not an input
-    assert (os.stat(other).st_dev, os.stat(other).st_ino) not in reading.inputs_read()
+    assert not reading.is_input((os.stat(other).st_dev, os.stat(other).st_ino))
 
 
 def test_size_bound(tmp_path):
@@ -230,7 +230,7 @@ def test_a_good_output_folder_reads_whole(tmp_path):
     assert [f.number for f in frames] == [0, 1, 2] and all(len(f.points) == 80 for f in frames)
     assert load_loops(out, [f.number for f in frames]) == [(2, 0)]
     cameras = os.stat(out / "cameras.json")
-    assert (cameras.st_dev, cameras.st_ino) in reading.inputs_read()
+    assert reading.is_input((cameras.st_dev, cameras.st_ino))
 
 
 @pytest.mark.parametrize(
@@ -417,7 +417,7 @@ def test_a_damaged_loops_json_is_one_warning_and_no_revisits(tmp_path, capsys, t
     assert _no_hang(lambda: load_loops(out, [0, 1, 2]), loops) == []
     lines = _warnings(capsys.readouterr().err)
     assert len(lines) == 1 and "no revisits shown" in lines[0] and all(w in lines[0] for w in words), lines
-    assert (os.stat(loops).st_dev, os.stat(loops).st_ino) not in reading.inputs_read()  # the run's own file
+    assert not reading.is_input((os.stat(loops).st_dev, os.stat(loops).st_ino))  # the run's own file
 
 
 def test_damaged_revisits_are_left_out_with_one_warning(tmp_path, capsys):
@@ -464,7 +464,7 @@ def test_the_images_file_beside_a_cameras_file_is_read_as_an_input(tmp_path):
     known = known_cameras.read_file(cameras)
     assert known.camera("img_001.png", 1).pinhole[0] == 60
     for f in (cameras, tmp_path / "images.txt"):
-        assert (os.stat(f).st_dev, os.stat(f).st_ino) in reading.inputs_read(), f
+        assert reading.is_input((os.stat(f).st_dev, os.stat(f).st_ino)), f
 
 
 @pytest.mark.parametrize("name", ["images.txt", "images.bin"])
@@ -566,7 +566,7 @@ def test_images_are_read_through_reading_and_recorded_as_inputs(images):
     frames = list(FrameSource(str(images), target_width=70, max_frames=2))
     assert len(frames) == 2
     for f in sorted(images.iterdir())[:2]:
-        assert (os.stat(f).st_dev, os.stat(f).st_ino) in reading.inputs_read()
+        assert reading.is_input((os.stat(f).st_dev, os.stat(f).st_ino))
 
 
 def test_an_image_swapped_for_a_fifo_after_listing_is_one_line(tmp_path, images):
@@ -631,4 +631,4 @@ def test_converted_weights_still_load(reference_dir):
     )
     assert cfg.depth > 0 and params
     weights = os.stat(reference_dir / "tiny_checkpoint.safetensors")
-    assert (weights.st_dev, weights.st_ino) in reading.inputs_read()
+    assert reading.is_input((weights.st_dev, weights.st_ino))
