@@ -14,6 +14,8 @@ functions, so this equals the official "cache raw k, normalise the concatenation
 while doing the work once per frame.
 """
 
+from collections.abc import Callable
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -114,27 +116,37 @@ def first_layer(
     return FirstLayer(tokens=x, qkv=qkv, rope=rope, query_desc=query_desc, key_desc=key_desc)
 
 
+# A global layer's history made from the layer's own projections (the training form's
+# causal clip: `rvggt_jax.training.clip`): (layer, projections) -> (History, its layer index).
+HistoryOf = Callable[[jax.Array, blk.AttentionInputs], tuple[History, jax.Array | int]]
+
+
 def finish(
     p: Params,
     cfg: ModelConfig,
     first: FirstLayer,
-    history: History,
+    history: History | HistoryOf,
     dtype: DTypeLike = jnp.float32,
     backend: Backend = "xla",
     every_layer: bool = False,
+    remat: bool = False,
 ) -> AggregatorOutput:
     """Global block 0 against `history`, then layers 1..L-1 (a `lax.scan`).
 
     Args:
       p: params["aggregator"].
       first: the output of `first_layer`.
-      history: the cached K/V and the slots every global layer attends to.
+      history: the cached K/V and the slots every global layer attends to, or a
+        function giving each layer's (`HistoryOf`).
       dtype: matmul dtype.
       backend: how the attention is computed (`history_attention.attend_history`, and
         `attend_frame` for frame blocks 1..L-1).
       every_layer: also return every layer's tokens (`layer_tokens`, the official
         aggregator's output list: a diagnostic, `rvggt_jax.parity` layers).
+      remat: recompute each layer in the backward pass (`jax.checkpoint`): a gradient's
+        activation memory holds one layer's, not all of them.
     """
+    history_of = history if callable(history) else (lambda layer, qkv: (history, layer))
     # The DPT heads read cfg.dpt_layers, where a layer may repeat ((0, 1, 1, 1)): each
     # distinct layer gets one row of the buffer (first appearance order), and the heads'
     # four rows are gathered from it at the end (no gather when the layers are distinct).
@@ -145,7 +157,8 @@ def finish(
     keep_row = jnp.asarray(keep_row)
 
     def global_block(layer, frame_out, qkv, gp, inter):
-        attended = attend_history(qkv, history, layer, dtype, backend)
+        layer_history, row = history_of(layer, qkv)
+        attended = attend_history(qkv, layer_history, row, dtype, backend)
         x = blk.attention_output(frame_out, gp, attended, ln_eps=AGG_LN_EPS, dtype=dtype)
         inter = inter.at[keep_row[layer]].set(jnp.concatenate([frame_out, x], -1), mode="drop")
         return x, inter
@@ -163,7 +176,8 @@ def finish(
 
     # The K/V buffers in `history` are only read inside the layer loop (a loop
     # invariant); the rows of all layers come out of it for the caller to write once.
-    (x, frame_out, inter), (k_rest, v_rest) = jax.lax.scan(layer, (x, first.tokens, inter), jnp.arange(1, cfg.depth))
+    body = jax.checkpoint(layer) if remat else layer
+    (x, frame_out, inter), (k_rest, v_rest) = jax.lax.scan(body, (x, first.tokens, inter), jnp.arange(1, cfg.depth))
     k0, v0 = frame_rows(first.qkv.k, first.qkv.v)
     return AggregatorOutput(
         dpt_tokens=inter

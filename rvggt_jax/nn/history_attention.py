@@ -6,6 +6,7 @@ to `attend_history`, which returns the attended values. Backends that compute th
 thing differently (blocked, fused kernels) plug in here and nowhere else.
 """
 
+import functools
 from typing import Literal
 
 import flax.struct
@@ -145,6 +146,19 @@ def attend_history(
       "pallas-interpret", "splash-interpret": those two kernels in Pallas interpret
         mode, on any platform (slow: for checks where the chip is absent).
     """
+    if backend not in NATIVE_GRADIENT:
+        # Forward-only kernels (a data-dependent loop, a custom call): differentiated by
+        # the reference form's VJP (`_with_reference_gradient`), never silently wrong.
+        return _with_reference_gradient(qkv, history, layer, dtype, backend)
+    return _attend_history(qkv, history, layer, dtype, backend)
+
+
+# Backends whose own computation JAX differentiates; the others get the reference VJP.
+NATIVE_GRADIENT = ("xla", "dpa", "cudnn")
+
+
+def _attend_history(qkv, history, layer, dtype, backend):
+    """`attend_history`'s forward computation, backend by backend."""
     if backend == "xla":
         return layers.attention(qkv.q, qkv.k, qkv.v, None, dtype, extra=[gather_layer(history, layer)])
     if backend == "blocked":
@@ -173,8 +187,83 @@ def attend_frame(qkv: AttentionInputs, dtype: DTypeLike = jnp.float32, backend: 
     history attention.
     """
     if backend == "cpu-flash":
-        return cpu_flash.self_attention(qkv.q, qkv.k, qkv.v)
+        return _self_attention_flash(qkv.q, qkv.k, qkv.v)
     return layers.attention(qkv.q, qkv.k, qkv.v, None, dtype)
+
+
+def _reference_vjp(reference, primals, cotangent):
+    """Cotangents of `reference` (the "xla" form of the same attention) at `primals`;
+    integer operands (slots, masks, the layer index) get float0 zeros."""
+    floats = [jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) for x in primals]
+
+    def of_floats(*xs):
+        it = iter(xs)
+        return reference(*[next(it) if f else x for x, f in zip(primals, floats)])
+
+    _, vjp = jax.vjp(of_floats, *[x for x, f in zip(primals, floats) if f])
+    grads = iter(vjp(cotangent))
+    return tuple(
+        next(grads) if f else np.zeros(jnp.shape(x), jax.dtypes.float0) for x, f in zip(primals, floats)
+    )
+
+
+@jax.custom_vjp
+def _self_attention_flash(q, k, v):
+    return cpu_flash.self_attention(q, k, v)
+
+
+def _self_flash_fwd(q, k, v):
+    return cpu_flash.self_attention(q, k, v), (q, k, v)
+
+
+def _self_flash_bwd(res, g):
+    q, k, v = res
+    return _reference_vjp(lambda q, k, v: layers.attention(q, k, v, None, jnp.float32), (q, k, v), g)
+
+
+_self_attention_flash.defvjp(_self_flash_fwd, _self_flash_bwd)
+
+
+def _with_reference_gradient(qkv, history, layer, dtype, backend):
+    """`_attend_history(backend)` forward, the "xla" form's VJP backward (the same
+    function up to float summation order). An int8 cache has no gradient: refused."""
+    if history.k_scale is not None:
+        return _no_gradient_int8(qkv, history, layer, dtype, backend)
+    layer = jnp.asarray(layer, jnp.int32)
+    return _attend_reference_vjp(backend, jnp.dtype(dtype).name, qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, history.valid, layer)
+
+
+def _split_attend(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer):
+    qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+    return _attend_history(qkv, History(k=hk, v=hv, slots=slots, valid=valid), layer, jnp.dtype(dtype_name), backend)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _attend_reference_vjp(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer):
+    return _split_attend(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer)
+
+
+def _attend_fwd(backend, dtype_name, *args):
+    return _split_attend(backend, dtype_name, *args), args
+
+
+def _attend_bwd(backend, dtype_name, args, g):
+    return _reference_vjp(functools.partial(_split_attend, "xla", dtype_name), args, g)
+
+
+_attend_reference_vjp.defvjp(_attend_fwd, _attend_bwd)
+
+
+def _no_gradient_int8(qkv, history, layer, dtype, backend):
+    @jax.custom_jvp
+    def forward(q):
+        return _attend_history(qkv.replace(q=q), history, layer, dtype, backend)
+
+    @forward.defjvp
+    def _refuse(primals, tangents):
+        raise ValueError("an int8 K/V cache has no gradient (rounding); differentiate with cache_dtype float32 or bfloat16")
+
+    return forward(qkv.q)
 
 
 def _online_update(carry, logits, values, dtype):
