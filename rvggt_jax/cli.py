@@ -272,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--top-k", type=int, default=47, help="the budget's top-k for --measure (default 47)")
     k.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="the stream dtype for --measure")
     k.set_defaults(run=cmd_build_kernels)
+    from rvggt_jax.app.train_command import add_train_parser
+
+    add_train_parser(sub)
     from weights_convert.__main__ import DESCRIPTION, add_arguments
     from weights_convert.__main__ import main as convert_main
 

@@ -4,6 +4,7 @@ full   the published StreamVGGT (1.2B parameters), 392x518 frames (the paper's s
 mid    C 256, 8 + 8 blocks: a CPU-sized model with the real structure, 112x154
 tiny   the reference fixtures' tiny_config.json (their random checkpoint fits it), 56x70
 small  the smallest useful model (tests, the demo), 28x28
+synthetic  the model trained here on procedural rooms (--weights synthetic), 84x112
 """
 
 from pathlib import Path
@@ -51,11 +52,29 @@ _SMALL = dict(
     img_size=56,
 )
 
+# The model trained here on procedural rooms (`rvggt train`, MODEL_CARD.md of
+# rvggt_jax/weights): C 128, 4 + 4 blocks, trained at 84x112.
+_SYNTHETIC = dict(
+    embed_dim=128,
+    depth=4,
+    num_heads=4,
+    vit_dim=128,
+    vit_depth=1,
+    vit_heads=4,
+    cam_trunk_depth=1,
+    cam_heads=4,
+    dpt_features=32,
+    dpt_out_channels=(16, 32, 128, 128),
+    dpt_layers=(0, 1, 2, 3),
+    img_size=112,
+)
+
 PRESETS: dict[str, tuple[ModelConfig, tuple[int, int]]] = {
     "full": (ModelConfig.streamvggt(), (392, 518)),
     "mid": (ModelConfig(**_MID), (112, 154)),
     "tiny": (ModelConfig(**_TINY), (56, 70)),
     "small": (ModelConfig(**_SMALL), (28, 28)),
+    "synthetic": (ModelConfig(**_SYNTHETIC), (84, 112)),
 }
 
 

@@ -293,3 +293,18 @@ def convert_file(
         dst, [entry(n) for n in names], metadata, progress=(lambda n: progress(sizes[n])) if progress else None
     )
     return cfg
+
+
+def write_converted(
+    dst: str | Path, cfg: ModelConfig, params: dict, dtype: np.dtype = TARGET_DTYPE, extra: dict | None = None
+) -> None:
+    """params (a pytree of `param_shapes(cfg)`) as one of our converted files, atomically,
+    every leaf in `dtype` (float32, or float16 / bfloat16 for a smaller file: the loader
+    widens them to float32). `extra` is more string metadata (a trained model's record)."""
+    flat = {n: np.asarray(a) for n, a in flatten(params).items()}
+    targets = flatten(param_shapes(cfg))
+    if set(flat) != set(targets) or any(flat[n].shape != tuple(targets[n]) for n in targets):
+        raise ConversionError("write_converted: the parameters do not match the config's shapes")
+    metadata = {"format": FORMAT, "version": FORMAT_VERSION, "config": json.dumps(cfg.to_dict()), **(extra or {})}
+    entries = [(n, flat[n].shape, dtype, lambda a=flat[n]: a.astype(dtype)) for n in sorted(flat)]
+    write_streaming(dst, entries, metadata)

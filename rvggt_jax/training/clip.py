@@ -125,7 +125,7 @@ def forward_clip(params: Params, images: jax.Array, *, cfg: ModelConfig, options
 
     if options.remat:
         heads = jax.checkpoint(heads)
-    depth, depth_conf, points, points_conf = jax.lax.map(heads, dpt_tokens)
+    depth, depth_conf, points, points_conf = jax.vmap(heads)(dpt_tokens)  # lax.map: a 12x slower backward on CPU
     return ClipOutputs(pose_enc, depth, depth_conf, points, points_conf)
 
 

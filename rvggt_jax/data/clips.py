@@ -1,0 +1,197 @@
+"""Training clips: the `Dataset` protocol the trainer reads, and its sources.
+
+A dataset is anything with `clip(index) -> Clip`: deterministic in the index (a resumed
+run reads the same clips in the same order), all clips of one size. Sources here:
+  - `SceneDataset`: the procedural rooms of `rvggt_jax.data.scenes`, rendered when asked;
+  - `SequenceDataset`: clips cut from any list of sequences with ground truth, a user's
+    own or what the evaluation loaders read (`from_eval_dataset`).
+Clips are strided runs of a sequence (mostly in order, some shuffled, as StreamVGGT's
+data mixes both) with one colour jitter drawn per clip.
+"""
+
+import collections
+import dataclasses
+import threading
+from collections.abc import Callable, Sequence as Seq
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from rvggt_jax.data import scenes
+
+
+@dataclasses.dataclass(frozen=True)
+class Clip:
+    """S frames with ground truth.
+
+    Attributes:
+      images: uint8 [S, H, W, 3] RGB.
+      depth: float32 [S, H, W] z-depth, 0 where unknown.
+      c2w: float64 [S, 4, 4] camera-to-world, OpenCV axes.
+      intrinsics: float64 [S, 3, 3] pinhole K.
+    """
+
+    images: np.ndarray
+    depth: np.ndarray
+    c2w: np.ndarray
+    intrinsics: np.ndarray
+
+
+class Dataset(Protocol):
+    """What the trainer reads: clip(index) is the same Clip for the same index, and
+    every clip has `frames` frames of `size` = (H, W)."""
+
+    frames: int
+    size: tuple[int, int]
+
+    def clip(self, index: int) -> Clip: ...
+
+
+def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, max_stride: int, shuffled: float) -> Clip:
+    """`frames` frames of seq at a random stride from a random start (shuffled after the
+    first with probability `shuffled`), with one colour jitter for the whole clip."""
+    total = len(seq.images)
+    stride = int(rng.integers(1, max(1, min(max_stride, (total - 1) // max(frames - 1, 1))) + 1))
+    start = int(rng.integers(0, total - stride * (frames - 1)))
+    idx = start + stride * np.arange(frames)
+    if rng.uniform() < shuffled:
+        idx = np.concatenate([idx[:1], rng.permutation(idx[1:])])
+    return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
+
+
+def jitter(images: np.ndarray, rng: np.random.Generator, strength: float = 0.3) -> np.ndarray:
+    """uint8 [S, H, W, 3]: one brightness, contrast, saturation and hue shift for all
+    frames of a clip (StreamVGGT's `SeqColorJitter` draws once per clip), and a slight blur
+    half the time."""
+    x = images.astype(np.float32) / 255.0
+    b, c, s = rng.uniform(1 - strength, 1 + strength, 3)
+    x = x * b
+    mean = x.mean(axis=(1, 2, 3), keepdims=True)
+    x = (x - mean) * c + mean
+    grey = x.mean(-1, keepdims=True)
+    x = (x - grey) * s + grey
+    x = x[..., rng.permutation(3)] if rng.uniform() < 0.1 else x  # a rare channel swap: hue variety
+    out = np.clip(x * 255 + 0.5, 0, 255).astype(np.uint8)
+    if rng.uniform() < 0.5:
+        sigma = rng.uniform(0.3, 0.9)
+        out = np.stack([cv2.GaussianBlur(f, (0, 0), sigma) for f in out])
+    return out
+
+
+class SceneDataset:
+    """Clips from procedural rooms: sequence i (seed `seed * 1_000_003 + i`, a room and a
+    walk of `sequence_length` frames) gives clips i * per_sequence ... (i + 1) * per_sequence - 1.
+
+    Sequences are rendered when first asked for and a few are kept; `prefetch(index)`
+    renders the next ones on a thread so a training step rarely waits.
+    """
+
+    def __init__(
+        self,
+        seed: int,
+        frames: int,
+        size: tuple[int, int],
+        sequence_length: int = 48,
+        per_sequence: int = 24,
+        max_stride: int = 4,
+        shuffled: float = 0.2,
+    ):
+        self.seed, self.frames, self.size = seed, frames, (int(size[0]), int(size[1]))
+        self.sequence_length, self.per_sequence = sequence_length, per_sequence
+        self.max_stride, self.shuffled = max_stride, shuffled
+        self._cache: collections.OrderedDict[int, scenes.Sequence] = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self._pending: dict[int, threading.Thread] = {}
+
+    def sequence_seed(self, i: int) -> int:
+        return self.seed * 1_000_003 + i
+
+    def _sequence(self, i: int) -> scenes.Sequence:
+        with self._lock:
+            if i in self._cache:
+                self._cache.move_to_end(i)
+                return self._cache[i]
+            thread = self._pending.get(i)
+        if thread is not None:
+            thread.join()
+            return self._sequence(i)
+        seq = scenes.sequence(self.sequence_seed(i), self.sequence_length, self.size, laps=self._laps(i))
+        with self._lock:
+            self._cache[i] = seq
+            while len(self._cache) > 6:
+                self._cache.popitem(last=False)
+        return seq
+
+    def _laps(self, i: int) -> float:
+        """Laps of sequence i's walk: 0.25-3, so frame-to-frame motion ranges from a slow
+        walk to a fast one, and most walks come back to where they began."""
+        return float(np.random.default_rng([self.seed, i, 17]).uniform(0.25, 3.0))
+
+    def prefetch(self, index: int) -> None:
+        """Start rendering the sequence of clip `index` (and the next) in the background."""
+        for i in (index // self.per_sequence, index // self.per_sequence + 1):
+            with self._lock:
+                if i in self._cache or i in self._pending:
+                    continue
+                thread = threading.Thread(target=self._render_into_cache, args=(i,), daemon=True)
+                self._pending[i] = thread
+            thread.start()
+
+    def _render_into_cache(self, i: int) -> None:
+        seq = scenes.sequence(self.sequence_seed(i), self.sequence_length, self.size, laps=self._laps(i))
+        with self._lock:
+            self._cache[i] = seq
+            self._pending.pop(i, None)
+
+    def clip(self, index: int) -> Clip:
+        seq = self._sequence(index // self.per_sequence)
+        rng = np.random.default_rng([self.seed, index, 3])
+        return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled)
+
+
+class SequenceDataset:
+    """Clips cut from given sequences (each a `scenes.Sequence`: images, depth, c2w,
+    intrinsics at one size): clip i comes from sequence i mod len, deterministic by seed.
+    `load` (optional) turns an entry into a Sequence when first used."""
+
+    def __init__(
+        self,
+        sequences: Seq,
+        frames: int,
+        seed: int = 0,
+        max_stride: int = 4,
+        shuffled: float = 0.2,
+        load: Callable[[object], scenes.Sequence] | None = None,
+    ):
+        if not sequences:
+            raise ValueError("a SequenceDataset needs at least one sequence")
+        self.sequences, self.frames, self.seed = list(sequences), frames, seed
+        self.max_stride, self.shuffled, self.load = max_stride, shuffled, load
+        first = self._get(0)
+        self.size = tuple(first.images.shape[1:3])
+
+    def _get(self, i: int) -> scenes.Sequence:
+        entry = self.sequences[i]
+        if self.load is not None and not isinstance(entry, scenes.Sequence):
+            entry = self.sequences[i] = self.load(entry)
+        if len(entry.images) < self.frames:
+            raise ValueError(f"sequence {i} has {len(entry.images)} frames, fewer than a clip's {self.frames}")
+        return entry
+
+    def clip(self, index: int) -> Clip:
+        seq = self._get(index % len(self.sequences))
+        rng = np.random.default_rng([self.seed, index, 5])
+        return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled)
+
+
+def resize_sequence(seq: scenes.Sequence, size: tuple[int, int]) -> scenes.Sequence:
+    """seq at size (H, W): images resized (area), depth by nearest neighbour, K scaled."""
+    h, w = size
+    H, W = seq.images.shape[1:3]
+    images = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in seq.images])
+    depth = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in seq.depth])
+    k = seq.intrinsics.copy()
+    k[:, 0] *= w / W
+    k[:, 1] *= h / H
+    return scenes.Sequence(images, depth.astype(np.float32), seq.c2w, k)
