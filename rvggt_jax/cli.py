@@ -33,7 +33,11 @@ def _add_model_and_sampling_options(p):
     from rvggt_jax.config import DEFAULT_WIDTH
 
     p.add_argument(
-        "--weights", type=InputPath, required=True, help="converted .safetensors, or the official .pth/.safetensors"
+        "--weights",
+        type=InputPath,
+        required=True,
+        help="converted .safetensors, the official .pth/.safetensors, or 'synthetic' (the small model trained here "
+        "on procedural rooms, shipped in the package; not the official model)",
     )
     p.add_argument(
         "--config", type=InputPath, default=None, help="model config JSON (only for non-standard checkpoints)"
@@ -43,9 +47,10 @@ def _add_model_and_sampling_options(p):
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many (sampled) frames of an input")
     add_size_argument(
         p,
-        str(DEFAULT_WIDTH),
-        f"model input width W, a multiple of 14 (default {DEFAULT_WIDTH}, the official preprocessing's; the "
-        f"height follows the aspect ratio, rounded to a multiple of 14 and cropped to at most {DEFAULT_WIDTH})",
+        None,
+        f"model input width W, a multiple of 14 (default: the model's own, {DEFAULT_WIDTH} for the official one as "
+        "its preprocessing, 112 for --weights synthetic; the height follows the aspect ratio, rounded to a multiple "
+        "of 14 and cropped to at most the width)",
     )
 
 

@@ -1,5 +1,6 @@
 """Small random models and inputs shared by tests, benchmarks and the demo."""
 
+import contextlib
 import dataclasses
 from pathlib import Path
 
@@ -185,3 +186,43 @@ def texture_jpegs(n: int = 30, size: tuple[int, int] = (140, 80), seed: int = 0)
     w, h = size
     texture = (np.random.default_rng(seed).random((h, w + 8 * n, 3)) * 255).astype(np.uint8)
     return [cv2.imencode(".jpg", texture[:, 8 * i : 8 * i + w])[1].tobytes() for i in range(n)]
+
+
+@contextlib.contextmanager
+def float64_network():
+    """Inside: every float32 the package names is float64 (`jnp.float32`, module constants
+    such as `layers.F32`, and float32 default arguments), so a network built and run
+    inside, with jax_enable_x64 on, computes in float64 throughout (its precomputed
+    float32 tables, RoPE's and the DPT resize's, become constants of a float64 program).
+    For finite-difference checks of gradients; never in production."""
+    import inspect
+    import sys
+
+    import jax.numpy as jnp
+
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("float64_network needs jax_enable_x64 (jax.enable_x64(True))")
+    f32, f64 = jnp.float32, jnp.float64
+    patched = []
+
+    def swap(obj, attr, value):
+        patched.append((obj, attr, getattr(obj, attr)))
+        setattr(obj, attr, value)
+
+    swap(jnp, "float32", f64)
+    for name, module in list(sys.modules.items()):
+        if module is None or not name.startswith("rvggt_jax"):
+            continue
+        for attr, value in list(vars(module).items()):
+            if value is f32:
+                swap(module, attr, f64)
+            elif inspect.isfunction(value) and value.__module__ == name:
+                if value.__defaults__ and any(d is f32 for d in value.__defaults__):
+                    swap(value, "__defaults__", tuple(f64 if d is f32 else d for d in value.__defaults__))
+                if value.__kwdefaults__ and any(d is f32 for d in value.__kwdefaults__.values()):
+                    swap(value, "__kwdefaults__", {k: f64 if d is f32 else d for k, d in value.__kwdefaults__.items()})
+    try:
+        yield
+    finally:
+        for obj, attr, old in reversed(patched):
+            setattr(obj, attr, old)

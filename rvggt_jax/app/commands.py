@@ -88,8 +88,9 @@ def _load_weights(path, config_path):
     except ValueError as e:
         raise UserError(str(e)) from None
     from rvggt_jax import reading
+    from rvggt_jax.checkpoint import resolve
 
-    reading.check_regular(path, "weights file")  # missing, a folder, a FIFO: one line
+    reading.check_regular(resolve(path), "weights file")  # missing, a folder, a FIFO: one line
     try:
         return rvggt_jax.load(path, cfg)
     except (ConversionError, UnsafeCheckpointError) as e:
@@ -102,14 +103,22 @@ def _load_weights(path, config_path):
         raise UserError(f"cannot load weights {path}: {detail}") from None
 
 
+def _input_width(args: argparse.Namespace) -> tuple[int | None, int]:
+    """--size, or by default the model's native width (`checkpoint.native_width`)."""
+    from rvggt_jax.arguments import parse_size
+    from rvggt_jax.checkpoint import native_width
+
+    return parse_size(args.size) if args.size is not None else (None, native_width(args.weights))
+
+
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from rvggt_jax.app import UserError
     from rvggt_jax.app.frames import FrameSource, LiveSource, is_live
     from rvggt_jax.app.reconstruct import reconstruct
-    from rvggt_jax.arguments import input_paths, parse_size
+    from rvggt_jax.arguments import input_paths
 
     options = _options(args)
-    height, width = parse_size(args.size)
+    height, width = _input_width(args)
     if height is not None:
         raise UserError(
             "rvggt reconstruct takes the model input width (--size W); the height follows the "
@@ -306,14 +315,14 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from rvggt_jax.app.batch import BATCH_FILES, list_inputs, merge, run_share
     from rvggt_jax.app.frames import FrameSource
     from rvggt_jax.app.reconstruct import reconstruct
-    from rvggt_jax.arguments import input_paths, parse_size
+    from rvggt_jax.arguments import input_paths
 
     if args.save_state or args.resume or args.map:
         raise UserError("rvggt batch does not take --save-state/--resume/--map (a re-run skips the finished inputs)")
     process, count = processes.join(args)  # before anything touches a JAX backend
     inputs = list_inputs(args.inputs)
     options = _options(args)
-    height, width = parse_size(args.size)
+    height, width = _input_width(args)
     if height is not None:
         raise UserError("rvggt batch takes the model input width (--size W)")
     out_root = Path(args.out)

@@ -12,7 +12,8 @@ data mixes both) with one colour jitter drawn per clip.
 import collections
 import dataclasses
 import threading
-from collections.abc import Callable, Sequence as Seq
+from collections.abc import Callable
+from collections.abc import Sequence as Seq
 from typing import Protocol
 
 import cv2

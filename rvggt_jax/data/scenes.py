@@ -56,7 +56,12 @@ class Scene:
 def _surface(rng: np.random.Generator) -> Surface:
     base = rng.uniform(0.1, 0.9, 3)
     other = np.clip(base + rng.normal(0, 0.35, 3), 0.02, 0.98)
-    return Surface(int(rng.integers(len(TEXTURES))), np.stack([base, other]), float(rng.uniform(1.0, 8.0)), float(rng.uniform(0, 100)))
+    return Surface(
+        int(rng.integers(len(TEXTURES))),
+        np.stack([base, other]),
+        float(rng.uniform(1.0, 8.0)),
+        float(rng.uniform(0, 100)),
+    )
 
 
 def make_scene(seed: int) -> Scene:
@@ -87,10 +92,17 @@ def make_scene(seed: int) -> Scene:
     spheres = []
     for _ in range(int(rng.integers(0, 4))):
         r = rng.uniform(0.15, 0.5)
-        spheres.append([rng.uniform(-0.4, 0.4) * room[0], -r - rng.uniform(0, 1.0), rng.uniform(-0.4, 0.4) * room[2], r])
+        spheres.append(
+            [rng.uniform(-0.4, 0.4) * room[0], -r - rng.uniform(0, 1.0), rng.uniform(-0.4, 0.4) * room[2], r]
+        )
     lights = np.array(
         [
-            [rng.uniform(-0.4, 0.4) * room[0], -room[1] * rng.uniform(0.7, 0.95), rng.uniform(-0.4, 0.4) * room[2], rng.uniform(0.5, 1.2)]
+            [
+                rng.uniform(-0.4, 0.4) * room[0],
+                -room[1] * rng.uniform(0.7, 0.95),
+                rng.uniform(-0.4, 0.4) * room[2],
+                rng.uniform(0.5, 1.2),
+            ]
             for _ in range(int(rng.integers(1, 4)))
         ]
     )
@@ -145,7 +157,12 @@ def camera_path(scene: Scene, n: int, seed: int, kind: str | None = None, laps: 
         f = t - i
         p0, p1, p2, p3 = (pts[(i + j - 1) % k] for j in range(4))
         # Catmull-Rom: a smooth closed walk through the waypoints.
-        xz = 0.5 * ((2 * p1) + (-p0 + p2) * f[:, None] + (2 * p0 - 5 * p1 + 4 * p2 - p3) * f[:, None] ** 2 + (-p0 + 3 * p1 - 3 * p2 + p3) * f[:, None] ** 3)
+        xz = 0.5 * (
+            (2 * p1)
+            + (-p0 + p2) * f[:, None]
+            + (2 * p0 - 5 * p1 + 4 * p2 - p3) * f[:, None] ** 2
+            + (-p0 + 3 * p1 - 3 * p2 + p3) * f[:, None] ** 3
+        )
         ahead = np.roll(xz, -1, axis=0) - xz
         ahead[-1] = ahead[-2]
         yaw = np.arctan2(ahead[:, 0], ahead[:, 1]) + 0.6 * np.sin(s * 0.7)
@@ -294,7 +311,11 @@ def _cast(scene: Scene, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.nd
     for i, box in enumerate(scene.boxes):
         tb, nb = _hit_box(o, d, box)
         closer = tb < t
-        t, surface, normal = np.where(closer, tb, t), np.where(closer, 6 + i, surface), np.where(closer[:, None], nb, normal)
+        t, surface, normal = (
+            np.where(closer, tb, t),
+            np.where(closer, 6 + i, surface),
+            np.where(closer[:, None], nb, normal),
+        )
     for i, sphere in enumerate(scene.spheres):
         ts = _hit_sphere(o, d, sphere)
         closer = ts < t
@@ -353,14 +374,18 @@ def sequence(
     return Sequence(np.stack(images), np.stack(depths), poses, np.repeat(k[None], frames, 0))
 
 
-def write_frames(seq: Sequence, folder, depth_scale: float = 1000.0) -> None:
-    """seq as image files folder/frame_XXXXXX.png (+ depth_XXXXXX.png x depth_scale and
-    poses.txt / intrinsics.txt): a user's folder of frames, for `rvggt reconstruct`."""
+def write_frames(seq: Sequence, folder) -> None:
+    """seq.images as folder/frame_XXXXXX.png: a user's folder of frames for `rvggt reconstruct`.
+    Only the frames go in the folder (the tool reads every image in it); the ground truth goes
+    elsewhere with `save_truth`."""
     from pathlib import Path
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    for i, (img, dep) in enumerate(zip(seq.images, seq.depth)):
+    for i, img in enumerate(seq.images):
         cv2.imwrite(str(folder / f"frame_{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    np.save(folder.parent / f"{folder.name}_depth.npy", seq.depth)
-    np.save(folder.parent / f"{folder.name}_c2w.npy", seq.c2w)
+
+
+def save_truth(seq: Sequence, path) -> None:
+    """seq's ground truth as one .npz: depth [S,H,W], c2w [S,4,4], intrinsics [S,3,3]."""
+    np.savez(path, depth=seq.depth, c2w=seq.c2w, intrinsics=seq.intrinsics)

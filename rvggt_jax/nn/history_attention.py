@@ -202,9 +202,7 @@ def _reference_vjp(reference, primals, cotangent):
 
     _, vjp = jax.vjp(of_floats, *[x for x, f in zip(primals, floats) if f])
     grads = iter(vjp(cotangent))
-    return tuple(
-        next(grads) if f else np.zeros(jnp.shape(x), jax.dtypes.float0) for x, f in zip(primals, floats)
-    )
+    return tuple(next(grads) if f else np.zeros(jnp.shape(x), jax.dtypes.float0) for x, f in zip(primals, floats))
 
 
 @jax.custom_vjp
@@ -230,7 +228,9 @@ def _with_reference_gradient(qkv, history, layer, dtype, backend):
     if history.k_scale is not None:
         return _no_gradient_int8(qkv, history, layer, dtype, backend)
     layer = jnp.asarray(layer, jnp.int32)
-    return _attend_reference_vjp(backend, jnp.dtype(dtype).name, qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, history.valid, layer)
+    return _attend_reference_vjp(
+        backend, jnp.dtype(dtype).name, qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, history.valid, layer
+    )
 
 
 def _split_attend(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer):
@@ -261,7 +261,9 @@ def _no_gradient_int8(qkv, history, layer, dtype, backend):
 
     @forward.defjvp
     def _refuse(primals, tangents):
-        raise ValueError("an int8 K/V cache has no gradient (rounding); differentiate with cache_dtype float32 or bfloat16")
+        raise ValueError(
+            "an int8 K/V cache has no gradient (rounding); differentiate with cache_dtype float32 or bfloat16"
+        )
 
     return forward(qkv.q)
 

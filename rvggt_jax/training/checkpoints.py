@@ -20,7 +20,6 @@ from rvggt_jax.params import flatten, unflatten
 from rvggt_jax.training.trainer import TrainState
 
 
-
 def save(path: str | Path, state: TrainState, meta: dict) -> None:
     """state (gathered to the host) and meta into `path`, atomically."""
     host = jax.device_get(state)

@@ -94,7 +94,9 @@ def causal_history(kv_dtype: DTypeLike) -> aggregator.HistoryOf:
     return history_of
 
 
-def forward_clip(params: Params, images: jax.Array, *, cfg: ModelConfig, options: ClipOptions = ClipOptions()) -> ClipOutputs:
+def forward_clip(
+    params: Params, images: jax.Array, *, cfg: ModelConfig, options: ClipOptions = ClipOptions()
+) -> ClipOutputs:
     """The network on a whole clip, frame-causal.
 
     Args:

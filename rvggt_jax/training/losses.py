@@ -57,10 +57,18 @@ def quaternion_xyzw(rot: jax.Array) -> jax.Array:
         -1,
     )
     # Candidate quaternions, each from the largest of its own diagonal combination.
-    qx = jnp.stack([t[..., 0], m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1)
-    qy = jnp.stack([m[..., 1, 0] + m[..., 0, 1], t[..., 1], m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1)
-    qz = jnp.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2], t[..., 2], m[..., 1, 0] - m[..., 0, 1]], -1)
-    qw = jnp.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], t[..., 3]], -1)
+    qx = jnp.stack(
+        [t[..., 0], m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1
+    )
+    qy = jnp.stack(
+        [m[..., 1, 0] + m[..., 0, 1], t[..., 1], m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1
+    )
+    qz = jnp.stack(
+        [m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2], t[..., 2], m[..., 1, 0] - m[..., 0, 1]], -1
+    )
+    qw = jnp.stack(
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], t[..., 3]], -1
+    )
     candidates = jnp.stack([qx, qy, qz, qw], -2)  # [..., 4, 4]
     best = jnp.argmax(t, axis=-1)
     q = jnp.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
@@ -123,7 +131,11 @@ def camera_loss(pred: jax.Array, target: jax.Array, delta: float | None = None) 
     rho = jnp.abs if delta is None else (lambda e: huber(e, delta))
     dt = jnp.clip(rho(pred[:, :3] - target[:, :3]), max=TRANSLATION_CLAMP)
     wt, wq, wf = CAMERA_WEIGHTS
-    return wt * jnp.mean(dt) + wq * jnp.mean(rho(pred[:, 3:7] - target[:, 3:7])) + wf * jnp.mean(rho(pred[:, 7:] - target[:, 7:]))
+    return (
+        wt * jnp.mean(dt)
+        + wq * jnp.mean(rho(pred[:, 3:7] - target[:, 3:7]))
+        + wf * jnp.mean(rho(pred[:, 7:] - target[:, 7:]))
+    )
 
 
 def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:

@@ -1,0 +1,123 @@
+"""Gradients through the stream: the training form (a causal clip) and the streaming form
+(`lax.scan` over `step`) agree in outputs and gradients, the gradients match float64
+finite differences, and every attention backend differentiates or refuses."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from rvggt_jax.config import StreamOptions
+from rvggt_jax.nn import cpu_flash
+from rvggt_jax.params import init_params
+from rvggt_jax.presets import PRESETS
+from rvggt_jax.retrieval import RetrievalConfig
+from rvggt_jax.state import init_state
+from rvggt_jax.stream import PREDICTIONS, resolve_options
+from rvggt_jax.stream import step as stream_step
+from rvggt_jax.testing import float64_network
+from rvggt_jax.training.clip import ClipOptions, forward_clip
+
+CFG, HW = PRESETS["small"]
+S = 3
+
+
+def _frames(dtype=jnp.float32):
+    return jax.random.uniform(jax.random.key(1), (S, *HW, 3), dtype=dtype)
+
+
+def _stream_options(backend="xla", cache_dtype="float32"):
+    """Policy full (every earlier frame attended), resolved outside any trace."""
+    options = StreamOptions(retrieval=RetrievalConfig(policy="full"), attention=backend, cache_dtype=cache_dtype)
+    return resolve_options(options, CFG, HW, S)
+
+
+def _streamed(params, frames, options):
+    """The streaming form: `step` scanned over the frames, room for the clip."""
+    state = init_state(CFG, HW, S, options.kv_dtype)
+    _, out = jax.lax.scan(lambda s, im: stream_step(params, s, im, cfg=CFG, options=options), state, frames)
+    return out
+
+
+def _objective(out):
+    """A scalar that every prediction enters with its own weight."""
+    return sum(jnp.mean(jnp.tanh(getattr(out, name)) * (i + 1)) for i, name in enumerate(PREDICTIONS))
+
+
+def _relative(a, b):
+    a, b = jax.tree.leaves(a), jax.tree.leaves(b)
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(a, b)) / max(float(jnp.max(jnp.abs(y))) for y in b)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init_params(CFG, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def clip_gradient(params):
+    loss = lambda p: _objective(forward_clip(p, _frames(), cfg=CFG))  # noqa: E731
+    return jax.jit(jax.grad(loss))(params)
+
+
+def test_clip_form_equals_the_stream(params, clip_gradient):
+    """Outputs to 1e-5 relative, gradients (of every parameter) to 1e-4."""
+    frames = _frames()
+    clip = jax.jit(lambda p: forward_clip(p, frames, cfg=CFG))(params)
+    options = _stream_options()
+    streamed = jax.jit(lambda p: _streamed(p, frames, options))(params)
+    for name in PREDICTIONS:
+        assert _relative(getattr(clip, name), getattr(streamed, name)) < 1e-5, name
+    stream_gradient = jax.jit(jax.grad(lambda p: _objective(_streamed(p, frames, options))))(params)
+    assert _relative(clip_gradient, stream_gradient) < 1e-4
+    assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(stream_gradient)[:4])
+
+
+BACKENDS = ["blocked", "dpa", "cpu-flash"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_every_backend_differentiates(params, clip_gradient, backend):
+    """Each backend's gradient (its own, or the reference VJP of a forward-only kernel) is
+    the xla form's, in the clip form and, through the state, in the streaming form."""
+    if backend == "cpu-flash" and cpu_flash.available():
+        pytest.skip(cpu_flash.available())
+    stream_options = _stream_options(backend)  # builds the cpu-flash kernel outside a trace
+    options = ClipOptions(attention=backend)
+    grad = jax.jit(jax.grad(lambda p: _objective(forward_clip(p, _frames(), cfg=CFG, options=options))))(params)
+    assert _relative(grad, clip_gradient) < 1e-4
+    streamed = jax.jit(jax.grad(lambda p: _objective(_streamed(p, _frames(), stream_options))))(params)
+    assert _relative(streamed, clip_gradient) < 1e-4
+
+
+def test_int8_cache_refuses_to_differentiate(params):
+    """Rounding has no gradient: an int8 cache under jax.grad is one clear error."""
+    with pytest.raises(ValueError, match="int8 K/V cache has no gradient"):
+        options = _stream_options("blocked", "int8")
+        jax.grad(lambda p: _objective(_streamed(p, _frames(), options)))(params)
+    with pytest.raises(ValueError, match="int8 K/V cache has no gradient"):
+        options = _stream_options("xla", "int8")
+        jax.grad(lambda p: _objective(_streamed(p, _frames(), options)))(params)
+
+
+def test_gradient_matches_float64_finite_differences():
+    """The network's gradient (every prediction entering a smooth objective), computed in
+    float64, against central differences along random directions that move every
+    parameter. (The losses' own kinks, |r| at zero, are tested apart: tests/test_losses.py.)"""
+    with jax.enable_x64(True), float64_network():
+        params = jax.tree.map(lambda a: a.astype(jnp.float64), init_params(CFG, jax.random.key(0)))
+        frames = _frames(jnp.float64)
+        options = ClipOptions(dtype="float64", kv_dtype="float64")
+        objective = lambda p: _objective(forward_clip(p, frames, cfg=CFG, options=options))  # noqa: E731
+        loss = jax.jit(objective)
+        assert loss(params).dtype == jnp.float64
+        grad = jax.jit(jax.grad(objective))(params)
+        for seed in range(2):
+            keys = iter(jax.random.split(jax.random.key(seed + 10), len(jax.tree.leaves(params))))
+            v = jax.tree.map(lambda a, k=keys: jax.random.normal(next(k), a.shape, jnp.float64), params)
+            analytic = float(sum(jnp.vdot(g, d) for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(v))))
+            eps = 1e-7  # ReLU kinks (DPT heads) spoil wider steps: 1e-5 is off by 0.6 %, 1e-7 by 1e-9
+            plus = loss(jax.tree.map(lambda a, d, e=eps: a + e * d, params, v))
+            minus = loss(jax.tree.map(lambda a, d, e=eps: a - e * d, params, v))
+            numeric = float((plus - minus) / (2 * eps))
+            assert abs(numeric - analytic) <= 1e-6 * abs(analytic), (numeric, analytic)
