@@ -90,6 +90,16 @@ def test_every_backend_differentiates(params, clip_gradient, backend):
     assert _relative(streamed, clip_gradient) < 1e-4
 
 
+def test_bfloat16_cache_differentiates_through_its_bit_moves(params):
+    """A bfloat16 cache moves its rows as uint16 bits on the CPU (`layers.as_bits`): the
+    stream's gradient through it is the clip form's with the same bfloat16 K/V."""
+    options = _stream_options("xla", "bfloat16")
+    streamed = jax.jit(jax.grad(lambda p: _objective(_streamed(p, _frames(), options))))(params)
+    clip_options = ClipOptions(kv_dtype="bfloat16")
+    clip = jax.jit(jax.grad(lambda p: _objective(forward_clip(p, _frames(), cfg=CFG, options=clip_options))))(params)
+    assert _relative(streamed, clip) < 1e-4
+
+
 def test_int8_cache_refuses_to_differentiate(params):
     """Rounding has no gradient: an int8 cache under jax.grad is one clear error."""
     with pytest.raises(ValueError, match="int8 K/V cache has no gradient"):

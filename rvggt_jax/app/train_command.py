@@ -33,6 +33,9 @@ def add_train_parser(sub) -> None:
     t.add_argument("--remat", action="store_true", help="recompute layers in the backward pass (less memory)")
     t.add_argument("--camera-huber", type=float, default=None, help="Huber width of the camera loss (default L1)")
     t.add_argument("--freeze", action="append", default=[], help="freeze parameters matching this glob (repeatable)")
+    t.add_argument(
+        "--max-stride", type=int, default=4, help="a clip takes every 1st to n-th frame of its walk (default 4)"
+    )
     t.add_argument("--seed", type=int, default=0, help="initialisation and data seed (default 0)")
     t.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (default 200)")
     t.add_argument("--log-every", type=int, default=10, help="steps between log lines (default 10)")
@@ -54,7 +57,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from rvggt_jax.training.run import train
     from rvggt_jax.training.trainer import TrainConfig
 
-    for flag in ("steps", "batch", "frames", "checkpoint_every", "log_every"):
+    for flag in ("steps", "batch", "frames", "checkpoint_every", "log_every", "max_stride"):
         if getattr(args, flag) < 1:
             raise UserError(f"--{flag.replace('_', '-')} must be at least 1")
     if args.frames < 2:
@@ -87,8 +90,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         freeze=tuple(args.freeze),
         seed=args.seed,
     )
-    dataset = SceneDataset(args.seed, args.frames, size)
-    data_meta = {"kind": "procedural rooms", "seed": args.seed, "frames": args.frames, "size": list(size)}
+    dataset = SceneDataset(args.seed, args.frames, size, max_stride=args.max_stride)
+    data_meta = {
+        "kind": "procedural rooms",
+        "seed": args.seed,
+        "frames": args.frames,
+        "size": list(size),
+        "max_stride": args.max_stride,
+    }
     try:
         result = train(
             args.out,

@@ -22,6 +22,7 @@ and the cpu-flash kernel's wrapper all read this module; the C++ kernel
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -41,16 +42,24 @@ def is_quantised(dtype: DTypeLike) -> bool:
     return jnp.issubdtype(jnp.dtype(dtype), jnp.integer)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def quantise(x: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
     """Symmetric int8 of x along `axis` (the head dim): (int8 x's shape, float32 scale
     of x's shape without `axis`); x = q * scale up to half a step. An all-zero vector
-    gets scale 0 (and q 0)."""
+    gets scale 0 (and q 0). Differentiating through it is refused (see `_refuse_gradient`)."""
     x = x.astype(jnp.float32)
     top = jnp.max(jnp.abs(x), axis=axis)
     scale = top / INT8_MAX
     inverse = jnp.where(top > 0, INT8_MAX / jnp.where(top > 0, top, 1.0), 0.0)
     q = jnp.clip(jnp.round(x * jnp.expand_dims(inverse, axis)), -INT8_MAX, INT8_MAX).astype(jnp.int8)
     return q, scale
+
+
+@quantise.defjvp
+def _refuse_gradient(axis, primals, tangents):
+    # Rounding has a zero derivative almost everywhere: jax would return a silently wrong
+    # (zero) gradient through the cache, so any derivative through an int8 cache is an error.
+    raise ValueError("an int8 K/V cache has no gradient (rounding); differentiate with cache_dtype float32 or bfloat16")
 
 
 def dequantise(q: jax.Array, scale: jax.Array, axis: int) -> jax.Array:

@@ -1,0 +1,144 @@
+"""The training losses on constructed cases: zero at the truth, the gradient's sign pushes
+toward it, the scene normalisation forgets the world's frame and scale, and the pose
+encoding round-trips through `rvggt_jax.pose`."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rvggt_jax import pose
+from rvggt_jax.data import scenes
+from rvggt_jax.training import losses
+from rvggt_jax.training.clip import ClipOutputs
+
+HW = (12, 16)
+
+
+def _random_rotations(n, seed=0):
+    q = np.random.default_rng(seed).normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.asarray(pose.quat_to_mat(jnp.asarray(q)))
+
+
+def _clip(seed=0, frames=3):
+    """A small rendered clip's depth [S,H,W], c2w [S,4,4], K [S,3,3] (float64 numpy)."""
+    seq = scenes.sequence(seed, frames, HW, path="orbit")
+    return seq.depth.astype(np.float64), seq.c2w.astype(np.float64), seq.intrinsics.astype(np.float64)
+
+
+def test_quaternion_round_trips_through_quat_to_mat():
+    """Every branch of the branch-free conversion: random rotations, and half-turns about
+    each axis (w = 0, where the trace branch would divide by zero)."""
+    rots = np.concatenate(
+        [_random_rotations(64), np.stack([np.diag(d) for d in ([1, -1, -1], [-1, 1, -1], [-1, -1, 1])])]
+    )
+    q = losses.quaternion_xyzw(jnp.asarray(rots, jnp.float32))
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-6)
+    assert bool(jnp.all(q[:, 3] >= 0))
+    np.testing.assert_allclose(pose.quat_to_mat(q), rots, atol=1e-5)
+
+
+def test_pose_encoding_round_trips_through_extrinsics_and_intrinsics():
+    rots = _random_rotations(5, seed=1)
+    t = np.random.default_rng(2).normal(size=(5, 3))
+    w2c = np.concatenate([rots, t[..., None]], -1).astype(np.float32)
+    k = np.stack([scenes.intrinsics(HW, np.deg2rad(fov)) for fov in (40, 55, 60, 75, 90)]).astype(np.float32)
+    enc = losses.pose_encoding(jnp.asarray(w2c), jnp.asarray(k), HW)
+    np.testing.assert_allclose(pose.extrinsics(enc), w2c, atol=1e-5)
+    np.testing.assert_allclose(pose.intrinsics(enc, HW), k, rtol=1e-5)
+
+
+def test_normalise_clip_forgets_the_world_frame_and_scale():
+    """A rigid motion of the whole world and a rescale of it give the same targets; the
+    scale comes out multiplied by the rescale; frame 0 is the identity camera."""
+    depth, c2w, k = _clip()
+    base = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    motion = np.eye(4)
+    motion[:3, :3] = _random_rotations(1, seed=3)[0]
+    motion[:3, 3] = [3.0, -1.0, 7.0]
+    s = 2.5
+    scaled = c2w.copy()
+    scaled[:, :3, 3] *= s
+    moved = losses.normalise_clip(jnp.asarray(depth * s), jnp.asarray(motion @ scaled), jnp.asarray(k))
+    for name in ("pose_enc", "depth", "world_points"):
+        np.testing.assert_allclose(getattr(moved, name), getattr(base, name), atol=2e-5, err_msg=name)
+    np.testing.assert_allclose(moved.scale, base.scale * s, rtol=1e-5)
+    np.testing.assert_allclose(base.pose_enc[0, :7], [0, 0, 0, 0, 0, 0, 1], atol=1e-6)
+    # The mean distance of the normalised points to camera 0 is 1.
+    dist = np.linalg.norm(np.asarray(base.world_points), axis=-1)[np.asarray(base.valid)]
+    np.testing.assert_allclose(dist.mean(), 1.0, rtol=1e-3)
+
+
+def test_normalised_points_agree_with_the_normalised_cameras():
+    """Frame i's points, taken back into camera i by its normalised w2c, have its depth."""
+    depth, c2w, k = _clip(seed=4)
+    t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    w2c = np.asarray(pose.extrinsics(t.pose_enc))
+    cam = np.einsum("sij,shwj->shwi", w2c[:, :, :3], np.asarray(t.world_points)) + w2c[:, None, None, :, 3]
+    valid = np.asarray(t.valid)
+    np.testing.assert_allclose(cam[..., 2][valid], np.asarray(t.depth)[valid], rtol=1e-4, atol=1e-5)
+
+
+def _truth_outputs(t: losses.ClipTargets) -> ClipOutputs:
+    ones = jnp.ones(t.depth.shape)
+    return ClipOutputs(t.pose_enc, t.depth[..., None], ones, t.world_points, ones)
+
+
+def test_clip_loss_is_zero_at_the_truth_with_unit_confidence():
+    depth, c2w, k = _clip(seed=5)
+    t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    terms = losses.clip_loss(_truth_outputs(t), t)
+    for name in ("total", "camera", "depth", "points"):
+        assert abs(float(getattr(terms, name))) < 1e-5, (name, float(getattr(terms, name)))
+
+
+@pytest.mark.parametrize("delta", [None, 0.1])
+def test_camera_loss_gradient_points_to_the_truth(delta):
+    target = jnp.asarray(np.random.default_rng(6).normal(size=(4, 9)), jnp.float32)
+    offset = jnp.asarray(np.random.default_rng(7).normal(size=(4, 9)), jnp.float32)
+    assert float(losses.camera_loss(target, target, delta)) == 0.0
+    grad = jax.grad(losses.camera_loss)(target + offset, target, delta)
+    assert bool(jnp.all(jnp.sign(grad) == jnp.sign(offset)))
+    # Rotation and translation count 1, the field of view 0.5 (VGGT's weights).
+    g = np.abs(np.asarray(jax.grad(losses.camera_loss)(target + 1.0, target, None)))
+    np.testing.assert_allclose(g[:, :3], 1 / 12)
+    np.testing.assert_allclose(g[:, 7:], 0.5 / 8)
+
+
+def test_regression_loss_moves_prediction_and_confidence_the_right_way():
+    """The residual's gradient points back to the target; the confidence's optimum is
+    alpha / r (high where the error is small), so its gradient has the sign of c - alpha / r."""
+    rng = np.random.default_rng(8)
+    target = jnp.asarray(rng.normal(size=(2, 4, 5, 3)), jnp.float32)
+    offset = jnp.asarray(rng.normal(size=(2, 4, 5, 3)), jnp.float32)
+    mask = jnp.ones((2, 4, 5), bool)
+    conf = jnp.ones((2, 4, 5))
+    assert abs(float(losses.regression_loss(target, conf, target, mask))) < 1e-6
+    g_pred = jax.grad(losses.regression_loss)(target + offset, conf, target, mask)
+    assert float(jnp.sum(g_pred * offset)) > 0  # a step against the gradient shrinks the offset
+    r = jnp.linalg.norm(offset, axis=-1)
+    for c in (0.5 * losses.CONF_ALPHA / r, 2.0 * losses.CONF_ALPHA / r):
+        g_conf = jax.grad(losses.regression_loss, argnums=1)(target + offset, c, target, mask)
+        assert bool(jnp.all(jnp.sign(g_conf) == jnp.sign(c - losses.CONF_ALPHA / r)))
+    # Masked pixels do not count.
+    half = mask.at[:, :2].set(False)
+    g_masked = jax.grad(losses.regression_loss)(target + offset, conf, target, half)
+    assert float(jnp.max(jnp.abs(g_masked[:, :2]))) == 0.0
+
+
+def test_gradient_and_normal_terms_see_shape_not_offset_or_scale():
+    """A constant depth offset has no gradient loss; a bumpy one has. Normals ignore a scale
+    of the point map, and a rotated point map has a positive normal loss."""
+    mask = jnp.ones((1, 16, 16), bool)
+    flat = jnp.full((1, 16, 16, 1), 0.3)
+    assert float(losses.gradient_loss(flat, mask)) == 0.0
+    bumpy = flat + 0.1 * jnp.sin(jnp.arange(16.0))[None, :, None, None]
+    assert float(losses.gradient_loss(bumpy, mask)) > 0.01
+    depth, c2w, k = _clip(seed=9, frames=1)
+    t = losses.normalise_clip(jnp.asarray(depth[:, :16, :16]), jnp.asarray(c2w), jnp.asarray(k))
+    p, m = t.world_points, t.valid
+    assert float(losses.normal_loss(p, p, m)) < 1e-6
+    assert float(losses.normal_loss(3.0 * p, p, m)) < 1e-5
+    rot = jnp.asarray(_random_rotations(1, seed=10)[0], jnp.float32)
+    assert float(losses.normal_loss(p @ rot.T, p, m)) > 0.05
