@@ -4,7 +4,7 @@ A dataset is anything with `clip(index) -> Clip`: deterministic in the index (a 
 run reads the same clips in the same order), all clips of one size. Sources here:
   - `SceneDataset`: the procedural rooms of `rvggt_jax.data.scenes`, rendered when asked;
   - `SequenceDataset`: clips cut from any list of sequences with ground truth, a user's
-    own or what the evaluation loaders read (`from_eval_dataset`).
+    own or what the evaluation loaders read (`eval_sequence`).
 Clips are strided runs of a sequence (mostly in order, some shuffled, as StreamVGGT's
 data mixes both) with one colour jitter drawn per clip.
 """
@@ -196,3 +196,22 @@ def resize_sequence(seq: scenes.Sequence, size: tuple[int, int]) -> scenes.Seque
     k[:, 0] *= w / W
     k[:, 1] *= h / H
     return scenes.Sequence(images, depth.astype(np.float32), seq.c2w, k)
+
+
+def eval_sequence(seq) -> scenes.Sequence:
+    """An evaluation loader's reconstruction sequence (`rvggt_jax.eval.datasets`: frames
+    with `image`, `pts3d`, `valid`, `c2w`, `intrinsics`, e.g. `seven_scenes`, `nrgbd`) as a
+    training Sequence: the z-depth is each valid point's depth in its own camera."""
+    images, depths, c2ws, ks = [], [], [], []
+    for frame in seq:
+        c2w = np.asarray(frame["c2w"], np.float64)
+        w2c = np.linalg.inv(c2w)
+        z = np.einsum("j,hwj->hw", w2c[2, :3], np.asarray(frame["pts3d"], np.float64)) + w2c[2, 3]
+        valid = np.asarray(frame["valid"], bool) & (z > 0)
+        images.append(np.clip(np.asarray(frame["image"]) * 255 + 0.5, 0, 255).astype(np.uint8))
+        depths.append(np.where(valid, z, 0.0).astype(np.float32))
+        c2ws.append(c2w)
+        k = np.asarray(frame["intrinsics"], np.float64).copy()
+        k[:2, 2] += 0.5  # the loaders put pixel (u, v) at u, the losses at its centre u + 0.5
+        ks.append(k)
+    return scenes.Sequence(np.stack(images), np.stack(depths), np.stack(c2ws), np.stack(ks))

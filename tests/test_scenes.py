@@ -1,0 +1,94 @@
+"""The procedural scene generator and the training datasets: deterministic by seed, depth
+and poses that agree with each other (every frame's depth reprojects onto the others'),
+and the evaluation loaders' layouts feeding the same trainer."""
+
+import numpy as np
+import pytest
+
+from rvggt_jax.data import clips, scenes
+from rvggt_jax.eval import datasets, synthetic
+
+SIZE = (24, 32)
+
+
+def _reprojection_agreement(depth_a, depth_b, c2w_a, c2w_b, k_a, k_b, min_overlap=0.1) -> float:
+    """The share of frame a's pixels seen in frame b (in bounds, in front, not occluded by
+    more than 5 %) whose depth in b agrees with b's own depth map to 5 % (nearest pixel: slanted floors
+    change faster than that across one pixel at this size)."""
+    h, w = depth_a.shape
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    cam = np.stack([(u - k_a[0, 2]) / k_a[0, 0] * depth_a, (v - k_a[1, 2]) / k_a[1, 1] * depth_a, depth_a], -1)
+    world = cam @ c2w_a[:3, :3].T + c2w_a[:3, 3]
+    b = (world - c2w_b[:3, 3]) @ c2w_b[:3, :3]  # into camera b
+    z = b[..., 2]
+    ub = k_b[0, 0] * b[..., 0] / z + k_b[0, 2]
+    vb = k_b[1, 1] * b[..., 1] / z + k_b[1, 2]
+    inside = (z > 0.05) & (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h) & (depth_a > 0)
+    seen = depth_b[vb[inside].astype(int), ub[inside].astype(int)]
+    visible = seen > 0.95 * z[inside]  # not hidden behind something nearer in b
+    agree = np.abs(seen[visible] - z[inside][visible]) <= 0.05 * z[inside][visible]
+    assert visible.sum() > min_overlap * depth_a.size, "the frames hardly overlap: the test would say nothing"
+    return float(agree.mean())
+
+
+def test_a_sequence_is_deterministic_by_seed_and_varies_with_it():
+    a = scenes.sequence(3, 4, SIZE)
+    b = scenes.sequence(3, 4, SIZE)
+    c = scenes.sequence(4, 4, SIZE)
+    for name in ("images", "depth", "c2w", "intrinsics"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert not np.array_equal(a.images, c.images) and not np.array_equal(a.c2w, c.c2w)
+    assert a.images.dtype == np.uint8 and a.images.shape == (4, *SIZE, 3)
+    assert a.depth.shape == (4, *SIZE) and bool(np.all(a.depth > 0))
+    rot = a.c2w[:, :3, :3]
+    np.testing.assert_allclose(rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
+
+
+@pytest.mark.parametrize("path", scenes.PATHS)
+def test_depth_reprojects_between_frames(path):
+    """Frame 0's depth, carried into frame 1 by the true poses and intrinsics, lands on
+    frame 1's depth: the ground truth is one consistent scene, not per-frame pictures."""
+    seq = scenes.sequence(7, 48, (48, 64), path=path, laps=0.5)
+    for j in (1, 2):
+        share = _reprojection_agreement(
+            seq.depth[0], seq.depth[j], seq.c2w[0], seq.c2w[j], seq.intrinsics[0], seq.intrinsics[j]
+        )
+        assert share > 0.85, (path, j, share)
+    # A wrong pose breaks it: the check can fail.
+    wrong = seq.c2w[1].copy()
+    wrong[:3, 3] += 0.3
+    k = seq.intrinsics
+    assert _reprojection_agreement(seq.depth[0], seq.depth[1], seq.c2w[0], wrong, k[0], k[1], min_overlap=0.01) < 0.7
+
+
+def test_loops_revisit_where_they_began():
+    """A loop walked twice comes back: frame 0's camera centre is met again later on."""
+    seq = scenes.sequence(5, 40, SIZE, path="loop", laps=2.0)
+    centres = seq.c2w[:, :3, 3]
+    spread = np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, -1)))
+    later = np.linalg.norm(centres[15:] - centres[0], axis=-1)
+    assert later.min() < 0.05 * spread
+
+
+def test_scene_dataset_clips_are_deterministic_and_shaped():
+    ds = clips.SceneDataset(seed=2, frames=5, size=SIZE, sequence_length=12, per_sequence=3)
+    a, b = ds.clip(4), clips.SceneDataset(seed=2, frames=5, size=SIZE, sequence_length=12, per_sequence=3).clip(4)
+    for name in ("images", "depth", "c2w", "intrinsics"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.images.shape == (5, *SIZE, 3) and a.depth.shape == (5, *SIZE) and a.c2w.shape == (5, 4, 4)
+    assert not np.array_equal(ds.clip(0).images, ds.clip(4).images)
+
+
+def test_the_evaluation_layouts_feed_the_trainer(tmp_path):
+    """A 7-Scenes folder, read by the evaluation loader, becomes training clips whose depth
+    and poses agree by reprojection (the loaders' pixel convention converted)."""
+    synthetic.write_7scenes(tmp_path, n=6)
+    seqs = datasets.seven_scenes(tmp_path, kf_every=1, resolution=(64, 48))
+    ds = clips.SequenceDataset(seqs, frames=4, seed=0, max_stride=1, shuffled=0.0, load=clips.eval_sequence)
+    assert ds.size == (48, 64)
+    clip = ds.clip(0)
+    assert clip.images.dtype == np.uint8 and clip.images.shape == (4, 48, 64, 3)
+    share = _reprojection_agreement(
+        clip.depth[0], clip.depth[1], clip.c2w[0], clip.c2w[1], clip.intrinsics[0], clip.intrinsics[1]
+    )
+    assert share > 0.8, share
