@@ -10,6 +10,7 @@ global batch. Which clips a step reads depends on the step number only
 
 import dataclasses
 import fnmatch
+import functools
 from collections.abc import Iterator
 
 import flax.struct
@@ -143,6 +144,18 @@ def train_step(state: TrainState, batch: Batch, cfg: ModelConfig, tc: TrainConfi
     return TrainState(state.step + 1, optax.apply_updates(state.params, updates), opt_state), terms
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_step(cfg: ModelConfig, tc: TrainConfig, replicated: NamedSharding, sharded: NamedSharding):
+    """The jitted `train_step`, one per (config, mesh) in a process: a resumed or repeated
+    run in the same process (tests, notebooks) reuses its compilation."""
+    return jax.jit(
+        lambda s, b: train_step(s, b, cfg, tc),
+        in_shardings=(replicated, sharded),
+        out_shardings=(replicated, replicated),
+        donate_argnums=(0,),
+    )
+
+
 class Trainer:
     """The step compiled for the mesh of all devices, and the data it reads."""
 
@@ -153,12 +166,7 @@ class Trainer:
         self.mesh = Mesh(np.asarray(jax.devices()), ("data",))
         self.replicated = NamedSharding(self.mesh, P())
         self.sharded = NamedSharding(self.mesh, P("data"))
-        self._step = jax.jit(
-            lambda s, b: train_step(s, b, cfg, tc),
-            in_shardings=(self.replicated, self.sharded),
-            out_shardings=(self.replicated, self.replicated),
-            donate_argnums=(0,),
-        )
+        self._step = _compiled_step(cfg, tc, self.replicated, self.sharded)
 
     def place(self, state: TrainState) -> TrainState:
         """The state replicated over the mesh."""
