@@ -92,3 +92,21 @@ def test_the_evaluation_layouts_feed_the_trainer(tmp_path):
         clip.depth[0], clip.depth[1], clip.c2w[0], clip.c2w[1], clip.intrinsics[0], clip.intrinsics[1]
     )
     assert share > 0.8, share
+
+
+def test_walks_keep_clear_of_furniture():
+    """No camera passes within CLEARANCE of a box or sphere (the unfiltered rooms do)."""
+    grazed = 0
+    for seed in range(12):
+        scene = scenes.make_scene(seed)
+        centres = scenes.camera_path(scene, 48, seed)[:, :3, 3]
+        cleared = scenes.clear_of(scene, centres)
+        grazed += len(cleared.boxes) + len(cleared.spheres) < len(scene.boxes) + len(scene.spheres)
+        assert len(cleared.surfaces) == 6 + len(cleared.boxes) + len(cleared.spheres)
+        for sp in cleared.spheres:
+            assert np.linalg.norm(centres - sp[:3], axis=-1).min() - sp[3] >= scenes.CLEARANCE
+    assert grazed > 0, "no room needed clearing: the test would check nothing"
+    # Nothing is rendered nearer than the clearance allows (z >= CLEARANCE * cos of the
+    # widest ray's angle, under 55 degrees at these fields of view).
+    for seed in (0, 1, 2):
+        assert scenes.sequence(seed, 48, SIZE).depth.min() > scenes.CLEARANCE * np.cos(np.deg2rad(55))

@@ -183,6 +183,34 @@ def camera_path(scene: Scene, n: int, seed: int, kind: str | None = None, laps: 
     return np.stack(poses)
 
 
+CLEARANCE = 0.5  # metres between any camera and any piece of furniture
+
+
+def clear_of(scene: Scene, centres: np.ndarray, clearance: float = CLEARANCE) -> Scene:
+    """`scene` without the boxes and spheres that come within `clearance` of any camera
+    centre [N, 3]: a walk never passes through furniture or grazes it (a camera a few
+    centimetres from a surface sees a blur, and its depth ratios are meaningless)."""
+
+    def box_clear(box):
+        c, s = np.cos(box[6]), np.sin(box[6])
+        rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # box -> world, as `_hit_box`
+        local = (centres - box[:3]) @ rot
+        outside = np.maximum(np.abs(local) - box[3:6], 0.0)
+        return np.linalg.norm(outside, axis=-1).min() >= clearance
+
+    keep_box = [box_clear(b) for b in scene.boxes]
+    keep_sphere = [np.linalg.norm(centres - sp[:3], axis=-1).min() - sp[3] >= clearance for sp in scene.spheres]
+    surfaces = scene.surfaces[:6]
+    surfaces += tuple(f for f, k in zip(scene.surfaces[6 : 6 + len(keep_box)], keep_box) if k)
+    surfaces += tuple(f for f, k in zip(scene.surfaces[6 + len(keep_box) :], keep_sphere) if k)
+    return dataclasses.replace(
+        scene,
+        boxes=scene.boxes[np.asarray(keep_box, bool)].reshape(-1, 7),
+        spheres=scene.spheres[np.asarray(keep_sphere, bool)].reshape(-1, 4),
+        surfaces=surfaces,
+    )
+
+
 def intrinsics(size: tuple[int, int], fov_x: float) -> np.ndarray:
     """[3, 3] pinhole K for an image of size (H, W) with horizontal field of view fov_x
     (radians), square pixels, principal point at the centre."""
@@ -368,6 +396,7 @@ def sequence(
     of view is drawn per sequence (50-85 degrees horizontal)."""
     scene = make_scene(seed)
     poses = camera_path(scene, frames, seed, path, laps)
+    scene = clear_of(scene, poses[:, :3, 3])
     rng = np.random.default_rng([seed, 13])
     k = intrinsics(size, np.deg2rad(rng.uniform(50, 85)))
     images, depths = zip(*(render(scene, c2w, k, size) for c2w in poses))
