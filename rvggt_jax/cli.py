@@ -239,10 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     _add_output_options(b)
     processes.add_process_arguments(b)
     b.set_defaults(run=cmd_batch)
-    d = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic sequence, tiny random model")
+    d = sub.add_parser(
+        "demo", help="the whole pipeline on a rendered room, with the small model trained here (--weights synthetic)"
+    )
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     d.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo there")
-    d.add_argument("--frames", type=int, default=12, help="length of the synthetic sequence (default 12)")
+    d.add_argument("--frames", type=int, default=24, help="frames of the rendered walk (default 24)")
     d.set_defaults(
         run=cmd_demo,
         chunk=4,

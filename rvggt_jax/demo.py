@@ -1,16 +1,16 @@
-"""A built-in default run: a procedurally rendered sequence through a tiny random model."""
+"""The built-in default run: a procedural room, rendered here, through the model trained
+here on such rooms (`--weights synthetic`, shipped in the package; not the official model)."""
 
 import numpy as np
 
+from rvggt_jax.data import scenes
 
-def synthetic_sequence(t: int = 12, h: int = 56, w: int = 70, seed: int = 0) -> np.ndarray:
-    """[t, h, w, 3] float32 frames of a textured plane seen by a sliding camera."""
-    rng = np.random.default_rng(seed)
-    texture = rng.uniform(0, 1, (h * 2, w * 3, 3)).astype(np.float32)
-    yy, xx = np.mgrid[0 : h * 2, 0 : w * 3]
-    texture *= (0.6 + 0.4 * ((yy // 7 + xx // 7) % 2))[..., None]
-    frames = []
-    for i in range(t):
-        dx = int(i * (w * 2 - 1) / max(t - 1, 1))
-        frames.append(texture[h // 2 : h // 2 + h, dx : dx + w])
-    return np.stack(frames).astype(np.float32)
+DEMO_SEED = 900_101  # a room none of the training runs drew
+DEMO_SIZE = (84, 112)  # the synthetic model's own frame size
+
+
+def demo_sequence(frames: int = 24, seed: int = DEMO_SEED) -> np.ndarray:
+    """[frames, 84, 112, 3] float32 frames in [0, 1]: a camera walking a loop round a
+    furnished room one and a half times (so it comes back to where it began)."""
+    seq = scenes.sequence(seed, frames, DEMO_SIZE, path="loop", laps=1.5)
+    return seq.images.astype(np.float32) / 255.0

@@ -53,23 +53,37 @@ def params():
     return init_params(CFG, jax.random.key(0))
 
 
+def _outputs_and_gradient(forward):
+    """(outputs, gradient of `_objective`) of forward(params) in one compiled call."""
+
+    def objective(p):
+        out = forward(p)
+        return _objective(out), out
+
+    return jax.jit(lambda p: jax.grad(objective, has_aux=True)(p)[::-1])
+
+
 @pytest.fixture(scope="module")
-def clip_gradient(params):
-    loss = lambda p: _objective(forward_clip(p, _frames(), cfg=CFG))  # noqa: E731
-    return jax.jit(jax.grad(loss))(params)
+def clip_form(params):
+    """The clip form's (outputs, gradient): the reference the other forms meet."""
+    return _outputs_and_gradient(lambda p: forward_clip(p, _frames(), cfg=CFG))(params)
 
 
-def test_clip_form_equals_the_stream(params, clip_gradient):
+@pytest.fixture(scope="module")
+def clip_gradient(clip_form):
+    return clip_form[1]
+
+
+def test_clip_form_equals_the_stream(params, clip_form):
     """Outputs to 1e-5 relative, gradients (of every parameter) to 1e-4."""
-    frames = _frames()
-    clip = jax.jit(lambda p: forward_clip(p, frames, cfg=CFG))(params)
+    clip, clip_gradient = clip_form
     options = _stream_options()
-    streamed = jax.jit(lambda p: _streamed(p, frames, options))(params)
+    streamed, stream_gradient = _outputs_and_gradient(lambda p: _streamed(p, _frames(), options))(params)
     for name in PREDICTIONS:
         assert _relative(getattr(clip, name), getattr(streamed, name)) < 1e-5, name
-    stream_gradient = jax.jit(jax.grad(lambda p: _objective(_streamed(p, frames, options))))(params)
     assert _relative(clip_gradient, stream_gradient) < 1e-4
-    assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(stream_gradient)[:4])
+    moving = [float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(stream_gradient)]
+    assert sum(moving) > 0.9 * len(moving)  # the gradient reaches (nearly) every parameter
 
 
 BACKENDS = ["blocked", "dpa", "cpu-flash"]
@@ -119,9 +133,10 @@ def test_gradient_matches_float64_finite_differences():
         frames = _frames(jnp.float64)
         options = ClipOptions(dtype="float64", kv_dtype="float64")
         objective = lambda p: _objective(forward_clip(p, frames, cfg=CFG, options=options))  # noqa: E731
-        loss = jax.jit(objective)
-        assert loss(params).dtype == jnp.float64
-        grad = jax.jit(jax.grad(objective))(params)
+        value_and_grad = jax.jit(jax.value_and_grad(objective))  # one compile serves both
+        value, grad = value_and_grad(params)
+        assert value.dtype == jnp.float64
+        loss = lambda p: value_and_grad(p)[0]  # noqa: E731
         for seed in range(2):
             keys = iter(jax.random.split(jax.random.key(seed + 10), len(jax.tree.leaves(params))))
             v = jax.tree.map(lambda a, k=keys: jax.random.normal(next(k), a.shape, jnp.float64), params)

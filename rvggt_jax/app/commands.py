@@ -255,30 +255,30 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from rvggt_jax.app.frames import ArraySource
     from rvggt_jax.app.reconstruct import reconstruct
-    from rvggt_jax.demo import synthetic_sequence
-    from rvggt_jax.testing import small_model
+    from rvggt_jax.demo import demo_sequence
 
     if args.frames < 1:
         from rvggt_jax.app import UserError
 
         raise UserError("--frames must be >= 1")
     print(
-        "rvggt demo: a procedurally rendered sequence through a tiny RANDOM model.\n"
-        "Random weights give no meaningful geometry; this shows the whole pipeline and its outputs."
+        "rvggt demo: a procedural room rendered here, reconstructed by the small model trained here on such\n"
+        "rooms (--weights synthetic; not the official StreamVGGT model, which is for real images)."
     )
     out = Path(args.out)
     with output_folder.owning(out, inputs=[]) as folder:
         previous = output_folder.prepare(out, args.overwrite, folder)
         t0 = time.perf_counter()
-        print("building the tiny random model ...", flush=True)
-        cfg, params = small_model()
+        print("rendering the room and loading the synthetic model ...", flush=True)
+        frames = demo_sequence(args.frames)
+        cfg, params = _load_weights("synthetic", None)
         print(
             f"  {time.perf_counter() - t0:.1f} s; streaming {args.frames} frames (the first chunk compiles) ...",
             flush=True,
         )
-        args.policy, args.top_k, args.anchor, args.threshold = "segment", 4, 1, "mean+0.3std"
+        args.policy, args.top_k, args.anchor, args.threshold = "segment", 15, 1, "mean+0.3std"
         args.capacity, args.bounded, args.pose_aware, args.pose_reading, args.dtype = (
-            8,
+            max(args.frames, 2),
             True,
             "off",
             "reference",
@@ -287,7 +287,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         args.resume = None
         options = _options(args)
         record = reconstruct(
-            ArraySource(synthetic_sequence(args.frames), "demo"),
+            ArraySource(frames, "demo"),
             cfg,
             params,
             out,

@@ -1,0 +1,1 @@
+"""The model trained here, shipped in the package: synthetic.safetensors and its MODEL_CARD.md."""

@@ -1,0 +1,77 @@
+"""The model trained here and shipped in the package (`--weights synthetic`): it loads, it
+is the `synthetic` preset, and it still reaches its model card's depth and pose scores on
+two of the card's validation seeds, in process and through `rvggt reconstruct`'s own
+exports (depth PNGs and cameras.json), so a change that breaks the model is caught."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import rvggt_jax
+from rvggt_jax import checkpoint
+from rvggt_jax.cli import main
+from rvggt_jax.data import scenes
+from rvggt_jax.presets import PRESETS
+from rvggt_jax.training import validate
+
+WEIGHTS = Path(rvggt_jax.__file__).parent / "weights"
+CARD = json.loads((WEIGHTS / "synthetic_metrics.json").read_text())
+SEEDS = [int(s) for s in list(CARD["seeds"])[:2]]
+# Other machines sum in other orders: a few thousandths, never a broken model's tenths.
+ABS_TOLERANCE = {"abs_rel": 0.01, "delta_1_25": 0.01, "ate": 0.02, "rpe_trans": 0.02, "rpe_rot_deg": 0.5}
+
+
+@pytest.fixture(scope="module")
+def model():
+    return rvggt_jax.load(checkpoint.resolve("synthetic"))
+
+
+def _close_to_card(scores: dict, seed: int) -> None:
+    card = CARD["seeds"][str(seed)]
+    for key, tol in ABS_TOLERANCE.items():
+        assert abs(scores[key] - card[key]) <= tol, (seed, key, scores[key], card[key])
+
+
+def test_the_shipped_file_is_the_synthetic_preset_and_small(model):
+    cfg, params = model
+    assert cfg == PRESETS["synthetic"][0]
+    assert (WEIGHTS / "synthetic.safetensors").stat().st_size <= 10_000_000
+    assert (WEIGHTS / "MODEL_CARD.md").read_text().count("Not the official StreamVGGT model") == 1
+    assert checkpoint.native_width("synthetic") == 112
+
+
+def test_it_reaches_its_cards_scores_on_two_validation_seeds(model):
+    cfg, params = model
+    options = validate.stream_options(**CARD["options"])
+    for seed in SEEDS:
+        scores = validate.score_loop(params, cfg, tuple(CARD["size"]), validate.LoopSpec(seed), options)
+        _close_to_card(scores, seed)
+
+
+def _read_exports(out: Path) -> tuple[np.ndarray, np.ndarray]:
+    """depth [S, H, W] from depth/*.png (millimetres) and c2w [S, 3, 4] from cameras.json."""
+    names = sorted(p for p in (out / "depth").glob("*.png"))
+    depth = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0 for p in names])
+    frames = json.loads((out / "cameras.json").read_text())["frames"]
+    c2w = np.stack([np.asarray(f["c2w"], np.float64)[:3] for f in sorted(frames, key=lambda f: f["frame"])])
+    return depth, c2w
+
+
+@pytest.mark.slow
+def test_rvggt_reconstruct_exports_carry_the_same_geometry(tmp_path):
+    """The user's path: rendered frames in a folder, `rvggt reconstruct --weights synthetic`,
+    scored from its files alone as the held-out checks score them."""
+    seed = SEEDS[0]
+    spec = validate.LoopSpec(seed)
+    seq = scenes.sequence(spec.seed, spec.frames, tuple(CARD["size"]), path=spec.path, laps=spec.laps)
+    scenes.write_frames(seq, tmp_path / "frames")
+    out = tmp_path / "out"
+    args = ["reconstruct", str(tmp_path / "frames"), "--weights", "synthetic", "--out", str(out)]
+    assert main([*args, "--policy", CARD["options"]["policy"], "--top-k", str(CARD["options"]["top_k"])]) == 0
+    depth, c2w = _read_exports(out)
+    assert depth.shape == seq.depth.shape
+    scores = {**validate.depth_scores(depth, seq.depth), **validate.pose_scores(c2w, seq.c2w)}
+    _close_to_card(scores, seed)
