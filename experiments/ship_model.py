@@ -114,17 +114,39 @@ def card(stages: list[dict], scores: dict, size_mb: float) -> str:
             f"| {seed} | {s['abs_rel']:.3f} | {s['delta_1_25']:.3f} | {s['ate']:.3f} | {s['rpe_trans']:.3f} | "
             f"{s['rpe_rot_deg']:.2f} |"
         )
-    lines += ["", "Measured by `python -m experiments.ship_model` (the numbers in `synthetic_metrics.json`).", ""]
+    lines += [
+        "",
+        "Measured by `python -m experiments.ship_model` (the numbers in `synthetic_metrics.json`).",
+        "",
+        "## What it does not do",
+        "",
+        "- **It has not learned camera motion.** Its poses barely change from frame to frame (the RPE",
+        "  rotation above equals the walk's own 15 degrees a frame; ATE 0.96 of the spread, random weights",
+        "  0.91), so the frames' points do not register into one room, and retrieval has nothing to improve",
+        "  (experiments/bench_loops.py). The camera loss fell in the first 100 steps and then held at the",
+        "  constant-pose level (about 0.4) for 1,500 more; learning relative pose takes far more steps than",
+        "  this budget (2 slow CPU cores: 3.4 s a step) allowed.",
+        "- Its depth is a coarse per-frame layout (median-scaled AbsRel 0.14-0.20), blurred at edges.",
+        "- Both stages drew their rooms from the generator as it was before `scenes.clear_of` (furniture",
+        "  could stand on the walk, a few frames a few centimetres from a surface); the validation rooms above",
+        "  are drawn by today's generator.",
+        "- The wall times were taken with other work (tests, benchmarks) sharing the 2 cores at low priority.",
+        "",
+    ]
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", type=Path, action="append", required=True, help="a training run folder, in order")
+    ap.add_argument("--card-only", action="store_true", help="rewrite the card from synthetic_metrics.json")
     args = ap.parse_args(argv)
     model = args.run[-1] / "model.safetensors"
-    shutil.copyfile(model, WEIGHTS / "synthetic.safetensors")
-    scores = measure(WEIGHTS / "synthetic.safetensors")
+    if args.card_only:  # the card again from the measured synthetic_metrics.json
+        scores = json.loads((WEIGHTS / "synthetic_metrics.json").read_text())["seeds"]
+    else:
+        shutil.copyfile(model, WEIGHTS / "synthetic.safetensors")
+        scores = measure(WEIGHTS / "synthetic.safetensors")
     for seed, s in scores.items():
         print(seed, {k: round(v, 4) for k, v in s.items()}, flush=True)
     stages = [stage_record(r) for r in args.run]

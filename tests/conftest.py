@@ -57,6 +57,8 @@ def _release_compiled_programs():
 # full-architecture and two-test multi-process modules last, one worker idle while the
 # other ran them for a minute).
 MODULE_SECONDS = {
+    "test_gradients.py": 150,
+    "test_training.py": 120,
     "test_attention.py": 115,
     "test_cpu_flash_builds.py": 74,
     "test_interrupts.py": 74,
@@ -65,6 +67,8 @@ MODULE_SECONDS = {
     "test_parity_stream.py": 39,
     "test_retrieval.py": 38,
     "test_live.py": 37,
+    "test_synthetic_model.py": 60,
+    "test_losses.py": 20,
     "test_metrics.py": 37,
     "test_cache_dtype.py": 36,
     "test_batch.py": 30,

@@ -2,12 +2,16 @@
 (`lax.scan` over `step`) agree in outputs and gradients, the gradients match float64
 finite differences, and every attention backend differentiates or refuses."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import pytest
 
 from rvggt_jax.config import StreamOptions
-from rvggt_jax.nn import cpu_flash
+from rvggt_jax.nn import cpu_flash, history_attention
+from rvggt_jax.nn.block import AttentionInputs
+from rvggt_jax.nn.history_attention import History
 from rvggt_jax.params import init_params
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.retrieval import RetrievalConfig
@@ -89,21 +93,54 @@ def test_clip_form_equals_the_stream(params, clip_form):
 BACKENDS = ["blocked", "dpa", "cpu-flash"]
 
 
-@pytest.mark.slow
+def _attention_case(seed=0):
+    """A frame's q, k, v [P, H, Dh] and a 2-layer cache of 6 slots with 5 selected (3
+    valid, the padded ones pointing at live slots, whose keys must get no gradient)."""
+    L, H, Dh, C, P, N = 2, 2, 8, 6, 7, 5
+    keys = iter(jax.random.split(jax.random.key(seed), 5))
+    normal = lambda *shape: jax.random.normal(next(keys), shape, jnp.float32)  # noqa: E731
+    q, k, v = normal(P, H, Dh), normal(P, H, Dh), normal(P, H, Dh)
+    hk, hv = normal(L, H, Dh, C, P) * 2, normal(L, H, C, P, Dh)
+    slots, valid = jnp.asarray([4, 0, 2, 5, 1], jnp.int32), jnp.arange(N) < 3
+    return (q, k, v, hk, hv), slots, valid
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_every_backend_differentiates(params, clip_gradient, backend):
-    """Each backend's gradient (its own, or the reference VJP of a forward-only kernel) is
-    the xla form's, in the clip form and, through the state, in the streaming form."""
+def test_every_backend_differentiates_like_the_reference(backend):
+    """The history attention's gradient with respect to the queries, the frame's keys and
+    values and the whole cache, per backend (its own, or for a forward-only kernel the
+    reference form's VJP), equals the "xla" form's; the frame attention likewise."""
     if backend == "cpu-flash" and cpu_flash.available():
         pytest.skip(cpu_flash.available())
-    stream_options = _stream_options(backend)  # builds the cpu-flash kernel outside a trace
-    options = ClipOptions(attention=backend)
-    grad = jax.jit(jax.grad(lambda p: _objective(forward_clip(p, _frames(), cfg=CFG, options=options))))(params)
-    assert _relative(grad, clip_gradient) < 1e-4
-    streamed = jax.jit(jax.grad(lambda p: _objective(_streamed(p, _frames(), stream_options))))(params)
-    assert _relative(streamed, clip_gradient) < 1e-4
+    if backend == "cpu-flash":
+        cpu_flash.prepare()  # the kernel is built outside any trace
+    arrays, slots, valid = _attention_case()
+    weights = jax.random.normal(jax.random.key(9), (7, 2, 8))
+
+    def history_loss(backend, q, k, v, hk, hv):
+        qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
+        out = history_attention.attend_history(qkv, History(k=hk, v=hv, slots=slots, valid=valid), 1, backend=backend)
+        return jnp.sum(jnp.tanh(out) * weights)
+
+    def frame_loss(backend, q, k, v, *_):
+        return jnp.sum(
+            jnp.tanh(history_attention.attend_frame(AttentionInputs(q, k, v, q, k), backend=backend)) * weights
+        )
+
+    def gradient(loss, b):
+        return jax.jit(jax.grad(functools.partial(loss, b), argnums=(0, 1, 2, 3, 4)))(*arrays)
+
+    for loss in (history_loss, frame_loss):
+        assert _relative(gradient(loss, backend), gradient(loss, "xla")) < 1e-5, loss.__name__
+    # Cache slots no valid entry selects (3, and the padded entries' 5 and 1) get exactly
+    # no gradient; the selected ones (4, 0, 2) of the layer read (1) do.
+    hk_grad = gradient(history_loss, backend)[3]
+    assert float(jnp.max(jnp.abs(hk_grad[:, :, :, jnp.asarray([1, 3, 5])]))) == 0.0
+    assert float(jnp.min(jnp.max(jnp.abs(hk_grad[1][:, :, jnp.asarray([0, 2, 4])]), axis=(0, 1, 3)))) > 0.0
+    assert float(jnp.max(jnp.abs(hk_grad[0]))) == 0.0
 
 
+@pytest.mark.slow
 def test_bfloat16_cache_differentiates_through_its_bit_moves(params):
     """A bfloat16 cache moves its rows as uint16 bits on the CPU (`layers.as_bits`): the
     stream's gradient through it is the clip form's with the same bfloat16 K/V."""
