@@ -153,7 +153,7 @@ def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
 @pytest.mark.slow
 def test_demo_runs_without_download(tmp_path, capsys):
     code = main(["demo", "--out", str(tmp_path / "demo"), "--frames", "6"])
-    assert code == 0 and "RANDOM" in capsys.readouterr().out
+    assert code == 0 and "not the official StreamVGGT model" in capsys.readouterr().out
     assert (tmp_path / "demo" / "points.ply").is_file()
 
 

@@ -278,7 +278,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         )
         args.policy, args.top_k, args.anchor, args.threshold = "segment", 15, 1, "mean+0.3std"
         args.capacity, args.bounded, args.pose_aware, args.pose_reading, args.dtype = (
-            max(args.frames, 2),
+            max(args.frames, 16),  # room for every frame, and at least the budget 1 + 15
             True,
             "off",
             "reference",
