@@ -372,7 +372,7 @@ def test_every_flag_an_error_message_names_exists():
         return set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", text.getvalue()))
 
     known = help_flags(main, ["--help"]) | help_flags(eval_main, ["--help"]) | help_flags(official_main, ["--help"])
-    for command in ["reconstruct", "batch", "demo", "view", "convert", "build-kernels"]:
+    for command in ["reconstruct", "batch", "demo", "view", "convert", "build-kernels", "train"]:
         known |= help_flags(main, [command, "--help"])
     for command in ["stream", "layers", "selection", "spatial", "metrics"]:
         known |= help_flags(parity_main, [command, "--help"])

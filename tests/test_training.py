@@ -103,22 +103,27 @@ def _cli(out, *extra, devices=1, **popen):
 
 
 @pytest.mark.slow
-def test_two_devices_give_the_single_device_run(tmp_path):
-    """Data parallel over 2 host devices: the same loss at every step and the same
-    parameters as on 1, up to float summation order (the gradient's all-reduce)."""
-    runs = {}
-    for devices in (1, 2):
-        out = tmp_path / f"devices{devices}"
-        proc = _cli(out, "--steps", "4", "--lr", "1e-3", devices=devices)
-        _, err = proc.communicate(timeout=600)
-        assert proc.returncode == 0, err[-2000:]
-        runs[devices] = out
-    for a, b in zip(_log(runs[1]), _log(runs[2])):
-        assert a["step"] == b["step"]
-        np.testing.assert_allclose(a["total"], b["total"], rtol=1e-5)
-    a, b = _params(runs[1]), _params(runs[2])
-    for name in a:
-        np.testing.assert_allclose(a[name], b[name], rtol=1e-4, atol=1e-6, err_msg=name)
+def test_two_devices_give_the_single_device_run(uninterrupted, tmp_path):
+    """The same 20-step run data parallel over 2 host devices (a process of its own): the
+    same loss at every step up to float summation order (the gradient's all-reduce), and
+    the same parameters. Parameters are compared by their whole update: Adam divides each
+    gradient entry by its own running size, so entries that are rounding noise (1e-12) move
+    by about lr whatever their sign, and an elementwise comparison would test only that."""
+    script = (
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import jax, test_training as t; "
+        f"assert jax.device_count() == 2; t._train({str(tmp_path)!r})"
+    )
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=1200)
+    assert done.returncode == 0, done.stderr[-2000:]
+    one, two = _log(uninterrupted), _log(tmp_path)
+    assert [r["step"] for r in one] == [r["step"] for r in two]
+    np.testing.assert_allclose([r["total"] for r in two], [r["total"] for r in one], rtol=1e-5)
+    start = {k: np.asarray(v) for k, v in flatten(init_params(CFG, jax.random.key(TC.seed))).items()}
+    a, b = _params(uninterrupted), _params(tmp_path)
+    update = np.sqrt(sum(np.sum((a[k] - start[k]) ** 2) for k in a))
+    apart = np.sqrt(sum(np.sum((a[k] - b[k]) ** 2) for k in a))
+    assert update > 0 and apart < 1e-2 * update, (apart, update)
 
 
 @pytest.mark.slow
