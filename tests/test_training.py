@@ -103,27 +103,30 @@ def _cli(out, *extra, devices=1, **popen):
 
 
 @pytest.mark.slow
-def test_two_devices_give_the_single_device_run(uninterrupted, tmp_path):
-    """The same 20-step run data parallel over 2 host devices (a process of its own): the
-    same loss at every step up to float summation order (the gradient's all-reduce), and
-    the same parameters. Parameters are compared by their whole update: Adam divides each
-    gradient entry by its own running size, so entries that are rounding noise (1e-12) move
-    by about lr whatever their sign, and an elementwise comparison would test only that."""
+def test_two_devices_give_the_single_device_run(tmp_path):
+    """The first 5 steps data parallel over 2 host devices (a process of its own) against
+    the same steps on 1: the same loss at every step up to float summation order (the
+    gradient's all-reduce), and the same parameters. Parameters are compared by their
+    whole update: Adam divides each gradient entry by its own running size, so entries that
+    are rounding noise move by about lr whatever their sign (and over many steps the two
+    runs drift apart as any two float orders do; 5 steps stay within 1e-5)."""
+    until = 5
+    _train(tmp_path / "one", until=until)  # the step compiled for 1 device is cached
     script = (
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import jax, test_training as t; "
-        f"assert jax.device_count() == 2; t._train({str(tmp_path)!r})"
+        f"assert jax.device_count() == 2; t._train({str(tmp_path / 'two')!r}, until={until})"
     )
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-2000:]
-    one, two = _log(uninterrupted), _log(tmp_path)
-    assert [r["step"] for r in one] == [r["step"] for r in two]
+    one, two = _log(tmp_path / "one"), _log(tmp_path / "two")
+    assert [r["step"] for r in one] == [r["step"] for r in two] == list(range(1, until + 1))
     np.testing.assert_allclose([r["total"] for r in two], [r["total"] for r in one], rtol=1e-5)
     start = {k: np.asarray(v) for k, v in flatten(init_params(CFG, jax.random.key(TC.seed))).items()}
-    a, b = _params(uninterrupted), _params(tmp_path)
+    a, b = _params(tmp_path / "one"), _params(tmp_path / "two")
     update = np.sqrt(sum(np.sum((a[k] - start[k]) ** 2) for k in a))
     apart = np.sqrt(sum(np.sum((a[k] - b[k]) ** 2) for k in a))
-    assert update > 0 and apart < 1e-2 * update, (apart, update)
+    assert update > 0 and apart < 1e-3 * update, (apart, update)
 
 
 @pytest.mark.slow
