@@ -37,6 +37,7 @@ from rvggt_jax.data import scenes
 from rvggt_jax.driver import stream_all
 from rvggt_jax.eval.pose_metrics import umeyama_sim3
 from rvggt_jax.files import atomic_write
+from rvggt_jax.presets import PRESETS
 from rvggt_jax.retrieval import POLICIES, RetrievalConfig
 from rvggt_jax.training.validate import depth_scores, pose_scores, predicted_c2w
 
@@ -161,7 +162,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="runs/loops")
     args = ap.parse_args(argv)
     cfg, params = rvggt_jax.load(checkpoint.resolve(args.weights))
-    size = (84, 112) if cfg.img_size == 112 else (cfg.img_size * 3 // 4 // 14 * 14, cfg.img_size)
+    size = next((hw for c, hw in PRESETS.values() if c == cfg), (cfg.img_size * 3 // 4 // 14 * 14, cfg.img_size))
     rows = []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

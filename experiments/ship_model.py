@@ -20,11 +20,13 @@ import jax
 
 import rvggt_jax
 from rvggt_jax.files import atomic_write
+from rvggt_jax.presets import PRESETS
 from rvggt_jax.safetensors_io import SafetensorsFile
 from rvggt_jax.training import validate
 
 WEIGHTS = Path(rvggt_jax.__file__).parent / "weights"
 CARD_OPTIONS = {"policy": "segment", "top_k": 15}
+SIZE = PRESETS["synthetic"][1]  # the frame size it trains and validates at
 
 
 def measure(path: Path) -> dict:
@@ -32,7 +34,7 @@ def measure(path: Path) -> dict:
     cfg, params = rvggt_jax.load(path)
     options = validate.stream_options(**CARD_OPTIONS)
     return {
-        str(spec.seed): validate.score_loop(params, cfg, (84, 112), spec, options)
+        str(spec.seed): validate.score_loop(params, cfg, SIZE, spec, options)
         for spec in (validate.LoopSpec(seed) for seed in validate.VALIDATION_SEEDS)
     }
 
@@ -150,7 +152,7 @@ def main(argv=None) -> None:
     for seed, s in scores.items():
         print(seed, {k: round(v, 4) for k, v in s.items()}, flush=True)
     stages = [stage_record(r) for r in args.run]
-    record = {"options": CARD_OPTIONS, "size": [84, 112], "seeds": scores, "stages": stages}
+    record = {"options": CARD_OPTIONS, "size": list(SIZE), "seeds": scores, "stages": stages}
     atomic_write(WEIGHTS / "synthetic_metrics.json", json.dumps(record, indent=1))
     size_mb = (WEIGHTS / "synthetic.safetensors").stat().st_size / 1e6
     atomic_write(WEIGHTS / "MODEL_CARD.md", card(stages, scores, size_mb))

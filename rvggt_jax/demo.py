@@ -4,9 +4,10 @@ here on such rooms (`--weights synthetic`, shipped in the package; not the offic
 import numpy as np
 
 from rvggt_jax.data import scenes
+from rvggt_jax.presets import PRESETS
 
 DEMO_SEED = 900_101  # a room none of the training runs drew
-DEMO_SIZE = (84, 112)  # the synthetic model's own frame size
+DEMO_SIZE = PRESETS["synthetic"][1]  # the synthetic model's own frame size (84x112)
 
 
 def demo_sequence(frames: int = 24, seed: int = DEMO_SEED) -> np.ndarray:

@@ -66,7 +66,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         cfg = resolve_config(args.config)
     except ValueError as e:
         raise UserError(str(e)) from None
-    size = exact_size(args.size) if args.size else PRESETS.get(args.config, (None, (84, 112)))[1]
+    size = exact_size(args.size) if args.size else PRESETS.get(args.config, PRESETS["synthetic"])[1]
     try:
         cfg.check_image_size(*size)
     except ValueError as e:
