@@ -7,6 +7,7 @@ path is a path, and advice names real flags.
 Every case checks: the exit code, one line on stderr, no traceback, nothing outside
 --out created or changed, the inputs unchanged by hash, and run.json finished."""
 
+import dataclasses
 import errno
 import hashlib
 import json
@@ -351,6 +352,29 @@ def test_the_viewer_skips_damaged_frames_and_names_them(tmp_path, capsys):
     (out / "cameras.json").write_text(json.dumps({"frames": {"not": "a list"}}))
     with pytest.raises(UserError, match="damaged"):
         load_output(out, 10_000)
+
+
+def test_the_viewer_starts_framed_on_the_cloud():
+    """A new browser's view looks at the cloud's median along the first finite camera's
+    direction, from far enough back to hold its 80 % sphere (viser's default looks at the
+    origin from 3 m, where a room of unit scale was a speck); none while nothing is drawable."""
+    import numpy as np
+
+    from rvggt_jax.app.viewer import ViewFrame, initial_view
+
+    rng = np.random.default_rng(0)
+    wall = np.c_[rng.uniform(-1, 1, (500, 2)), np.full(500, 4.0)].astype(np.float32) + [5, 0, 0]
+    c2w = np.hstack([np.eye(3), [[5.0], [0], [0]]])  # at x = 5, looking down +z, y down
+    no_camera = ViewFrame(wall, np.zeros_like(wall, np.uint8), np.ones(500, np.float32), np.full((3, 4), np.nan), 1, 1, None)
+    empty = ViewFrame(wall[:0], np.zeros((0, 3), np.uint8), np.zeros(0, np.float32), c2w, 1.0, 1.0, None)
+    assert initial_view([no_camera]) is None and initial_view([empty]) is None
+    position, look_at, up = initial_view([no_camera, empty, dataclasses.replace(empty, points=wall)])
+    np.testing.assert_allclose(look_at, np.median(wall, 0), atol=1e-6)
+    np.testing.assert_allclose(up, [0, -1, 0])
+    radius = np.percentile(np.linalg.norm(wall - look_at, axis=-1), 80)
+    assert position[2] < look_at[2] - radius  # behind the wall's near side, along the camera's +z
+    half_height = np.arctan2(radius, look_at[2] - position[2])
+    assert half_height < np.deg2rad(75) / 2  # the 80 % sphere fits the default 75-degree view
 
 
 def test_every_flag_an_error_message_names_exists():

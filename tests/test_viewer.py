@@ -89,7 +89,18 @@ class Page:
                 return msg.get("result", {})
 
     async def screenshot(self) -> np.ndarray:
-        data = (await self.call("Page.captureScreenshot", format="png"))["data"]
+        """The 3D canvas alone: every DOM element over it (viser's panel, its notifications,
+        such as the software-WebGL warning that comes and goes) is hidden for the shot, so
+        the pixels counted are what WebGL drew."""
+        await self.js(
+            "(() => { const s = document.createElement('style'); s.id = 'canvas-only'; "
+            "s.textContent = '* { visibility: hidden !important } canvas { visibility: visible !important }'; "
+            "document.head.appendChild(s); })()"
+        )
+        try:
+            data = (await self.call("Page.captureScreenshot", format="png"))["data"]
+        finally:
+            await self.js("document.getElementById('canvas-only')?.remove()")
         return cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
 
     async def js(self, expression: str):
@@ -97,18 +108,17 @@ class Page:
 
 
 def _scene_pixels(shot: np.ndarray) -> np.ndarray:
-    """Pixels of the 3D canvas (left of viser's control panel) that differ from its background."""
-    h, w = shot.shape[:2]
-    canvas = shot[: h - 10, : int(w * 0.55)].astype(int)
-    background = np.median(canvas.reshape(-1, 3), axis=0)
-    return np.abs(canvas - background).sum(-1) > 60
+    """Pixels of the canvas that differ from its background: the most common exact colour
+    (a cleared canvas is one flat colour; splats, shaded and overlapping, are not), so a
+    cloud that fills most of the view is still counted."""
+    colours, counts = np.unique(shot.reshape(-1, 3), axis=0, return_counts=True)
+    background = colours[np.argmax(counts)].astype(int)
+    return np.abs(shot.astype(int) - background).sum(-1) > 60
 
 
 def _changed_pixels(first: np.ndarray, second: np.ndarray) -> int:
-    """How many pixels of the 3D canvas differ between two screenshots."""
-    h, w = first.shape[:2]
-    diff = np.abs(first.astype(int) - second.astype(int)).sum(-1) > 60
-    return int(diff[: h - 10, : int(w * 0.55)].sum())
+    """How many pixels of the canvas differ between two screenshots."""
+    return int((np.abs(first.astype(int) - second.astype(int)).sum(-1) > 60).sum())
 
 
 def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_path):
@@ -185,8 +195,10 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
         first, second, value = asyncio.run(drive())
         assert value == "0", value  # the key press moved the frame slider to frame 0
         cv2.imwrite(str(tmp_path / "viewer.png"), first)
+        cv2.imwrite(str(tmp_path / "viewer_frame0.png"), second)
         drawn, after = _scene_pixels(first), _scene_pixels(second)
         assert drawn.sum() > 2000  # the cloud (and cameras) are on the canvas
+        assert drawn.mean() > 0.05, drawn.mean()  # the starting view is framed on the cloud, not a speck
         ys, xs = np.nonzero(drawn)
         assert ys.std() > 10 and xs.std() > 10  # spread over the canvas, not a single blob of UI
         changed = _changed_pixels(first, second)

@@ -60,6 +60,25 @@ class ViewFrame:
     number: int = -1
 
 
+def initial_view(frames: list["ViewFrame"], fov_y: float = np.deg2rad(75.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Where a new browser's camera starts: looking at the cloud along the first finite
+    camera's viewing direction, its up the camera's up (-y, OpenCV), far enough back that
+    most of the cloud fits a `fov_y` view. Returns (position [3], look_at [3], up [3]),
+    or None while no frame has both a finite camera and finite points."""
+    first = next((f for f in frames if np.isfinite(f.c2w).all()), None)
+    points = [f.points[np.isfinite(f.points).all(-1)] for f in frames]
+    points = np.concatenate([p for p in points if len(p)] or [np.zeros((0, 3), np.float32)])
+    if first is None or not len(points):
+        return None
+    points = points[:: max(1, len(points) // 20000)]  # a spread subset is enough for a median
+    target = np.median(points, axis=0).astype(np.float64)
+    radius = float(np.percentile(np.linalg.norm(points - target, axis=-1), 80))
+    radius = radius if np.isfinite(radius) and radius > 0 else 1.0
+    forward, up = first.c2w[:3, 2], -first.c2w[:3, 1]
+    back = 1.5 * radius / np.tan(fov_y / 2)  # the 80% sphere fills two thirds of the view's height
+    return target - forward * back + up * 0.3 * radius, target, up
+
+
 def _thumbnail(image: np.ndarray, width: int = 96) -> np.ndarray:
     import cv2
 
@@ -343,6 +362,7 @@ class Scene:
         self._drawn_points = 0  # drawn now (the sum of _shown)
         self._fraction = 1.0  # of each frame's points drawn: max_points' share, set by each full redraw
         self._lo = self._hi = None  # the extent of the finite camera centres
+        self._aimed = False  # whether new browsers' starting view has been set from the scene
         self.frame_slider.on_update(lambda _: self._slider_moved())
         for control in (self.conf_slider, self.size_slider, self.show_cameras):
             control.on_update(lambda _: self.redraw())
@@ -351,6 +371,7 @@ class Scene:
         self._player.start()
         for frame in frames:
             self.add_frame(frame, redraw=False)
+        self._aim(self.frames)
         self.frame_slider.value = max(0, len(self.frames) - 1)
         if self.frames:
             self.redraw()  # sets the budget's fraction for what is there
@@ -383,6 +404,8 @@ class Scene:
             at_end = self.frame_slider.value >= len(self.frames) - 1
             self.frames.append(frame)
             self._track(frame)
+            if redraw:  # live: the first frame with a camera and points sets the starting view
+                self._aim([frame])
             self.frame_slider.max = max(1, len(self.frames) - 1)
             if not redraw:
                 return
@@ -395,6 +418,16 @@ class Scene:
                 self.frame_slider.value = len(self.frames) - 1
                 self._slider_moved()  # draws the new frame (a no-op if the slider's callback already did)
             self._draw_status()
+
+    def _aim(self, frames: list[ViewFrame]) -> None:
+        """New browsers start framed on the cloud (viser's default looks at the origin from
+        3 m, where a room-sized cloud is a speck); set once, so a moving scene does not
+        move the view under a user."""
+        view = None if self._aimed else initial_view(frames)
+        if view is not None:
+            camera = self.server.initial_camera
+            camera.position, camera.look_at, camera.up = view
+            self._aimed = True
 
     def _track(self, frame: ViewFrame) -> None:
         """The running facts a draw needs in O(1): the points there are, the cameras' extent."""
