@@ -5,6 +5,7 @@ finite differences, and every attention backend differentiates or refuses."""
 import functools
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 import pytest
 
@@ -138,6 +139,31 @@ def test_every_backend_differentiates_like_the_reference(backend):
     assert float(jnp.max(jnp.abs(hk_grad[:, :, :, jnp.asarray([1, 3, 5])]))) == 0.0
     assert float(jnp.min(jnp.max(jnp.abs(hk_grad[1][:, :, jnp.asarray([0, 2, 4])]), axis=(0, 1, 3)))) > 0.0
     assert float(jnp.max(jnp.abs(hk_grad[0]))) == 0.0
+
+
+def test_camera_iterations_refine_a_detached_estimate(params):
+    """Training detaches the estimate each camera-head iteration refines (official
+    `pred_pose_enc.detach()`): the poses are the same bits, the gradient of the last
+    iteration's pose to the head's parameters is not the true one (which
+    `detach=False`, checked against finite differences below, gives)."""
+    from rvggt_jax.nn.camera_head import camera_head_iterations
+
+    p = params["camera_head"]
+    token = jax.random.normal(jax.random.key(3), (2 * CFG.embed_dim,))
+    k = jnp.zeros((CFG.cam_trunk_depth, CFG.cam_heads, CFG.cam_head_dim, 4))
+    v = jnp.zeros((CFG.cam_trunk_depth, CFG.cam_heads, 4, CFG.cam_head_dim))
+    mask = jnp.zeros(4, bool)
+
+    def poses_of(head, detach):
+        return camera_head_iterations(head, CFG, token, k, v, mask, detach)[0]
+
+    assert bool(jnp.all(poses_of(p, True) == poses_of(p, False)))
+    true, detached = (jax.grad(lambda h, d=d: jnp.sum(poses_of(h, d)[-1]))(p) for d in (False, True))
+    # The last pose is the detached estimate plus the last delta, whose bias enters once:
+    # exactly 1 for T and the quaternion. Undetached, every iteration's delta adds its
+    # bias (4) and the estimates' embeddings add more.
+    np.testing.assert_array_equal(detached["pose_branch"]["fc2"]["bias"][:7], 1.0)
+    assert float(jnp.min(jnp.abs(true["pose_branch"]["fc2"]["bias"][:7] - 1.0))) > 0.5
 
 
 @pytest.mark.slow

@@ -82,7 +82,7 @@ def test_normalised_points_agree_with_the_normalised_cameras():
 
 def _truth_outputs(t: losses.ClipTargets) -> ClipOutputs:
     ones = jnp.ones(t.depth.shape)
-    return ClipOutputs(t.pose_enc, t.depth[..., None], ones, t.world_points, ones)
+    return ClipOutputs(t.pose_enc, t.depth[..., None], ones, t.world_points, ones, jnp.repeat(t.pose_enc[:, None], 4, 1))
 
 
 def test_clip_loss_is_zero_at_the_truth_with_unit_confidence():
@@ -104,6 +104,19 @@ def test_camera_loss_gradient_points_to_the_truth(delta):
     g = np.abs(np.asarray(jax.grad(losses.camera_loss)(target + 1.0, target, None)))
     np.testing.assert_allclose(g[:, :3], 1 / 12)
     np.testing.assert_allclose(g[:, 7:], 0.5 / 8)
+
+
+def test_every_refinement_iteration_is_supervised_the_last_most():
+    """Iteration k of 4 counts gamma^(3-k) / 4 (VGGT's compute_camera_loss, gamma 0.6):
+    iterations off by c_k in every translation component give sum(gamma^(3-k) c_k) / 4."""
+    target = jnp.asarray(np.random.default_rng(8).normal(size=(5, 9)), jnp.float32)
+    offsets = np.array([0.4, 0.3, 0.2, 0.1], np.float32)
+    shift = np.zeros((4, 9), np.float32)
+    shift[:, :3] = offsets[:, None]
+    iterations = target[:, None] + shift  # [S, 4, 9]
+    assert float(losses.iterations_camera_loss(jnp.repeat(target[:, None], 4, 1), target)) == 0.0
+    expected = sum(0.6 ** (3 - k) * offsets[k] for k in range(4)) / 4
+    np.testing.assert_allclose(float(losses.iterations_camera_loss(iterations, target)), expected, rtol=1e-6)
 
 
 def test_regression_loss_moves_prediction_and_confidence_the_right_way():

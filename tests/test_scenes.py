@@ -79,6 +79,32 @@ def test_scene_dataset_clips_are_deterministic_and_shaped():
     assert not np.array_equal(ds.clip(0).images, ds.clip(4).images)
 
 
+def test_clips_share_view_with_their_first_frame():
+    """No clip frame turns more than MAX_TURN from frame 0, even cut from a fast walk
+    (3 laps in 48 frames, 22 degrees a frame); a walk where no run fits gives its least
+    turning run of stride 1."""
+    import types
+
+    scene = scenes.make_scene(5)
+    fast = scenes.camera_path(scene, 48, 5, "loop", 3.0)
+    seq = types.SimpleNamespace(images=np.zeros((48, 2, 2, 3), np.uint8), depth=np.zeros((48, 2, 2)),
+                                c2w=fast, intrinsics=np.zeros((48, 3, 3)))  # fmt: skip
+    assert clips.turn_from_first(fast[:10]).max() > clips.MAX_TURN  # the walk itself turns further
+    for i in range(20):
+        clip = clips.cut_clip(seq, 4, np.random.default_rng(i), max_stride=4, shuffled=0.5)
+        assert clips.turn_from_first(clip.c2w).max() <= clips.MAX_TURN
+    rng = np.random.default_rng(1)
+    spin = np.tile(np.eye(4), (48, 1, 1))
+    for j in range(48):  # a random orientation a frame: (almost surely) no run fits
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        spin[j, :3, :3] = q * np.sign(np.diag(r)) * np.sign(np.linalg.det(q * np.sign(np.diag(r))))
+    seq.c2w = spin
+    assert all(clips.turn_from_first(spin[s : s + 4]).max() > clips.MAX_TURN for s in range(45))
+    clip = clips.cut_clip(seq, 4, np.random.default_rng(0), max_stride=4, shuffled=0.0)
+    turns = [clips.turn_from_first(spin[s : s + 4]).max() for s in range(45)]
+    np.testing.assert_allclose(clips.turn_from_first(clip.c2w).max(), min(turns))
+
+
 def test_the_evaluation_layouts_feed_the_trainer(tmp_path):
     """A 7-Scenes folder, read by the evaluation loader, becomes training clips whose depth
     and poses agree by reprojection (the loaders' pixel convention converted)."""

@@ -49,13 +49,38 @@ class Dataset(Protocol):
     def clip(self, index: int) -> Clip: ...
 
 
-def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, max_stride: int, shuffled: float) -> Clip:
+MAX_TURN = 90.0  # degrees: no clip frame looks further away from frame 0 than this
+
+
+def turn_from_first(c2w: np.ndarray) -> np.ndarray:
+    """float64 [S] degrees each camera of c2w [S, 4, 4] is rotated from camera 0."""
+    r = np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3])
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+
+
+def cut_clip(
+    seq: scenes.Sequence, frames: int, rng: np.random.Generator, max_stride: int, shuffled: float, max_turn: float = MAX_TURN
+) -> Clip:
     """`frames` frames of seq at a random stride from a random start (shuffled after the
-    first with probability `shuffled`), with one colour jitter for the whole clip."""
+    first with probability `shuffled`), with one colour jitter for the whole clip.
+
+    Every frame shares view with frame 0: no camera is turned more than `max_turn`
+    degrees from it (a few strides and starts are drawn until one fits; else the
+    slowest, stride 1). Poses are relative to frame 0, so a frame that sees none of what
+    frame 0 saw has a pose the images cannot tell: on walks turning 150 degrees a clip
+    the camera loss learned only the mean pose."""
     total = len(seq.images)
-    stride = int(rng.integers(1, max(1, min(max_stride, (total - 1) // max(frames - 1, 1))) + 1))
-    start = int(rng.integers(0, total - stride * (frames - 1)))
-    idx = start + stride * np.arange(frames)
+    longest = max(1, min(max_stride, (total - 1) // max(frames - 1, 1)))
+    for _ in range(16):
+        stride = int(rng.integers(1, longest + 1))
+        start = int(rng.integers(0, total - stride * (frames - 1)))
+        idx = start + stride * np.arange(frames)
+        if turn_from_first(seq.c2w[idx]).max() <= max_turn:
+            break
+    else:  # no draw fits: the least turning run of stride 1
+        starts = np.arange(total - frames + 1)
+        start = int(starts[np.argmin([turn_from_first(seq.c2w[s : s + frames]).max() for s in starts])])
+        idx = start + np.arange(frames)
     if rng.uniform() < shuffled:
         idx = np.concatenate([idx[:1], rng.permutation(idx[1:])])
     return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
@@ -125,9 +150,10 @@ class SceneDataset:
         return seq
 
     def _laps(self, i: int) -> float:
-        """Laps of sequence i's walk: 0.25-3, so frame-to-frame motion ranges from a slow
-        walk to a fast one, and most walks come back to where they began."""
-        return float(np.random.default_rng([self.seed, i, 17]).uniform(0.25, 3.0))
+        """Laps of sequence i's walk: 0.25-1.5 over 48 frames (2-11 degrees of turn a
+        frame), from a slow walk to one as fast as the validation loops' 15 degrees a frame
+        at stride 2; each clip is cut to stay within `MAX_TURN` of its first frame."""
+        return float(np.random.default_rng([self.seed, i, 17]).uniform(0.25, 1.5) * self.sequence_length / 48)
 
     def prefetch(self, index: int) -> None:
         """Start rendering the sequence of clip `index` (and the next) in the background."""

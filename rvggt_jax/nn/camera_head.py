@@ -30,7 +30,26 @@ def activate_pose(raw: jax.Array) -> jax.Array:
 def camera_head(
     p: Params, cfg: ModelConfig, camera_token: jax.Array, hist_k: jax.Array, hist_v: jax.Array, hist_mask: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Pose of the current frame.
+    """Pose of the current frame: `camera_head_iterations`' last iteration (same arguments)."""
+    poses, new_k, new_v = camera_head_iterations(p, cfg, camera_token, hist_k, hist_v, hist_mask)
+    return poses[-1], new_k, new_v
+
+
+def camera_head_iterations(
+    p: Params,
+    cfg: ModelConfig,
+    camera_token: jax.Array,
+    hist_k: jax.Array,
+    hist_v: jax.Array,
+    hist_mask: jax.Array,
+    detach: bool = False,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The current frame's pose after each refinement iteration (training supervises all).
+
+    detach: the estimate enters each iteration detached (official training,
+    `pred_pose_enc.detach()`): an iteration's gradient then flows through its own delta
+    only, so each learns to refine what it is given. Values are the same either way;
+    False gives the function's true gradient (what the finite-difference test checks).
 
     Args:
       p: params["camera_head"].
@@ -41,7 +60,7 @@ def camera_head(
       hist_v: [Lc, Hc, N, Dc] cached trunk values.
       hist_mask: [N] bool, True where the cache entry is live.
     Returns:
-      pose_enc [9] (activated, last iteration), new_k [Lc, 4, Hc, Dc], new_v [Lc, 4, Hc, Dc]:
+      pose_enc [4, 9] (activated, one per iteration, the last is the head's output), new_k [Lc, 4, Hc, Dc], new_v [Lc, 4, Hc, Dc]:
       this frame's cache entries, one per (block, iteration).
     """
     heads = cfg.cam_heads
@@ -69,6 +88,7 @@ def camera_head(
     def iteration(carry, it):
         raw, own_k, own_v = carry  # raw [1, 9]: the estimate so far (unused at iteration 0)
         first = it == 0
+        raw = jax.lax.stop_gradient(raw) if detach else raw
         pose_in = jnp.where(first, p["empty_pose_tokens"][None], raw)
         e = layers.linear(pose_in, p["embed_pose"])  # [1, 2C]
         mod = layers.linear(jax.nn.silu(e), p["pose_ln_modulation"])  # [1, 6C]
@@ -76,8 +96,9 @@ def camera_head(
         y = gate * (layers.layer_norm(t, None, ADALN_EPS) * (1 + scale) + shift) + t
         (y, own_k, own_v, _), _ = jax.lax.scan(trunk_block, (y, own_k, own_v, it), jnp.arange(depth))
         delta = layers.mlp(layers.layer_norm(y, p["trunk_norm"], TRUNK_LN_EPS), p["pose_branch"])
-        return (jnp.where(first, delta, raw + delta), own_k, own_v), None  # where: iteration 0 adds nothing
+        raw = jnp.where(first, delta, raw + delta)  # where: iteration 0 adds nothing
+        return (raw, own_k, own_v), activate_pose(raw[0])
 
     raw = jnp.zeros_like(t, F32, shape=(1, p["empty_pose_tokens"].shape[-1]))
-    (raw, own_k, own_v), _ = jax.lax.scan(iteration, (raw, own_k, own_v), iteration_ids)
-    return activate_pose(raw[0]), own_k, own_v
+    (raw, own_k, own_v), poses = jax.lax.scan(iteration, (raw, own_k, own_v), iteration_ids)
+    return poses, own_k, own_v

@@ -29,7 +29,7 @@ from jax.typing import DTypeLike
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.nn import aggregator
 from rvggt_jax.nn.block import AttentionInputs
-from rvggt_jax.nn.camera_head import camera_head
+from rvggt_jax.nn.camera_head import camera_head_iterations
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.nn.history_attention import Backend, History
 from rvggt_jax.nn.kv_layout import frame_rows
@@ -46,6 +46,8 @@ class ClipOutputs:
       pose_enc: float32 [S, 9] absT (3), quaternion xyzw (4), FoV h, w (2).
       depth: float32 [S, H, W, 1]; depth_conf: float32 [S, H, W].
       world_points: float32 [S, H, W, 3] in frame 0's camera; world_points_conf: float32 [S, H, W].
+      pose_iterations: float32 [S, 4, 9] the camera head's estimate after each refinement
+        iteration (the last is pose_enc): the camera loss supervises all of them.
     """
 
     pose_enc: jax.Array
@@ -53,6 +55,7 @@ class ClipOutputs:
     depth_conf: jax.Array
     world_points: jax.Array
     world_points_conf: jax.Array
+    pose_iterations: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,12 +67,15 @@ class ClipOptions:
       kv_dtype: the dtype K/V are read in, as the stream's cache stores them (float32 or bfloat16).
       attention: an attention backend (`rvggt_jax.nn.history_attention`), resolved.
       remat: recompute each aggregator layer in the backward pass (`jax.checkpoint`).
+      detach_pose: each camera-head iteration refines a detached estimate (official
+        training; `camera_head_iterations`). Outputs are unchanged.
     """
 
     dtype: str = "float32"
     kv_dtype: str = "float32"
     attention: Backend = "xla"
     remat: bool = False
+    detach_pose: bool = False
 
 
 def causal_history(kv_dtype: DTypeLike) -> aggregator.HistoryOf:
@@ -118,7 +124,7 @@ def forward_clip(
         return agg.dpt_tokens, agg.last_tokens[0]
 
     dpt_tokens, camera_tokens = jax.vmap(frame, axis_name=FRAME_AXIS)(images, jnp.arange(S))
-    pose_enc = causal_camera_head(params["camera_head"], cfg, camera_tokens)
+    pose_iterations = causal_camera_head(params["camera_head"], cfg, camera_tokens, options.detach_pose)
 
     def heads(tokens):
         depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, tokens, (H, W)))
@@ -128,11 +134,12 @@ def forward_clip(
     if options.remat:
         heads = jax.checkpoint(heads)
     depth, depth_conf, points, points_conf = jax.vmap(heads)(dpt_tokens)  # lax.map: a 12x slower backward on CPU
-    return ClipOutputs(pose_enc, depth, depth_conf, points, points_conf)
+    return ClipOutputs(pose_iterations[:, -1], depth, depth_conf, points, points_conf, pose_iterations)
 
 
-def causal_camera_head(p: Params, cfg: ModelConfig, camera_tokens: jax.Array) -> jax.Array:
-    """float32 [S, 9]: the camera head frame by frame with the streaming cache.
+def causal_camera_head(p: Params, cfg: ModelConfig, camera_tokens: jax.Array, detach: bool = False) -> jax.Array:
+    """float32 [S, 4, 9]: the camera head frame by frame with the streaming cache, each
+    frame's estimate after each refinement iteration (the last is its pose).
 
     camera_tokens: [S, 2C] each frame's last-layer camera token. The cache holds every
     refinement iteration of the earlier frames, as `StreamState.cam_k` / `cam_v` do."""
@@ -146,8 +153,8 @@ def causal_camera_head(p: Params, cfg: ModelConfig, camera_tokens: jax.Array) ->
         keys, values = carry
         token, t = xs
         mask = jnp.repeat(jnp.arange(S) < t, it)
-        pose, new_k, new_v = camera_head(
-            p, cfg, token, keys.reshape(depth, heads, dim, S * it), values.reshape(depth, heads, S * it, dim), mask
+        pose, new_k, new_v = camera_head_iterations(
+            p, cfg, token, keys.reshape(depth, heads, dim, S * it), values.reshape(depth, heads, S * it, dim), mask, detach
         )
         keys = jax.lax.dynamic_update_index_in_dim(keys, jnp.transpose(new_k, (0, 2, 3, 1)), t, axis=3)
         values = jax.lax.dynamic_update_index_in_dim(values, jnp.transpose(new_v, (0, 2, 1, 3)), t, axis=2)

@@ -22,6 +22,7 @@ CONF_ALPHA = 0.2  # weight of -log(confidence) (VGGT's regression_loss alpha)
 GRADIENT_STRIDES = (1, 2, 4, 8)  # VGGT's "grad" loss: 4 scales
 NORMAL_STRIDES = (1, 2, 4)  # VGGT's "normal" loss: 3 scales
 TRANSLATION_CLAMP = 100.0
+ITERATION_GAMMA = 0.6  # VGGT's `compute_camera_loss`: iteration k of 4 weighted gamma^(3-k)
 
 
 @flax.struct.dataclass
@@ -199,11 +200,23 @@ class LossTerms:
 LOSS_WEIGHTS = {"camera": 5.0, "depth": 1.0, "points": 1.0}  # the brief's recipe (VGGT config)
 
 
+def iterations_camera_loss(iterations: jax.Array, target: jax.Array, delta: float | None = None) -> jax.Array:
+    """float32 []: the camera loss of every refinement iteration, iteration k of n weighted
+    gamma^(n-1-k), summed and divided by n (VGGT `training/loss.py`, `compute_camera_loss`):
+    the last counts most, and the early ones learn a coarse pose the later ones refine.
+    iterations: [S, n, 9]; target: [S, 9]."""
+    n = iterations.shape[1]
+    weights = ITERATION_GAMMA ** (n - 1 - jnp.arange(n))
+    per = jax.vmap(lambda p: camera_loss(p, target, delta), in_axes=1)(iterations)  # [n]
+    return jnp.sum(weights * per) / n
+
+
 def clip_loss(outputs: ClipOutputs, targets: ClipTargets, camera_delta: float | None = None) -> LossTerms:
-    """The weighted sum of the camera loss and the depth and point losses (each with its
-    confidence, regression and gradient / normal terms) for one clip."""
+    """The weighted sum of the camera loss (over the head's iterations) and the depth and
+    point losses (each with its confidence, regression and gradient / normal terms) for
+    one clip."""
     mask = targets.valid
-    cam = camera_loss(outputs.pose_enc, targets.pose_enc, camera_delta)
+    cam = iterations_camera_loss(outputs.pose_iterations, targets.pose_enc, camera_delta)
     d_pred, d_true = outputs.depth, targets.depth[..., None]
     depth = regression_loss(d_pred, outputs.depth_conf, d_true, mask) + gradient_loss(
         jnp.where(mask[..., None], d_pred - d_true, 0.0), mask

@@ -126,7 +126,7 @@ def batch_of(clips: list[Clip]) -> Batch:
 
 def loss_of(params: Params, batch: Batch, cfg: ModelConfig, tc: TrainConfig) -> tuple[jax.Array, LossTerms]:
     """The batch's mean loss (total, terms) of `params`."""
-    options = ClipOptions(dtype=tc.dtype, kv_dtype=tc.dtype, attention="xla", remat=tc.remat)
+    options = ClipOptions(dtype=tc.dtype, kv_dtype=tc.dtype, attention="xla", remat=tc.remat, detach_pose=True)
 
     def one(images, depth, c2w, k):
         targets = normalise_clip(depth, c2w, k)
