@@ -39,7 +39,7 @@ def compiled_memory(cfg, size: tuple[int, int], frames: int, remat: bool) -> dic
         c2w=jax.ShapeDtypeStruct((1, frames, 4, 4), jnp.float32),
         intrinsics=jax.ShapeDtypeStruct((1, frames, 3, 3), jnp.float32),
     )
-    compiled = jax.jit(lambda s, b: train_step(s, b, cfg, tc)).lower(state, batch).compile()
+    compiled = jax.jit(lambda s, b, lr: train_step(s, b, lr, cfg, tc)).lower(state, batch, np.float32(tc.lr)).compile()
     m = compiled.memory_analysis()
     return {
         "frames": frames,

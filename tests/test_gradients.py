@@ -5,8 +5,8 @@ finite differences, and every attention backend differentiates or refuses."""
 import functools
 
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from rvggt_jax.config import StreamOptions

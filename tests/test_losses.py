@@ -82,7 +82,9 @@ def test_normalised_points_agree_with_the_normalised_cameras():
 
 def _truth_outputs(t: losses.ClipTargets) -> ClipOutputs:
     ones = jnp.ones(t.depth.shape)
-    return ClipOutputs(t.pose_enc, t.depth[..., None], ones, t.world_points, ones, jnp.repeat(t.pose_enc[:, None], 4, 1))
+    return ClipOutputs(
+        t.pose_enc, t.depth[..., None], ones, t.world_points, ones, jnp.repeat(t.pose_enc[:, None], 4, 1)
+    )
 
 
 def test_clip_loss_is_zero_at_the_truth_with_unit_confidence():

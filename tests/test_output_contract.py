@@ -365,7 +365,9 @@ def test_the_viewer_starts_framed_on_the_cloud():
     rng = np.random.default_rng(0)
     wall = np.c_[rng.uniform(-1, 1, (500, 2)), np.full(500, 4.0)].astype(np.float32) + [5, 0, 0]
     c2w = np.hstack([np.eye(3), [[5.0], [0], [0]]])  # at x = 5, looking down +z, y down
-    no_camera = ViewFrame(wall, np.zeros_like(wall, np.uint8), np.ones(500, np.float32), np.full((3, 4), np.nan), 1, 1, None)
+    no_camera = ViewFrame(
+        wall, np.zeros_like(wall, np.uint8), np.ones(500, np.float32), np.full((3, 4), np.nan), 1, 1, None
+    )
     empty = ViewFrame(wall[:0], np.zeros((0, 3), np.uint8), np.zeros(0, np.float32), c2w, 1.0, 1.0, None)
     assert initial_view([no_camera]) is None and initial_view([empty]) is None
     position, look_at, up = initial_view([no_camera, empty, dataclasses.replace(empty, points=wall)])

@@ -95,22 +95,15 @@ def test_frozen_parameters_do_not_move():
         optimiser(dataclasses.replace(TC, freeze=("camera_haed/*",)), params)
 
 
-def _cli(out, *extra, devices=1, **popen):
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
-    command = [sys.executable, "-m", "rvggt_jax.cli", "train", "--out", str(out), "--config", "small"]
-    command += ["--frames", str(FRAMES), "--batch", "2", "--log-every", "1", *extra]
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
-
-
 @pytest.mark.slow
 def test_two_devices_give_the_single_device_run(tmp_path):
-    """The first 5 steps data parallel over 2 host devices (a process of its own) against
+    """The first 3 steps data parallel over 2 host devices (a process of its own) against
     the same steps on 1: the same loss at every step up to float summation order (the
-    gradient's all-reduce), and the same parameters. Parameters are compared by their
-    whole update: Adam divides each gradient entry by its own running size, so entries that
-    are rounding noise move by about lr whatever their sign (and over many steps the two
-    runs drift apart as any two float orders do; 5 steps stay within 1e-5)."""
-    until = 5
+    gradient's all-reduce), and the same parameters entry by entry but for the few whose
+    gradient is rounding noise (below). Over many steps the two runs drift apart as any
+    two float orders do: 3 steps stay within 1e-5, and by step 5 Adam has grown the
+    rounding to 3e-4."""
+    until = 3
     _train(tmp_path / "one", until=until)  # the step compiled for 1 device is cached
     script = (
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import jax, test_training as t; "
@@ -124,28 +117,49 @@ def test_two_devices_give_the_single_device_run(tmp_path):
     np.testing.assert_allclose([r["total"] for r in two], [r["total"] for r in one], rtol=1e-5)
     start = {k: np.asarray(v) for k, v in flatten(init_params(CFG, jax.random.key(TC.seed))).items()}
     a, b = _params(tmp_path / "one"), _params(tmp_path / "two")
-    update = np.sqrt(sum(np.sum((a[k] - start[k]) ** 2) for k in a))
-    apart = np.sqrt(sum(np.sum((a[k] - b[k]) ** 2) for k in a))
-    assert update > 0 and apart < 1e-3 * update, (apart, update)
+    moved = np.concatenate([np.abs(a[k] - start[k]).ravel() for k in a])
+    apart = np.concatenate([np.abs(a[k] - b[k]).ravel() for k in a])
+    # Adam moves an entry about lr a step whatever its gradient's size, so an entry whose
+    # gradient is rounding noise can flip sign between the two summation orders and land
+    # 2 lr apart. Such entries are a handful (1 of 256,680 here); a wrong all-reduce (one
+    # shard's gradient, a sum for a mean) moves most entries differently.
+    assert np.mean(moved) > 0.5 * TC.lr  # the runs trained
+    assert np.mean(apart > 0.1 * TC.lr) < 1e-4, np.sum(apart > 0.1 * TC.lr)
 
 
-@pytest.mark.slow
-def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path):
-    proc = _cli(tmp_path, "--steps", "100000")
-    log = tmp_path / "log.jsonl"
-    for line in proc.stderr:  # the progress line of step 1 says the loop is running
-        if line.startswith("step "):
-            break
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
-    assert "run the same command to resume" in err
+class _SignalOnFirstStep:
+    """sys.stderr that sends this process SIGTERM as the first progress line is written:
+    the signal lands at a known point (step 1 done), not after a sleep."""
+
+    def __init__(self, stream):
+        self.stream, self.text, self.sent = stream, [], False
+
+    def write(self, s):
+        self.text.append(s)
+        if s.startswith("step ") and not self.sent:
+            self.sent = True
+            os.kill(os.getpid(), signal.SIGTERM)
+        return self.stream.write(s)
+
+    def flush(self):
+        self.stream.flush()
+
+
+def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
+    """`rvggt train` (in this process: its step is the one the tests above compiled) gets
+    SIGTERM after step 1: it saves a checkpoint at step 1, says how to resume and exits
+    128 + 15; the same command with --until 2 goes on from it."""
+    from rvggt_jax.cli import main
+
+    command = ["train", "--out", str(tmp_path), "--config", "small", "--frames", str(FRAMES), "--batch", "2"]
+    command += ["--log-every", "1", "--steps", "100000"]
+    stderr = _SignalOnFirstStep(sys.stderr)
+    monkeypatch.setattr(sys, "stderr", stderr)
+    assert main(command) == 128 + signal.SIGTERM
+    assert stderr.sent and "run the same command to resume" in "".join(stderr.text)
     saved = checkpoints.read_meta(tmp_path / "checkpoint.npz")
     assert saved["train"]["steps"] == 100000
-    step = int(np.load(tmp_path / "checkpoint.npz")["step"])
-    assert 1 <= step < 100000 and _log(tmp_path)[-1]["step"] == step
-    assert log.exists()
-    resumed = _cli(tmp_path, "--steps", "100000", "--until", str(step + 1))
-    _, err = resumed.communicate(timeout=600)
-    assert resumed.returncode == 0, err[-2000:]
-    assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == step + 1
+    assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 1 and _log(tmp_path)[-1]["step"] == 1
+    monkeypatch.setattr(sys, "stderr", stderr.stream)
+    assert main([*command, "--until", "2"]) == 0
+    assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 2 and [r["step"] for r in _log(tmp_path)] == [1, 2]

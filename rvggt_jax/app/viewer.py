@@ -60,7 +60,9 @@ class ViewFrame:
     number: int = -1
 
 
-def initial_view(frames: list["ViewFrame"], fov_y: float = np.deg2rad(75.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def initial_view(
+    frames: list["ViewFrame"], fov_y: float = np.deg2rad(75.0)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Where a new browser's camera starts: looking at the cloud along the first finite
     camera's viewing direction, its up the camera's up (-y, OpenCV), far enough back that
     most of the cloud fits a `fov_y` view. Returns (position [3], look_at [3], up [3]),

@@ -59,7 +59,12 @@ def turn_from_first(c2w: np.ndarray) -> np.ndarray:
 
 
 def cut_clip(
-    seq: scenes.Sequence, frames: int, rng: np.random.Generator, max_stride: int, shuffled: float, max_turn: float = MAX_TURN
+    seq: scenes.Sequence,
+    frames: int,
+    rng: np.random.Generator,
+    max_stride: int,
+    shuffled: float,
+    max_turn: float = MAX_TURN,
 ) -> Clip:
     """`frames` frames of seq at a random stride from a random start (shuffled after the
     first with probability `shuffled`), with one colour jitter for the whole clip.

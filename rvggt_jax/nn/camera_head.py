@@ -60,8 +60,9 @@ def camera_head_iterations(
       hist_v: [Lc, Hc, N, Dc] cached trunk values.
       hist_mask: [N] bool, True where the cache entry is live.
     Returns:
-      pose_enc [4, 9] (activated, one per iteration, the last is the head's output), new_k [Lc, 4, Hc, Dc], new_v [Lc, 4, Hc, Dc]:
-      this frame's cache entries, one per (block, iteration).
+      poses [4, 9] (activated, one per iteration; the last is the head's output),
+      new_k [Lc, 4, Hc, Dc], new_v [Lc, 4, Hc, Dc]: this frame's cache entries, one per
+      (block, iteration).
     """
     heads = cfg.cam_heads
     depth = cfg.cam_trunk_depth

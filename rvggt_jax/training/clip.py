@@ -154,7 +154,13 @@ def causal_camera_head(p: Params, cfg: ModelConfig, camera_tokens: jax.Array, de
         token, t = xs
         mask = jnp.repeat(jnp.arange(S) < t, it)
         pose, new_k, new_v = camera_head_iterations(
-            p, cfg, token, keys.reshape(depth, heads, dim, S * it), values.reshape(depth, heads, S * it, dim), mask, detach
+            p,
+            cfg,
+            token,
+            keys.reshape(depth, heads, dim, S * it),
+            values.reshape(depth, heads, S * it, dim),
+            mask,
+            detach,
         )
         keys = jax.lax.dynamic_update_index_in_dim(keys, jnp.transpose(new_k, (0, 2, 3, 1)), t, axis=3)
         values = jax.lax.dynamic_update_index_in_dim(values, jnp.transpose(new_v, (0, 2, 1, 3)), t, axis=2)

@@ -1,8 +1,9 @@
 """Training: one jitted step (forward, loss, AdamW), data parallel over every device.
 
-The step is pure: (TrainState, batch) -> (TrainState, LossTerms). The batch's leading
-axis (clips) is sharded over a one-axis `Mesh` of all devices ("data"), parameters and
-optimiser state are replicated, so XLA all-reduces the gradients; several processes
+The step is pure: (TrainState, batch, lr) -> (TrainState, LossTerms), the learning rate
+computed on the host from the schedule, so the compiled step does not depend on it. The
+batch's leading axis (clips) is sharded over a one-axis `Mesh` of all devices ("data"),
+parameters and optimiser state are replicated, so XLA all-reduces the gradients; several processes
 (`jax.distributed`, as `rvggt batch` joins them) each feed their own slice of the
 global batch. Which clips a step reads depends on the step number only
 (`clip_indices`), so a resumed run reads what the uninterrupted one would have.
@@ -61,6 +62,13 @@ class TrainConfig:
     freeze: tuple[str, ...] = ()
     seed: int = 0
 
+    def compiled_part(self) -> "TrainConfig":
+        """This config with the fields the host applies (the schedule: steps, lr, warmup,
+        min_lr; the data seed) set to their defaults: the compiled step sees only this, so
+        runs that differ in those share one compilation (in a process, and through JAX's
+        persistent cache across processes)."""
+        return dataclasses.replace(self, steps=1000, lr=3e-4, warmup=0.05, min_lr=0.01, seed=0)
+
 
 @flax.struct.dataclass
 class TrainState:
@@ -89,12 +97,15 @@ def schedule(tc: TrainConfig) -> optax.Schedule:
 
 
 def optimiser(tc: TrainConfig, params: Params) -> optax.GradientTransformation:
-    """Clipping, then AdamW (decay on >= 2-d leaves); frozen leaves get zero updates."""
+    """Clipping, then AdamW (decay on >= 2-d leaves) without its learning rate: optax's
+    `adamw` is this chain followed by a scale by -lr, which `train_step` applies with the
+    step's rate (`schedule`, computed on the host). Frozen leaves get zero updates."""
     frozen = frozen_mask(params, tc.freeze)
     decay = jax.tree.map(lambda p, f: p.ndim >= 2 and not f, params, frozen)
     train = optax.chain(
         optax.clip_by_global_norm(tc.clip_norm),
-        optax.adamw(schedule(tc), b1=tc.betas[0], b2=tc.betas[1], weight_decay=tc.weight_decay, mask=decay),
+        optax.scale_by_adam(b1=tc.betas[0], b2=tc.betas[1]),
+        optax.add_decayed_weights(tc.weight_decay, mask=decay),
     )
     labels = jax.tree.map(lambda f: "frozen" if f else "train", frozen)
     return optax.multi_transform({"train": train, "frozen": optax.set_to_zero()}, labels)
@@ -137,20 +148,24 @@ def loss_of(params: Params, batch: Batch, cfg: ModelConfig, tc: TrainConfig) -> 
     return terms.total, terms
 
 
-def train_step(state: TrainState, batch: Batch, cfg: ModelConfig, tc: TrainConfig) -> tuple[TrainState, LossTerms]:
-    """One optimiser step on `batch`."""
+def train_step(
+    state: TrainState, batch: Batch, lr: jax.Array, cfg: ModelConfig, tc: TrainConfig
+) -> tuple[TrainState, LossTerms]:
+    """One optimiser step on `batch` at learning rate lr (float32 [], `schedule(tc)(step)`)."""
     (_, terms), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params, batch, cfg, tc)
     updates, opt_state = optimiser(tc, state.params).update(grads, state.opt_state, state.params)
+    updates = jax.tree.map(lambda u: -lr * u, updates)
     return TrainState(state.step + 1, optax.apply_updates(state.params, updates), opt_state), terms
 
 
 @functools.lru_cache(maxsize=8)
 def _compiled_step(cfg: ModelConfig, tc: TrainConfig, replicated: NamedSharding, sharded: NamedSharding):
-    """The jitted `train_step`, one per (config, mesh) in a process: a resumed or repeated
-    run in the same process (tests, notebooks) reuses its compilation."""
+    """The jitted `train_step`, one per (config, compiled part of the training config,
+    mesh) in a process: a resumed or repeated run in the same process (tests, notebooks)
+    reuses its compilation."""
     return jax.jit(
-        lambda s, b: train_step(s, b, cfg, tc),
-        in_shardings=(replicated, sharded),
+        lambda s, b, lr: train_step(s, b, lr, cfg, tc),
+        in_shardings=(replicated, sharded, replicated),
         out_shardings=(replicated, replicated),
         donate_argnums=(0,),
     )
@@ -166,7 +181,8 @@ class Trainer:
         self.mesh = Mesh(np.asarray(jax.devices()), ("data",))
         self.replicated = NamedSharding(self.mesh, P())
         self.sharded = NamedSharding(self.mesh, P("data"))
-        self._step = _compiled_step(cfg, tc, self.replicated, self.sharded)
+        self._step = _compiled_step(cfg, tc.compiled_part(), self.replicated, self.sharded)
+        self._lr = schedule(tc)
 
     def place(self, state: TrainState) -> TrainState:
         """The state replicated over the mesh."""
@@ -187,11 +203,13 @@ class Trainer:
             return jax.device_put(local, self.sharded)
         return jax.tree.map(lambda a: jax.make_array_from_process_local_data(self.sharded, a), local)
 
-    def step(self, state: TrainState, batch: Batch) -> tuple[TrainState, LossTerms]:
-        return self._step(state, batch)
+    def step(self, state: TrainState, batch: Batch, n: int) -> tuple[TrainState, LossTerms]:
+        """Step n (= state.step: 0 for the first update, as optax's schedules count) at
+        the schedule's rate for it, computed here (no device round trip)."""
+        return self._step(state, batch, np.float32(self._lr(n)))
 
     def run(self, state: TrainState, until: int) -> Iterator[tuple[TrainState, LossTerms]]:
         """Steps from state.step to `until`, yielding after each."""
         for n in range(int(state.step), until):
-            state, terms = self.step(state, self.batch(n))
+            state, terms = self.step(state, self.batch(n), n)
             yield state, terms
