@@ -263,7 +263,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise UserError("--frames must be >= 1")
     print(
         "rvggt demo: a procedural room rendered here, reconstructed by the small model trained here on such\n"
-        "rooms (--weights synthetic; not the official StreamVGGT model, which is for real images)."
+        "rooms (--weights synthetic; not the official StreamVGGT model, which is for real images).\n"
+        "This model has not yet learned to read its input: it draws the average room of its training\n"
+        "data (rvggt_jax/weights/MODEL_CARD.md; python -m experiments.diagnose_model)."
     )
     out = Path(args.out)
     with output_folder.owning(out, inputs=[]) as folder:
