@@ -63,11 +63,14 @@ class TrainConfig:
     seed: int = 0
 
     def compiled_part(self) -> "TrainConfig":
-        """This config with the fields the host applies (the schedule: steps, lr, warmup,
-        min_lr; the data seed) set to their defaults: the compiled step sees only this, so
-        runs that differ in those share one compilation (in a process, and through JAX's
-        persistent cache across processes)."""
-        return dataclasses.replace(self, steps=1000, lr=3e-4, warmup=0.05, min_lr=0.01, seed=0)
+        """This config with the fields the host applies (`HOST_FIELDS`) set to their
+        defaults: the compiled step sees only this, so runs that differ in those share one
+        compilation (in a process, and through JAX's persistent cache across processes)."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in HOST_FIELDS}
+        return dataclasses.replace(self, **defaults)
+
+
+HOST_FIELDS = ("steps", "lr", "warmup", "min_lr", "seed")  # the schedule and the data seed: applied on the host
 
 
 @flax.struct.dataclass
