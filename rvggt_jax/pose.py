@@ -51,6 +51,11 @@ def camera_to_world(w2c: jax.Array) -> jax.Array:
     return jnp.concatenate([rot_t, centre[..., None]], axis=-1)
 
 
+def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
+    """float64 [...] the angle in degrees of each rotation r [..., 3, 3] (from its trace)."""
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
+
+
 def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
     """[3, 3] rotation -> unit quaternion (w, x, y, z), w >= 0."""
     m = np.asarray(rot, np.float64)

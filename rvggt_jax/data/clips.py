@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from rvggt_jax.data import scenes
+from rvggt_jax.pose import rotation_angle_deg
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,8 +55,7 @@ MAX_TURN = 90.0  # degrees: no clip frame looks further away from frame 0 than t
 
 def turn_from_first(c2w: np.ndarray) -> np.ndarray:
     """float64 [S] degrees each camera of c2w [S, 4, 4] is rotated from camera 0."""
-    r = np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3])
-    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+    return rotation_angle_deg(np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3]))
 
 
 def cut_clip(

@@ -13,7 +13,7 @@ inverts them first.
 
 import numpy as np
 
-from rvggt_jax.pose import rotation_to_quaternion_wxyz
+from rvggt_jax.pose import rotation_angle_deg, rotation_to_quaternion_wxyz
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -63,10 +63,6 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return rot, my - scale * rot @ mx, scale
 
 
-def _rotation_angle_deg(r):
-    return np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
-
-
 def trajectory_metrics(est_rows: np.ndarray, gt_rows: np.ndarray) -> dict:
     """ATE, RPE-trans, RPE-rot (degrees) of TUM rows [N, 7] (same length, associated)."""
     est, gt = _se3(est_rows), _se3(gt_rows)
@@ -83,7 +79,7 @@ def trajectory_metrics(est_rows: np.ndarray, gt_rows: np.ndarray) -> dict:
         p_rel = np.linalg.inv(aligned[i]) @ aligned[i + 1]
         e = np.linalg.inv(q_rel) @ p_rel
         trans.append(np.linalg.norm(e[:3, 3]))
-        angles.append(_rotation_angle_deg(e[:3, :3]))
+        angles.append(rotation_angle_deg(e[:3, :3]))
     rmse = lambda v: float(np.sqrt(np.mean(np.square(v)))) if len(v) else float("nan")  # noqa: E731
     return {"ate": ate, "rpe_trans": rmse(trans), "rpe_rot": rmse(angles), "sim3_scale": float(s)}
 

@@ -60,7 +60,7 @@ def pose_scores(pred_c2w: np.ndarray, true_c2w: np.ndarray) -> dict:
     rel_pred = np.einsum("sji,sjk->sik", pr[:-1], pr[1:])  # R_i^T R_{i+1}
     rel_true = np.einsum("sji,sjk->sik", tr[:-1], tr[1:])
     err = np.einsum("sji,sjk->sik", rel_true, rel_pred)
-    angle = np.degrees(np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    angle = pose.rotation_angle_deg(err)
     step_err = np.linalg.norm(np.diff(aligned, axis=0) - np.diff(tc, axis=0), axis=-1)
     return {
         "ate": float(ate / spread),
