@@ -28,7 +28,6 @@ import numpy as np
 
 import rvggt_jax
 from rvggt_jax.data import scenes
-from rvggt_jax.nn import aggregator
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.training import clip as clip_form
 from rvggt_jax.training import validate
@@ -38,17 +37,6 @@ SIZE = PRESETS["synthetic"][1]
 
 def _abs_rel(pred: np.ndarray, true: np.ndarray) -> float:
     return validate.depth_scores(pred[None], true[None])["abs_rel"]
-
-
-def _last_tokens(params, cfg, images: jax.Array) -> jax.Array:
-    """[S, T, 2C] the last aggregator layer's tokens of each frame of the clip."""
-    p, history_of = params["aggregator"], clip_form.causal_history(jnp.float32)
-
-    def frame(image, index):
-        first = aggregator.first_layer(p, cfg, image, is_first=index == 0, dtype=jnp.float32, backend="xla")
-        return aggregator.finish(p, cfg, first, history_of, jnp.float32, "xla").last_tokens
-
-    return jax.vmap(frame, axis_name=clip_form.FRAME_AXIS)(images, jnp.arange(images.shape[0]))
 
 
 def _variation(tokens: np.ndarray) -> float:
@@ -65,7 +53,7 @@ def _relative_spread(t: np.ndarray) -> float:
 def diagnose(weights: str, frames: int) -> dict:
     cfg, params = rvggt_jax.load(weights)
     forward = jax.jit(lambda p, x: clip_form.forward_clip(p, x, cfg=cfg))
-    tokens_of = jax.jit(lambda p, x: _last_tokens(p, cfg, x))
+    tokens_of = jax.jit(lambda p, x: clip_form.clip_tokens(p, x, cfg=cfg)[1])
     preds, truths, t_pred, t_true, cam_var, patch_var = [], [], [], [], [], []
     for seed in validate.VALIDATION_SEEDS:
         spec = validate.LoopSpec(seed)

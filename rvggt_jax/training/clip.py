@@ -100,6 +100,24 @@ def causal_history(kv_dtype: DTypeLike) -> aggregator.HistoryOf:
     return history_of
 
 
+def clip_tokens(
+    params: Params, images: jax.Array, *, cfg: ModelConfig, options: ClipOptions = ClipOptions()
+) -> tuple[jax.Array, jax.Array]:
+    """The aggregator on a whole clip, frame-causal: (the tokens of the layers the DPT heads
+    read [S, 4, T, 2C], the last layer's tokens [S, T, 2C], camera token first).
+    images: [S, H, W, 3] float in [0, 1], frame 0 first."""
+    dtype = jnp.dtype(options.dtype)
+    p = params["aggregator"]
+    history_of = causal_history(jnp.dtype(options.kv_dtype))
+
+    def frame(image, index):
+        first = aggregator.first_layer(p, cfg, image, is_first=index == 0, dtype=dtype, backend=options.attention)
+        agg = aggregator.finish(p, cfg, first, history_of, dtype, options.attention, remat=options.remat)
+        return agg.dpt_tokens, agg.last_tokens
+
+    return jax.vmap(frame, axis_name=FRAME_AXIS)(images, jnp.arange(images.shape[0]))
+
+
 def forward_clip(
     params: Params, images: jax.Array, *, cfg: ModelConfig, options: ClipOptions = ClipOptions()
 ) -> ClipOutputs:
@@ -114,16 +132,8 @@ def forward_clip(
     """
     S, H, W, _ = images.shape
     cfg.check_image_size(H, W)
-    dtype = jnp.dtype(options.dtype)
-    p = params["aggregator"]
-    history_of = causal_history(jnp.dtype(options.kv_dtype))
-
-    def frame(image, index):
-        first = aggregator.first_layer(p, cfg, image, is_first=index == 0, dtype=dtype, backend=options.attention)
-        agg = aggregator.finish(p, cfg, first, history_of, dtype, options.attention, remat=options.remat)
-        return agg.dpt_tokens, agg.last_tokens[0]
-
-    dpt_tokens, camera_tokens = jax.vmap(frame, axis_name=FRAME_AXIS)(images, jnp.arange(S))
+    dpt_tokens, last_tokens = clip_tokens(params, images, cfg=cfg, options=options)
+    camera_tokens = last_tokens[:, 0]
     pose_iterations = causal_camera_head(params["camera_head"], cfg, camera_tokens, options.detach_pose)
 
     def heads(tokens):
