@@ -28,6 +28,7 @@ import numpy as np
 
 import rvggt_jax
 from rvggt_jax.data import scenes
+from rvggt_jax.files import atomic_write
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.training import clip as clip_form
 from rvggt_jax.training import validate
@@ -99,7 +100,7 @@ def main() -> None:
     for r in results:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
     if args.out:
-        args.out.write_text(json.dumps(results, indent=1) + "\n")
+        atomic_write(args.out, json.dumps(results, indent=1) + "\n")  # never a half-written file
 
 
 if __name__ == "__main__":
