@@ -51,12 +51,12 @@ def _relative_spread(t: np.ndarray) -> float:
     return float(np.linalg.norm(t - t.mean(0), axis=-1).mean() / max(np.linalg.norm(t, axis=-1).mean(), 1e-12))
 
 
-def diagnose(weights: str, frames: int) -> dict:
+def diagnose(weights: str, frames: int, seeds: tuple[int, ...] = validate.VALIDATION_SEEDS) -> dict:
     cfg, params = rvggt_jax.load(weights)
     forward = jax.jit(lambda p, x: clip_form.forward_clip(p, x, cfg=cfg))
     tokens_of = jax.jit(lambda p, x: clip_form.clip_tokens(p, x, cfg=cfg)[1])
     preds, truths, t_pred, t_true, cam_var, patch_var = [], [], [], [], [], []
-    for seed in validate.VALIDATION_SEEDS:
+    for seed in seeds:
         spec = validate.LoopSpec(seed)
         seq = scenes.sequence(seed, spec.frames, SIZE, spec.path, spec.laps)
         for start in range(0, spec.frames - frames + 1, frames):

@@ -75,3 +75,17 @@ def test_rvggt_reconstruct_exports_carry_the_same_geometry(tmp_path):
     assert depth.shape == seq.depth.shape
     scores = {**validate.depth_scores(depth, seq.depth), **validate.pose_scores(c2w, seq.c2w)}
     _close_to_card(scores, seed)
+
+
+def test_it_reads_its_input_rather_than_drawing_the_average_room():
+    """The failure a card's scores alone hid (BENCHMARKS.md, "The trained model"): a model
+    that draws one depth map and one pose for every frame scores about as well as the
+    mean map on these rooms. The shipped one must beat its own mean map (what it would
+    score if it ignored its input) and vary its maps and cameras over frames as the
+    truth does, on 8-frame clips of one validation loop."""
+    from experiments.diagnose_model import diagnose
+
+    d = diagnose("synthetic", frames=8, seeds=(SEEDS[0],))
+    assert d["depth_abs_rel"] < 0.9 * d["mean_map_abs_rel"], d
+    assert d["depth_spread_ratio"] > 0.5, d
+    assert d["translation_spread_ratio"] > 0.5, d

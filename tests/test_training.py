@@ -19,6 +19,7 @@ from rvggt_jax.errors import UserError
 from rvggt_jax.params import flatten, init_params
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.training import checkpoints, run
+from rvggt_jax.training.init import training_params
 from rvggt_jax.training.trainer import TrainConfig, init_state, optimiser
 
 CFG, SIZE = PRESETS["small"]  # 28 x 28 frames
@@ -31,7 +32,7 @@ def _dataset():
 
 
 def _train(out, tc=TC, until=None):
-    params = init_params(CFG, jax.random.key(tc.seed))
+    params = training_params(CFG, jax.random.key(tc.seed))  # what `rvggt train` starts from
     return run.train(out, CFG, tc, _dataset(), params, {"test": True}, until=until, checkpoint_every=5, log_every=1)
 
 
@@ -115,7 +116,7 @@ def test_two_devices_give_the_single_device_run(tmp_path):
     one, two = _log(tmp_path / "one"), _log(tmp_path / "two")
     assert [r["step"] for r in one] == [r["step"] for r in two] == list(range(1, until + 1))
     np.testing.assert_allclose([r["total"] for r in two], [r["total"] for r in one], rtol=1e-5)
-    start = {k: np.asarray(v) for k, v in flatten(init_params(CFG, jax.random.key(TC.seed))).items()}
+    start = {k: np.asarray(v) for k, v in flatten(training_params(CFG, jax.random.key(TC.seed))).items()}
     a, b = _params(tmp_path / "one"), _params(tmp_path / "two")
     moved = np.concatenate([np.abs(a[k] - start[k]).ravel() for k in a])
     apart = np.concatenate([np.abs(a[k] - b[k]).ravel() for k in a])
@@ -163,3 +164,33 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "stderr", stderr.stream)
     assert main([*command, "--until", "2"]) == 0
     assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 2 and [r["step"] for r in _log(tmp_path)] == [1, 2]
+
+
+def test_the_training_init_starts_every_block_near_the_identity():
+    """`rvggt train` starts from `training.init` (layer scales 0.01, tiny special tokens),
+    not the parity tests' init (layer scales 0.5), from which training collapsed to one
+    depth map and one pose for every frame. With every residual branch scaled by 0.01,
+    the aggregator's last-layer patch tokens are its DINO patch tokens, in both halves
+    (frame and global), to a few percent; from the test init they are not. The init is
+    float32, fixed by its key, and differs between keys."""
+    from rvggt_jax.nn.dino import patch_tokens
+    from rvggt_jax.training.clip import clip_tokens
+
+    cfg, size = PRESETS["tiny"]
+    images = jax.random.uniform(jax.random.key(1), (3, *size, 3))
+    ns, c = cfg.num_special_tokens, cfg.embed_dim
+
+    def departure(params):
+        dino = jax.vmap(lambda im: patch_tokens(params["aggregator"]["patch_embed"], cfg, im))(images)
+        last = clip_tokens(params, images, cfg=cfg)[1][:, ns:]  # [S, P, 2C]
+        size_of = lambda a: np.linalg.norm(np.asarray(a), axis=-1).mean()  # noqa: E731
+        return max(size_of(last[..., :c] - dino) / size_of(dino), size_of(last[..., c:] - dino) / size_of(dino))
+
+    fresh = training_params(cfg, jax.random.key(0))
+    assert departure(fresh) < 0.05
+    assert departure(init_params(cfg, jax.random.key(0))) > 0.3
+    flat, again = flatten(fresh), flatten(training_params(cfg, jax.random.key(0)))
+    assert all(v.dtype == np.float32 and np.array_equal(v, again[k]) for k, v in flat.items())
+    other = flatten(training_params(cfg, jax.random.key(1)))
+    kernel = "aggregator/frame_blocks/mlp/fc1/kernel"
+    assert not np.array_equal(flat[kernel], other[kernel])

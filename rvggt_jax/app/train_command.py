@@ -19,7 +19,9 @@ def add_train_parser(sub) -> None:
     )
     t.add_argument("--out", required=True, help="the run's folder (created; resumed if it holds a checkpoint)")
     t.add_argument("--config", default="synthetic", help="a preset (synthetic, small, tiny, mid, full) or config JSON")
-    t.add_argument("--weights", default=None, help="start from these weights (fine-tuning); default: random init")
+    t.add_argument(
+        "--weights", default=None, help="start from these weights (fine-tuning); default: training.init's fresh init"
+    )
     add_size_argument(t, None, "training frame size HxW (default: the preset's; the synthetic model's 84x112)")
     t.add_argument("--steps", type=int, default=4000, help="optimiser steps of the whole run (default 4000)")
     t.add_argument("--until", type=int, default=None, help="stop at this step (checkpointed; run again to go on)")
@@ -52,8 +54,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from rvggt_jax.arguments import exact_size
     from rvggt_jax.data.clips import SceneDataset
-    from rvggt_jax.params import init_params
     from rvggt_jax.presets import PRESETS, resolve_config
+    from rvggt_jax.training.init import training_params
     from rvggt_jax.training.run import train
     from rvggt_jax.training.trainer import TrainConfig
 
@@ -76,7 +78,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         cfg, params = _load_weights(args.weights, None)
     else:
-        params = init_params(cfg, jax.random.key(args.seed))
+        params = training_params(cfg, jax.random.key(args.seed))
     tc = TrainConfig(
         steps=args.steps,
         batch=args.batch,
