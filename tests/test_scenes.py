@@ -80,7 +80,7 @@ def test_scene_dataset_clips_are_deterministic_and_shaped():
 
 
 def test_clips_share_view_with_their_first_frame():
-    """No clip frame turns more than MAX_TURN from frame 0, even cut from a fast walk
+    """No clip frame turns more than MAX_TURN (or --max-turn) from frame 0, even cut from a fast walk
     (3 laps in 48 frames, 22 degrees a frame); a walk where no run fits gives its least
     turning run of stride 1."""
     import types
@@ -93,6 +93,9 @@ def test_clips_share_view_with_their_first_frame():
     for i in range(20):
         clip = clips.cut_clip(seq, 4, np.random.default_rng(i), max_stride=4, shuffled=0.5)
         assert clips.turn_from_first(clip.c2w).max() <= clips.MAX_TURN
+    wide = [clips.cut_clip(seq, 4, np.random.default_rng(i), 4, 0.5, max_turn=150.0) for i in range(20)]
+    turns = [clips.turn_from_first(c.c2w).max() for c in wide]  # --max-turn 150: wider clips, still bounded
+    assert max(turns) > clips.MAX_TURN and max(turns) <= 150.0
     rng = np.random.default_rng(1)
     spin = np.tile(np.eye(4), (48, 1, 1))
     for j in range(48):  # a random orientation a frame: (almost surely) no run fits

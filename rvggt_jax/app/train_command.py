@@ -38,6 +38,12 @@ def add_train_parser(sub) -> None:
     t.add_argument(
         "--max-stride", type=int, default=4, help="a clip takes every 1st to n-th frame of its walk (default 4)"
     )
+    t.add_argument(
+        "--max-turn",
+        type=float,
+        default=90.0,
+        help="no clip frame is turned more than this many degrees from its first (default 90)",
+    )
     t.add_argument("--seed", type=int, default=0, help="initialisation and data seed (default 0)")
     t.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (default 200)")
     t.add_argument("--log-every", type=int, default=10, help="steps between log lines (default 10)")
@@ -92,13 +98,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         freeze=tuple(args.freeze),
         seed=args.seed,
     )
-    dataset = SceneDataset(args.seed, args.frames, size, max_stride=args.max_stride)
+    if not 0 < args.max_turn <= 180:
+        raise UserError("--max-turn must be in (0, 180] degrees")
+    dataset = SceneDataset(args.seed, args.frames, size, max_stride=args.max_stride, max_turn=args.max_turn)
     data_meta = {
         "kind": "procedural rooms",
         "seed": args.seed,
         "frames": args.frames,
         "size": list(size),
         "max_stride": args.max_stride,
+        "max_turn": args.max_turn,
     }
     try:
         result = train(

@@ -127,10 +127,11 @@ class SceneDataset:
         per_sequence: int = 24,
         max_stride: int = 4,
         shuffled: float = 0.2,
+        max_turn: float = MAX_TURN,
     ):
         self.seed, self.frames, self.size = seed, frames, (int(size[0]), int(size[1]))
         self.sequence_length, self.per_sequence = sequence_length, per_sequence
-        self.max_stride, self.shuffled = max_stride, shuffled
+        self.max_stride, self.shuffled, self.max_turn = max_stride, shuffled, max_turn
         self._cache: collections.OrderedDict[int, scenes.Sequence] = collections.OrderedDict()
         self._lock = threading.Lock()
         self._pending: dict[int, threading.Thread] = {}
@@ -157,7 +158,7 @@ class SceneDataset:
     def _laps(self, i: int) -> float:
         """Laps of sequence i's walk: 0.25-1.5 over 48 frames (2-11 degrees of turn a
         frame), from a slow walk to one as fast as the validation loops' 15 degrees a frame
-        at stride 2; each clip is cut to stay within `MAX_TURN` of its first frame."""
+        at stride 2; each clip is cut to stay within `max_turn` of its first frame."""
         return float(np.random.default_rng([self.seed, i, 17]).uniform(0.25, 1.5) * self.sequence_length / 48)
 
     def prefetch(self, index: int) -> None:
@@ -179,7 +180,7 @@ class SceneDataset:
     def clip(self, index: int) -> Clip:
         seq = self._sequence(index // self.per_sequence)
         rng = np.random.default_rng([self.seed, index, 3])
-        return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled)
+        return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled, self.max_turn)
 
 
 class SequenceDataset:
