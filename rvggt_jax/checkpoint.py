@@ -45,7 +45,7 @@ def load(path: str | Path, config: ModelConfig | None = None) -> tuple[ModelConf
       config: only needed for official checkpoints of a non-standard size (head counts
         and DPT layers are not visible in tensor shapes).
     """
-    from weights_convert.convert import load_official  # the converter owns foreign formats
+    from rvggt_jax.porting.convert import load_official  # the official format is read in rvggt_jax.porting
 
     cfg, params = load_official(resolve(path), config)
     # device_put, not jnp.asarray: the latter compiles a small program per distinct shape

@@ -2,7 +2,7 @@
 interrupted run never leaves a half-written file under the final name.
 
 Every write, folder creation and removal of the tool goes through here, and while a run
-owns its output folder (`app.output_folder.OutputFolder.owning`) each one is first
+owns its output folder (`output_folder.OutputFolder.owning`) each one is first
 checked by that folder's guard (inside --out, no symlink, never an input)."""
 
 import contextlib

@@ -7,7 +7,7 @@ Every read:
   O_NONBLOCK (a FIFO with no writer, a terminal or a device never holds the open), then
   checked with fstat on the open descriptor (so what is checked is what is read);
 - records the file's identity (device, inode) as an input of this process (`is_input`),
-  so no later write of the run replaces it (`app.output_folder.OutputFolder.check`);
+  so no later write of the run replaces it (`output_folder.OutputFolder.check`);
 - is bounded: in bytes, and for JSON in nesting depth, so a damaged or hostile file is one
   error line, never a stalled process, a memory blow-up or a RecursionError traceback.
 

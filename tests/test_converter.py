@@ -13,9 +13,9 @@ import pytest
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.files import TEMPORARY_SUFFIX
 from rvggt_jax.params import flatten, init_params
-from weights_convert.convert import ConversionError, infer_config, plan, read_checkpoint
-from weights_convert.mapping import skip_reason, target_of
-from weights_convert.torch_pickle import TorchCheckpoint, UnsafeCheckpointError
+from rvggt_jax.porting.convert import ConversionError, infer_config, plan, read_checkpoint
+from rvggt_jax.porting.mapping import skip_reason, target_of
+from rvggt_jax.porting.torch_pickle import TorchCheckpoint, UnsafeCheckpointError
 
 
 class _ShapeOnlySource:
@@ -179,7 +179,7 @@ def test_a_linear_layers_bfloat16_kernel_transposes_to_its_float32_bits():
     whole number of the write's column bands."""
     import ml_dtypes
 
-    from weights_convert.mapping import write_transposed
+    from rvggt_jax.porting.mapping import write_transposed
 
     patterns = np.random.default_rng(0).permutation(np.arange(2**16, dtype=np.uint32)).astype(np.uint16)
     a = patterns.reshape(512, 128).view(ml_dtypes.bfloat16)[:, :100]  # a strided view, as a .pth member's can be

@@ -20,8 +20,7 @@ import pytest
 from conftest import CANONICAL_RUN
 from test_output_contract import flags, refused, rvggt, snapshot
 
-from rvggt_jax import files, reading
-from rvggt_jax.app import output_folder
+from rvggt_jax import files, output_folder, reading
 from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
 

@@ -60,7 +60,7 @@ def _crc_broken_zip(path: Path, good_pth: Path) -> Path:
 def _converted(reference: Path, folder: Path) -> Path:
     """The fixtures' tiny checkpoint converted by our converter (config in its metadata)."""
     from rvggt_jax.config import ModelConfig
-    from weights_convert.convert import convert_file
+    from rvggt_jax.porting.convert import convert_file
 
     dst = folder / "converted.safetensors"
     convert_file(reference / "tiny_checkpoint.pth", dst, ModelConfig.from_json(reference / "tiny_config.json"), False)

@@ -13,9 +13,9 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.parity import compare_outputs
+from rvggt_jax.porting.convert import convert_file
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.stream import PREDICTIONS
-from weights_convert.convert import convert_file
 
 # Policy "full" with a budget of 3 (anchor 1 + top_k 2): past frame 3 every frame attends
 # to more frames than the budget, so this passes only if "full" really ignores it.

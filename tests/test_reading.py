@@ -601,9 +601,9 @@ def test_camera_numbers_are_ascii_digits(tmp_path, capsys, monkeypatch):
 
 # ---- the weights --------------------------------------------------------------------------
 def test_weights_that_are_a_fifo_are_one_line(tmp_path):
+    from rvggt_jax.porting.convert import read_checkpoint
+    from rvggt_jax.porting.torch_pickle import TorchCheckpoint
     from rvggt_jax.safetensors_io import SafetensorsFile
-    from weights_convert.convert import read_checkpoint
-    from weights_convert.torch_pickle import TorchCheckpoint
 
     fifo = _fifo(tmp_path / "w.safetensors")
     for opener in (read_checkpoint, SafetensorsFile, TorchCheckpoint):
@@ -624,7 +624,7 @@ def test_reconstruct_and_convert_with_fifo_weights_are_one_line(tmp_path, images
 
 def test_converted_weights_still_load(reference_dir):
     from rvggt_jax.config import config_from_file
-    from weights_convert.convert import load_official
+    from rvggt_jax.porting.convert import load_official
 
     cfg, params = load_official(
         reference_dir / "tiny_checkpoint.safetensors", config_from_file(reference_dir / "tiny_config.json")

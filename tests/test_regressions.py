@@ -134,7 +134,7 @@ def test_a_given_config_must_match_a_converted_file(reference_dir, tiny_cfg, tmp
     import dataclasses
 
     import rvggt_jax
-    from weights_convert.convert import ConversionError, convert_file
+    from rvggt_jax.porting.convert import ConversionError, convert_file
 
     converted = tmp_path / "tiny.safetensors"
     convert_file(reference_dir / "tiny_checkpoint.safetensors", converted, tiny_cfg, show_progress=False)

@@ -28,12 +28,12 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     if args is None:
         ap = add_arguments(argparse.ArgumentParser(prog="python -m weights_convert", description=DESCRIPTION))
         args = ap.parse_args(argv)
-    from rvggt_jax.app import UserError
-    from rvggt_jax.app.output_folder import OutputFolder
+    from rvggt_jax.errors import UserError
     from rvggt_jax.files import guarded_by
+    from rvggt_jax.output_folder import OutputFolder
+    from rvggt_jax.porting.convert import ConversionError, convert_file
+    from rvggt_jax.porting.torch_pickle import UnsafeCheckpointError
     from rvggt_jax.reading import check_regular
-    from weights_convert.convert import ConversionError, convert_file
-    from weights_convert.torch_pickle import UnsafeCheckpointError
 
     dst = Path(args.dst)
     try:

@@ -5,7 +5,7 @@ import argparse
 import math
 from pathlib import Path
 
-from rvggt_jax.app import output_folder
+from rvggt_jax import output_folder
 
 
 def _options(args):
@@ -80,8 +80,8 @@ def _load_weights(path, config_path):
     import rvggt_jax
     from rvggt_jax.app import UserError
     from rvggt_jax.config import config_from_file
-    from weights_convert.convert import ConversionError
-    from weights_convert.torch_pickle import UnsafeCheckpointError
+    from rvggt_jax.porting.convert import ConversionError
+    from rvggt_jax.porting.torch_pickle import UnsafeCheckpointError
 
     try:
         cfg = config_from_file(config_path) if config_path else None

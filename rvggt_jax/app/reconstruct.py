@@ -28,8 +28,8 @@ import jax
 import numpy as np
 
 import rvggt_jax
-from rvggt_jax import files
-from rvggt_jax.app import InternalError, UserError, exports, output_folder, sinks
+from rvggt_jax import files, output_folder
+from rvggt_jax.app import InternalError, UserError, exports, sinks
 from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.app.scene_files import Streamed, write_scene
 from rvggt_jax.app.state_io import load_state, save_state

@@ -138,7 +138,7 @@ def _truncate_log(path: Path, step: int) -> None:
 
 def export_weights(path: Path, cfg: ModelConfig, params, dtype: str, meta: dict) -> None:
     """params as a converted checkpoint (`weights_convert`'s format) in float32 or float16."""
-    from weights_convert.convert import write_converted
+    from rvggt_jax.porting.convert import write_converted
 
     write_converted(path, cfg, params, np.dtype(dtype), {"training": json.dumps(meta)})
 

@@ -35,7 +35,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path, PurePath
 
 from rvggt_jax import files, reading
-from rvggt_jax.app import UserError
+from rvggt_jax.errors import UserError
 
 
 def _identity(path: Path) -> tuple[int, int] | None:

@@ -18,10 +18,10 @@ import numpy as np
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.errors import UserError
 from rvggt_jax.params import flatten, param_shapes, unflatten
+from rvggt_jax.porting.mapping import BLOCK_STACKS, IDENTITY, skip_reason, target_of
+from rvggt_jax.porting.torch_pickle import TorchCheckpoint
 from rvggt_jax.reading import open_file, parse_json
 from rvggt_jax.safetensors_io import SafetensorsError, SafetensorsFile, write_streaming
-from weights_convert.mapping import BLOCK_STACKS, IDENTITY, skip_reason, target_of
-from weights_convert.torch_pickle import TorchCheckpoint
 
 FORMAT = "rvggt_jax"
 FORMAT_VERSION = "1"

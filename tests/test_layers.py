@@ -1,0 +1,76 @@
+"""The package's layers hold (README, "Layout"): every import of every module, at its top
+or inside a function, read from the source. The layers, lowest first:
+  core       rvggt_jax (the network, stream, retrieval, weights and their formats in
+             `porting`, training, data, eval, and the plumbing every layer shares);
+  converter  weights_convert (the converter's command line);
+  tool       rvggt_jax.app and rvggt_jax.cli (`rvggt`).
+A module imports only its own layer and those below. `rvggt_jax.testing` (random models
+for tests and benchmarks) is imported by no production module."""
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+LAYERS = {"core": 0, "converter": 1, "tool": 2}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _layer(module: str) -> str | None:
+    if (
+        module == "rvggt_jax.cli"
+        or module.startswith(("rvggt_jax.app.", "rvggt_jax.cli."))
+        or module == "rvggt_jax.app"
+    ):
+        return "tool"
+    if module == "weights_convert" or module.startswith("weights_convert."):
+        return "converter"
+    if module == "rvggt_jax.testing":
+        return "testing"
+    if module == "rvggt_jax" or module.startswith("rvggt_jax."):
+        return "core"
+    return None  # a third-party or standard module
+
+
+def _imports(path: Path) -> list[str]:
+    """Every module `path` imports (`from a import b` counts a.b too: b may be a module)."""
+    names = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.append(node.module)
+            names += [f"{node.module}.{alias.name}" for alias in node.names]
+    return names
+
+
+def _production_modules() -> list[Path]:
+    return sorted([*(REPO / "rvggt_jax").rglob("*.py"), *(REPO / "weights_convert").rglob("*.py")])
+
+
+def test_each_module_imports_only_its_layer_and_those_below():
+    broken = []
+    modules = _production_modules()
+    assert len(modules) > 60  # the walk found the package
+    for path in modules:
+        me = _module_name(path)
+        mine = _layer(me)
+        for name in _imports(path):
+            theirs = _layer(name)
+            if theirs is None or me == "rvggt_jax.testing":
+                continue
+            if theirs == "testing" or LAYERS[theirs] > LAYERS[mine]:
+                broken.append(f"{me} ({mine}) imports {name} ({theirs})")
+    assert not broken, "\n".join(broken)
+
+
+def test_the_check_sees_imports_inside_functions(tmp_path):
+    """The walk is not fooled by a lazy import, the kind the converter and the checkpoint
+    loader used to cross the layers with."""
+    probe = tmp_path / "probe.py"
+    probe.write_text("def f():\n    from rvggt_jax.app import UserError\n    import weights_convert.x\n")
+    assert {"rvggt_jax.app", "rvggt_jax.app.UserError", "weights_convert.x"} <= set(_imports(probe))
+    assert _layer("rvggt_jax.app.reconstruct") == "tool" and _layer("rvggt_jax.porting.convert") == "core"
