@@ -67,8 +67,9 @@ def main(argv=None) -> int:
         print(json.dumps(torch_sdpa_ms(SHAPES, args.reps)))
         return 0
 
-    from rvggt_jax.nn import attention_choice, cpu_flash
-    from rvggt_jax.nn.attention_choice import AttentionShape
+    from rvggt_jax import attention_choice
+    from rvggt_jax.attention_choice import AttentionShape
+    from rvggt_jax.kernels import cpu_flash
 
     build = cpu_flash.prepare()
     rows = []

@@ -64,7 +64,7 @@ def slot_bytes() -> dict:
 
 
 def layer_ms(backends) -> dict:
-    from rvggt_jax.nn.attention_choice import AttentionShape, time_backend
+    from rvggt_jax.attention_choice import AttentionShape, time_backend
 
     out = {}
     for backend in backends:
@@ -81,7 +81,8 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     jax.config.update("jax_platforms", "cpu")
-    from rvggt_jax.nn import attention_choice, cpu_flash
+    from rvggt_jax import attention_choice
+    from rvggt_jax.kernels import cpu_flash
 
     cpu_flash.prepare()
     result = {

@@ -48,8 +48,8 @@ def main():
     args = ap.parse_args()
 
     import rvggt_jax
+    from rvggt_jax.attention_choice import machine_fingerprint
     from rvggt_jax.config import ModelConfig
-    from rvggt_jax.nn.attention_choice import machine_fingerprint
     from rvggt_jax.params import init_params
     from rvggt_jax.state import init_state
     from rvggt_jax.stream import resolve_options, step

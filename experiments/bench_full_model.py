@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input-size", default="640x480", help="WxH of the input frames (default 640x480)")
     ap.add_argument("--out", default="runs/bench_full_model")
     args = ap.parse_args(argv)
-    from rvggt_jax.nn.attention_choice import machine_fingerprint
+    from rvggt_jax.attention_choice import machine_fingerprint
     from rvggt_jax.testing import write_images, write_official_checkpoint
 
     out = Path(args.out)

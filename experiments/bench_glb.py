@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/glb")
     args = ap.parse_args(argv)
     from rvggt_jax.app.exports import glb_bytes
-    from rvggt_jax.nn.attention_choice import machine_fingerprint
+    from rvggt_jax.attention_choice import machine_fingerprint
 
     rng = np.random.default_rng(0)
     xyz = rng.standard_normal((args.points, 3)).astype(np.float32)

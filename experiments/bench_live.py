@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import jax
 
-    from rvggt_jax.nn.attention_choice import machine_fingerprint
+    from rvggt_jax.attention_choice import machine_fingerprint
     from rvggt_jax.params import init_params
     from rvggt_jax.presets import PRESETS
 

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import ml_dtypes
 
-    from rvggt_jax.nn.attention_choice import machine_fingerprint
+    from rvggt_jax.attention_choice import machine_fingerprint
     from rvggt_jax.testing import write_official_checkpoint
 
     out = Path(args.out)

@@ -159,12 +159,12 @@ DEFAULT_LOOP_Z = 2.0  # and stands this many std above the frame's mean relevanc
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)
-# How the K/V cache is stored (`rvggt_jax.nn.kv_layout`): a float dtype, or int8 with a
+# How the K/V cache is stored (`rvggt_jax.kv_layout`): a float dtype, or int8 with a
 # float32 scale per cached token and head.
 CacheDtype = Literal["float32", "bfloat16", "int8"]
 CACHE_DTYPES: tuple[str, ...] = get_args(CacheDtype)
 # The history attention's backends (`rvggt_jax.nn.history_attention` computes each), and
-# the option that names one or "auto" (measured: `rvggt_jax.nn.attention_choice`).
+# the option that names one or "auto" (measured: `rvggt_jax.attention_choice`).
 Backend = Literal[
     "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
 ]

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 from jax.typing import DTypeLike
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
+from rvggt_jax.kv_layout import K_SLOT_AXIS, SCALE_SLOT_AXIS, V_SLOT_AXIS, KVLayout, quantise
 from rvggt_jax.nn.history_attention import History
-from rvggt_jax.nn.kv_layout import K_SLOT_AXIS, SCALE_SLOT_AXIS, V_SLOT_AXIS, KVLayout, quantise
 from rvggt_jax.nn.layers import as_bits, from_bits
 from rvggt_jax.spatial import (
     SpatialConfig,
@@ -41,7 +41,7 @@ class StreamState:
     Attributes:
       k: [L, H, Dh, C, P] per global layer, the cached keys of each slot in final form
         (k-norm and RoPE applied), in the cache dtype (float32, bfloat16 or int8); the
-        layout is `rvggt_jax.nn.kv_layout`'s.
+        layout is `rvggt_jax.kv_layout`'s.
       v: [L, H, C, P, Dh] cached values, cache dtype.
       frame_ids: int32 [C] frame number held by each slot, FREE (-1) if empty.
       key_desc: float32 [C, H, Dh] layer-0 key descriptor of each slot (patch mean of the

@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from rvggt_jax.attention_choice import AttentionShape, Choice, choose
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.nn import aggregator
-from rvggt_jax.nn.attention_choice import AttentionShape, Choice, choose
 from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.params import Params

@@ -207,7 +207,7 @@ def test_pallas_kernels_match_masked_softmax(kernel):
     import jax
     import jax.numpy as jnp
 
-    from rvggt_jax.nn import attention_kernels
+    from rvggt_jax.kernels import pallas_attention
 
     rng = np.random.default_rng(3)
     h, lq, lk, dh = 2, 150, 400, 64
@@ -220,7 +220,7 @@ def test_pallas_kernels_match_masked_softmax(kernel):
     logits = np.einsum("hqd,hkd->hqk", q, k[:, :length])
     w = np.exp(logits - logits.max(-1, keepdims=True))
     expected = np.einsum("hqk,hkd->hqd", w / w.sum(-1, keepdims=True), v[:, :length])
-    fn = jax.jit(lambda *a: getattr(attention_kernels, kernel)(*a, interpret=True))
+    fn = jax.jit(lambda *a: getattr(pallas_attention, kernel)(*a, interpret=True))
     out = np.asarray(fn(q, k, v, jnp.int32(length)))
     assert out.shape == (h, lq, dh)
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
@@ -273,10 +273,10 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     import jax
     import jax.numpy as jnp
 
-    from rvggt_jax.nn import cpu_flash
+    from rvggt_jax.kernels import cpu_flash
+    from rvggt_jax.kv_layout import dequantise, quantise
     from rvggt_jax.nn import history_attention as ha
     from rvggt_jax.nn.block import AttentionInputs
-    from rvggt_jax.nn.kv_layout import dequantise, quantise
 
     flags = cpu_flash.cpu_features()
     native = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else None
@@ -324,7 +324,7 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
 def test_cpu_flash_says_why_it_cannot_build(tmp_path, monkeypatch):
     """No compiler, or one that fails: a one-line reason, no partial library left, the
     failure remembered (the compiler is not run again); an explicit "cpu-flash" is refused."""
-    from rvggt_jax.nn import cpu_flash
+    from rvggt_jax.kernels import cpu_flash
 
     monkeypatch.setenv("RVGGT_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))

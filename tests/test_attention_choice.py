@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import pytest
 
 import rvggt_jax
-from rvggt_jax.nn import attention_choice, cpu_flash
-from rvggt_jax.nn.attention_choice import AttentionShape, choose
+from rvggt_jax import attention_choice
+from rvggt_jax.attention_choice import AttentionShape, choose
+from rvggt_jax.kernels import cpu_flash
 from rvggt_jax.stream import attention_shape, resolve_options, stream_padded
 from rvggt_jax.testing import random_frames
 

@@ -116,9 +116,9 @@ def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     """One global layer's history attention over an int8 cache (codes and scales) equals the
     same backend over the float32 cache those codes stand for, for every valid count;
     padded entries point at an unselected slot whose garbage differs between the two caches."""
+    from rvggt_jax.kv_layout import dequantise, quantise
     from rvggt_jax.nn import history_attention as ha
     from rvggt_jax.nn.block import AttentionInputs
-    from rvggt_jax.nn.kv_layout import dequantise, quantise
 
     L, H, Dh, C, P, N = 2, 2, 16, 5, 24, 3
     rng = np.random.default_rng(1)
@@ -136,7 +136,7 @@ def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     slots = jnp.asarray([3, 0, 4], jnp.int32)
     attend = jax.jit(lambda qkv, history: ha.attend_history(qkv, history, 1, backend=backend))
     if backend == "cpu-flash":
-        from rvggt_jax.nn import cpu_flash
+        from rvggt_jax.kernels import cpu_flash
 
         cpu_flash.prepare()  # built outside the trace, as the stream's options are resolved
     for count in range(N + 1):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rvggt_jax.nn import cpu_flash
+from rvggt_jax.kernels import cpu_flash
 
 CHECK = Path(__file__).with_name("cpu_flash_check.cc")
 FLAGS = ["-std=c++17", "-pthread", "-I", str(cpu_flash.HERE)]
@@ -267,7 +267,7 @@ def test_processes_building_at_once_leave_one_library_and_no_partial_file(built_
     env = dict(os.environ, RVGGT_CACHE_DIR=str(cache), CXX=str(fake), FAKE_CXX_LOG=str(log))
     env["FAKE_CXX_BUILT"] = str(root / library)
     env.pop(cpu_flash.MARCH_ENV, None)
-    code = "from rvggt_jax.nn import cpu_flash; print(cpu_flash.prepare().isa)"
+    code = "from rvggt_jax.kernels import cpu_flash; print(cpu_flash.prepare().isa)"
     runs = [
         subprocess.Popen(
             [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from rvggt_jax.config import StreamOptions
-from rvggt_jax.nn import cpu_flash, history_attention
+from rvggt_jax.kernels import cpu_flash
+from rvggt_jax.nn import history_attention
 from rvggt_jax.nn.block import AttentionInputs
 from rvggt_jax.nn.history_attention import History
 from rvggt_jax.params import init_params

@@ -74,3 +74,41 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
     probe.write_text("def f():\n    from rvggt_jax.app import UserError\n    import weights_convert.x\n")
     assert {"rvggt_jax.app", "rvggt_jax.app.UserError", "weights_convert.x"} <= set(_imports(probe))
     assert _layer("rvggt_jax.app.reconstruct") == "tool" and _layer("rvggt_jax.porting.convert") == "core"
+
+
+# What a pure network function has no use for: processes, compilers, native libraries,
+# file locks, threads and clocks (the kernel's build, its cache and `auto`'s timing live in
+# rvggt_jax/kernels and rvggt_jax/attention_choice.py).
+IMPURE = ("subprocess", "ctypes", "fcntl", "threading", "time", "tempfile", "shutil", "platform", "signal")
+
+
+def test_nn_holds_pure_network_functions_only():
+    modules = sorted((REPO / "rvggt_jax" / "nn").glob("*.py"))
+    assert len(modules) >= 8
+    found = [(p.name, n) for p in modules for n in _imports(p) if n.split(".")[0] in IMPURE]
+    assert not found, found
+    assert not [p.name for p in (REPO / "rvggt_jax" / "nn").iterdir() if p.suffix in (".cc", ".h")]
+
+
+def _package(module: str) -> str:
+    """A module's subpackage of rvggt_jax ("nn", "app", ...); the root's own modules are
+    each their own node ("rvggt_jax.stream")."""
+    parts = module.split(".")
+    if parts[0] != "rvggt_jax" or len(parts) == 1:
+        return parts[0]
+    return parts[1] if (REPO / "rvggt_jax" / parts[1]).is_dir() else module
+
+
+def test_no_two_subpackages_import_each_other():
+    """Between the subpackages (nn, kernels, porting, training, data, eval, app, weights)
+    and weights_convert, the imports form no cycle of two: a subpackage is a layer."""
+    edges = set()
+    for path in _production_modules():
+        me = _package(_module_name(path))
+        for name in _imports(path):
+            if _layer(name) is not None and (them := _package(name)) != me:
+                edges.add((me, them))
+    folders = {p.name for p in (REPO / "rvggt_jax").iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert {"nn", "kernels", "app"} <= folders
+    mutual = sorted((a, b) for a, b in edges if (b, a) in edges and a < b and {a, b} & (folders | {"weights_convert"}))
+    assert not mutual, mutual

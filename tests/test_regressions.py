@@ -38,7 +38,7 @@ def test_a_resumed_auto_run_keeps_the_saved_states_backend(images, weights, tmp_
     """Backends agree only to rounding: "auto" resuming a state runs the backend the state
     was streamed with, even where the machine's cached choice now names another (another
     run measured on a busy machine), so the resumed stream stays bit for bit one run."""
-    from rvggt_jax.nn import attention_choice
+    from rvggt_jax import attention_choice
 
     state = tmp_path / "s.npz"
     assert rvggt(images, weights, tmp_path / "a", "--max-frames", 3, "--save-state", state) == 0

@@ -427,7 +427,7 @@ def cmd_build_kernels(args: argparse.Namespace) -> int:
     """Builds (or finds cached) the cpu-flash kernel for each target and says where it is;
     with --measure, times the CPU backends for that model's shapes and caches the choice."""
     from rvggt_jax.app import UserError
-    from rvggt_jax.nn import cpu_flash
+    from rvggt_jax.kernels import cpu_flash
 
     for march in args.march or [cpu_flash.default_march()]:
         try:

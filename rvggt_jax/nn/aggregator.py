@@ -23,10 +23,10 @@ import numpy as np
 from jax.typing import DTypeLike
 
 from rvggt_jax.config import ModelConfig
+from rvggt_jax.kv_layout import frame_rows
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn.dino import patch_tokens
 from rvggt_jax.nn.history_attention import Backend, History, attend_frame, attend_history
-from rvggt_jax.nn.kv_layout import frame_rows
 from rvggt_jax.nn.rope import rope_tables, token_positions
 from rvggt_jax.params import Params
 

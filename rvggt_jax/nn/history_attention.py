@@ -16,9 +16,10 @@ import numpy as np
 from jax.typing import DTypeLike
 
 from rvggt_jax.config import BACKENDS, Backend
-from rvggt_jax.nn import attention_kernels, cpu_flash, layers
+from rvggt_jax.kernels import cpu_flash, pallas_attention
+from rvggt_jax.kv_layout import KVLayout, dequantise
+from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import AttentionInputs
-from rvggt_jax.nn.kv_layout import KVLayout, dequantise
 
 # Keys per step of the blocked loop: enough work per iteration that the loop's overhead
 # vanishes, small enough that a block's logits [H, P, G * P] stay in cache. Measured on
@@ -39,7 +40,7 @@ def resolve_backend(name: str, platform: str | None = None, dtype: DTypeLike = j
     """
     platform = platform or jax.default_backend()
     if name == "auto":
-        raise ValueError("attention 'auto' is resolved by measurement: rvggt_jax.nn.attention_choice.choose")
+        raise ValueError("attention 'auto' is resolved by measurement: rvggt_jax.attention_choice.choose")
     if name not in BACKENDS:
         raise ValueError(f"attention must be auto or one of {BACKENDS}, got {name!r}")
     if name == "cpu-flash":
@@ -140,7 +141,7 @@ def attend_history(
         tensor); bfloat16 on NVIDIA GPUs.
       "dpa": the same call as "cudnn" with `implementation="xla"`: runs anywhere, any
         dtype; it checks the compaction and lengths where cuDNN is absent.
-      "pallas": our flash kernel (`attention_kernels.flash_gpu`, Pallas on Triton) over
+      "pallas": our flash kernel (`pallas_attention.flash_gpu`, Pallas on Triton) over
         the same compacted keys, a loop over only the real key blocks; NVIDIA GPUs.
       "splash": JAX's splash-attention kernel with segment ids for the padded keys; TPUs.
       "pallas-interpret", "splash-interpret": those two kernels in Pallas interpret
@@ -173,7 +174,7 @@ def _attend_history(qkv, history, layer, dtype, backend):
     if backend == "dpa":
         return fused(qkv, history, layer, dtype, implementation="xla")
     if backend in ("pallas", "splash", "pallas-interpret", "splash-interpret"):
-        kernel = attention_kernels.flash_gpu if backend.startswith("pallas") else attention_kernels.splash_tpu
+        kernel = pallas_attention.flash_gpu if backend.startswith("pallas") else pallas_attention.splash_tpu
         return _kernel(qkv, history, layer, dtype, kernel, interpret=backend.endswith("-interpret"))
     raise ValueError(f"unknown attention backend {backend!r}")
 
@@ -340,7 +341,7 @@ def fused(
 
 
 def _kernel(qkv: AttentionInputs, history: History, layer, dtype, kernel, interpret: bool) -> jax.Array:
-    """A Pallas kernel of `attention_kernels` ([P, H, Dh] float32) over the keys
+    """A Pallas kernel of `pallas_attention` ([P, H, Dh] float32) over the keys
     [own P, then the N selected frames' P each] of which, the valid frames coming first,
     the first P * (1 + valid frames) are real (as in `fused`)."""
     k_hist, v_hist, _ = gather_layer(history, layer)  # [H, Dh, N*P], [H, N*P, Dh]

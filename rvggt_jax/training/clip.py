@@ -27,12 +27,12 @@ import jax.numpy as jnp
 from jax.typing import DTypeLike
 
 from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
+from rvggt_jax.kv_layout import frame_rows
 from rvggt_jax.nn import aggregator
 from rvggt_jax.nn.block import AttentionInputs
 from rvggt_jax.nn.camera_head import camera_head_iterations
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.nn.history_attention import Backend, History
-from rvggt_jax.nn.kv_layout import frame_rows
 from rvggt_jax.params import Params
 
 FRAME_AXIS = "clip_frame"

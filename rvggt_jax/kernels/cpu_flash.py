@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import jaxlib
 
-from rvggt_jax.nn.kv_layout import KVLayout
+from rvggt_jax.kv_layout import KVLayout
 
 HERE = Path(__file__).parent
 SOURCES = (HERE / "cpu_flash.cc", HERE / "cpu_flash_kernel.h")

@@ -1,7 +1,7 @@
 // The cpu-flash history attention (`cpu_flash_kernel.h`) as one XLA FFI custom call,
 // run on XLA's own intra-op thread pool.
 //
-// Built on first use by rvggt_jax/nn/cpu_flash.py (-O3 -march=<target>): the target's
+// Built on first use by rvggt_jax/kernels/cpu_flash.py (-O3 -march=<target>): the target's
 // vector ISA sets the kernel's lanes and register blocks. The handler symbol carries no
 // ISA in its name; cpu_flash.py registers each build under a target name of its own.
 

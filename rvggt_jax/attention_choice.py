@@ -30,10 +30,10 @@ import numpy as np
 
 from rvggt_jax import reading
 from rvggt_jax.errors import UserError
-from rvggt_jax.nn import cpu_flash
+from rvggt_jax.kernels import cpu_flash
+from rvggt_jax.kv_layout import KVLayout
 from rvggt_jax.nn.block import AttentionInputs
 from rvggt_jax.nn.history_attention import History, attend_frame, attend_history, resolve_backend
-from rvggt_jax.nn.kv_layout import KVLayout
 
 CPU_CANDIDATES = ("cpu-flash", "blocked", "xla")
 # "xla" materialises the history logits [H, P, N * P]; past this it is not timed (it
