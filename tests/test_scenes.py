@@ -79,6 +79,24 @@ def test_scene_dataset_clips_are_deterministic_and_shaped():
     assert not np.array_equal(ds.clip(0).images, ds.clip(4).images)
 
 
+def test_consecutive_clips_come_from_different_rooms():
+    """Clips in blocks of interleave * per_sequence: each block uses `interleave` rooms,
+    each exactly per_sequence times, and every run of `interleave` consecutive clips
+    visits each of them once (in room order, 24 clips in a row came from one room and
+    training collapsed to the average room). A prefetched clip is the one asked for."""
+    ds = clips.SceneDataset(seed=2, frames=3, size=SIZE, sequence_length=8, per_sequence=3, interleave=4)
+    rooms = [ds.sequence_of(i) for i in range(24)]
+    assert rooms[:12] == [0, 1, 2, 3] * 3 and rooms[12:] == [4, 5, 6, 7] * 3
+    for start in range(0, 24, 4):
+        assert len(set(rooms[start : start + 4])) == 4
+    ds.prefetch(5)  # renders clip 5's room and the next block's on the worker
+    fresh = clips.SceneDataset(seed=2, frames=3, size=SIZE, sequence_length=8, per_sequence=3, interleave=4)
+    for i in (5, 17):
+        np.testing.assert_array_equal(ds.clip(i).images, fresh.clip(i).images)
+    a, b = ds.clip(0), ds.clip(1)
+    assert not np.array_equal(a.depth[0], b.depth[0])  # two rooms
+
+
 def test_clips_share_view_with_their_first_frame():
     """No clip frame turns more than MAX_TURN (or --max-turn) from frame 0, even cut from a fast walk
     (3 laps in 48 frames, 22 degrees a frame); a walk where no run fits gives its least

@@ -10,6 +10,7 @@ data mixes both) with one colour jitter drawn per clip.
 """
 
 import collections
+import concurrent.futures
 import dataclasses
 import threading
 from collections.abc import Callable
@@ -111,11 +112,19 @@ def jitter(images: np.ndarray, rng: np.random.Generator, strength: float = 0.3) 
 
 
 class SceneDataset:
-    """Clips from procedural rooms: sequence i (seed `seed * 1_000_003 + i`, a room and a
-    walk of `sequence_length` frames) gives clips i * per_sequence ... (i + 1) * per_sequence - 1.
+    """Clips from procedural rooms: sequence i is a room and a walk of `sequence_length`
+    frames (seed `seed * 1_000_003 + i`), cut into `per_sequence` clips.
 
-    Sequences are rendered when first asked for and a few are kept; `prefetch(index)`
-    renders the next ones on a thread so a training step rarely waits.
+    Consecutive clips come from different rooms: clip indices run in blocks of
+    `interleave * per_sequence`, and clip j of block b is cut from sequence
+    b * interleave + j mod interleave. A batch and the steps around it then mix
+    `interleave` rooms. (Clips in room order, 24 in a row from one room, let the optimiser
+    chase one room for 12 steps at a time; what generalises across that sequence is the
+    average room, and runs collapsed to it: BENCHMARKS.md, "The trained model".)
+
+    Sequences are rendered when first needed and the ones in use are kept; `prefetch(index)`
+    queues the sequences of the next block on one background thread, so a step rarely
+    waits and rendering never takes more than one core's share.
     """
 
     def __init__(
@@ -128,30 +137,41 @@ class SceneDataset:
         max_stride: int = 4,
         shuffled: float = 0.2,
         max_turn: float = MAX_TURN,
+        interleave: int = 16,
     ):
         self.seed, self.frames, self.size = seed, frames, (int(size[0]), int(size[1]))
         self.sequence_length, self.per_sequence = sequence_length, per_sequence
         self.max_stride, self.shuffled, self.max_turn = max_stride, shuffled, max_turn
+        self.interleave = max(1, int(interleave))
         self._cache: collections.OrderedDict[int, scenes.Sequence] = collections.OrderedDict()
+        self._keep = 2 * self.interleave + 2  # this block's rooms and the next block's
         self._lock = threading.Lock()
-        self._pending: dict[int, threading.Thread] = {}
+        self._pending: dict[int, concurrent.futures.Future] = {}
+        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="render")
 
     def sequence_seed(self, i: int) -> int:
         return self.seed * 1_000_003 + i
+
+    def sequence_of(self, index: int) -> int:
+        """The sequence clip `index` is cut from (the class docstring's interleaving)."""
+        block, j = divmod(index, self.interleave * self.per_sequence)
+        return block * self.interleave + j % self.interleave
+
+    def _render(self, i: int) -> scenes.Sequence:
+        return scenes.sequence(self.sequence_seed(i), self.sequence_length, self.size, laps=self._laps(i))
 
     def _sequence(self, i: int) -> scenes.Sequence:
         with self._lock:
             if i in self._cache:
                 self._cache.move_to_end(i)
                 return self._cache[i]
-            thread = self._pending.get(i)
-        if thread is not None:
-            thread.join()
-            return self._sequence(i)
-        seq = scenes.sequence(self.sequence_seed(i), self.sequence_length, self.size, laps=self._laps(i))
+            pending = self._pending.get(i)
+        seq = pending.result() if pending is not None else self._render(i)
         with self._lock:
+            self._pending.pop(i, None)
             self._cache[i] = seq
-            while len(self._cache) > 6:
+            self._cache.move_to_end(i)
+            while len(self._cache) > self._keep:
                 self._cache.popitem(last=False)
         return seq
 
@@ -162,23 +182,15 @@ class SceneDataset:
         return float(np.random.default_rng([self.seed, i, 17]).uniform(0.25, 1.5) * self.sequence_length / 48)
 
     def prefetch(self, index: int) -> None:
-        """Start rendering the sequence of clip `index` (and the next) in the background."""
-        for i in (index // self.per_sequence, index // self.per_sequence + 1):
+        """Queue the rendering of clip `index`'s sequence and of the one a block later."""
+        for i in (self.sequence_of(index), self.sequence_of(index + self.interleave * self.per_sequence)):
             with self._lock:
                 if i in self._cache or i in self._pending:
                     continue
-                thread = threading.Thread(target=self._render_into_cache, args=(i,), daemon=True)
-                self._pending[i] = thread
-            thread.start()
-
-    def _render_into_cache(self, i: int) -> None:
-        seq = scenes.sequence(self.sequence_seed(i), self.sequence_length, self.size, laps=self._laps(i))
-        with self._lock:
-            self._cache[i] = seq
-            self._pending.pop(i, None)
+                self._pending[i] = self._worker.submit(self._render, i)
 
     def clip(self, index: int) -> Clip:
-        seq = self._sequence(index // self.per_sequence)
+        seq = self._sequence(self.sequence_of(index))
         rng = np.random.default_rng([self.seed, index, 3])
         return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled, self.max_turn)
 
