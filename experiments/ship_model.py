@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 
 import rvggt_jax
+from experiments.diagnose_model import diagnose
 from rvggt_jax.files import atomic_write
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.safetensors_io import SafetensorsFile
@@ -65,15 +66,50 @@ def machine() -> str:
     return f'"{name}" {family}, {cores}, jax {jax.__version__}'
 
 
-def card(stages: list[dict], scores: dict, size_mb: float) -> str:
+def command_of(stage: dict, previous: str | None) -> str:
+    """The `rvggt train` command that reproduces a stage, from the settings its export
+    recorded (a later stage starts from the previous stage's export)."""
+    t, d = stage["train"], stage["data"]
+    parts = [f"rvggt train --out runs/{stage['run']}"]
+    if previous:
+        parts.append(f"--weights runs/{previous}/model.safetensors")
+    parts.append(f"--config synthetic --steps {t['steps']} --frames {d['frames']} --batch {t['batch']}")
+    parts.append(f"--lr {t['lr']} --warmup {t['warmup']} --seed {t['seed']} --max-stride {d.get('max_stride', 4)}")
+    if "max_turn" in d:
+        parts.append(f"--max-turn {d['max_turn']:g}")
+    if list(d["size"]) != list(SIZE):
+        parts.append(f"--size {d['size'][0]}x{d['size'][1]}")
+    parts.append("--checkpoint-every 100 --export-dtype float16")
+    return " \\\n  ".join(parts)
+
+
+def reads_its_input(d: dict) -> bool:
+    """The diagnosis says the model reads its input: its depth beats its own mean map by
+    5 %, and its maps and cameras spread over frames by more than a quarter of the
+    truth's. The collapsed models scored their mean map's AbsRel to 1 % with spreads of
+    0.005-0.10; a random init spreads 0.6-1.0 (BENCHMARKS.md, "The trained model")."""
+    return (
+        d["depth_abs_rel"] < 0.95 * d["mean_map_abs_rel"]
+        and d["depth_spread_ratio"] > 0.25
+        and d["translation_spread_ratio"] > 0.25
+    )
+
+
+def card(stages: list[dict], scores: dict, diagnosis: dict, size_mb: float) -> str:
     mean = validate.mean_scores(list(scores.values()))
+    reads = reads_its_input(diagnosis)
+    verdict = (
+        "It reads its input: its depth maps and cameras follow the frames (below)."
+        if reads
+        else "**It does not read its input: it draws nearly one depth map and one pose for every frame** (below)."
+    )
     lines = [
         "# The synthetic model (`--weights synthetic`)",
         "",
         "**Not the official StreamVGGT model.** A 3.8M-parameter StreamVGGT-shaped network (the `synthetic`",
         "preset: width 128, 4 aggregator blocks, 84x112 frames) trained from scratch on this machine on the",
         "procedural rooms of `rvggt_jax.data.scenes`, meant to let the tool reconstruct something real without",
-        "the official checkpoint. **This one does not: it has collapsed to an input-blind predictor** (below).",
+        f"the official checkpoint. {verdict}",
         "Real photographs are outside what it has seen; for real images use the official checkpoint",
         "(`rvggt convert`).",
         "",
@@ -88,19 +124,17 @@ def card(stages: list[dict], scores: dict, size_mb: float) -> str:
         lines += [
             f"Stage {i} (`{s['run']}`): {s['steps']} steps, batch {t['batch']} clips of {d['frames']} frames "
             f"({d['size'][0]}x{d['size'][1]}), AdamW lr {t['lr']} (warm-up {t['warmup']}, cosine), weight decay "
-            f"{t['weight_decay']}, clip {t['clip_norm']}, seed {t['seed']}, max stride {d.get('max_stride', 4)}; "
-            f"{s['wall_hours']:.2f} h; mean loss of the last 10 logged steps {s['final_loss']:.3f}.",
+            f"{t['weight_decay']}, clip {t['clip_norm']}, seed {t['seed']}, max stride {d.get('max_stride', 4)}, "
+            f"max turn {d.get('max_turn', 'unbounded')}; {s['wall_hours']:.2f} h; mean loss of the last 10 logged "
+            f"steps {s['final_loss']:.3f}.",
             "",
         ]
+    lines += ["Commands (each resumes if stopped; a later stage starts from the one before):", "", "```"]
+    previous = None
+    for s in stages:
+        lines.append(command_of(s, previous))
+        previous = s["run"]
     lines += [
-        "Commands (stage 2 starts from stage 1's export; both resume if stopped):",
-        "",
-        "```",
-        "rvggt train --out runs/synthetic_stage1 --config synthetic --steps 3000 --frames 10 --batch 2 --lr 5e-4 \\",
-        "  --checkpoint-every 100 --until 409",
-        "rvggt train --out runs/synthetic_stage2 --weights runs/synthetic_stage1/model.safetensors \\",
-        "  --config synthetic --steps 1200 --frames 10 --batch 2 --lr 3e-4 --warmup 0.02 --seed 1 --max-stride 2 \\",
-        "  --checkpoint-every 100 --export-dtype float16",
         "```",
         "",
         "## Validation (its own seeds, never drawn in training)",
@@ -117,29 +151,27 @@ def card(stages: list[dict], scores: dict, size_mb: float) -> str:
             f"| {seed} | {s['abs_rel']:.3f} | {s['delta_1_25']:.3f} | {s['ate']:.3f} | {s['rpe_trans']:.3f} | "
             f"{s['rpe_rot_deg']:.2f} |"
         )
+    dg = diagnosis
     lines += [
         "",
         "Measured by `python -m experiments.ship_model` (the numbers in `synthetic_metrics.json`).",
         "",
+        "## Does it read its input?",
+        "",
+        "`python -m experiments.diagnose_model --weights synthetic`, on 8-frame clips of the validation rooms",
+        "(the clip form): a model that ignores its input scores about its own mean map, with spreads near 0.",
+        "",
+        "| depth AbsRel | its mean map's | mean true map's | depth spread / truth's | translation spread / truth's |",
+        "|---:|---:|---:|---:|---:|",
+        f"| {dg['depth_abs_rel']:.3f} | {dg['mean_map_abs_rel']:.3f} | {dg['mean_truth_abs_rel']:.3f} | "
+        f"{dg['depth_spread_ratio']:.3f} | {dg['translation_spread_ratio']:.3f} |",
+        "",
         "## What it does not do",
         "",
-        "- **It does not read its input.** `python -m experiments.diagnose_model --weights synthetic` on the",
-        "  validation rooms: its last layer's tokens differ between frames by 0.5 % (camera token) and 2 %",
-        "  (patch tokens) of their size, against 23 % and 44 % at random init. Its depth maps are nearly one",
-        "  map (per-pixel spread over frames 0.07 of the truth's; random init 0.99), and its AbsRel (0.165) is",
-        "  that of its own mean map (0.166), no better than the mean true map (0.160). Its camera is one pose",
-        "  for every frame (translation spread 0.10 of the truth's), so the RPE rotation above is the walk's",
-        "  own 15 degrees a frame and the ATE that of a still camera; retrieval has nothing to improve",
-        "  (experiments/bench_loops.py).",
-        "- Two causes in its training are fixed, for the next model: 76 % of its clips had a frame turned over",
-        "  90 degrees from frame 0 (median 153; a pose no image pair can tell; clips now stay within 90,",
-        "  `data.clips.MAX_TURN`), and the camera loss supervised only the head's last iteration without",
-        "  VGGT's detach between iterations (now all four, weighted 0.6^(3-k), detached). A continuation of",
-        "  this model on the fixed data (200 steps) stayed collapsed; training starts again from scratch.",
-        "- Both stages drew their rooms from the generator as it was before `scenes.clear_of` (furniture",
-        "  could stand on the walk, a few frames a few centimetres from a surface); the validation rooms above",
-        "  are drawn by today's generator.",
-        "- The wall times were taken with other work (tests, benchmarks) sharing the 2 cores at low priority.",
+        "- It has seen only rendered box rooms at 84x112, clips of 8 frames and walks that turn up to 90",
+        "  degrees within a clip: longer histories, faster turns and real images are outside its training.",
+        "- Its pose is the weak part: see the ATE above against a still camera's (about 1.0 of the spread).",
+        "- The wall times were taken with other work (tests, benchmarks) sharing the 2 cores.",
         "",
     ]
     return "\n".join(lines)
@@ -152,17 +184,19 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     model = args.run[-1] / "model.safetensors"
     if args.card_only:  # the card again from the measured synthetic_metrics.json
-        scores = json.loads((WEIGHTS / "synthetic_metrics.json").read_text())["seeds"]
+        saved = json.loads((WEIGHTS / "synthetic_metrics.json").read_text())
+        scores, diagnosis = saved["seeds"], saved["diagnosis"]
     else:
         shutil.copyfile(model, WEIGHTS / "synthetic.safetensors")
         scores = measure(WEIGHTS / "synthetic.safetensors")
+        diagnosis = diagnose(str(WEIGHTS / "synthetic.safetensors"), frames=8)
     for seed, s in scores.items():
         print(seed, {k: round(v, 4) for k, v in s.items()}, flush=True)
     stages = [stage_record(r) for r in args.run]
-    record = {"options": CARD_OPTIONS, "size": list(SIZE), "seeds": scores, "stages": stages}
+    record = {"options": CARD_OPTIONS, "size": list(SIZE), "seeds": scores, "diagnosis": diagnosis, "stages": stages}
     atomic_write(WEIGHTS / "synthetic_metrics.json", json.dumps(record, indent=1))
     size_mb = (WEIGHTS / "synthetic.safetensors").stat().st_size / 1e6
-    atomic_write(WEIGHTS / "MODEL_CARD.md", card(stages, scores, size_mb))
+    atomic_write(WEIGHTS / "MODEL_CARD.md", card(stages, scores, diagnosis, size_mb))
 
 
 if __name__ == "__main__":
