@@ -21,7 +21,6 @@ slots, the spatial memory makes room). Writes results.json, table.md and two PNG
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import rvggt_jax
+from experiments.ship_model import machine
 from rvggt_jax import checkpoint
 from rvggt_jax.config import StreamOptions
 from rvggt_jax.data import scenes
@@ -181,8 +181,8 @@ def main(argv=None) -> None:
             row.update(length=length, policy=policy, budget=budget, bounded=bounded, capacity=capacity)
             rows.append(row)
             print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
-            machine = {"cpu": platform.processor() or platform.machine(), "jax": jax.__version__}
-            atomic_write(out / "results.json", json.dumps({"weights": args.weights, "machine": machine, "rows": rows}))
+            record = {"weights": args.weights, "machine": machine(), "rows": rows}
+            atomic_write(out / "results.json", json.dumps(record))
     atomic_write(out / "table.md", table(rows) + "\n")
     budget = args.budgets[0]
     plot(rows, "ate", out / "ate_vs_length.png", f"Sim(3) ATE / spread, budget {budget}", budget)

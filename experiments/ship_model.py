@@ -83,21 +83,9 @@ def command_of(stage: dict, previous: str | None) -> str:
     return " \\\n  ".join(parts)
 
 
-def reads_its_input(d: dict) -> bool:
-    """The diagnosis says the model reads its input: its depth beats its own mean map by
-    5 %, and its maps and cameras spread over frames by more than a quarter of the
-    truth's. The collapsed models scored their mean map's AbsRel to 1 % with spreads of
-    0.005-0.10; a random init spreads 0.6-1.0 (BENCHMARKS.md, "The trained model")."""
-    return (
-        d["depth_abs_rel"] < 0.95 * d["mean_map_abs_rel"]
-        and d["depth_spread_ratio"] > 0.25
-        and d["translation_spread_ratio"] > 0.25
-    )
-
-
 def card(stages: list[dict], scores: dict, diagnosis: dict, size_mb: float) -> str:
     mean = validate.mean_scores(list(scores.values()))
-    reads = reads_its_input(diagnosis)
+    reads = validate.reads_its_input(diagnosis)
     verdict = (
         "It reads its input: its depth maps and cameras follow the frames (below)."
         if reads

@@ -84,7 +84,6 @@ def test_it_reads_its_input_rather_than_drawing_the_average_room():
     score if it ignored its input) and vary its maps and cameras over frames as the
     truth does, on 8-frame clips of one validation loop."""
     from experiments.diagnose_model import diagnose
-    from experiments.ship_model import reads_its_input
 
     d = diagnose("synthetic", frames=8, seeds=(SEEDS[0],))
-    assert reads_its_input(d), d  # beats its mean map by 5 %; spreads over a quarter of the truth's
+    assert validate.reads_its_input(d), d  # beats its mean map by 5 %; spreads over a quarter of the truth's

@@ -248,6 +248,23 @@ def _serve_until_interrupt(scene, message: str) -> None:
         pass
 
 
+def _synthetic_verdict() -> str:
+    """What the shipped model's card measured of it (synthetic_metrics.json's diagnosis)."""
+    import json
+
+    from rvggt_jax.checkpoint import resolve
+    from rvggt_jax.training.validate import reads_its_input
+
+    d = json.loads(resolve("synthetic").with_name("synthetic_metrics.json").read_text())["diagnosis"]
+    if reads_its_input(d):
+        what = f"It reads its input: depth AbsRel {d['depth_abs_rel']:.3f} against {d['mean_map_abs_rel']:.3f}"
+        return what + " for one map drawn for every frame (rvggt_jax/weights/MODEL_CARD.md)."
+    return (
+        "This model does not read its input: it draws the average room of its training data\n"
+        "(rvggt_jax/weights/MODEL_CARD.md; python -m experiments.diagnose_model)."
+    )
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     import time
 
@@ -264,8 +281,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(
         "rvggt demo: a procedural room rendered here, reconstructed by the small model trained here on such\n"
         "rooms (--weights synthetic; not the official StreamVGGT model, which is for real images).\n"
-        "This model has not yet learned to read its input: it draws the average room of its training\n"
-        "data (rvggt_jax/weights/MODEL_CARD.md; python -m experiments.diagnose_model)."
+        + _synthetic_verdict()
     )
     out = Path(args.out)
     with output_folder.owning(out, inputs=[]) as folder:
