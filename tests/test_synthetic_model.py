@@ -77,13 +77,17 @@ def test_rvggt_reconstruct_exports_carry_the_same_geometry(tmp_path):
     _close_to_card(scores, seed)
 
 
+@pytest.mark.slow
 def test_it_reads_its_input_rather_than_drawing_the_average_room():
     """The failure a card's scores alone hid (BENCHMARKS.md, "The trained model"): a model
     that draws one depth map and one pose for every frame scores about as well as the
     mean map on these rooms. The shipped one must beat its own mean map (what it would
     score if it ignored its input) and vary its maps and cameras over frames as the
-    truth does, on 8-frame clips of one validation loop."""
+    truth does, on 8-frame clips of the card's validation rooms: the card's verdict
+    (`validate.reads_its_input` of its diagnosis), measured again."""
     from experiments.diagnose_model import diagnose
 
-    d = diagnose("synthetic", frames=8, seeds=(SEEDS[0],))
+    d = diagnose("synthetic", frames=8)
     assert validate.reads_its_input(d), d  # beats its mean map by 5 %; spreads over a quarter of the truth's
+    for key in ("depth_abs_rel", "mean_map_abs_rel", "depth_spread_ratio", "translation_spread_ratio"):
+        assert abs(d[key] - CARD["diagnosis"][key]) <= 0.01, (key, d[key], CARD["diagnosis"][key])
