@@ -12,6 +12,7 @@ data mixes both) with one colour jitter drawn per clip.
 import collections
 import concurrent.futures
 import dataclasses
+import queue
 import threading
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
@@ -147,7 +148,8 @@ class SceneDataset:
         self._keep = 2 * self.interleave + 2  # this block's rooms and the next block's
         self._lock = threading.Lock()
         self._pending: dict[int, concurrent.futures.Future] = {}
-        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="render")
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._worker: threading.Thread | None = None
 
     def sequence_seed(self, i: int) -> int:
         return self.seed * 1_000_003 + i
@@ -156,6 +158,17 @@ class SceneDataset:
         """The sequence clip `index` is cut from (the class docstring's interleaving)."""
         block, j = divmod(index, self.interleave * self.per_sequence)
         return block * self.interleave + j % self.interleave
+
+    def _serve(self) -> None:
+        """The render worker: a daemon thread, so a process that ends (a finished or
+        interrupted run) never waits for the renders still queued."""
+        while True:
+            i, future = self._queue.get()
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(self._render(i))
+                except BaseException as e:  # handed to the step that needs it
+                    future.set_exception(e)
 
     def _render(self, i: int) -> scenes.Sequence:
         return scenes.sequence(self.sequence_seed(i), self.sequence_length, self.size, laps=self._laps(i))
@@ -187,7 +200,12 @@ class SceneDataset:
             with self._lock:
                 if i in self._cache or i in self._pending:
                     continue
-                self._pending[i] = self._worker.submit(self._render, i)
+                future: concurrent.futures.Future = concurrent.futures.Future()
+                self._pending[i] = future
+                if self._worker is None:
+                    self._worker = threading.Thread(target=self._serve, name="render", daemon=True)
+                    self._worker.start()
+            self._queue.put((i, future))
 
     def clip(self, index: int) -> Clip:
         seq = self._sequence(self.sequence_of(index))
