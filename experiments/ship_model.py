@@ -175,9 +175,9 @@ def main(argv=None) -> None:
         saved = json.loads((WEIGHTS / "synthetic_metrics.json").read_text())
         scores, diagnosis = saved["seeds"], saved["diagnosis"]
     else:
+        scores = measure(model)  # measured before anything in the package is replaced
+        diagnosis = {**diagnose(str(model), frames=8), "weights": "synthetic"}
         shutil.copyfile(model, WEIGHTS / "synthetic.safetensors")
-        scores = measure(WEIGHTS / "synthetic.safetensors")
-        diagnosis = diagnose(str(WEIGHTS / "synthetic.safetensors"), frames=8)
     for seed, s in scores.items():
         print(seed, {k: round(v, 4) for k, v in s.items()}, flush=True)
     stages = [stage_record(r) for r in args.run]

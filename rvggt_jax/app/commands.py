@@ -255,8 +255,12 @@ def _synthetic_verdict() -> str:
     from rvggt_jax.checkpoint import resolve
     from rvggt_jax.training.validate import reads_its_input
 
-    d = json.loads(resolve("synthetic").with_name("synthetic_metrics.json").read_text())["diagnosis"]
-    if reads_its_input(d):
+    try:
+        d = json.loads(resolve("synthetic").with_name("synthetic_metrics.json").read_text())["diagnosis"]
+        reads = reads_its_input(d)
+    except (OSError, ValueError, KeyError, TypeError):  # a damaged install: the banner never stops the demo
+        return "What it has learned: rvggt_jax/weights/MODEL_CARD.md."
+    if reads:
         what = f"It reads its input: depth AbsRel {d['depth_abs_rel']:.3f} against {d['mean_map_abs_rel']:.3f}"
         return what + " for one map drawn for every frame (rvggt_jax/weights/MODEL_CARD.md)."
     return (

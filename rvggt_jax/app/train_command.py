@@ -108,6 +108,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "size": list(size),
         "max_stride": args.max_stride,
         "max_turn": args.max_turn,
+        "interleave": dataset.interleave,
     }
     try:
         result = train(

@@ -179,9 +179,12 @@ class SceneDataset:
                 self._cache.move_to_end(i)
                 return self._cache[i]
             pending = self._pending.get(i)
-        seq = pending.result() if pending is not None else self._render(i)
+        try:
+            seq = pending.result() if pending is not None else self._render(i)
+        finally:  # a failed render is tried again when next asked for
+            with self._lock:
+                self._pending.pop(i, None)
         with self._lock:
-            self._pending.pop(i, None)
             self._cache[i] = seq
             self._cache.move_to_end(i)
             while len(self._cache) > self._keep:

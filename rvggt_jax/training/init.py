@@ -10,9 +10,11 @@ This init is the official one's shape (facebookresearch/vggt `aggregator.py`, DI
 `init_weights_vit_timm`, PyTorch's layer defaults), so every residual block starts near
 the identity and a block's contribution grows only as it helps:
   - layer scales (ls1, ls2) 0.01 (VGGT's `init_values`);
-  - the camera and register tokens N(0, 1e-6) (VGGT), DINO's cls N(0, 1e-6), its
-    registers zero, its position embedding truncated N(0, 0.02);
-  - linear kernels truncated N(0, 0.02), biases zero, layer norms one and zero (timm);
+  - the camera and register tokens N(0, 1e-6) (VGGT), DINO's cls and registers
+    N(0, 1e-6) (distinct, so the registers do not train as one), its position embedding
+    N(0, 0.02) clipped at 2 sigma;
+  - linear kernels N(0, 0.02) clipped at 2 sigma (timm's truncated normal, tighter),
+    biases zero (PyTorch draws them), layer norms one and zero;
   - convolution kernels (the DPT heads, the patch projection) U(+-1/sqrt(fan_in)),
     PyTorch's `Conv2d` / `ConvTranspose2d` default.
 """
@@ -45,7 +47,6 @@ def training_params(cfg: ModelConfig, key: jax.Array) -> Params:
     out = {}
     for name, shape in sorted(flat.items()):
         leaf = name.rsplit("/", 1)[-1]
-        parent = name.rsplit("/", 2)[-2] if "/" in name else ""
         if leaf in ("ls1", "ls2"):
             v = np.full(shape, LAYER_SCALE)
         elif leaf == "scale":
@@ -59,11 +60,9 @@ def training_params(cfg: ModelConfig, key: jax.Array) -> Params:
             v = np.clip(rng.standard_normal(shape), -2.0, 2.0) * LINEAR_STD
         elif leaf == "pos_embed":
             v = np.clip(rng.standard_normal(shape), -2.0, 2.0) * LINEAR_STD
-        elif leaf == "register_tokens" and parent == "patch_embed":
-            v = np.zeros(shape)
         elif leaf == "empty_pose_tokens":
             v = np.zeros(shape)  # VGGT's: zeros
-        else:  # camera_token, register_token, cls_token
+        else:  # camera_token, register_token, DINO's cls_token and register_tokens
             v = rng.standard_normal(shape) * TOKEN_STD
         out[name] = jnp.asarray(v, jnp.float32)
     return unflatten(out)

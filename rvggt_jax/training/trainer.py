@@ -199,8 +199,9 @@ class Trainer:
 
     def batch(self, step: int) -> Batch:
         prefetch = getattr(self.dataset, "prefetch", None)
-        if prefetch is not None:
-            prefetch((step + 2) * self.tc.batch)
+        if prefetch is not None:  # every clip of the step after next (interleaved: several rooms)
+            for index in range((step + 2) * self.tc.batch, (step + 3) * self.tc.batch):
+                prefetch(index)
         local = batch_of([self.dataset.clip(i) for i in self.clip_indices(step)])
         if jax.process_count() == 1:
             return jax.device_put(local, self.sharded)
