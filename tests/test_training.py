@@ -31,8 +31,8 @@ def _dataset():
     return SceneDataset(seed=0, frames=FRAMES, size=SIZE, sequence_length=12, per_sequence=4)
 
 
-def _train(out, tc=TC, until=None):
-    params = training_params(CFG, jax.random.key(tc.seed))  # what `rvggt train` starts from
+def _train(out, tc=TC, until=None, init=training_params):
+    params = init(CFG, jax.random.key(tc.seed))  # training_params: what `rvggt train` starts from
     return run.train(out, CFG, tc, _dataset(), params, {"test": True}, until=until, checkpoint_every=5, log_every=1)
 
 
@@ -105,10 +105,13 @@ def test_two_devices_give_the_single_device_run(tmp_path):
     two float orders do: 3 steps stay within 1e-5, and by step 5 Adam has grown the
     rounding to 3e-4."""
     until = 3
-    _train(tmp_path / "one", until=until)  # the step compiled for 1 device is cached
+    # From the test init: its gradients stand well above float rounding in nearly every
+    # entry, so the two summation orders agree entry by entry (from training.init's 0.01
+    # layer scales, a few dozen more entries carry rounding-sized gradients and flip).
+    _train(tmp_path / "one", until=until, init=init_params)  # the step compiled for 1 device is cached
     script = (
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import jax, test_training as t; "
-        f"assert jax.device_count() == 2; t._train({str(tmp_path / 'two')!r}, until={until})"
+        f"assert jax.device_count() == 2; t._train({str(tmp_path / 'two')!r}, until={until}, init=t.init_params)"
     )
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=1200)
@@ -116,7 +119,7 @@ def test_two_devices_give_the_single_device_run(tmp_path):
     one, two = _log(tmp_path / "one"), _log(tmp_path / "two")
     assert [r["step"] for r in one] == [r["step"] for r in two] == list(range(1, until + 1))
     np.testing.assert_allclose([r["total"] for r in two], [r["total"] for r in one], rtol=1e-5)
-    start = {k: np.asarray(v) for k, v in flatten(training_params(CFG, jax.random.key(TC.seed))).items()}
+    start = {k: np.asarray(v) for k, v in flatten(init_params(CFG, jax.random.key(TC.seed))).items()}
     a, b = _params(tmp_path / "one"), _params(tmp_path / "two")
     moved = np.concatenate([np.abs(a[k] - start[k]).ravel() for k in a])
     apart = np.concatenate([np.abs(a[k] - b[k]).ravel() for k in a])
@@ -125,7 +128,8 @@ def test_two_devices_give_the_single_device_run(tmp_path):
     # 2 lr apart. Such entries are a handful (1 of 256,680 here); a wrong all-reduce (one
     # shard's gradient, a sum for a mean) moves most entries differently.
     assert np.mean(moved) > 0.5 * TC.lr  # the runs trained
-    assert np.mean(apart > 0.1 * TC.lr) < 1e-4, np.sum(apart > 0.1 * TC.lr)
+    where = {k: int(np.sum(np.abs(a[k] - b[k]) > 0.1 * TC.lr)) for k in a}
+    assert np.mean(apart > 0.1 * TC.lr) < 1e-4, {k: n for k, n in where.items() if n}
 
 
 class _SignalOnFirstStep:
