@@ -139,7 +139,7 @@ def card(stages: list[dict], scores: dict, diagnosis: dict, size_mb: float) -> s
             f"| {seed} | {s['abs_rel']:.3f} | {s['delta_1_25']:.3f} | {s['ate']:.3f} | {s['rpe_trans']:.3f} | "
             f"{s['rpe_rot_deg']:.2f} |"
         )
-    dg = diagnosis
+    dg, last = diagnosis, stages[-1]["data"]
     lines += [
         "",
         "Measured by `python -m experiments.ship_model` (the numbers in `synthetic_metrics.json`).",
@@ -156,8 +156,9 @@ def card(stages: list[dict], scores: dict, diagnosis: dict, size_mb: float) -> s
         "",
         "## What it does not do",
         "",
-        "- It has seen only rendered box rooms at 84x112, clips of 8 frames and walks that turn up to 90",
-        "  degrees within a clip: longer histories, faster turns and real images are outside its training.",
+        f"- It has seen only rendered box rooms at 84x112, clips of {last['frames']} frames and walks that turn up to",
+        f"  {last.get('max_turn', 180):g} degrees within a clip: longer histories, faster turns and real images are",
+        "  outside its training.",
         "- Its pose is the weak part: see the ATE above against a still camera's (about 1.0 of the spread).",
         "- The wall times were taken with other work (tests, benchmarks) sharing the 2 cores.",
         "",

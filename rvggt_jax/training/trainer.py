@@ -199,8 +199,8 @@ class Trainer:
 
     def batch(self, step: int) -> Batch:
         prefetch = getattr(self.dataset, "prefetch", None)
-        if prefetch is not None:  # every clip of the step after next (interleaved: several rooms)
-            for index in range((step + 2) * self.tc.batch, (step + 3) * self.tc.batch):
+        if prefetch is not None:  # this process's clips of the step after next (interleaved: several rooms)
+            for index in self.clip_indices(step + 2):
                 prefetch(index)
         local = batch_of([self.dataset.clip(i) for i in self.clip_indices(step)])
         if jax.process_count() == 1:

@@ -98,8 +98,9 @@ def mean_scores(rows: list[dict]) -> dict:
 def reads_its_input(d: dict) -> bool:
     """`experiments.diagnose_model`'s diagnosis `d` says the model reads its input: its
     depth beats its own mean map by 5 %, and its maps and cameras spread over frames by
-    more than a quarter of the truth's. The collapsed models scored their mean map's AbsRel to 1 % with spreads of
-    0.005-0.10; a random init spreads 0.6-1.0 (BENCHMARKS.md, "The trained model")."""
+    more than a quarter of the truth's. The collapsed models scored their mean map's
+    AbsRel to 1 % with spreads of 0.005-0.10; a random init spreads 0.6-1.0 (BENCHMARKS.md,
+    "The trained model, retrained")."""
     return (
         d["depth_abs_rel"] < 0.95 * d["mean_map_abs_rel"]
         and d["depth_spread_ratio"] > 0.25
