@@ -45,7 +45,7 @@ def _viewer_timed():
 
 def run_cell(cfg, params, width, fps, chunk, frames, out_dir, view) -> dict:
     from rvggt_jax.app.frames import LiveSource
-    from rvggt_jax.app.reconstruct import OutputSettings, reconstruct
+    from rvggt_jax.app.reconstruct import OutputSettings, Run, reconstruct
     from rvggt_jax.config import StreamOptions
     from rvggt_jax.testing import MJPEGServer, texture_jpegs
 
@@ -53,7 +53,7 @@ def run_cell(cfg, params, width, fps, chunk, frames, out_dir, view) -> dict:
     try:
         with MJPEGServer(texture_jpegs(60, (320, 240)), fps=fps) as camera:
             source = LiveSource(camera.url, target_width=width, max_frames=frames)
-            record = reconstruct(
+            run = Run(
                 source,
                 cfg,
                 params,
@@ -64,6 +64,7 @@ def run_cell(cfg, params, width, fps, chunk, frames, out_dir, view) -> dict:
                 view=scene,
                 log=lambda m: None,
             )
+            record = reconstruct(run)
             connections = camera.connections
     finally:
         if scene is not None:

@@ -34,7 +34,7 @@ from experiments.ship_model import machine
 from rvggt_jax import checkpoint
 from rvggt_jax.config import StreamOptions
 from rvggt_jax.data import scenes
-from rvggt_jax.driver import stream_all
+from rvggt_jax.driver import Chunking, stream_all
 from rvggt_jax.eval.pose_metrics import umeyama_sim3
 from rvggt_jax.files import atomic_write
 from rvggt_jax.presets import PRESETS
@@ -91,9 +91,18 @@ def reconstruction(points: np.ndarray, c2w_pred: np.ndarray, seq: scenes.Sequenc
 def run_one(params, cfg, seq, options: StreamOptions, capacity: int, frames_per_lap: float) -> dict:
     frames = seq.images.astype(np.float32) / 255.0
     keep = ("pose_enc", "depth", "world_points", "selected")
-    stream_all(params, iter(frames[:CHUNK]), cfg=cfg, options=options, capacity=capacity, chunk=CHUNK, keep=keep)
+    stream_all(
+        params,
+        iter(frames[:CHUNK]),
+        cfg=cfg,
+        options=options,
+        capacity=capacity,
+        chunking=Chunking(chunk=CHUNK, keep=keep),
+    )
     t0 = time.perf_counter()
-    state, out = stream_all(params, iter(frames), cfg=cfg, options=options, capacity=capacity, chunk=CHUNK, keep=keep)
+    state, out = stream_all(
+        params, iter(frames), cfg=cfg, options=options, capacity=capacity, chunking=Chunking(chunk=CHUNK, keep=keep)
+    )
     ms = 1000 * (time.perf_counter() - t0) / len(frames)
     c2w = predicted_c2w(out["pose_enc"])
     row = {**depth_scores(out["depth"][..., 0], seq.depth), **pose_scores(c2w, seq.c2w)}

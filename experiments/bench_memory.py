@@ -33,13 +33,15 @@ def run_setting(
 ) -> list[dict]:
     import itertools
 
-    from rvggt_jax.driver import stream_chunks
+    from rvggt_jax.driver import Chunking, stream_chunks
     from rvggt_jax.testing import random_frames
 
     rows, t0 = [], time.perf_counter()
     frames = random_frames(chunk, h, w, seed=1)
     video = itertools.islice(itertools.cycle(frames), total)  # a lazy stream of `total` frames
-    for r in stream_chunks(params, video, cfg=cfg, options=options, capacity=capacity, chunk=chunk, keep=("depth",)):
+    for r in stream_chunks(
+        params, video, cfg=cfg, options=options, capacity=capacity, chunking=Chunking(chunk=chunk, keep=("depth",))
+    ):
         state_bytes = r.state.nbytes
         rows.append(
             {

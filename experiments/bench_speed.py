@@ -69,7 +69,7 @@ def run_ours(
     import jax
 
     import rvggt_jax
-    from rvggt_jax.driver import stream_chunks
+    from rvggt_jax.driver import Chunking, stream_chunks
     from rvggt_jax.retrieval import RetrievalConfig
 
     options = rvggt_jax.StreamOptions(
@@ -86,9 +86,7 @@ def run_ours(
         cfg=cfg,
         options=options,
         capacity=capacity,
-        chunk=chunk,
-        keep=("pose_enc", "depth", "world_points"),
-        overlap=False,
+        chunking=Chunking(chunk=chunk, keep=("pose_enc", "depth", "world_points"), overlap=False),
     ):
         per_chunk.append((r.first_frame + len(r), r.seconds / len(r)))
         outs.append(r.outputs)

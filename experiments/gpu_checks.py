@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     import rvggt_jax
     from experiments.bench_speed import estimate_flops
     from rvggt_jax.arguments import exact_size
-    from rvggt_jax.driver import stream_chunks
+    from rvggt_jax.driver import Chunking, stream_chunks
     from rvggt_jax.presets import resolve_config
     from rvggt_jax.resources import device_memory
     from rvggt_jax.retrieval import RetrievalConfig
@@ -77,9 +77,7 @@ def main(argv: list[str] | None = None) -> None:
                 cfg=cfg,
                 options=options,
                 capacity=args.capacity,
-                chunk=args.chunk,
-                keep=("depth",),
-                overlap=False,
+                chunking=Chunking(chunk=args.chunk, keep=("depth",), overlap=False),
             ):
                 per_chunk.append(r.seconds / len(r))
                 state = r.state

@@ -179,24 +179,37 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
     print(f"warning: {message}", file=sys.stderr)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The `rvggt` command line: one subcommand per job."""
     import rvggt_jax
-
-    warnings.showwarning = _one_line_warning
-    from rvggt_jax import processes
-    from rvggt_jax.arguments import InputPath, add_size_argument, add_stream_arguments
-    from rvggt_jax.config import (
-        ATTENTION,
-        DEFAULT_CAPACITY,
-        DEFAULT_CONF_PERCENTILE,
-        DEFAULT_LOOP_GAP,
-        DEFAULT_LOOP_Z,
-        DEFAULT_MAX_POINTS,
-    )
 
     ap = _Parser(prog="rvggt", description="Streaming 3D reconstruction (RetrieveVGGT in JAX)")
     ap.add_argument("--version", action="version", version=f"rvggt {rvggt_jax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
+    _add_reconstruct(sub)
+    _add_localize(sub)
+    _add_batch(sub)
+    _add_demo(sub)
+    _add_view(sub)
+    _add_build_kernels(sub)
+    from rvggt_jax.app.train_command import add_train_parser
+
+    add_train_parser(sub)
+    from weights_convert.__main__ import DESCRIPTION, add_arguments
+    from weights_convert.__main__ import main as convert_main
+
+    c = sub.add_parser(
+        "convert", help="convert the official checkpoint (same as python -m weights_convert)", description=DESCRIPTION
+    )
+    add_arguments(c)
+    c.set_defaults(run=lambda a: convert_main(args=a))
+    return ap
+
+
+def _add_reconstruct(sub) -> None:
+    from rvggt_jax.arguments import add_stream_arguments
+    from rvggt_jax.config import DEFAULT_CAPACITY
+
     r = sub.add_parser("reconstruct", help="reconstruct a video, an image folder or a glob")
     _add_input_options(r)
     add_stream_arguments(
@@ -209,6 +222,12 @@ def main(argv: list[str] | None = None) -> int:
     _add_output_options(r)
     _add_viewer_options(r)
     r.set_defaults(run=cmd_reconstruct)
+
+
+def _add_localize(sub) -> None:
+    from rvggt_jax.arguments import InputPath
+    from rvggt_jax.config import ATTENTION
+
     lo = sub.add_parser(
         "localize",
         help="localise every frame of an input against a saved map (--save-state), leaving the map as it is",
@@ -224,6 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     _add_output_options(lo, state_files=False)
     _add_viewer_options(lo)
     lo.set_defaults(run=cmd_localize, save_state=None, resume=None, map=None, capacity=None)
+
+
+def _add_batch(sub) -> None:
+    from rvggt_jax import processes
+    from rvggt_jax.arguments import InputPath, add_stream_arguments
+    from rvggt_jax.config import DEFAULT_CAPACITY
+
     b = sub.add_parser(
         "batch",
         help="reconstruct many inputs, one output folder each, over one or many processes (jax.distributed)",
@@ -239,6 +265,11 @@ def main(argv: list[str] | None = None) -> int:
     _add_output_options(b)
     processes.add_process_arguments(b)
     b.set_defaults(run=cmd_batch)
+
+
+def _add_demo(sub) -> None:
+    from rvggt_jax.config import DEFAULT_CONF_PERCENTILE, DEFAULT_LOOP_GAP, DEFAULT_LOOP_Z, DEFAULT_MAX_POINTS
+
     d = sub.add_parser(
         "demo", help="the whole pipeline on a rendered room, with the small model trained here (--weights synthetic)"
     )
@@ -255,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
         loop_gap=DEFAULT_LOOP_GAP,
         loop_z=DEFAULT_LOOP_Z,
     )
+
+
+def _add_view(sub) -> None:
     v = sub.add_parser("view", help="open an output folder of rvggt reconstruct in a web viewer (viser)")
     v.add_argument("out_dir", help="a folder written by rvggt reconstruct or rvggt demo")
     v.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1; 0.0.0.0 for all)")
@@ -266,6 +300,11 @@ def main(argv: list[str] | None = None) -> int:
         help="points drawn at most (default 1,000,000: viser slows past that)",
     )
     v.set_defaults(run=cmd_view)
+
+
+def _add_build_kernels(sub) -> None:
+    from rvggt_jax.arguments import add_size_argument
+
     k = sub.add_parser(
         "build-kernels",
         help="build the CPU attention kernel ahead of time (else built on first use) and optionally "
@@ -279,17 +318,13 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--top-k", type=int, default=47, help="the budget's top-k for --measure (default 47)")
     k.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="the stream dtype for --measure")
     k.set_defaults(run=cmd_build_kernels)
-    from rvggt_jax.app.train_command import add_train_parser
 
-    add_train_parser(sub)
-    from weights_convert.__main__ import DESCRIPTION, add_arguments
-    from weights_convert.__main__ import main as convert_main
 
-    c = sub.add_parser(
-        "convert", help="convert the official checkpoint (same as python -m weights_convert)", description=DESCRIPTION
-    )
-    add_arguments(c)
-    c.set_defaults(run=lambda a: convert_main(args=a))
+def main(argv: list[str] | None = None) -> int:
+    """`rvggt ARGS`: the exit code (0 done, 1 a bug of ours, 2 the input or the machine,
+    128 + N a signal's abort); errors are one line on stderr."""
+    warnings.showwarning = _one_line_warning
+    ap = build_parser()
     args = ap.parse_args(argv)
     from rvggt_jax import reading
 

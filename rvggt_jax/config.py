@@ -156,6 +156,7 @@ DEFAULT_CONF_PERCENTILE = 50.0  # per frame, points kept above this confidence p
 DEFAULT_MAX_POINTS = 5_000_000  # cap of the exported point cloud (--max-points)
 DEFAULT_LOOP_GAP = 30  # a revisit's match lies more than this many frames back (--loop-gap)
 DEFAULT_LOOP_Z = 2.0  # and stands this many std above the frame's mean relevance (--loop-z)
+DEFAULT_MAX_TURN = 90.0  # degrees no training clip frame is turned from its first (rvggt train --max-turn)
 
 Dtype = Literal["float32", "bfloat16"]
 DTYPES: tuple[str, ...] = get_args(Dtype)

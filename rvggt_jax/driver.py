@@ -65,6 +65,36 @@ def _batches(items: Iterable, size: int) -> Iterator[list]:
         yield batch
 
 
+def _never() -> bool:
+    return False
+
+
+def _identity(item: Any) -> Any:
+    return item
+
+
+@dataclasses.dataclass(frozen=True)
+class Chunking:
+    """How the frames go through the scan, apart from what is computed.
+
+    Attributes:
+      chunk: frames per jitted scan call (the compiled length).
+      image_of: turns an item into a float32 [H, W, 3] frame in [0, 1].
+      keep: the output fields copied to the host.
+      overlap: dispatch the next chunk before handing over this one (False: each chunk
+        runs alone, for clean per-chunk timings, and a live frame's outputs go out as
+        soon as they are done).
+      stop: asked before each new chunk is read; True ends the stream there (the chunk
+        in flight is finished and handed over first).
+    """
+
+    chunk: int = DEFAULT_CHUNK
+    image_of: Callable[[Any], np.ndarray] = _identity
+    keep: Sequence[str] = FIELDS
+    overlap: bool = True
+    stop: Callable[[], bool] = _never
+
+
 def stream_chunks(
     params: Params,
     items: Iterable,
@@ -73,39 +103,30 @@ def stream_chunks(
     options: StreamOptions = StreamOptions(),
     state: StreamState | None = None,
     capacity: int | None = None,
-    chunk: int = DEFAULT_CHUNK,
-    image_of: Callable[[Any], np.ndarray] = lambda item: item,
-    keep: Sequence[str] = FIELDS,
-    overlap: bool = True,
-    stop: Callable[[], bool] = lambda: False,
+    chunking: Chunking = Chunking(),
     localize: bool = False,
 ) -> Iterator[ChunkResult]:
     """Streams `items` through the model, yielding one `ChunkResult` per chunk.
 
     Args:
       params: model parameters.
-      items: frames, or anything `image_of` turns into a float32 [H, W, 3] frame in [0, 1].
+      items: frames, or anything `chunking.image_of` turns into a frame.
       cfg, options: static configuration.
       state: the state to continue from, or None for a new one of `capacity` slots made
         at the first frame's size.
       capacity: slots of a new state (required when `state` is None).
-      chunk: frames per jitted scan call (the compiled length).
-      keep: the output fields copied to the host.
-      overlap: dispatch the next chunk before handing over this one (False: each chunk
-        runs alone, for clean per-chunk timings).
-      stop: asked before each new chunk is read; True ends the stream there (the chunk
-        in flight is finished and handed over first).
+      chunking: chunk length, host copies, overlap and stop (`Chunking`).
       localize: `state` is a map to localise every frame against (`stream.localize`):
         it is only read, and every result's state is it.
     The `state` passed in is consumed (donated to the first chunk's call), unless localising.
     Raises:
       CapacityError: before dispatching a chunk an unbounded state cannot hold.
     """
+    chunk, keep, overlap, stop = chunking.chunk, tuple(chunking.keep), chunking.overlap, chunking.stop
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     if localize and state is None:
         raise ValueError("localising needs a map (a state)")
-    keep = tuple(keep)
     pending = None  # (items, outputs on device, state, first frame, dispatch time)
     ready_at = time.perf_counter()
     free_known = None  # unbounded mode: free slots at the last host read, minus frames sent since
@@ -116,9 +137,7 @@ def stream_chunks(
             batch = None if stop() else next(batches, None)
             if batch is None:
                 break
-            images, state, free_known = _prepare(
-                batch, image_of, chunk, cfg, options, state, capacity, free_known, localize
-            )
+            images, state, free_known = _prepare(batch, chunking, cfg, options, state, capacity, free_known, localize)
         except BaseException:
             if pending is not None:
                 yield _receive(pending, keep, ready_at)
@@ -143,11 +162,12 @@ def stream_chunks(
         yield _receive(pending, keep, ready_at)
 
 
-def _prepare(batch, image_of, chunk, cfg, options, state, capacity, free_known, localize=False):
+def _prepare(batch, chunking: Chunking, cfg, options, state, capacity, free_known, localize=False):
     """The chunk's frames [chunk, H, W, 3] (padded), the state (made at the first frame's
     size if None) and the host's count of free slots, after the checks (localising
     writes no slot: no capacity check)."""
-    images = np.stack([np.asarray(image_of(item), np.float32) for item in batch])
+    chunk = chunking.chunk
+    images = np.stack([np.asarray(chunking.image_of(item), np.float32) for item in batch])
     if state is None:
         if capacity is None:
             raise ValueError("a new stream needs a capacity")
@@ -191,4 +211,4 @@ def stream_all(params: Params, items: Iterable, **kwargs: Any) -> tuple[StreamSt
     return state, {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-__all__ = ["CapacityError", "ChunkResult", "stream_all", "stream_chunks"]
+__all__ = ["CapacityError", "ChunkResult", "Chunking", "stream_all", "stream_chunks"]

@@ -507,21 +507,32 @@ def check_state_file(path: str | None):
         raise UserError(f"--save-state {path}: folder {target.parent} does not exist")
 
 
-def remove_previous(out_dir: Path, previous: list[Path], needed: set[str], left: dict, written: list[str]) -> None:
-    """Once the new run's first files are written: the earlier run's files (listed by its
-    run.json, from `prepare`), then the folders they leave empty that the new run does
-    not write (`needed`: the folders it writes, relative to out_dir), deepest first: a
-    folder still holding anything (a file of yours) stays. `left["previous"]` keeps the
-    files not yet removed (a failure midway records them); a file the new run has already
-    written under the same name is its own now and stays."""
-    mine = set(written)
-    folders: set[Path] = set()
-    for path in previous:
-        if (path.is_file() or path.is_symlink()) and path.relative_to(out_dir).as_posix() not in mine:
-            files.remove(path)
-        folders |= {f for f in path.parents if out_dir in f.parents}
-        left["previous"] = left["previous"][1:]
-    for folder in sorted(folders, key=lambda f: len(f.parts), reverse=True):
-        name = folder.relative_to(out_dir).as_posix()
-        if name not in needed and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
-            files.remove(folder)
+class PreviousRun:
+    """An earlier run's files in out_dir (listed by its run.json, from `prepare`), until
+    this run removes them: `left` holds those not yet removed (a failure midway records
+    them, so the next --overwrite still knows them)."""
+
+    def __init__(self, out_dir: Path, paths: Iterable[Path]):
+        self.out_dir, self.left = Path(out_dir), [Path(p) for p in paths]
+
+    def names(self) -> list[str]:
+        return [p.relative_to(self.out_dir).as_posix() for p in self.left]
+
+    def remove(self, needed: set[str], written: list[str]) -> None:
+        """Once the new run's first files are written: the earlier run's files, then the
+        folders they leave empty that the new run does not write (`needed`: the folders it
+        writes, relative to out_dir), deepest first: a folder still holding anything (a
+        file of yours) stays. A file the new run has already written under the same name
+        (`written`) is its own now and stays."""
+        mine = set(written)
+        folders: set[Path] = set()
+        while self.left:
+            path = self.left[0]
+            if (path.is_file() or path.is_symlink()) and path.relative_to(self.out_dir).as_posix() not in mine:
+                files.remove(path)
+            folders |= {f for f in path.parents if self.out_dir in f.parents}
+            self.left.pop(0)
+        for folder in sorted(folders, key=lambda f: len(f.parts), reverse=True):
+            name = folder.relative_to(self.out_dir).as_posix()
+            if name not in needed and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+                files.remove(folder)

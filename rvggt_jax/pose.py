@@ -94,7 +94,7 @@ def intrinsics_after_preprocess(
     """K [3, 3] in model pixels of intrinsics (fx, fy, cx, cy) given in input pixels,
     through the official preprocessing (resize to the model width, centre crop of the
     height) and, for a frame whose own preprocessed height is not the stream's, the resize
-    of its height to the stream's (`frames.FrameSource` conforms mixed sizes so); pixel
+    of its height to the stream's (`frames.FileSource` conforms mixed sizes so); pixel
     centres map as (x + 0.5) * scale - 0.5."""
     from rvggt_jax.preprocess import preprocessed_hw, resized_height
 

@@ -310,9 +310,12 @@ def test_cpu_flash_matches_the_reference(dh, p, cache_dtype, march):
     for count in range(N + 1):
         history = ha.History(k=k_float, v=v_float, slots=slots.at[count:].set(1), valid=jnp.arange(N) < count)
         ref = np.asarray(reference(qkv, history, 1))
-        got = np.asarray(kernel(q, k, v, k_cache, v_cache, history.slots, jnp.int32(count), 1, **scales))
+        got = np.asarray(
+            kernel(q, k, v, cpu_flash.Cache(k_cache, v_cache, **scales), history.slots, jnp.int32(count), 1)
+        )
         np.testing.assert_allclose(got, ref, rtol=2e-5, atol=2e-5, err_msg=f"count {count}")
-    batched = jax.vmap(lambda q, k, v, count: kernel(q, k, v, k_cache, v_cache, slots, count, 0, **scales))
+    cache = cpu_flash.Cache(k_cache, v_cache, **scales)
+    batched = jax.vmap(lambda q, k, v, count: kernel(q, k, v, cache, slots, count, 0))
     both = batched(jnp.stack([q, -q]), jnp.stack([k, k]), jnp.stack([v, v]), jnp.asarray([1, 3]))
     for i, (sign, count) in enumerate([(1, 1), (-1, 3)]):
         history = ha.History(k=k_float, v=v_float, slots=slots, valid=jnp.arange(N) < count)

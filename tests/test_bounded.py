@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rvggt_jax
-from rvggt_jax.driver import stream_all
+from rvggt_jax.driver import Chunking, stream_all
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
@@ -16,7 +16,9 @@ def test_a_bounded_stream_of_10c_frames_keeps_c_live_slots_and_the_anchor(small_
     cfg, params = small_model
     c = SMALL_CAPACITY
     frames = random_frames(10 * c, 28, 28)
-    at_10c, everything = stream_all(params, frames, cfg=cfg, options=small_options(), capacity=c, chunk=SMALL_CHUNK)
+    at_10c, everything = stream_all(
+        params, frames, cfg=cfg, options=small_options(), capacity=c, chunking=Chunking(chunk=SMALL_CHUNK)
+    )
     out = {k: v[c:] for k, v in everything.items()}  # the frames that found the memory full
     assert int(at_10c.num_frames) == 10 * c
     ids = np.asarray(at_10c.frame_ids)
@@ -34,7 +36,9 @@ def test_unbounded_overflow_is_an_error_bounded_is_not(small_model):
     state = init_state(cfg, SMALL_HW, SMALL_CAPACITY)
     with pytest.raises(rvggt_jax.CapacityError):  # refused before anything is compiled or run
         rvggt_jax.stream(params, frames, cfg=cfg, state=state, options=small_options(bounded=False))
-    new, _ = stream_all(params, frames, cfg=cfg, state=state, options=small_options(), chunk=SMALL_CHUNK)
+    new, _ = stream_all(
+        params, frames, cfg=cfg, state=state, options=small_options(), chunking=Chunking(chunk=SMALL_CHUNK)
+    )
     assert int(new.num_frames) == 8 and not bool(new.overflowed)
 
 
@@ -44,7 +48,12 @@ def test_nan_poses_never_corrupt_the_grid_or_crash(small_model):
     bad = jax.tree.map(lambda a: a, params)
     bad["camera_head"]["pose_branch"]["fc2"]["bias"] = params["camera_head"]["pose_branch"]["fc2"]["bias"] * np.nan
     state, out = stream_all(
-        bad, random_frames(12, 28, 28), cfg=cfg, options=small_options(), capacity=SMALL_CAPACITY, chunk=SMALL_CHUNK
+        bad,
+        random_frames(12, 28, 28),
+        cfg=cfg,
+        options=small_options(),
+        capacity=SMALL_CAPACITY,
+        chunking=Chunking(chunk=SMALL_CHUNK),
     )
     assert np.isnan(np.asarray(out["pose_enc"])).all()
     mem = state.memory

@@ -195,7 +195,7 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     import jax
     import jax.numpy as jnp
 
-    from rvggt_jax.app import reconstruct as rec
+    from rvggt_jax.app import resume, stream_loop
     from rvggt_jax.config import ModelConfig
     from rvggt_jax.state import init_state
 
@@ -207,7 +207,7 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     flags += ["--max-frames", "3"]
 
     def run(limit, *extra):
-        monkeypatch.setattr(rec, "memory_limit_bytes", lambda: limit)
+        monkeypatch.setattr(resume, "memory_limit_bytes", lambda: limit)
         out = tmp_path / f"o{len(list(tmp_path.iterdir()))}"
         code = main(["reconstruct", str(images), *flags, *extra, "--out", str(out)])
         return code, capsys.readouterr(), out
@@ -220,7 +220,7 @@ def test_without_capacity_the_stream_gets_the_most_slots_that_fit_half_the_memor
     assert "stream memory: 6 history slots" in printed.out
     asked = {}
     with monkeypatch.context() as m:  # the most is 128, handed to the driver, which is not run here
-        m.setattr(rec, "stream_chunks", lambda *args, **kwargs: asked.update(kwargs) or iter(()))
+        m.setattr(stream_loop, "stream_chunks", lambda *args, **kwargs: asked.update(kwargs) or iter(()))
         code, printed, _ = run(2**50, "--attention", "blocked")
     assert code == 2 and "stream memory: 128 history slots" in printed.out and "no frames were finished" in printed.err
     assert asked["capacity"] == 128 and asked["state"] is None

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rvggt_jax
-from rvggt_jax.driver import stream_all, stream_chunks
+from rvggt_jax.driver import Chunking, stream_all, stream_chunks
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import FIELDS, _scan, resolve_options, scan_traces, stream_padded
 from rvggt_jax.testing import SMALL_CAPACITY, SMALL_CHUNK, SMALL_HW, random_frames, small_options
@@ -19,9 +19,13 @@ def test_chunks_equal_one_scan_and_compile_once(small_model):
     cfg, params = small_model
     frames = random_frames(11, 28, 28)
     state1, whole = rvggt_jax.stream(params, frames, cfg=cfg, options=OPTIONS, capacity=4)
-    list(stream_chunks(params, frames[:4], cfg=cfg, options=OPTIONS, capacity=4, chunk=4))  # compile the chunk
+    list(
+        stream_chunks(params, frames[:4], cfg=cfg, options=OPTIONS, capacity=4, chunking=Chunking(chunk=4))
+    )  # compile the chunk
     traced = scan_traces()
-    results = list(stream_chunks(params, iter(frames), cfg=cfg, options=OPTIONS, capacity=4, chunk=4))
+    results = list(
+        stream_chunks(params, iter(frames), cfg=cfg, options=OPTIONS, capacity=4, chunking=Chunking(chunk=4))
+    )
     assert scan_traces() == traced  # 4 + 4 + 3 frames: the short last chunk is padded, no new trace
     assert [(r.first_frame, len(r)) for r in results] == [(0, 4), (4, 4), (8, 3)]
     for k in FIELDS:
@@ -51,10 +55,14 @@ def test_unbounded_overflow_is_refused_before_the_chunk_runs(small_model):
     options = small_options(bounded=False)  # 8 slots, chunks of 4: test_retrieval's budget test's program
     done = []
     with pytest.raises(rvggt_jax.CapacityError, match="do not fit"):
-        for r in stream_chunks(params, random_frames(11, 28, 28), cfg=cfg, options=options, capacity=8, chunk=4):
+        for r in stream_chunks(
+            params, random_frames(11, 28, 28), cfg=cfg, options=options, capacity=8, chunking=Chunking(chunk=4)
+        ):
             done.append(r.first_frame)
     assert done == [0, 4]  # frames 0-7 ran and were handed over; 8-10 would not fit and never ran
-    state, out = stream_all(params, random_frames(4, 28, 28), cfg=cfg, options=options, capacity=8, chunk=4)
+    state, out = stream_all(
+        params, random_frames(4, 28, 28), cfg=cfg, options=options, capacity=8, chunking=Chunking(chunk=4)
+    )
     assert out["depth"].shape[0] == 4 and np.asarray(state.frame_ids).tolist() == [0, 1, 2, 3, -1, -1, -1, -1]
 
 
@@ -81,7 +89,12 @@ def test_the_driver_donates_each_state_and_stops_between_chunks(small_model):
     asked = []
     results = []
     for r in stream_chunks(
-        params, random_frames(12, 28, 28), cfg=cfg, options=OPTIONS, state=state, chunk=chunk, stop=lambda: asked
+        params,
+        random_frames(12, 28, 28),
+        cfg=cfg,
+        options=OPTIONS,
+        state=state,
+        chunking=Chunking(chunk=chunk, stop=lambda: asked),
     ):
         results.append(r)
         asked.append(r.first_frame)

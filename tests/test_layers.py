@@ -35,15 +35,30 @@ def _layer(module: str) -> str | None:
     return None  # a third-party or standard module
 
 
-def _imports(path: Path) -> list[str]:
-    """Every module `path` imports (`from a import b` counts a.b too: b may be a module)."""
+def _imports(path: Path, module: str | None = None) -> list[str]:
+    """Every module `path` imports (`from a import b` counts a.b too: b may be a module):
+    absolute and relative imports (resolved from `module`, by default the file's own
+    name), and `importlib.import_module` of a literal name."""
+    package = (module or _module_name(path)).split(".")
+    if path.name != "__init__.py":
+        package = package[:-1]
     names = []
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names += [alias.name for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.append(node.module)
-            names += [f"{node.module}.{alias.name}" for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            module = ".".join([*base, *([node.module] if node.module else [])])
+            names += [module] if node.module or not node.level else []
+            names += [f"{module}.{alias.name}" for alias in node.names]
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
+            names.append(node.args[0].value)
     return names
 
 
@@ -71,8 +86,14 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
     """The walk is not fooled by a lazy import, the kind the converter and the checkpoint
     loader used to cross the layers with."""
     probe = tmp_path / "probe.py"
-    probe.write_text("def f():\n    from rvggt_jax.app import UserError\n    import weights_convert.x\n")
-    assert {"rvggt_jax.app", "rvggt_jax.app.UserError", "weights_convert.x"} <= set(_imports(probe))
+    probe.write_text(
+        "def f():\n    from rvggt_jax.app import UserError\n    import weights_convert.x\n"
+        "    from ..app import frames\n    from . import sibling\n"
+        "    importlib.import_module('rvggt_jax.cli')\n"
+    )
+    found = set(_imports(probe, "rvggt_jax.nn.probe"))
+    assert {"rvggt_jax.app", "rvggt_jax.app.UserError", "weights_convert.x"} <= found
+    assert {"rvggt_jax.app", "rvggt_jax.app.frames", "rvggt_jax.nn.sibling", "rvggt_jax.cli"} <= found
     assert _layer("rvggt_jax.app.reconstruct") == "tool" and _layer("rvggt_jax.porting.convert") == "core"
 
 

@@ -75,8 +75,8 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
     import urllib.request
 
     from rvggt_jax.app import viewer
-    from rvggt_jax.app.frames import FrameSource
-    from rvggt_jax.app.reconstruct import OutputSettings, reconstruct
+    from rvggt_jax.app.frames import FileSource
+    from rvggt_jax.app.reconstruct import OutputSettings, Run, reconstruct
     from rvggt_jax.checkpoint import load
     from rvggt_jax.config import ModelConfig, StreamOptions
     from rvggt_jax.retrieval import RetrievalConfig
@@ -93,10 +93,11 @@ def test_the_viewer_is_fed_while_the_video_streams(images, weights, tmp_path):
     scene.add_frame = lambda f, redraw=True: (original(f, redraw), counts.append(len(scene.frames)))
     try:
         options = StreamOptions(retrieval=RetrievalConfig(top_k=2), bounded=True)  # the canonical run's
-        source = FrameSource(str(images), target_width=70)
-        record = reconstruct(
+        source = FileSource(str(images), target_width=70)
+        run = Run(
             source, cfg, params, tmp_path / "o", options, 6, OutputSettings(chunk=2), view=scene, log=lambda m: None
         )
+        record = reconstruct(run)
         assert record["frames"] == 8 and counts == list(range(1, 9))
         # The status names the frames shown (numbered from 0) and those it cannot draw.
         hidden = sum(not np.isfinite(f.c2w).all() for f in scene.frames)

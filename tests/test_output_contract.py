@@ -257,7 +257,7 @@ def test_a_video_that_stops_decoding_early_says_so(world, capsys):
     import cv2
     import numpy as np
 
-    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.frames import FileSource
 
     video = world / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (70, 56))
@@ -267,14 +267,14 @@ def test_a_video_that_stops_decoding_early_says_so(world, capsys):
     writer.release()
     data = video.read_bytes()
     video.write_bytes(data[: len(data) // 3])  # cut in its middle: the header still says 20 frames
-    source = FrameSource(str(video), target_width=70)
+    source = FileSource(str(video), target_width=70)
     if source.frame_count != 20:
         pytest.skip("this OpenCV does not report the container's frame count of a cut file")
     frames = list(source)
     warning = capsys.readouterr().err
     assert len(frames) < 20 and source.frames_decoded == len(frames)
     assert f"stopped decoding after {len(frames)} of its 20 frames" in warning
-    strict = FrameSource(str(video), target_width=70, strict=True)
+    strict = FileSource(str(video), target_width=70, strict=True)
     from rvggt_jax.app import UserError
 
     with pytest.raises(UserError, match="--strict"):
@@ -636,9 +636,9 @@ def test_a_chunk_longer_than_the_image_list_is_cut_to_it(world, capsys, monkeypa
     """--chunk 100000 on 2 images pads no further than the power of two from the default
     chunk up that holds them (2 here, so the canonical program runs): before, all 100000
     steps ran (minutes for nothing)."""
-    from rvggt_jax.app import reconstruct
+    from rvggt_jax.app import memory_fit
 
-    monkeypatch.setattr(reconstruct, "DEFAULT_CHUNK", 2)
+    monkeypatch.setattr(memory_fit, "DEFAULT_CHUNK", 2)
     out = world / "out"
     code = main(
         ["reconstruct", str(world / "inputs" / "imgs"), *flags(world), "--size", "70", *CANONICAL_RUN]
@@ -652,9 +652,9 @@ def test_a_chunk_longer_than_the_image_list_is_cut_to_it(world, capsys, monkeypa
 
 
 def test_a_chunk_whose_buffers_exceed_the_memory_is_refused_before_anything_is_made(world, capsys, monkeypatch):
-    from rvggt_jax.app import reconstruct
+    from rvggt_jax.app import resume
 
-    monkeypatch.setattr(reconstruct, "memory_limit_bytes", lambda: 2**20)  # 1 MiB: the 8 frames' buffers are 1.1
+    monkeypatch.setattr(resume, "memory_limit_bytes", lambda: 2**20)  # 1 MiB: the 8 frames' buffers are 1.1
     before = snapshot(world)
     code, err = rvggt(world, capsys, "--out", str(world / "out"), "--chunk", "1000")
     refused(code, err, "a chunk of 8 frames (cut from --chunk 1000 to fit the input) needs", "use a smaller --chunk")

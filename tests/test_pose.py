@@ -34,7 +34,7 @@ def test_extrinsics_intrinsics_and_camera_centre():
 
 def test_given_intrinsics_follow_a_mixed_size_frame_through_its_resize_to_the_streams_size():
     """A 70x70 frame in a stream of 70x56 frames is preprocessed to 70x70, then resized to
-    70x56 (FrameSource conforms mixed sizes): its K's rows scale by 56/70, so a centred
+    70x56 (FileSource conforms mixed sizes): its K's rows scale by 56/70, so a centred
     principal point stays centred and the vertical focal length shrinks with the height."""
     from rvggt_jax.pose import intrinsics_after_preprocess
 

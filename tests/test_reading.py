@@ -534,36 +534,36 @@ def test_reconstruct_with_a_fifo_config_is_one_line(tmp_path, images, capsys):
 
 # ---- the frames ---------------------------------------------------------------------------
 def test_an_input_that_is_a_fifo_or_a_device_is_one_line(tmp_path):
-    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.frames import FileSource
 
     fifo = _fifo(tmp_path / "v.mp4")
     with pytest.raises(UserError, match=r"input .*v.mp4 is a FIFO \(named pipe\), not a regular file"):
-        _no_hang(lambda: FrameSource(str(fifo)), fifo)
+        _no_hang(lambda: FileSource(str(fifo)), fifo)
     with pytest.raises(UserError, match="input /dev/null is a character device"):
-        FrameSource("/dev/null")
+        FileSource("/dev/null")
 
 
 def test_a_fifo_among_the_images_is_one_line_before_any_frame(tmp_path, images):
     import shutil
 
-    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.frames import FileSource
 
     folder = tmp_path / "imgs"
     shutil.copytree(images, folder)
     fifo = _fifo(folder / "img_zzz.png")
     for spec in (folder, folder / "*.png"):
         with pytest.raises(UserError, match=r"image .*img_zzz.png is a FIFO \(named pipe\), not a regular file"):
-            _no_hang(lambda spec=spec: list(FrameSource(str(spec), target_width=70)), fifo)
+            _no_hang(lambda spec=spec: list(FileSource(str(spec), target_width=70)), fifo)
     (folder / "sub.png").mkdir()  # a folder named like an image
     fifo.unlink()
     with pytest.raises(UserError, match="sub.png is a folder, not a regular file"):
-        FrameSource(str(folder))
+        FileSource(str(folder))
 
 
 def test_images_are_read_through_reading_and_recorded_as_inputs(images):
-    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.frames import FileSource
 
-    frames = list(FrameSource(str(images), target_width=70, max_frames=2))
+    frames = list(FileSource(str(images), target_width=70, max_frames=2))
     assert len(frames) == 2
     for f in sorted(images.iterdir())[:2]:
         assert reading.is_input((os.stat(f).st_dev, os.stat(f).st_ino))
@@ -572,11 +572,11 @@ def test_images_are_read_through_reading_and_recorded_as_inputs(images):
 def test_an_image_swapped_for_a_fifo_after_listing_is_one_line(tmp_path, images):
     import shutil
 
-    from rvggt_jax.app.frames import FrameSource
+    from rvggt_jax.app.frames import FileSource
 
     folder = tmp_path / "imgs"
     shutil.copytree(images, folder)
-    source = FrameSource(str(folder), target_width=70)
+    source = FileSource(str(folder), target_width=70)
     victim = sorted(folder.iterdir())[1]
     victim.unlink()
     _fifo(victim)

@@ -77,11 +77,11 @@ def test_whole_stream_is_one_scan_without_host_round_trips(small_model):
 def test_budget_reached_only_after_history_exceeds_it(small_model):
     """A budget of 3 (anchor 1 + top-k 2) in 8 unbounded slots, chunks of 4 (the program of
     test_driver's overflow test), against the same stream with policy "full"."""
-    from rvggt_jax.driver import stream_all
+    from rvggt_jax.driver import Chunking, stream_all
 
     cfg, params = small_model
     frames = random_frames(2 * SMALL_CHUNK, *SMALL_HW)
-    stream = functools.partial(stream_all, params, frames, cfg=cfg, capacity=8, chunk=SMALL_CHUNK)
+    stream = functools.partial(stream_all, params, frames, cfg=cfg, capacity=8, chunking=Chunking(chunk=SMALL_CHUNK))
     _, seg = stream(options=small_options(bounded=False))
     _, full = stream(options=small_options(bounded=False, retrieval=RetrievalConfig(policy="full", top_k=2, anchor=1)))
     # Frames 0..3 have at most anchor + top_k = 3 history frames: the same as full (up

@@ -109,9 +109,9 @@ def test_clips_share_view_with_their_first_frame():
                                 c2w=fast, intrinsics=np.zeros((48, 3, 3)))  # fmt: skip
     assert clips.turn_from_first(fast[:10]).max() > clips.MAX_TURN  # the walk itself turns further
     for i in range(20):
-        clip = clips.cut_clip(seq, 4, np.random.default_rng(i), max_stride=4, shuffled=0.5)
+        clip = clips.cut_clip(seq, 4, np.random.default_rng(i), clips.ClipCut(max_stride=4, shuffled=0.5))
         assert clips.turn_from_first(clip.c2w).max() <= clips.MAX_TURN
-    wide = [clips.cut_clip(seq, 4, np.random.default_rng(i), 4, 0.5, max_turn=150.0) for i in range(20)]
+    wide = [clips.cut_clip(seq, 4, np.random.default_rng(i), clips.ClipCut(4, 0.5, max_turn=150.0)) for i in range(20)]
     turns = [clips.turn_from_first(c.c2w).max() for c in wide]  # --max-turn 150: wider clips, still bounded
     assert max(turns) > clips.MAX_TURN and max(turns) <= 150.0
     rng = np.random.default_rng(1)
@@ -121,7 +121,7 @@ def test_clips_share_view_with_their_first_frame():
         spin[j, :3, :3] = q * np.sign(np.diag(r)) * np.sign(np.linalg.det(q * np.sign(np.diag(r))))
     seq.c2w = spin
     assert all(clips.turn_from_first(spin[s : s + 4]).max() > clips.MAX_TURN for s in range(45))
-    clip = clips.cut_clip(seq, 4, np.random.default_rng(0), max_stride=4, shuffled=0.0)
+    clip = clips.cut_clip(seq, 4, np.random.default_rng(0), clips.ClipCut(max_stride=4, shuffled=0.0))
     turns = [clips.turn_from_first(spin[s : s + 4]).max() for s in range(45)]
     np.testing.assert_allclose(clips.turn_from_first(clip.c2w).max(), min(turns))
 
@@ -131,7 +131,9 @@ def test_the_evaluation_layouts_feed_the_trainer(tmp_path):
     and poses agree by reprojection (the loaders' pixel convention converted)."""
     synthetic.write_7scenes(tmp_path, n=6)
     seqs = datasets.seven_scenes(tmp_path, kf_every=1, resolution=(64, 48))
-    ds = clips.SequenceDataset(seqs, frames=4, seed=0, max_stride=1, shuffled=0.0, load=clips.eval_sequence)
+    ds = clips.SequenceDataset(
+        seqs, frames=4, seed=0, cut=clips.ClipCut(max_stride=1, shuffled=0.0), load=clips.eval_sequence
+    )
     assert ds.size == (48, 64)
     clip = ds.clip(0)
     assert clip.images.dtype == np.uint8 and clip.images.shape == (4, 48, 64, 3)

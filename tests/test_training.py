@@ -33,7 +33,8 @@ def _dataset():
 
 def _train(out, tc=TC, until=None, init=training_params):
     params = init(CFG, jax.random.key(tc.seed))  # training_params: what `rvggt train` starts from
-    return run.train(out, CFG, tc, _dataset(), params, {"test": True}, until=until, checkpoint_every=5, log_every=1)
+    plan = run.RunPlan(until=until, checkpoint_every=5, log_every=1)
+    return run.train(out, CFG, tc, _dataset(), params, {"test": True}, plan)
 
 
 def _log(out) -> list[dict]:

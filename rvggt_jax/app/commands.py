@@ -2,6 +2,7 @@
 (`rvggt_jax.cli` parses them and dispatches here)."""
 
 import argparse
+import dataclasses
 import math
 from pathlib import Path
 
@@ -59,7 +60,7 @@ def _settings_record(args) -> dict:
 
 
 def _settings(args):
-    from rvggt_jax.app.reconstruct import OutputSettings
+    from rvggt_jax.app.run_spec import OutputSettings
 
     return OutputSettings(
         chunk=args.chunk,
@@ -111,10 +112,23 @@ def _input_width(args: argparse.Namespace) -> tuple[int | None, int]:
     return parse_size(args.size) if args.size is not None else (None, native_width(args.weights))
 
 
+def _source_of(args: argparse.Namespace, width: int):
+    """The input's `frames.FrameSource`: a camera or stream URL, else a file, folder or glob."""
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.frames import FileSource, LiveSource, is_live
+
+    if is_live(args.input):
+        return LiveSource(args.input, target_width=width, max_frames=args.max_frames, duration=args.duration)
+    if args.duration is not None:
+        raise UserError("--duration applies to a live source (a camera or a stream URL)")
+    return FileSource(
+        args.input, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
+    )
+
+
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from rvggt_jax.app import UserError
-    from rvggt_jax.app.frames import FrameSource, LiveSource, is_live
-    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.app.reconstruct import Run, reconstruct
     from rvggt_jax.arguments import input_paths
 
     options = _options(args)
@@ -124,19 +138,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             "rvggt reconstruct takes the model input width (--size W); the height follows the "
             "input's aspect ratio, as the official preprocessing does"
         )
-    if is_live(args.input):
-        source = LiveSource(args.input, target_width=width, max_frames=args.max_frames, duration=args.duration)
-    else:
-        if args.duration is not None:
-            raise UserError("--duration applies to a live source (a camera or a stream URL)")
-        source = FrameSource(
-            args.input,
-            every=args.every,
-            fps=args.fps,
-            max_frames=args.max_frames,
-            target_width=width,
-            strict=args.strict,
-        )
+    source = _source_of(args, width)
     out = Path(args.out)
     output_folder.check_state_file(args.save_state)
     _check_export_names(source, out)
@@ -150,7 +152,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     cfg, params = _load_weights(args.weights, args.config)
     if width % cfg.patch_size:
         raise UserError(f"--size must be a multiple of {cfg.patch_size}, got {width}")
-    inputs = [*input_paths(args), *(getattr(source, "files", None) or [])]  # each frame by identity
+    inputs = [*input_paths(args), *(source.files or [])]  # each frame by identity
     from rvggt_jax.app.rerun_log import is_viewer_address
 
     rerun_file = None if is_viewer_address(args.rerun) else args.rerun  # an address is no file of ours
@@ -164,7 +166,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         previous = output_folder.prepare(out, args.overwrite, folder)
         scene = _start_view(args) if args.view else None
         try:
-            record = reconstruct(
+            run = Run(
                 source,
                 cfg,
                 params,
@@ -172,15 +174,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                 options,
                 args.capacity,
                 _settings(args),
-                save_state_to=Path(args.save_state) if args.save_state else None,
-                resume_from=Path(args.resume) if args.resume else None,
+                save_state_to=args.save_state or None,
+                resume_from=args.resume or None,
                 settings_record=_settings_record(args),
                 view=scene,
                 rerun_to=Path(rerun_file) if rerun_file else (args.rerun or None),
-                previous=previous,
-                map_from=Path(args.map) if args.map else None,
-                localize_map=Path(args.map_file) if getattr(args, "map_file", None) else None,
+                previous=tuple(previous),
+                map_from=args.map or None,
+                localize_map=getattr(args, "map_file", None) or None,
             )
+            record = reconstruct(run)
             seconds = record["timings"]["total_s"]
             print(
                 f"wrote {out}: {record['frames']} frames, {record['points']} points in {seconds:.1f} s"
@@ -203,9 +206,9 @@ def _check_export_names(source, out: Path) -> None:
     stem with the frame number): before any compute."""
     from rvggt_jax.app.exports import colmap_image_name
 
-    if getattr(source, "files", None) is not None:
+    if source.files is not None:
         output_folder.check_export_names(out, {str(f): colmap_image_name(f.name) for f in source.files})
-    elif getattr(source, "kind", None) == "video":
+    elif source.kind == "video":
         name = f"{source.video.stem}_{0:06d}"
         output_folder.check_export_names(out, {name: colmap_image_name(name)})
 
@@ -275,7 +278,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     import jax
 
     from rvggt_jax.app.frames import ArraySource
-    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.app.reconstruct import Run, reconstruct
     from rvggt_jax.demo import demo_sequence
 
     if args.frames < 1:
@@ -308,7 +311,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         )
         args.resume = None
         options = _options(args)
-        record = reconstruct(
+        run = Run(
             ArraySource(frames, "demo"),
             cfg,
             params,
@@ -317,8 +320,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
             args.capacity,
             _settings(args),
             settings_record={"demo": True, "frames": args.frames},
-            previous=previous,
+            previous=tuple(previous),
         )
+        record = reconstruct(run)
         print(
             f"wrote {out}: {record['frames']} frames, {record['points']} points "
             f"({time.perf_counter() - t0:.1f} s in all on {jax.local_devices()[0]}, of which "
@@ -328,16 +332,86 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_batch(args: argparse.Namespace) -> int:
+def _outside_out(inputs: list[str], out_root: Path) -> tuple[list[str], list[str]]:
+    """The inputs outside --out, and those dropped: a re-run's shell glob (`*/`) finds an
+    earlier batch's --out (it holds batch.json) among the inputs."""
     import os
     import sys
 
+    from rvggt_jax.app import UserError
+    from rvggt_jax.app.batch import BATCH_FILES
+
+    real_out = Path(os.path.realpath(out_root))
+    kept, dropped = list(inputs), []
+    if any((out_root / name).exists() for name in BATCH_FILES):  # an earlier batch's --out
+        for spec in inputs:
+            real = Path(os.path.realpath(spec))
+            if real == real_out or real_out in real.parents:
+                print(f"note: {spec} is this batch's --out {out_root} (or in it): not an input", file=sys.stderr)
+                kept.remove(spec)
+                dropped.append(spec)
+    if not kept:
+        raise UserError("no inputs outside --out")
+    return kept, dropped
+
+
+@dataclasses.dataclass(frozen=True)
+class _BatchJob:
+    """What every input of a batch shares: its flags, the model, the stream's options
+    and export settings, the model input width, the files the command names (never
+    written over) and --out."""
+
+    args: argparse.Namespace
+    cfg: object
+    params: dict
+    options: object
+    settings: object
+    width: int
+    named: list
+    out_root: Path
+
+    def reconstruct(self, spec: str, out_dir: Path) -> dict:
+        """One input of the batch into its own folder `out_dir` inside --out."""
+        import os
+
+        from rvggt_jax.app import UserError
+        from rvggt_jax.app.batch import BATCH_FILES
+        from rvggt_jax.app.frames import FileSource
+        from rvggt_jax.app.reconstruct import Run, reconstruct
+
+        a = self.args
+        source = FileSource(
+            spec, every=a.every, fps=a.fps, max_frames=a.max_frames, target_width=self.width, strict=a.strict
+        )
+        record = {**_settings_record(a), "input": spec}  # which of the inputs (a re-run finds it by this)
+        if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(self.out_root)):  # "dir/.." and the like
+            raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
+        if out_dir.name in BATCH_FILES:
+            raise UserError(f"input {spec!r} would get the output folder {out_dir}, a name the batch writes; rename it")
+        frames = source.files or []  # each frame by identity
+        with output_folder.owning(out_dir, [*self.named, *frames], source=spec) as folder:
+            previous = output_folder.prepare(out_dir, True, folder)  # our own files of an unfinished earlier try go
+            run = Run(
+                source,
+                self.cfg,
+                self.params,
+                out_dir,
+                self.options,
+                a.capacity,
+                self.settings,
+                settings_record=record,
+                log=lambda m: None,
+                previous=tuple(previous),
+            )
+            return reconstruct(run)
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
     from rvggt_jax import processes
     from rvggt_jax.app import UserError
-    from rvggt_jax.app.batch import BATCH_FILES, list_inputs, merge, run_share
-    from rvggt_jax.app.frames import FrameSource
-    from rvggt_jax.app.reconstruct import reconstruct
+    from rvggt_jax.app.batch import list_inputs, merge, run_share
     from rvggt_jax.arguments import input_paths
+    from rvggt_jax.files import guarded_by
 
     if args.save_state or args.resume or args.map:
         raise UserError("rvggt batch does not take --save-state/--resume/--map (a re-run skips the finished inputs)")
@@ -348,17 +422,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if height is not None:
         raise UserError("rvggt batch takes the model input width (--size W)")
     out_root = Path(args.out)
-    real_out = Path(os.path.realpath(out_root))
-    dropped = []
-    if any((out_root / name).exists() for name in BATCH_FILES):  # an earlier batch's --out
-        for spec in list(inputs):
-            real = Path(os.path.realpath(spec))
-            if real == real_out or real_out in real.parents:  # a re-run's shell glob (`*/`) found it
-                print(f"note: {spec} is this batch's --out {out_root} (or in it): not an input", file=sys.stderr)
-                inputs.remove(spec)
-                dropped.append(spec)
-    if not inputs:
-        raise UserError("no inputs outside --out")
+    inputs, dropped = _outside_out(inputs, out_root)
     named = [p for p in input_paths(args) if p not in dropped]
     root_folder = output_folder.OutputFolder(out_root, inputs=[*inputs, *named])  # batch.json, the statuses
     root_folder.check_root()  # before anything is made: not in an input folder, holding none
@@ -371,39 +435,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
     root_folder.allow_replacing(
         [out_root / "batch.json", *(out_root / ".batch" / f"process-{i}.json" for i in range(count))]
     )
+    job = _BatchJob(args, cfg, params, options, settings, width, named, out_root)
     try:
-
-        def one(spec: str, out_dir: Path) -> dict:
-            source = FrameSource(
-                spec, every=args.every, fps=args.fps, max_frames=args.max_frames, target_width=width, strict=args.strict
-            )
-            record = {**_settings_record(args), "input": spec}  # which of the inputs (a re-run finds it by this)
-            if Path(os.path.realpath(out_dir)).parent != Path(os.path.realpath(out_root)):  # "dir/.." and the like
-                raise UserError(f"input {spec!r} would get the output folder {out_dir}, not one inside --out")
-            if out_dir.name in BATCH_FILES:
-                raise UserError(
-                    f"input {spec!r} would get the output folder {out_dir}, a name the batch writes; rename it"
-                )
-            frames = getattr(source, "files", None) or []  # each frame by identity
-            with output_folder.owning(out_dir, [*named, *frames], source=spec) as folder:
-                previous = output_folder.prepare(out_dir, True, folder)  # our own files of an unfinished earlier try go
-                return reconstruct(
-                    source,
-                    cfg,
-                    params,
-                    out_dir,
-                    options,
-                    args.capacity,
-                    settings,
-                    settings_record=record,
-                    log=lambda m: None,
-                    previous=previous,
-                )
-
-        from rvggt_jax.files import guarded_by
-
         with guarded_by(root_folder.check):
-            statuses = run_share(inputs, out_root, process, count, one)
+            statuses = run_share(inputs, out_root, process, count, job.reconstruct)
         processes.barrier("rvggt-batch-shares-finished")
         failed = any(s["status"] == "failed" for s in statuses)
         if process == 0:

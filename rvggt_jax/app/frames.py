@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 # FFmpeg inside OpenCV prints its own diagnostics on stderr (e.g. "moov atom not
 # found"); we report unreadable videos ourselves in one line.
@@ -101,7 +102,52 @@ class Frame:
     arrived: float | None = None  # live sources: time.perf_counter() when the frame was received
 
 
-class FrameSource:
+class FrameSource(Protocol):
+    """What a run asks of its input (`FileSource`, `ArraySource`, `LiveSource`).
+
+    Attributes:
+      kind: "images", "video", "array" or "live" (a live source's outputs go out as soon
+        as they are done, never held back to overlap the next chunk).
+      expected_frames: how many frames the sampling should yield (the progress line; a
+        video's is its container's estimate), None if unknown.
+      exact_frames: the count, where it is known exactly before any frame is read (an
+        image list), else None: chunks and unbounded streams are fitted to it.
+      frames_decoded: where a video stopped decoding (None: not a video, or not yet).
+      files: an image list's files, in order (None for other kinds): inputs a run must
+        never write over.
+    """
+
+    kind: str
+    frames_decoded: int | None
+    files: list[Path] | None
+
+    @property
+    def expected_frames(self) -> int | None: ...
+
+    @property
+    def exact_frames(self) -> int | None: ...
+
+    def sampling(self) -> dict:
+        """What decides which frames it yields: a resumed state must see the same."""
+        ...
+
+    def camera_names(self, in_order: bool) -> list[tuple[str, int]]:
+        """(name, input index) of the frames known intrinsics must cover, checked before
+        any compute; `in_order`: the intrinsics are a list by frame position."""
+        ...
+
+    def live_counts(self) -> tuple[int, int] | None:
+        """(received, dropped) of a live source so far, else None."""
+        ...
+
+    def close(self) -> None:
+        """Lets go of a camera or a connection (a no-op for files)."""
+        ...
+
+    def __iter__(self) -> Iterator[Frame]: ...
+
+
+class FileSource:
     """Iterates preprocessed frames of one input lazily.
 
     Args:
@@ -178,6 +224,28 @@ class FrameSource:
     def kind(self) -> str:
         return "video" if self.video else "images"
 
+    @property
+    def exact_frames(self) -> int | None:
+        return self.expected_frames if self.files is not None else None
+
+    def sampling(self) -> dict:
+        return {"input": str(Path(self.spec).resolve()), "every": self.every, "fps": self.fps, "width": self.width}
+
+    def camera_names(self, in_order: bool) -> list[tuple[str, int]]:
+        if self.files is not None:
+            return [(self.files[i].name, i) for i in range(0, len(self.files), self.every)][: self.max_frames]
+        if not in_order or self.fps is not None or self.frame_count <= 0:
+            return []  # by name, a video's frames are checked as they come; at a rate, its last is unknown
+        count, most, every = self.frame_count, self.max_frames, self.every
+        last = min(count - 1, (most - 1) * every if most else count - 1) // every * every
+        return [(f"{self.video.stem}_{last:06d}", last)]  # a list by position must reach the last sampled frame
+
+    def live_counts(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
+
     def _conform(self, image: np.ndarray, name: str) -> np.ndarray:
         """Frames must share one size: later frames of another size are resized, with a warning."""
         if self._size is None:
@@ -249,6 +317,9 @@ class ArraySource:
     """Frames already in memory (the demo): float32 [T, H, W, 3] in [0, 1]."""
 
     kind = "array"
+    frames_decoded = None
+    files = None
+    exact_frames = None  # known, but a demo's program is the default chunk's (as every earlier run's)
 
     def __init__(self, frames: np.ndarray, name: str = "frame"):
         self.frames, self.name = frames, name
@@ -257,6 +328,18 @@ class ArraySource:
     def expected_frames(self) -> int:
         """Known in advance: the progress line shows a total and an ETA."""
         return len(self.frames)
+
+    def sampling(self) -> dict:
+        return {"input": self.name, "every": 1, "fps": None, "width": None}
+
+    def camera_names(self, in_order: bool) -> list[tuple[str, int]]:
+        return []
+
+    def live_counts(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
 
     def __iter__(self) -> Iterator[Frame]:
         for i, img in enumerate(self.frames):
@@ -295,6 +378,9 @@ class LiveSource:
     """
 
     kind = "live"
+    frames_decoded = None
+    files = None
+    exact_frames = None
 
     def __init__(
         self,
@@ -329,6 +415,16 @@ class LiveSource:
     @property
     def expected_frames(self) -> int | None:
         return self.max_frames
+
+    def sampling(self) -> dict:
+        return {"input": str(Path(self.spec).resolve()), "every": 1, "fps": None, "width": self.width}
+
+    def camera_names(self, in_order: bool) -> list[tuple[str, int]]:
+        return []  # frames not yet taken: each is checked as it comes
+
+    def live_counts(self) -> tuple[int, int]:
+        with self._cond:
+            return self.received, self.dropped
 
     def _read(self) -> None:
         while not self._closed.is_set():

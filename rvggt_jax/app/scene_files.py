@@ -52,7 +52,25 @@ def one_camera(known: KnownIntrinsics | None) -> bool:
 def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
     """Writes the scene files through `written` (into --out) and returns their
     part of the run record. `settings`: the run's `OutputSettings`."""
-    s, cams = streamed, streamed.cameras
+    intrinsics = _write_cameras(streamed, settings, written)
+    loops = _write_retrieval(streamed, settings, written)
+    record = _write_points_and_models(streamed, spool, settings, written)
+    return {
+        "frames": len(streamed.names),
+        "first_frame": streamed.numbers[0],
+        "image_size_hw": list(streamed.image_hw),
+        **record,
+        "points_from": settings.points,
+        "intrinsics": intrinsics,
+        "intrinsics_given": settings.intrinsics.record() if settings.intrinsics else None,
+        "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
+        "loops": len(loops) if loops is not None else None,
+    }
+
+
+def _write_cameras(s: Streamed, settings, written: Written) -> str:
+    """cameras.json and trajectory.txt; returns where the intrinsics came from."""
+    cams = s.cameras
     frames = [
         {
             "frame": number,
@@ -70,6 +88,12 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         written.out_dir / "cameras.json", {"convention": CAMERA_CONVENTION, "intrinsics": intrinsics, "frames": frames}
     )
     written.write("trajectory.txt", exports.tum_lines(s.numbers, cams.c2w))
+    return intrinsics
+
+
+def _write_retrieval(s: Streamed, settings, written: Written) -> list | None:
+    """retrieval.json, and loops.json where the run found its own revisits (None: a
+    localised run, whose retrieved frames are the map's)."""
     retrieval = [
         {
             "frame": number,
@@ -79,13 +103,20 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
         for number, row, scores in zip(s.numbers, s.selected, s.scores)
     ]
     write_json(written.out_dir / "retrieval.json", {"frames": retrieval})
-    loops = None
-    if s.revisits:
-        mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
-        loops = revisits.find_revisits(
-            np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
-        )
-        write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
+    if not s.revisits:
+        return None
+    mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
+    loops = revisits.find_revisits(
+        np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
+    )
+    write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
+    return loops
+
+
+def _write_points_and_models(s: Streamed, spool: exports.PointSpool, settings, written: Written) -> dict:
+    """points.ply, the COLMAP model, transforms.json, scene.glb and preview.png from the
+    spooled points (capped, voxel-thinned); returns their part of the record."""
+    cams = s.cameras
     records = spool.sample_records(settings.max_points)
     sampled = len(records)
     xyz, rgb, first = exports.voxel_downsample(records["xyz"], records["rgb"], settings.voxel)
@@ -116,24 +147,16 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     written.write("scene.glb", exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     written.write("preview.png", exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     return {
-        "frames": len(s.names),
-        "first_frame": s.numbers[0],
-        "image_size_hw": list(s.image_hw),
         "points": int(len(xyz)),
-        "points_from": settings.points,
-        "intrinsics": intrinsics,
-        "intrinsics_given": settings.intrinsics.record() if settings.intrinsics else None,
         "point_export": {
             "kept_points": spool.count,
             "max_points": settings.max_points,
             "thinning": "random subset" if sampled < spool.count else "none",
             "voxel": settings.voxel,
         },
-        "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
         "colmap_cameras_left_out": sum(not v.usable for v in views),
         "colmap_model": scene_model.SPARSE + (" (text)" if settings.colmap_text else " (binary)"),
         "colmap_cameras": model.cameras,
         "colmap_observations": model.observations,
         "colmap_depth_tolerance": scene_tracks.DEPTH_TOLERANCE,
-        "loops": len(loops) if loops is not None else None,
     }

@@ -3,6 +3,7 @@
 import argparse
 import sys
 
+from rvggt_jax.config import DEFAULT_MAX_TURN
 from rvggt_jax.errors import UserError
 
 
@@ -41,8 +42,8 @@ def add_train_parser(sub) -> None:
     t.add_argument(
         "--max-turn",
         type=float,
-        default=90.0,
-        help="no clip frame is turned more than this many degrees from its first (default 90)",
+        default=DEFAULT_MAX_TURN,
+        help=f"no clip frame is turned more than this many degrees from its first (default {DEFAULT_MAX_TURN:g})",
     )
     t.add_argument("--seed", type=int, default=0, help="initialisation and data seed (default 0)")
     t.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (default 200)")
@@ -59,10 +60,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     import jax
 
     from rvggt_jax.arguments import exact_size
-    from rvggt_jax.data.clips import SceneDataset
+    from rvggt_jax.data.clips import ClipCut, SceneDataset
     from rvggt_jax.presets import PRESETS, resolve_config
     from rvggt_jax.training.init import training_params
-    from rvggt_jax.training.run import train
+    from rvggt_jax.training.run import RunPlan, train
     from rvggt_jax.training.trainer import TrainConfig
 
     for flag in ("steps", "batch", "frames", "checkpoint_every", "log_every", "max_stride"):
@@ -100,7 +101,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     if not 0 < args.max_turn <= 180:
         raise UserError("--max-turn must be in (0, 180] degrees")
-    dataset = SceneDataset(args.seed, args.frames, size, max_stride=args.max_stride, max_turn=args.max_turn)
+    dataset = SceneDataset(
+        args.seed, args.frames, size, cut=ClipCut(max_stride=args.max_stride, max_turn=args.max_turn)
+    )
     data_meta = {
         "kind": "procedural rooms",
         "seed": args.seed,
@@ -118,10 +121,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             dataset,
             params,
             data_meta,
-            until=args.until,
-            checkpoint_every=args.checkpoint_every,
-            log_every=args.log_every,
-            export_dtype=args.export_dtype,
+            RunPlan(args.until, args.checkpoint_every, args.log_every, export_dtype=args.export_dtype),
         )
     except ValueError as e:
         raise UserError(str(e)) from None

@@ -21,6 +21,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from rvggt_jax.config import DEFAULT_MAX_TURN
 from rvggt_jax.data import scenes
 from rvggt_jax.pose import rotation_angle_deg
 
@@ -52,7 +53,7 @@ class Dataset(Protocol):
     def clip(self, index: int) -> Clip: ...
 
 
-MAX_TURN = 90.0  # degrees: no clip frame looks further away from frame 0 than this
+MAX_TURN = DEFAULT_MAX_TURN  # degrees: no clip frame looks further away from frame 0 than this
 
 
 def turn_from_first(c2w: np.ndarray) -> np.ndarray:
@@ -60,35 +61,43 @@ def turn_from_first(c2w: np.ndarray) -> np.ndarray:
     return rotation_angle_deg(np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3]))
 
 
-def cut_clip(
-    seq: scenes.Sequence,
-    frames: int,
-    rng: np.random.Generator,
-    max_stride: int,
-    shuffled: float,
-    max_turn: float = MAX_TURN,
-) -> Clip:
-    """`frames` frames of seq at a random stride from a random start (shuffled after the
-    first with probability `shuffled`), with one colour jitter for the whole clip.
+@dataclasses.dataclass(frozen=True)
+class ClipCut:
+    """How a clip is cut from its sequence (`cut_clip`).
 
-    Every frame shares view with frame 0: no camera is turned more than `max_turn`
+    Attributes:
+      max_stride: a clip takes every 1st to max_stride-th frame of its sequence.
+      shuffled: the probability that the frames after the first are shuffled.
+      max_turn: degrees no clip frame is turned from its first.
+    """
+
+    max_stride: int = 4
+    shuffled: float = 0.2
+    max_turn: float = MAX_TURN
+
+
+def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, cut: ClipCut = ClipCut()) -> Clip:
+    """`frames` frames of seq at a random stride from a random start (shuffled after the
+    first with probability `cut.shuffled`), with one colour jitter for the whole clip.
+
+    Every frame shares view with frame 0: no camera is turned more than `cut.max_turn`
     degrees from it (a few strides and starts are drawn until one fits; else the
     slowest, stride 1). Poses are relative to frame 0, so a frame that sees none of what
     frame 0 saw has a pose the images cannot tell: on walks turning 150 degrees a clip
     the camera loss learned only the mean pose."""
     total = len(seq.images)
-    longest = max(1, min(max_stride, (total - 1) // max(frames - 1, 1)))
+    longest = max(1, min(cut.max_stride, (total - 1) // max(frames - 1, 1)))
     for _ in range(16):
         stride = int(rng.integers(1, longest + 1))
         start = int(rng.integers(0, total - stride * (frames - 1)))
         idx = start + stride * np.arange(frames)
-        if turn_from_first(seq.c2w[idx]).max() <= max_turn:
+        if turn_from_first(seq.c2w[idx]).max() <= cut.max_turn:
             break
     else:  # no draw fits: the least turning run of stride 1
         starts = np.arange(total - frames + 1)
         start = int(starts[np.argmin([turn_from_first(seq.c2w[s : s + frames]).max() for s in starts])])
         idx = start + np.arange(frames)
-    if rng.uniform() < shuffled:
+    if rng.uniform() < cut.shuffled:
         idx = np.concatenate([idx[:1], rng.permutation(idx[1:])])
     return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
 
@@ -135,14 +144,11 @@ class SceneDataset:
         size: tuple[int, int],
         sequence_length: int = 48,
         per_sequence: int = 24,
-        max_stride: int = 4,
-        shuffled: float = 0.2,
-        max_turn: float = MAX_TURN,
+        cut: ClipCut = ClipCut(),
         interleave: int = 16,
     ):
         self.seed, self.frames, self.size = seed, frames, (int(size[0]), int(size[1]))
-        self.sequence_length, self.per_sequence = sequence_length, per_sequence
-        self.max_stride, self.shuffled, self.max_turn = max_stride, shuffled, max_turn
+        self.sequence_length, self.per_sequence, self.cut = sequence_length, per_sequence, cut
         self.interleave = max(1, int(interleave))
         self._cache: collections.OrderedDict[int, scenes.Sequence] = collections.OrderedDict()
         self._keep = 2 * self.interleave + 2  # this block's rooms and the next block's
@@ -213,7 +219,7 @@ class SceneDataset:
     def clip(self, index: int) -> Clip:
         seq = self._sequence(self.sequence_of(index))
         rng = np.random.default_rng([self.seed, index, 3])
-        return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled, self.max_turn)
+        return cut_clip(seq, self.frames, rng, self.cut)
 
 
 class SequenceDataset:
@@ -226,14 +232,13 @@ class SequenceDataset:
         sequences: Seq,
         frames: int,
         seed: int = 0,
-        max_stride: int = 4,
-        shuffled: float = 0.2,
+        cut: ClipCut = ClipCut(),
         load: Callable[[object], scenes.Sequence] | None = None,
     ):
         if not sequences:
             raise ValueError("a SequenceDataset needs at least one sequence")
         self.sequences, self.frames, self.seed = list(sequences), frames, seed
-        self.max_stride, self.shuffled, self.load = max_stride, shuffled, load
+        self.cut, self.load = cut, load
         first = self._get(0)
         self.size = tuple(first.images.shape[1:3])
 
@@ -248,7 +253,7 @@ class SequenceDataset:
     def clip(self, index: int) -> Clip:
         seq = self._get(index % len(self.sequences))
         rng = np.random.default_rng([self.seed, index, 5])
-        return cut_clip(seq, self.frames, rng, self.max_stride, self.shuffled)
+        return cut_clip(seq, self.frames, rng, self.cut)
 
 
 def resize_sequence(seq: scenes.Sequence, size: tuple[int, int]) -> scenes.Sequence:

@@ -14,7 +14,7 @@ import numpy as np
 from rvggt_jax import processes
 from rvggt_jax.arguments import add_size_argument, add_stream_arguments, deprecated_alias, stream_options
 from rvggt_jax.config import EVAL_CHUNK, ModelConfig, StreamOptions
-from rvggt_jax.driver import stream_all
+from rvggt_jax.driver import Chunking, stream_all
 from rvggt_jax.files import atomic_write
 
 
@@ -100,9 +100,7 @@ def stream_sequence(
         cfg=cfg,
         options=options,
         capacity=capacity or sequence.num_frames,
-        chunk=chunk,
-        image_of=image_of,
-        keep=(*keep, "selected"),
+        chunking=Chunking(chunk=chunk, image_of=image_of, keep=(*keep, "selected")),
     )
     selected = outputs.pop("selected")
     return outputs, truth, selected

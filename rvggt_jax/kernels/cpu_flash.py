@@ -34,6 +34,7 @@ import subprocess
 import tempfile
 import threading
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -378,17 +379,29 @@ def prepared(march: str | None = None) -> Build:
     return known
 
 
+class Cache(NamedTuple):
+    """The cached keys and values the kernel reads (`kv_layout`'s layout).
+
+    k: [L, H, Dh, C, P] the cached keys, float32, bfloat16 or int8.
+    v: [L, H, C, P, Dh] the cached values, same dtype.
+    k_scale, v_scale: float32 [L, H, C, P] an int8 cache's scales: the kernel
+      dequantises each selected token as it reads it; None for a float cache.
+    """
+
+    k: jax.Array
+    v: jax.Array
+    k_scale: jax.Array | None = None
+    v_scale: jax.Array | None = None
+
+
 def history_attention(
     q: jax.Array,
     k: jax.Array,
     v: jax.Array,
-    k_cache: jax.Array,
-    v_cache: jax.Array,
+    cache: Cache,
     slots: jax.Array,
     count: jax.Array,
     layer: int | jax.Array,
-    k_scale: jax.Array | None = None,
-    v_scale: jax.Array | None = None,
     march: str | None = None,
 ) -> jax.Array:
     """[P, H, Dh] float32: the queries' softmax attention over their own keys and the
@@ -396,15 +409,13 @@ def history_attention(
 
     Args:
       q, k, v: [P, H, Dh] the frame's queries (unscaled), keys and values.
-      k_cache: [L, H, Dh, C, P] the cached keys, float32, bfloat16 or int8.
-      v_cache: [L, H, C, P, Dh] the cached values, same dtype.
+      cache: the cached keys and values (`Cache`).
       slots: int32 [N] cache slots; the first `count` are attended.
       count: int32 [] valid entries of `slots`.
       layer: int32 [] which layer of the caches.
-      k_scale, v_scale: float32 [L, H, C, P] an int8 cache's scales (`kv_layout`): the
-        kernel dequantises each selected token as it reads it; None for a float cache.
       march: which prepared build to call (default: `default_march()`).
     """
+    k_cache, v_cache, k_scale, v_scale = cache
     layout = KVLayout.of(k_cache)
     if v_cache.shape != layout.v_shape or q.shape != (layout.tokens, layout.heads, layout.head_dim):
         raise ValueError(f"cpu-flash: q {q.shape} and caches {k_cache.shape}, {v_cache.shape} are not kv_layout's")
@@ -425,4 +436,4 @@ def self_attention(q: jax.Array, k: jax.Array, v: jax.Array, march: str | None =
     frame blocks); q, k, v [P, H, Dh]. The same kernel with an empty cache."""
     P, H, Dh = q.shape
     empty_k, empty_v = KVLayout(layers=1, heads=H, head_dim=Dh, slots=0, tokens=P).empty(jnp.float32)
-    return history_attention(q, k, v, empty_k, empty_v, jnp.zeros((0,), jnp.int32), jnp.int32(0), 0, march=march)
+    return history_attention(q, k, v, Cache(empty_k, empty_v), jnp.zeros((0,), jnp.int32), jnp.int32(0), 0, march=march)

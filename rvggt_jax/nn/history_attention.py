@@ -166,9 +166,8 @@ def _attend_history(qkv, history, layer, dtype, backend):
         return _blocked(qkv, history, layer, dtype)
     if backend == "cpu-flash":
         count = jnp.sum(history.valid.astype(jnp.int32))
-        return cpu_flash.history_attention(
-            qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, count, layer, history.k_scale, history.v_scale
-        )
+        cache = cpu_flash.Cache(history.k, history.v, history.k_scale, history.v_scale)
+        return cpu_flash.history_attention(qkv.q, qkv.k, qkv.v, cache, history.slots, count, layer)
     if backend == "cudnn":
         return fused(qkv, history, layer, dtype, implementation="cudnn")
     if backend == "dpa":
@@ -229,27 +228,29 @@ def _with_reference_gradient(qkv, history, layer, dtype, backend):
     if history.k_scale is not None:
         return _no_gradient_int8(qkv, history, layer, dtype, backend)
     layer = jnp.asarray(layer, jnp.int32)
-    return _attend_reference_vjp(
-        backend, jnp.dtype(dtype).name, qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, history.valid, layer
-    )
+    operands = (qkv.q, qkv.k, qkv.v, history.k, history.v, history.slots, history.valid, layer)
+    return _attend_reference_vjp(backend, jnp.dtype(dtype).name, operands)
 
 
-def _split_attend(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer):
+def _split_attend(backend, dtype_name, operands):
+    """`_attend_history` of the flat operands (q, k, v, the cache's k and v, slots,
+    valid, layer): the form `_attend_reference_vjp` differentiates."""
+    q, k, v, hk, hv, slots, valid, layer = operands
     qkv = AttentionInputs(q=q, k=k, v=v, q_normed=q, k_raw=k)
     return _attend_history(qkv, History(k=hk, v=hv, slots=slots, valid=valid), layer, jnp.dtype(dtype_name), backend)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _attend_reference_vjp(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer):
-    return _split_attend(backend, dtype_name, q, k, v, hk, hv, slots, valid, layer)
+def _attend_reference_vjp(backend, dtype_name, operands):
+    return _split_attend(backend, dtype_name, operands)
 
 
-def _attend_fwd(backend, dtype_name, *args):
-    return _split_attend(backend, dtype_name, *args), args
+def _attend_fwd(backend, dtype_name, operands):
+    return _split_attend(backend, dtype_name, operands), operands
 
 
-def _attend_bwd(backend, dtype_name, args, g):
-    return _reference_vjp(functools.partial(_split_attend, "xla", dtype_name), args, g)
+def _attend_bwd(backend, dtype_name, operands, g):
+    return (_reference_vjp(lambda *xs: _split_attend("xla", dtype_name, xs), operands, g),)
 
 
 _attend_reference_vjp.defvjp(_attend_fwd, _attend_bwd)

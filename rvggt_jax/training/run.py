@@ -63,6 +63,24 @@ class RunResult:
     signum: int | None
 
 
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """How far a run goes this time and what it leaves on the way.
+
+    Attributes:
+      until: stop at this step (default: the whole run, `TrainConfig.steps`).
+      checkpoint_every, log_every: steps between checkpoints and between log lines.
+      progress: where the progress lines go (default stderr).
+      export_dtype: model.safetensors's dtype, "float32" or "float16".
+    """
+
+    until: int | None = None
+    checkpoint_every: int = 200
+    log_every: int = 10
+    progress: Callable[[str], None] | None = None
+    export_dtype: str = "float32"
+
+
 def train(
     out: str | Path,
     cfg: ModelConfig,
@@ -70,14 +88,13 @@ def train(
     dataset: Dataset,
     params,
     data_meta: dict,
-    until: int | None = None,
-    checkpoint_every: int = 200,
-    log_every: int = 10,
-    progress: Callable[[str], None] | None = None,
-    export_dtype: str = "float32",
+    plan: RunPlan = RunPlan(),
 ) -> RunResult:
-    """Trains in `out` (resuming its checkpoint when there is one) up to step `until`
-    (default tc.steps). `params` start a new run (ignored when resuming)."""
+    """Trains in `out` (resuming its checkpoint when there is one) up to step
+    `plan.until`. `params` start a new run (ignored when resuming); `data_meta` describes
+    the dataset in the checkpoint and the export (a resume must match it)."""
+    until, checkpoint_every, log_every = plan.until, plan.checkpoint_every, plan.log_every
+    progress, export_dtype = plan.progress, plan.export_dtype
     out = Path(out)
     files.make_dirs(out)
     ckpt = out / "checkpoint.npz"
