@@ -10,6 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
+from rvggt_jax import attention_backends
 from rvggt_jax.config import ATTENTION, CACHE_DTYPES, DEFAULT_CAPACITY, DTYPES, StreamOptions
 from rvggt_jax.errors import UserError
 from rvggt_jax.retrieval import POLICIES, THRESHOLDS, RetrievalConfig
@@ -111,7 +112,7 @@ def add_stream_arguments(
         or (
             "history slots kept on the device"
             + (
-                f" (default {capacity}; about 102 MB each at 518x392 in bf16)"
+                f" (default {capacity}; a slot's size follows from the state's shapes: `memory_fit.state_bytes`)"
                 if capacity
                 else " (default: one per frame)"
             )
@@ -159,12 +160,7 @@ def add_stream_arguments(
         "--attention",
         choices=ATTENTION,
         default="auto",
-        help="history attention: xla (materialised logits), blocked (online softmax over blocks of frames), "
-        "cpu-flash (C++ kernel, CPU, built on first use), cudnn (fused, NVIDIA GPU, bfloat16), "
-        "dpa (the cudnn call on XLA), pallas (our Pallas/Triton kernel, NVIDIA GPU), "
-        "splash (Pallas splash attention, TPU); the two Pallas kernels as *-interpret run anywhere, "
-        "slowly (checks); auto = on the CPU the fastest of cpu-flash, blocked and xla, timed on this "
-        "run's shapes once per machine (cached), xla on accelerators",
+        help=attention_backends.help_text(),
     )
 
 

@@ -68,48 +68,13 @@ def _add_viewer_options(p):
 
 
 def _add_output_options(p, state_files: bool = True):
+    from rvggt_jax.app.output_options import add_output_options
     from rvggt_jax.arguments import InputPath
-    from rvggt_jax.config import (
-        DEFAULT_CHUNK,
-        DEFAULT_CONF_PERCENTILE,
-        DEFAULT_LOOP_GAP,
-        DEFAULT_LOOP_Z,
-        DEFAULT_MAX_POINTS,
-        LIVE_CHUNK,
-    )
 
     g = p.add_argument_group("outputs")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--overwrite", action="store_true", help="write into an existing output folder")
-    g.add_argument(
-        "--chunk",
-        type=int,
-        default=None,
-        help=f"frames per compiled scan call (default {DEFAULT_CHUNK} for files: throughput; {LIVE_CHUNK} for a live "
-        "source: each frame's outputs as soon as it is done)",
-    )
-    g.add_argument(
-        "--conf",
-        type=float,
-        default=DEFAULT_CONF_PERCENTILE,
-        help=f"per frame, keep the points above this confidence percentile (default {DEFAULT_CONF_PERCENTILE:g}; "
-        "0 keeps all)",
-    )
-    g.add_argument("--voxel", type=float, default=0.0, help="voxel size for point downsampling (default off)")
-    g.add_argument(
-        "--max-points",
-        type=int,
-        default=DEFAULT_MAX_POINTS,
-        help=f"cap of the exported point cloud: a random subset of the kept points (default {DEFAULT_MAX_POINTS:,}; "
-        "0 = no cap, host memory then grows with the video)",
-    )
-    g.add_argument("--no-depth", action="store_true", help="do not write depth/")
-    g.add_argument(
-        "--points",
-        choices=("pointmap", "depth"),
-        default="pointmap",
-        help="world points from the point head (pointmap, default) or the depth head unprojected with the camera",
-    )
+    add_output_options(g)
     g.add_argument(
         "--intrinsics",
         default=None,
@@ -123,31 +88,6 @@ def _add_output_options(p, state_files: bool = True):
         help="known intrinsics per frame, in input pixels, as --intrinsics: a COLMAP cameras.txt/.bin (several cameras "
         "map to frames by name through the images.txt/.bin beside it) or JSON ({fx,fy,cx,cy}; {frames: [{file_path, "
         "fx...}]}, nerfstudio's transforms.json as is; or a list, one per input frame)",
-    )
-    g.add_argument(
-        "--no-colmap-images",
-        action="store_true",
-        help="do not write the input frames into images/ (the COLMAP model and transforms.json then name absent files)",
-    )
-    g.add_argument(
-        "--colmap-text",
-        action="store_true",
-        help="write the COLMAP model (sparse/0/, and colmap/sparse/0/ for nerfstudio) as .txt files instead of "
-        "COLMAP's binary .bin files",
-    )
-    g.add_argument(
-        "--loop-gap",
-        type=int,
-        default=DEFAULT_LOOP_GAP,
-        help=f"loops.json: a revisit's retrieved frame lies more than this many frames back "
-        f"(default {DEFAULT_LOOP_GAP})",
-    )
-    g.add_argument(
-        "--loop-z",
-        type=float,
-        default=DEFAULT_LOOP_Z,
-        help="loops.json: ... and its relevance stands this many std above the frame's mean relevance over every "
-        f"cached frame (default {DEFAULT_LOOP_Z:g})",
     )
     g.add_argument(
         "--strict", action="store_true", help="a video that stops decoding before its frame count is an error"
@@ -216,7 +156,7 @@ def _add_reconstruct(sub) -> None:
         r,
         capacity=None,
         capacity_help=f"history slots kept on the device (default: the most, up to {DEFAULT_CAPACITY}, whose state "
-        "fits half of the memory this process may use; about 102 MB each at 518x392 in bf16, 204 MB in float32; "
+        "fits half of the memory this process may use; the run prints a slot's size, from the state's own shapes; "
         "a resumed run keeps its state's)",
     )
     _add_output_options(r)
@@ -268,7 +208,7 @@ def _add_batch(sub) -> None:
 
 
 def _add_demo(sub) -> None:
-    from rvggt_jax.config import DEFAULT_CONF_PERCENTILE, DEFAULT_LOOP_GAP, DEFAULT_LOOP_Z, DEFAULT_MAX_POINTS
+    from rvggt_jax.app.output_options import parser_defaults
 
     d = sub.add_parser(
         "demo", help="the whole pipeline on a rendered room, with the small model trained here (--weights synthetic)"
@@ -276,16 +216,7 @@ def _add_demo(sub) -> None:
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     d.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo there")
     d.add_argument("--frames", type=int, default=24, help="frames of the rendered walk (default 24)")
-    d.set_defaults(
-        run=cmd_demo,
-        chunk=4,
-        conf=DEFAULT_CONF_PERCENTILE,
-        voxel=0.0,
-        no_depth=False,
-        max_points=DEFAULT_MAX_POINTS,
-        loop_gap=DEFAULT_LOOP_GAP,
-        loop_z=DEFAULT_LOOP_Z,
-    )
+    d.set_defaults(run=cmd_demo, **{**parser_defaults(), "chunk": 4})
 
 
 def _add_view(sub) -> None:

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+from rvggt_jax.attention_backends import BACKEND_TABLE
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.spatial import SpatialConfig
 
@@ -164,12 +165,14 @@ DTYPES: tuple[str, ...] = get_args(Dtype)
 # float32 scale per cached token and head.
 CacheDtype = Literal["float32", "bfloat16", "int8"]
 CACHE_DTYPES: tuple[str, ...] = get_args(CacheDtype)
-# The history attention's backends (`rvggt_jax.nn.history_attention` computes each), and
-# the option that names one or "auto" (measured: `rvggt_jax.attention_choice`).
+# The history attention's backends (`rvggt_jax.attention_backends` describes each,
+# `rvggt_jax.nn.history_attention` computes each), and the option that names one or
+# "auto" (measured: `rvggt_jax.attention_choice`).
 Backend = Literal[
     "xla", "blocked", "cpu-flash", "cudnn", "dpa", "pallas", "splash", "pallas-interpret", "splash-interpret"
 ]
-BACKENDS: tuple[str, ...] = get_args(Backend)
+BACKENDS: tuple[str, ...] = tuple(b.name for b in BACKEND_TABLE)
+assert BACKENDS == get_args(Backend), "config.Backend and attention_backends.BACKEND_TABLE name the same backends"
 Attention = Literal["auto", Backend]
 ATTENTION: tuple[str, ...] = get_args(Attention)
 

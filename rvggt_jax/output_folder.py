@@ -35,6 +35,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path, PurePath
 
 from rvggt_jax import files, reading
+from rvggt_jax import output_layout as layout
 from rvggt_jax.errors import UserError
 
 
@@ -193,7 +194,7 @@ class OutputFolder:
     def _holder(self) -> str:
         """The pid in the folder's run.json (the running run writes it first), or "unknown"."""
         try:
-            pid = reading.read_json(self.root / "run.json", "run.json", as_input=False).get("pid")
+            pid = reading.read_json(self.root / layout.RUN, layout.RUN, as_input=False).get("pid")
         except (UserError, AttributeError):
             pid = None
         return str(pid) if isinstance(pid, int) else "unknown"
@@ -271,18 +272,8 @@ def remove_empty(made: list[Path]) -> None:
 
 
 # ---- the contract between runs on one folder ------------------------------------
-RUN_FILES = (
-    "points.ply",
-    "scene.glb",
-    "cameras.json",
-    "trajectory.txt",
-    "retrieval.json",
-    "loops.json",
-    "run.json",
-    "preview.png",
-    "transforms.json",
-)
-RUN_FOLDERS = ("colmap", "depth", "images", "sparse")
+RUN_FILES = layout.FILES
+RUN_FOLDERS = layout.FOLDERS
 
 
 # While a run streams, each file it writes is appended to this journal (one JSON string a
@@ -359,10 +350,10 @@ def earlier_run_files(out: Path) -> tuple[list[Path], set[str]] | None:
     unfinished predecessor's, not yet removed) and in the `journal` it names, never files
     found by a pattern. None: no run.json there. A damaged or forged record (not our
     schema, a name outside the folder) is one UserError line, and nothing is removed."""
-    if not os.path.lexists(out / "run.json"):
+    if not os.path.lexists(out / layout.RUN):
         return None
     try:
-        record = reading.read_json(out / "run.json", "run.json", as_input=False)
+        record = reading.read_json(out / layout.RUN, layout.RUN, as_input=False)
         found = [
             _entry(w, out, f"{key}[{i}]")
             for key in ("written", "previous")
@@ -378,8 +369,8 @@ def earlier_run_files(out: Path) -> tuple[list[Path], set[str]] | None:
             f"--overwrite: {out / 'run.json'} is damaged or not ours ({e}); nothing was removed: "
             "move the folder's files or choose another --out"
         ) from None
-    found.append(out / "run.json")
-    names = {PurePath(f.relative_to(out)).parts[0] for f in found} | set(owned) | {"run.json"}
+    found.append(out / layout.RUN)
+    names = {PurePath(f.relative_to(out)).parts[0] for f in found} | set(owned) | {layout.RUN}
     return list(dict.fromkeys(found)), names
 
 

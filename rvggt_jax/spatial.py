@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.pose import quat_to_mat
+from rvggt_jax.shapes import Array, Bool, Float, Int
 
 NO_CELL = -(2**30)
 PoseReading = Literal["reference", "camera"]
@@ -84,15 +85,15 @@ class SpatialMemory:
     grid_origin: float32 [3]; grid_size: float32 [] (0 = no grid yet).
     """
 
-    position: jnp.ndarray
-    direction: jnp.ndarray
-    has_pose: jnp.ndarray
-    cell: jnp.ndarray
-    bbox_min: jnp.ndarray
-    bbox_max: jnp.ndarray
-    num_poses: jnp.ndarray
-    grid_origin: jnp.ndarray
-    grid_size: jnp.ndarray
+    position: Float[Array, "slots 3"]
+    direction: Float[Array, "slots 3"]
+    has_pose: Bool[Array, " slots"]
+    cell: Int[Array, "slots 4"]
+    bbox_min: Float[Array, "3"]
+    bbox_max: Float[Array, "3"]
+    num_poses: Int[Array, ""]
+    grid_origin: Float[Array, "3"]
+    grid_size: Float[Array, ""]
 
 
 def init_memory(capacity: int) -> SpatialMemory:

@@ -19,6 +19,7 @@ from rvggt_jax.config import CAMERA_ITERATIONS, ModelConfig
 from rvggt_jax.kv_layout import K_SLOT_AXIS, SCALE_SLOT_AXIS, V_SLOT_AXIS, KVLayout, quantise
 from rvggt_jax.nn.history_attention import History
 from rvggt_jax.nn.layers import as_bits, from_bits
+from rvggt_jax.shapes import Array, Bool, Float, Int, Shaped
 from rvggt_jax.spatial import (
     SpatialConfig,
     SpatialMemory,
@@ -59,18 +60,26 @@ class StreamState:
       image_hw: (H, W) static: the frame size the state was made for (its RoPE grid).
     """
 
-    k: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
-    v: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
-    frame_ids: jax.Array
-    key_desc: jax.Array
-    cam_k: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
-    cam_v: jax.Array = flax.struct.field(metadata={SLOT_BUFFER: True})
-    num_frames: jax.Array
-    overflowed: jax.Array
-    tombstoned: jax.Array
+    k: Shaped[Array, "layers heads head_dim slots tokens"] = flax.struct.field(metadata={SLOT_BUFFER: True})
+    v: Shaped[Array, "layers heads slots tokens head_dim"] = flax.struct.field(metadata={SLOT_BUFFER: True})
+    frame_ids: Int[Array, " slots"]
+    key_desc: Float[Array, "slots heads head_dim"]
+    cam_k: Float[Array, "cam_layers cam_heads cam_dim slots iterations"] = flax.struct.field(
+        metadata={SLOT_BUFFER: True}
+    )
+    cam_v: Float[Array, "cam_layers cam_heads slots iterations cam_dim"] = flax.struct.field(
+        metadata={SLOT_BUFFER: True}
+    )
+    num_frames: Int[Array, ""]
+    overflowed: Bool[Array, ""]
+    tombstoned: Bool[Array, " slots"]
     memory: SpatialMemory
-    k_scale: jax.Array | None = flax.struct.field(default=None, metadata={SLOT_BUFFER: True})
-    v_scale: jax.Array | None = flax.struct.field(default=None, metadata={SLOT_BUFFER: True})
+    k_scale: Float[Array, "layers heads slots tokens"] | None = flax.struct.field(
+        default=None, metadata={SLOT_BUFFER: True}
+    )
+    v_scale: Float[Array, "layers heads slots tokens"] | None = flax.struct.field(
+        default=None, metadata={SLOT_BUFFER: True}
+    )
     image_hw: tuple[int, int] = flax.struct.field(pytree_node=False, default=(0, 0))
 
     @property

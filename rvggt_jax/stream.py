@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from rvggt_jax import shapes
 from rvggt_jax.attention_choice import AttentionShape, Choice, choose
 from rvggt_jax.config import ModelConfig, StreamOptions
 from rvggt_jax.nn import aggregator
@@ -28,6 +29,7 @@ from rvggt_jax.nn.camera_head import camera_head
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
 from rvggt_jax.params import Params
 from rvggt_jax.retrieval import relevance, select_history
+from rvggt_jax.shapes import Array, Float, Int
 from rvggt_jax.state import (
     FREE,
     FrameRecord,
@@ -55,15 +57,15 @@ class FrameOutputs:
         frame (what a retrieved frame stands out of: `app.revisits`); NaN with no history.
     """
 
-    pose_enc: jax.Array
-    depth: jax.Array
-    depth_conf: jax.Array
-    world_points: jax.Array
-    world_points_conf: jax.Array
-    selected: jax.Array
-    selected_scores: jax.Array
-    score_mean: jax.Array
-    score_std: jax.Array
+    pose_enc: Float[Array, "9"]
+    depth: Float[Array, "height width 1"]
+    depth_conf: Float[Array, "height width"]
+    world_points: Float[Array, "height width 3"]
+    world_points_conf: Float[Array, "height width"]
+    selected: Int[Array, " budget"]
+    selected_scores: Float[Array, " budget"]
+    score_mean: Float[Array, ""]
+    score_std: Float[Array, ""]
 
     def __getitem__(self, name: str) -> jax.Array:
         """By-name access, for loops over `PREDICTIONS`."""
@@ -161,6 +163,7 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
     H, W, _ = image.shape
     if (H, W) != tuple(state.image_hw):
         raise ValueError(f"image {H}x{W} does not match the state's frame size {state.image_hw[0]}x{state.image_hw[1]}")
+    shapes.check(state=state, image=(image, Float[Array, "height width 3"]))
     anchor = options.retrieval.anchor
     before = state
     if options.bounded:
@@ -178,7 +181,9 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
     first = aggregator.first_layer(params["aggregator"], cfg, image, is_first=is_first, dtype=dtype, backend=backend)
     scores = relevance(first.query_desc, state.key_desc)  # [C]
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
-    agg = aggregator.finish(params["aggregator"], cfg, first, state.history(slots, valid), dtype, backend, every_layer)
+    history = state.history(slots, valid)
+    shapes.check(state=state, history=history)
+    agg = aggregator.finish(params["aggregator"], cfg, first, history, dtype, backend, every_layer)
 
     pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))
     depth, depth_conf = depth_outputs(dpt_head(params["depth_head"], cfg, agg.dpt_tokens, (H, W)))
@@ -198,6 +203,7 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
         selected_scores=jnp.where(valid, scores[slots], jnp.nan),
         **_score_spread(scores, state.live),
     )
+    shapes.check(state=new_state, outputs=outputs, image=(image, Float[Array, "height width 3"]))
     return new_state, outputs, agg.layer_tokens
 
 

@@ -18,6 +18,7 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
+from rvggt_jax import output_layout as layout
 from rvggt_jax import reading
 from rvggt_jax.app import UserError
 from rvggt_jax.files import make_dirs, write_json
@@ -96,10 +97,10 @@ def finished(out_dir: Path) -> dict | None:
     """The run record of a finished (not interrupted) run in `out_dir`, or None (none
     there, another status, or a damaged record: that input runs again, and its run's
     --overwrite then says what is wrong with the folder)."""
-    if not (out_dir / "run.json").is_file():
+    if not (out_dir / layout.RUN).is_file():
         return None
     try:
-        record = reading.read_json(out_dir / "run.json", "run.json", as_input=False)
+        record = reading.read_json(out_dir / layout.RUN, layout.RUN, as_input=False)
     except UserError:
         return None
     if not isinstance(record, dict) or record.get("status") != "done":

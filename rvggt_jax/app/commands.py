@@ -60,21 +60,9 @@ def _settings_record(args) -> dict:
 
 
 def _settings(args):
-    from rvggt_jax.app.run_spec import OutputSettings
+    from rvggt_jax.app.output_options import settings_from
 
-    return OutputSettings(
-        chunk=args.chunk,
-        conf_percentile=args.conf,
-        voxel=args.voxel,
-        depth_maps=not args.no_depth,
-        max_points=args.max_points,
-        colmap_images=not getattr(args, "no_colmap_images", False),
-        points=getattr(args, "points", "pointmap"),
-        intrinsics=getattr(args, "intrinsics_values", None),
-        colmap_text=getattr(args, "colmap_text", False),
-        loop_gap=args.loop_gap,
-        loop_z=args.loop_z,
-    )
+    return settings_from(args, intrinsics=getattr(args, "intrinsics_values", None))
 
 
 def _load_weights(path, config_path):

@@ -20,6 +20,7 @@ import os
 import time
 
 from rvggt_jax import files, output_folder
+from rvggt_jax import output_layout as layout
 from rvggt_jax.app import UserError, exports, resume, run_record, sinks
 from rvggt_jax.app.interrupts import StopOnInterrupt
 from rvggt_jax.app.run_spec import OutputSettings, Run
@@ -92,7 +93,7 @@ def _run(run: Run, stop: StopOnInterrupt, recording) -> dict:
         frame_sinks.append(sinks.ColmapImageSink(folder.written))
     running = {"status": "running", "pid": os.getpid(), "owned": folder.owned, "written": []}
     write_json(
-        run.out_dir / "run.json", {**running, "journal": folder.manifest.journal, "previous": folder.previous.names()}
+        run.out_dir / layout.RUN, {**running, "journal": folder.manifest.journal, "previous": folder.previous.names()}
     )
     loop = StreamLoop(
         run,
@@ -161,10 +162,10 @@ def _stream_and_export(
         )
         if recording is not None:  # finished under its name before the record says so
             recording.close(keep=True)
-        record["written"] = sorted({*folder.manifest.names(), "run.json"})
+        record["written"] = sorted({*folder.manifest.names(), layout.RUN})
         record["owned"] = folder.owned
         record["status"] = "interrupted" if interrupted else "done"
-        write_json(run.out_dir / "run.json", record)
+        write_json(run.out_dir / layout.RUN, record)
         return record
     finally:
         if spool is not None:  # its disk space back first: a full disk must still take run.json

@@ -16,6 +16,7 @@ import numpy as np
 
 import rvggt_jax
 from rvggt_jax import output_folder
+from rvggt_jax import output_layout as layout
 from rvggt_jax.app import InternalError, UserError
 from rvggt_jax.app.interrupts import StopOnInterrupt
 from rvggt_jax.app.resume import Start
@@ -144,13 +145,13 @@ def record_failure(
         "first_frame": first,
         "signal": stop.signal_name if stop.signum else None,
         "owned": owned,
-        "written": sorted({*written, "run.json"}),
+        "written": sorted({*written, layout.RUN}),
         "previous": previous,
     }
     if isinstance(raised, InternalError):
         record["traceback"] = traceback.format_exception(error)
     try:
-        write_json(out_dir / "run.json", record)
+        write_json(out_dir / layout.RUN, record)
     except OSError:
         return raised, False  # a full disk may not take even this: the one-line error still says why
     return raised, True

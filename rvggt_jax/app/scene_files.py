@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 
+from rvggt_jax import output_layout as layout
 from rvggt_jax.app import exports, revisits, scene_model, scene_tracks
 from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.app.sinks import Cameras, Written
@@ -85,9 +86,9 @@ def _write_cameras(s: Streamed, settings, written: Written) -> str:
     ]
     intrinsics = "given" if settings.intrinsics else "predicted"
     write_json(
-        written.out_dir / "cameras.json", {"convention": CAMERA_CONVENTION, "intrinsics": intrinsics, "frames": frames}
+        written.out_dir / layout.CAMERAS, {"convention": CAMERA_CONVENTION, "intrinsics": intrinsics, "frames": frames}
     )
-    written.write("trajectory.txt", exports.tum_lines(s.numbers, cams.c2w))
+    written.write(layout.TRAJECTORY, exports.tum_lines(s.numbers, cams.c2w))
     return intrinsics
 
 
@@ -102,14 +103,14 @@ def _write_retrieval(s: Streamed, settings, written: Written) -> list | None:
         }
         for number, row, scores in zip(s.numbers, s.selected, s.scores)
     ]
-    write_json(written.out_dir / "retrieval.json", {"frames": retrieval})
+    write_json(written.out_dir / layout.RETRIEVAL, {"frames": retrieval})
     if not s.revisits:
         return None
     mean, std = s.score_spread[:, 0], s.score_spread[:, 1]
     loops = revisits.find_revisits(
         np.asarray(s.numbers), s.selected, s.scores, mean, std, settings.loop_gap, settings.loop_z
     )
-    write_json(written.out_dir / "loops.json", revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
+    write_json(written.out_dir / layout.LOOPS, revisits.loops_json(loops, settings.loop_gap, settings.loop_z))
     return loops
 
 
@@ -125,7 +126,7 @@ def _write_points_and_models(s: Streamed, spool: exports.PointSpool, settings, w
     source = records[first]  # a merged point keeps its first point's source observation
     points = scene_tracks.TrackPoints.of(xyz, source["frame"], np.stack([source["u"], source["v"]], 1))
     del records, source
-    written.write("points.ply", exports.ply_bytes(xyz, rgb))
+    written.write(layout.POINTS, exports.ply_bytes(xyz, rgb))
     views = [
         scene_model.View(exports.colmap_image_name(n), cams.w2c[i], cams.k[i], s.image_hw)
         for i, n in enumerate(s.names)
@@ -143,9 +144,9 @@ def _write_points_and_models(s: Streamed, spool: exports.PointSpool, settings, w
         text=settings.colmap_text,
         one_camera=one_camera(settings.intrinsics),
     )
-    written.write("transforms.json", scene_model.transforms_json(views))
-    written.write("scene.glb", exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
-    written.write("preview.png", exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
+    written.write(layout.TRANSFORMS, scene_model.transforms_json(views))
+    written.write(layout.SCENE, exports.glb_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
+    written.write(layout.PREVIEW, exports.preview_png_bytes(xyz, rgb, cams.c2w, cams.k, s.image_hw))
     return {
         "points": int(len(xyz)),
         "point_export": {

@@ -37,13 +37,14 @@ from pathlib import Path
 import numpy as np
 
 from rvggt_jax import files, reading
+from rvggt_jax import output_layout as layout
 from rvggt_jax.app.scene_tracks import Observations, TrackSpool
 from rvggt_jax.files import atomic_open, atomic_write, make_dirs
 from rvggt_jax.pose import rotation_to_quaternion_wxyz
 
-IMAGES = "images"
-SPARSE = "sparse/0"  # COLMAP's and gsplat's
-NERFSTUDIO_SPARSE = "colmap/sparse/0"  # nerfstudio's (ns-process-data's layout), the same files
+IMAGES = layout.IMAGES
+SPARSE = layout.SPARSE  # COLMAP's and gsplat's
+NERFSTUDIO_SPARSE = layout.NERFSTUDIO_SPARSE  # nerfstudio's (ns-process-data's layout), the same files
 PINHOLE = 1  # COLMAP's model id
 # nerfstudio's "no axis change since the COLMAP model" (3x4): without it, a transforms.json
 # beside colmap/sparse/0 is read as converted by its old ns-process-data, with an axis swap.
@@ -297,7 +298,7 @@ def _write_points_text(path: Path, xyz: np.ndarray, rgb: np.ndarray, tracks: Tra
             f.write("".join(lines).encode())
 
 
-def transforms_json(views: list[View], ply_path: str = "points.ply", image_folder: str = IMAGES) -> str:
+def transforms_json(views: list[View], ply_path: str = layout.POINTS, image_folder: str = IMAGES) -> str:
     """nerfstudio's transforms.json (for a folder holding it, `image_folder` and the
     points): per usable frame its image, its camera-to-world in nerfstudio's OpenGL axes
     and its pinhole intrinsics; the identity `applied_transform` (the poses are the

@@ -14,6 +14,7 @@ from typing import Protocol
 import jax.numpy as jnp
 import numpy as np
 
+from rvggt_jax import output_layout as layout
 from rvggt_jax.app import exports
 from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.files import atomic_write, make_dirs, npy_bytes
@@ -161,18 +162,17 @@ class _FolderSink:
 class DepthSink(_FolderSink):
     """depth/NNNNNN.png (16-bit, `exports.DEPTH_PNG_SCALE`) and NNNNNN_conf.npy per frame."""
 
-    FOLDER = "depth"
+    FOLDER = layout.DEPTH
 
     def add(self, frame: FinishedFrame) -> None:
-        stem = f"{self.FOLDER}/{frame.number:06d}"
-        self.written.write(f"{stem}.png", exports.depth_png_bytes(frame.depth))
-        self.written.write(f"{stem}_conf.npy", npy_bytes(frame.depth_conf))
+        self.written.write(layout.depth_png(frame.number), exports.depth_png_bytes(frame.depth))
+        self.written.write(layout.depth_conf(frame.number), npy_bytes(frame.depth_conf))
 
 
 class ColmapImageSink(_FolderSink):
     """images/: each model input frame, which the COLMAP cameras and transforms.json describe."""
 
-    FOLDER = "images"
+    FOLDER = layout.IMAGES
 
     def add(self, frame: FinishedFrame) -> None:
         name = exports.colmap_image_name(frame.source.name)

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from rvggt_jax import output_folder
+from rvggt_jax import output_layout as layout
 from rvggt_jax.app import UserError, sinks
 from rvggt_jax.app.interrupts import StopOnInterrupt
 from rvggt_jax.app.resume import Start
@@ -75,10 +76,6 @@ class Last:
     latencies: list[float]
     first_latencies: list[float]
     counts_after_first: tuple[int, int] | None
-
-
-# The folders a new run writes (relative to out_dir), kept when the previous run's go.
-_COLMAP_FOLDERS = {"colmap", "colmap/sparse", "colmap/sparse/0", "sparse", "sparse/0"}
 
 
 class StreamLoop:
@@ -189,8 +186,8 @@ class StreamLoop:
         self.cameras.append(chunk_cams)
         if first_chunk:
             settings = self.run_.settings
-            kept = _COLMAP_FOLDERS | ({"depth"} if settings.depth_maps else set())
-            kept |= {"images"} if settings.colmap_images else set()
+            kept = set(layout.WRITTEN_FOLDERS) | ({layout.DEPTH} if settings.depth_maps else set())
+            kept |= {layout.IMAGES} if settings.colmap_images else set()
             self.previous.remove(kept, self.manifest.names())
             if result.items[-1].arrived is not None:
                 self.counts_after_first = self.run_.source.live_counts()

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from rvggt_jax import output_layout as layout
 from rvggt_jax import reading
 from rvggt_jax.app import UserError
 from rvggt_jax.app.exports import DEPTH_PNG_SCALE, colmap_image_name
@@ -220,7 +221,7 @@ def load_loops(out_dir: Path, numbers: list[int]) -> list[tuple[int, int]]:
     calls it after its run): a damaged loops.json is one warning and no revisits, damaged
     revisits in it are one warning and left out. It is read as the run's own file (not an
     input: the run that wrote it may write it again)."""
-    path = Path(out_dir) / "loops.json"
+    path = Path(out_dir) / layout.LOOPS
     if not os.path.lexists(path):
         return []
     try:
@@ -255,7 +256,7 @@ def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
     out with a warning naming the file (and the field), the first MAX_WARNINGS of them one
     by one, the rest counted."""
     out_dir = Path(out_dir)
-    cameras_json = out_dir / "cameras.json"
+    cameras_json = out_dir / layout.CAMERAS
     if not os.path.lexists(cameras_json):
         raise UserError(f"{out_dir} is not an rvggt output folder (no cameras.json)")
     data = reading.read_json(cameras_json, "camera file")  # not regular, too large or deep, not JSON: one line
@@ -268,13 +269,14 @@ def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
         raise UserError(f"{cameras_json} lists no frames")
     budget = max(1, max_points // len(cameras))
     # The frames' images: images/ (colmap/images/ in a folder written before that layout, 2026-12)
-    images = next((out_dir / f for f in ("images", "colmap/images") if (out_dir / f).is_dir()), out_dir / "images")
+    images = next(
+        (out_dir / f for f in (layout.IMAGES, "colmap/images") if (out_dir / f).is_dir()), out_dir / layout.IMAGES
+    )
     frames, left_out = [], 0
     for i, cam in enumerate(cameras):
         try:  # a damaged entry or file costs its frame (one warning), never the viewer
             cam = camera_record(cam)
-            stem = f"{cam['frame']:06d}"
-            depth, conf = _read_depth(out_dir / "depth", stem)
+            depth, conf = _read_depth(out_dir / layout.DEPTH, layout.depth_stem(cam["frame"]))
             image = _read_rgb(images / colmap_image_name(str(cam["name"])))
             frames.append(frame_from_record(cam, depth, conf, image, budget, seed=i))
         except RecordError as e:  # the record: its field
@@ -290,7 +292,7 @@ def load_output(out_dir: Path, max_points: int) -> list[ViewFrame]:
     if not frames:
         raise UserError(f"{out_dir}/cameras.json is damaged: no frame of it can be shown")
     if not any(len(f.points) for f in frames):  # written with --no-depth: the exported cloud, on frame 0
-        cloud = _read_ply(out_dir / "points.ply")
+        cloud = _read_ply(out_dir / layout.POINTS)
         if cloud is not None:
             xyz, rgb = cloud
             if len(xyz) > max_points:

@@ -15,11 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import DTypeLike
 
+from rvggt_jax.attention_backends import BACKEND_TABLE, BY_NAME
 from rvggt_jax.config import BACKENDS, Backend
 from rvggt_jax.kernels import cpu_flash, pallas_attention
 from rvggt_jax.kv_layout import KVLayout, dequantise
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.block import AttentionInputs
+from rvggt_jax.shapes import Array, Bool, Float, Int, Shaped
 
 # Keys per step of the blocked loop: enough work per iteration that the loop's overhead
 # vanishes, small enough that a block's logits [H, P, G * P] stay in cache. Measured on
@@ -43,26 +45,15 @@ def resolve_backend(name: str, platform: str | None = None, dtype: DTypeLike = j
         raise ValueError("attention 'auto' is resolved by measurement: rvggt_jax.attention_choice.choose")
     if name not in BACKENDS:
         raise ValueError(f"attention must be auto or one of {BACKENDS}, got {name!r}")
+    info = BY_NAME[name]
+    if platform not in info.platforms:
+        raise ValueError(info.refusal.format(platform=platform))
+    if jnp.dtype(dtype).name not in info.dtypes:
+        raise ValueError(f"attention {name!r} runs in {' or '.join(info.dtypes)} only (use --dtype {info.dtypes[0]})")
     if name == "cpu-flash":
-        if platform != "cpu":
-            raise ValueError(f"attention 'cpu-flash' is a CPU kernel; this run is on {platform}")
         why_not = cpu_flash.available()
         if why_not:
             raise ValueError(why_not)
-    if name == "cudnn":
-        if platform != "gpu":
-            raise ValueError(f"attention 'cudnn' needs an NVIDIA GPU; this run is on {platform}")
-        if jnp.dtype(dtype) == jnp.float32:
-            raise ValueError("attention 'cudnn' runs in bfloat16 only (use --dtype bfloat16)")
-    if name == "pallas" and platform != "gpu":
-        raise ValueError(
-            f"attention 'pallas' is a Triton kernel for NVIDIA GPUs; this run is on {platform} "
-            "(pallas-interpret runs it anywhere, slowly)"
-        )
-    if name == "splash" and platform != "tpu":
-        raise ValueError(
-            f"attention 'splash' is a TPU kernel; this run is on {platform} (splash-interpret runs it anywhere, slowly)"
-        )
     return name
 
 
@@ -79,12 +70,12 @@ class History:
       k_scale, v_scale: float32 [L, H, C, P] an int8 cache's scales (`kv_layout`), else None.
     """
 
-    k: jax.Array
-    v: jax.Array
-    slots: jax.Array
-    valid: jax.Array
-    k_scale: jax.Array | None = None
-    v_scale: jax.Array | None = None
+    k: Shaped[Array, "layers heads head_dim slots tokens"]
+    v: Shaped[Array, "layers heads slots tokens head_dim"]
+    slots: Int[Array, " selected"]
+    valid: Bool[Array, " selected"]
+    k_scale: Float[Array, "layers heads slots tokens"] | None = None
+    v_scale: Float[Array, "layers heads slots tokens"] | None = None
 
 
 def gather_layer(history: History, layer: int | jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -155,7 +146,7 @@ def attend_history(
 
 
 # Backends whose own computation JAX differentiates; the others get the reference VJP.
-NATIVE_GRADIENT = ("xla", "dpa", "cudnn")
+NATIVE_GRADIENT = tuple(b.name for b in BACKEND_TABLE if b.gradient == "native")
 
 
 def _attend_history(qkv, history, layer, dtype, backend):
