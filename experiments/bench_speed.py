@@ -91,7 +91,7 @@ def run_ours(
         per_chunk.append((r.first_frame + len(r), r.seconds / len(r)))
         outs.append(r.outputs)
     dev = jax.devices()[0].memory_stats() or {}
-    merged = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    merged = {k: np.concatenate([o[k] for o in outs]) for k in outs[0].kept()}
     return per_chunk, merged, dev.get("peak_bytes_in_use")
 
 

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     loader = datasets.DATASETS[args.dataset][1]
     clip = 70.0 if args.dataset == "sintel-depth" else None
 
-    def evaluate(out: dict, truth: list[dict]) -> tuple[dict, str] | None:
+    def evaluate(out, truth: list[dict]) -> tuple[dict, str] | None:
         gt = np.stack([t["depth"] for t in truth])
         pred = np.stack(
             [cv2.resize(d[..., 0], (gt.shape[2], gt.shape[1]), interpolation=cv2.INTER_CUBIC) for d in out["depth"]]

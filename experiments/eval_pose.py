@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> None:
     loader = datasets.DATASETS[args.dataset][1]
     keys = ("ate", "rpe_trans", "rpe_rot")
 
-    def evaluate(out: dict, truth: list[dict]) -> tuple[dict, str] | None:
+    def evaluate(out, truth: list[dict]) -> tuple[dict, str] | None:
         try:
             m = pose_metrics(out["pose_enc"], np.stack([t["c2w"] for t in truth]), reading=args.reading)
         except (ValueError, np.linalg.LinAlgError):  # degenerate trajectories: the official run skips them too

@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     res = (width, height)  # the loaders take (W, H), as the official code
     loader = datasets.DATASETS[args.dataset][1]
 
-    def evaluate(out: dict, truth: list[dict]) -> tuple[dict, str] | None:
+    def evaluate(out, truth: list[dict]) -> tuple[dict, str] | None:
         m = reconstruction_metrics(
             np.stack([t["c2w"] for t in truth]),
             np.stack([t["pts3d"] for t in truth]),

@@ -26,7 +26,7 @@ import numpy as np
 from rvggt_jax.config import DEFAULT_CHUNK, ModelConfig, StreamOptions
 from rvggt_jax.params import Params
 from rvggt_jax.state import StreamState, init_state
-from rvggt_jax.stream import FIELDS, CapacityError, check_fits, localize_padded, stream_padded
+from rvggt_jax.stream import FIELDS, CapacityError, FrameOutputs, check_fits, localize_padded, stream_padded
 
 
 @dataclasses.dataclass
@@ -35,7 +35,8 @@ class ChunkResult:
 
     Attributes:
       items: the caller's items of the chunk's real frames, in order.
-      outputs: host arrays [n, ...] of the requested `FrameOutputs` fields (padding removed).
+      outputs: `FrameOutputs` of host arrays [n, ...]: the requested fields (padding
+        removed), None for the others.
       state: the stream state after the chunk (on the device). The next chunk's call
         takes over its buffers, so only the last result's state stays usable.
       first_frame: frame number of items[0] in the stream.
@@ -45,7 +46,7 @@ class ChunkResult:
     """
 
     items: list
-    outputs: dict[str, np.ndarray]
+    outputs: FrameOutputs
     state: StreamState
     first_frame: int
     seconds: float
@@ -189,7 +190,7 @@ def _prepare(batch, chunking: Chunking, cfg, options, state, capacity, free_know
 
 def _receive(pending, keep, ready_at) -> ChunkResult:
     batch, out, state, first_frame, dispatched = pending
-    host = {name: np.asarray(getattr(out, name))[: len(batch)] for name in keep}
+    host = FrameOutputs(**{name: np.asarray(getattr(out, name))[: len(batch)] for name in keep})
     jax.block_until_ready([a for a in jax.tree.leaves(state) if not a.is_deleted()])  # donated ones: taken over
     return ChunkResult(
         items=batch,
@@ -200,15 +201,16 @@ def _receive(pending, keep, ready_at) -> ChunkResult:
     )
 
 
-def stream_all(params: Params, items: Iterable, **kwargs: Any) -> tuple[StreamState, dict[str, np.ndarray]]:
-    """`stream_chunks` to the end: (final state, every kept output concatenated [T, ...])."""
+def stream_all(params: Params, items: Iterable, **kwargs: Any) -> tuple[StreamState, FrameOutputs]:
+    """`stream_chunks` to the end: (final state, every kept output concatenated [T, ...]
+    on the host; the fields not kept are None)."""
     parts, state = [], kwargs.get("state")
     for result in stream_chunks(params, items, **kwargs):
         parts.append(result.outputs)
         state = result.state
     if not parts:
         raise ValueError("no frames to stream")
-    return state, {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return state, FrameOutputs(**{k: np.concatenate([p[k] for p in parts]) for k in parts[0].kept()})
 
 
 __all__ = ["CapacityError", "ChunkResult", "Chunking", "stream_all", "stream_chunks"]

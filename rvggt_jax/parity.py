@@ -64,7 +64,7 @@ TOLERANCE = 1e-4  # the fixtures README's: max |ours - ref| / max |ref| per outp
 # 4.4e-6 and 2.6e-6 beyond rtol 1e-5: an atol there, 28x (pose) to 2500x (points) below
 # the global check's bound. With these, the worst value of an output is at 0.06
 # (depth_conf) to 0.23 (pose_enc) of its tolerance on an AVX-512 Xeon, 0.35 (pose_enc)
-# under AVX2 emulation (README, parity section).
+# under AVX2 emulation (docs/parity.md).
 ELEMENTWISE = {  # output: (rtol, atol)
     "pose_enc": (2e-5, 2e-5),
     "depth": (2e-5, 0.0),

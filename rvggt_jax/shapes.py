@@ -1,20 +1,26 @@
-"""Shape-typed fields at the seams (jaxtyping), checked where the tests ask.
+"""Shape-typed fields at the seams (jaxtyping), and strict dtypes, checked where the tests ask.
 
 The stream's pytrees (`StreamState`, `SpatialMemory`, `History`, `FrameOutputs`) annotate
 every array field with its dtype kind and named dimensions, e.g. `Int[Array, "slots"]`.
 `check(...)` verifies them with one set of dimension names, so "slots" in one field is
 "slots" in every other. It runs only when `RVGGT_CHECK_SHAPES=1` (tests/conftest.py sets
 it for the test session) and at trace time inside jit, so a user's run pays nothing.
+
+`strict_dtypes()` traces the stream's step and the training loss under JAX's strict dtype
+promotion in the same session (an int32 meeting a float, a float32 meeting a bfloat16, is
+then an error, not a silent widening); optax's own updates stay outside it.
 """
 
+import contextlib
 import dataclasses
 import functools
 import os
 import typing
 
+import jax
 from jaxtyping import Array, Bool, Float, Int, Shaped, jaxtyped
 
-__all__ = ["Array", "Bool", "Float", "Int", "Shaped", "check", "enabled"]
+__all__ = ["Array", "Bool", "Float", "Int", "Shaped", "check", "enabled", "strict_dtypes"]
 
 
 def enabled() -> bool:
@@ -60,3 +66,8 @@ def check(**named) -> None:
         else:
             pairs += _pairs(name, value)
     _check_all(pairs)
+
+
+def strict_dtypes():
+    """A context: JAX's strict dtype promotion while checks are enabled, else nothing."""
+    return jax.numpy_dtype_promotion("strict") if enabled() else contextlib.nullcontext()

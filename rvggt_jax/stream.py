@@ -46,6 +46,9 @@ from rvggt_jax.state import (
 class FrameOutputs:
     """What a frame produces (a leading [T] or [B, T] axis when stacked by a scan).
 
+    On the device every field is there; a host copy (`driver.ChunkResult.outputs`) holds
+    only the fields asked for (`Chunking.keep`) and None for the rest: `kept()` lists them.
+
     Attributes:
       pose_enc: float32 [9] absT (3), quaternion xyzw (4), FoV h, w (2); see `rvggt_jax.pose`.
       depth: float32 [H, W, 1]; depth_conf: float32 [H, W].
@@ -57,19 +60,23 @@ class FrameOutputs:
         frame (what a retrieved frame stands out of: `app.revisits`); NaN with no history.
     """
 
-    pose_enc: Float[Array, "9"]
-    depth: Float[Array, "height width 1"]
-    depth_conf: Float[Array, "height width"]
-    world_points: Float[Array, "height width 3"]
-    world_points_conf: Float[Array, "height width"]
-    selected: Int[Array, " budget"]
-    selected_scores: Float[Array, " budget"]
-    score_mean: Float[Array, ""]
-    score_std: Float[Array, ""]
+    pose_enc: Float[Array, "9"] | None = None
+    depth: Float[Array, "height width 1"] | None = None
+    depth_conf: Float[Array, "height width"] | None = None
+    world_points: Float[Array, "height width 3"] | None = None
+    world_points_conf: Float[Array, "height width"] | None = None
+    selected: Int[Array, " budget"] | None = None
+    selected_scores: Float[Array, " budget"] | None = None
+    score_mean: Float[Array, ""] | None = None
+    score_std: Float[Array, ""] | None = None
 
     def __getitem__(self, name: str) -> jax.Array:
         """By-name access, for loops over `PREDICTIONS`."""
         return getattr(self, name)
+
+    def kept(self) -> dict:
+        """The fields present, by name (a host copy's: those asked for)."""
+        return {name: getattr(self, name) for name in FIELDS if getattr(self, name) is not None}
 
 
 FIELDS = tuple(f.name for f in flax.struct.dataclasses.fields(FrameOutputs))
@@ -139,7 +146,8 @@ def step(
     Returns:
       (new_state, outputs).
     """
-    new_state, outputs, _ = _step(params, state, image, cfg, options, is_frame, every_layer=False)
+    with shapes.strict_dtypes():
+        new_state, outputs, _ = _step(params, state, image, cfg, options, is_frame, every_layer=False)
     return new_state, outputs
 
 
@@ -154,7 +162,8 @@ def step_with_layers(
 ) -> tuple[StreamState, FrameOutputs, jax.Array]:
     """`step`, and every aggregator layer's tokens float32 [L, P, 2C] (frame ++ global
     tokens, the official aggregator's output list): the per-layer parity diagnostic's."""
-    return _step(params, state, image, cfg, options, is_frame, every_layer=True)
+    with shapes.strict_dtypes():
+        return _step(params, state, image, cfg, options, is_frame, every_layer=True)
 
 
 def _step(params, state, image, cfg, options, is_frame, every_layer: bool):

@@ -22,7 +22,9 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # The cpu-flash builds and attention "auto"'s measurements go to this checkout too, not
 # to the user's ~/.cache (subprocesses inherit it).
 os.environ.setdefault("RVGGT_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "rvggt"))
-os.environ.setdefault("RVGGT_CHECK_SHAPES", "1")  # the stream's shape-typed fields checked at trace time (rvggt_jax.shapes)
+os.environ.setdefault(
+    "RVGGT_CHECK_SHAPES", "1"
+)  # the stream's shape-typed fields checked at trace time (rvggt_jax.shapes)
 
 
 def _mapping_counts() -> tuple[int, int] | None:

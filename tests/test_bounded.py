@@ -19,7 +19,7 @@ def test_a_bounded_stream_of_10c_frames_keeps_c_live_slots_and_the_anchor(small_
     at_10c, everything = stream_all(
         params, frames, cfg=cfg, options=small_options(), capacity=c, chunking=Chunking(chunk=SMALL_CHUNK)
     )
-    out = {k: v[c:] for k, v in everything.items()}  # the frames that found the memory full
+    out = {k: v[c:] for k, v in everything.kept().items()}  # the frames that found the memory full
     assert int(at_10c.num_frames) == 10 * c
     ids = np.asarray(at_10c.frame_ids)
     assert 0 in ids and not np.asarray(at_10c.tombstoned)[list(ids).index(0)]  # the anchor survives

@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -50,16 +49,21 @@ def _start(args, ignored=(), **env_vars):
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 
-def _run_until(proc, marker: str, then, timeout: float = 240.0) -> tuple[int, str]:
-    """Reads the process's output; the first line containing `marker` triggers `then(proc)`."""
-    lines, fired = [], threading.Event()
+def _run_until(proc, marker: str, then, timeout: float = 240.0, *more) -> tuple[int, str]:
+    """Reads the process's output; the first line containing `marker` triggers `then(proc)`,
+    and after it each (marker, then) of `more` in turn: every action waits for the line
+    that says the process is where the test needs it, never for a time."""
+    lines, steps = [], [(marker, then), *more]
+    fired = threading.Event()
 
     def read():
         for line in proc.stdout:
             lines.append(line)
-            if marker in line and not fired.is_set():
-                fired.set()
-                then(proc)
+            if steps and steps[0][0] in line:
+                _, action = steps.pop(0)
+                action(proc)
+                if not steps:
+                    fired.set()
 
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
@@ -136,20 +140,26 @@ def test_sigint_before_the_first_chunk_stops_cleanly(long_images, weights, tmp_p
         assert not (out / "cameras.json").exists()
 
 
-def test_sigint_during_the_first_compile_finishes_the_first_chunk(long_images, weights, tmp_path):
+def test_sigint_during_the_first_compile_finishes_the_first_chunk(long_images, weights, tmp_path, monkeypatch):
+    """The signal lands inside the first chunk's call (which compiles it): that chunk is
+    finished and exported, and the stream stops there. Delivered in this process at that
+    call, not after a guessed sleep."""
+    from rvggt_jax import driver
+
+    real, calls = driver.stream_padded, []
+
+    def first_call_interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)  # handled at once, in this (the main) thread
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(driver, "stream_padded", first_call_interrupted)
     out = tmp_path / "a"
-    # A cold compile cache of its own: the first chunk's compile then takes a few seconds
-    # after the memory line (a warm one could finish the whole run first); interrupt inside it.
-    proc = _start(
-        [*_common(long_images, weights, out), "--chunk", "20"], JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jit")
-    )
-    code, log = _run_until(proc, "stream memory", lambda p: (time.sleep(1.5), p.send_signal(signal.SIGINT)))
-    assert code == 130 and "Traceback" not in log, log[-3000:]
-    # The chunk being compiled ran (and, if the compile came from the cache faster than
-    # the signal, the one in flight with it): whole chunks, never a partial one.
-    frames = _frames(out)
-    assert frames == list(range(len(frames))) and len(frames) in (20, 40), log[-3000:]
-    assert json.loads((out / "run.json").read_text())["interrupted_after_frame"] == frames[-1]
+    code = main(["reconstruct", *map(str, _common(long_images, weights, out)), "--chunk", "20"])
+    assert code == 130
+    assert _frames(out) == list(range(20)) and len(calls) == 1  # the first chunk, whole, and no other
+    assert json.loads((out / "run.json").read_text())["interrupted_after_frame"] == 19
     assert not _leftovers(out)
 
 
@@ -167,12 +177,10 @@ def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights,
     out = tmp_path / "a"
     proc = _start(_common(long_images, weights, out))
 
-    def twice(p):
-        p.send_signal(signal.SIGINT)
-        time.sleep(0.05)
-        p.send_signal(signal.SIGINT)
-
-    code, log = _run_until(proc, "frames/s", twice)
+    interrupt = lambda p: p.send_signal(signal.SIGINT)  # noqa: E731
+    # The second once the first is handled (its line printed): two signals sent together can
+    # arrive as one.
+    code, log = _run_until(proc, "frames/s", interrupt, 240.0, ("finishing the chunk in flight", interrupt))
     assert code == 130 and "Traceback" not in log, log[-3000:]
     assert not _leftovers(out)
     record = json.loads((out / "run.json").read_text())

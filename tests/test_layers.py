@@ -1,4 +1,4 @@
-"""The package's layers hold (README, "Layout"): every import of every module, at its top
+"""The package's layers hold (docs/layout.md): every import of every module, at its top
 or inside a function, read from the source. The layers, lowest first:
   core       rvggt_jax (the network, stream, retrieval, weights and their formats in
              `porting`, training, data, eval, and the plumbing every layer shares);

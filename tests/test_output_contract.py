@@ -19,7 +19,6 @@ import stat
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -317,8 +316,7 @@ def test_the_viewer_refuses_a_port_it_cannot_use_at_once(port, tmp_path):
             }
         )
     )
-    start = time.perf_counter()
-    done = subprocess.run(
+    done = subprocess.run(  # a viewer that served instead of refusing would never exit: TimeoutExpired
         [sys.executable, "-m", "rvggt_jax.cli", "view", str(out), "--port", port],
         capture_output=True,
         text=True,
@@ -326,7 +324,6 @@ def test_the_viewer_refuses_a_port_it_cannot_use_at_once(port, tmp_path):
     )
     err = [line for line in done.stderr.splitlines() if line.strip()]
     refused(done.returncode, err, "port")
-    assert time.perf_counter() - start < 120
 
 
 def test_the_viewer_skips_damaged_frames_and_names_them(tmp_path, capsys):

@@ -19,7 +19,9 @@ CHUNK_FLOATS_PER_PIXEL = 3 + 6
 
 
 def size_text(nbytes: float) -> str:
-    return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+    if nbytes >= 2**30:
+        return f"{nbytes / 2**30:.2f} GiB"
+    return f"{nbytes / 2**20:.1f} MiB" if nbytes >= 2**20 else f"{nbytes / 2**10:.1f} KiB"
 
 
 def state_bytes(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_dtype) -> int:

@@ -147,9 +147,10 @@ def start(run: Run) -> Start:
         bytes_of = lambda slots: state_bytes(run.cfg, image_hw, slots, run.options.kv_dtype)  # noqa: E731
         hw = f"{image_hw[1]}x{image_hw[0]}"
         capacity, how = fit_capacity(run.capacity, run.options.retrieval.budget, bytes_of, limit, hw)
+        slot = bytes_of(2) - bytes_of(1)
         run.log(
             f"stream memory: {capacity} history slots at {hw}, cache in {run.options.kv_dtype}, "
-            f"{size_text(bytes_of(capacity))} ({how}; set with --capacity)"
+            f"{size_text(bytes_of(capacity))}, {size_text(slot)} a slot ({how}; set with --capacity)"
         )
     _check_unbounded_room(run, saved, capacity)
     exact = run.source.exact_frames

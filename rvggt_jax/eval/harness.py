@@ -84,7 +84,7 @@ def stream_sequence(
         as the official runs keep every frame).
       keep: model outputs to return.
     Returns:
-      (outputs {name: [T, ...]} NumPy, ground truth list of per-frame dicts without
+      (outputs: `FrameOutputs` of NumPy [T, ...] (the kept fields), ground truth list of per-frame dicts without
       the image, selected [T, N] history frame numbers).
     """
     truth = []
@@ -102,8 +102,7 @@ def stream_sequence(
         capacity=capacity or sequence.num_frames,
         chunking=Chunking(chunk=chunk, image_of=image_of, keep=(*keep, "selected")),
     )
-    selected = outputs.pop("selected")
-    return outputs, truth, selected
+    return outputs.replace(selected=None), truth, outputs.selected
 
 
 def write_results(args: argparse.Namespace, results: dict, table_md: str) -> None:

@@ -100,14 +100,18 @@ def normalise_clip(depth: jax.Array, c2w: jax.Array, intrinsics: jax.Array) -> C
     S, H, W = depth.shape
     valid = jnp.isfinite(depth) & (depth > 0)
     z = jnp.where(valid, depth, 0.0)
-    u, v = jnp.meshgrid(jnp.arange(W) + 0.5, jnp.arange(H) + 0.5)
+    u, v = jnp.meshgrid(jnp.arange(W, dtype=jnp.float32) + 0.5, jnp.arange(H, dtype=jnp.float32) + 0.5)
     fx, fy = intrinsics[:, 0, 0, None, None], intrinsics[:, 1, 1, None, None]
     cx, cy = intrinsics[:, 0, 2, None, None], intrinsics[:, 1, 2, None, None]
     cam = jnp.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1)  # [S, H, W, 3]
     to_first = jnp.linalg.inv(c2w[0]) @ c2w  # [S, 4, 4] camera i -> camera 0
     points = jnp.einsum("sij,shwj->shwi", to_first[:, :3, :3], cam) + to_first[:, None, None, :3, 3]
     count = jnp.sum(valid)
-    scale = jnp.clip(jnp.sum(jnp.where(valid, jnp.linalg.norm(points, axis=-1), 0.0)) / (count + 1e-3), 1e-6, 1e6)
+    scale = jnp.clip(
+        jnp.sum(jnp.where(valid, jnp.linalg.norm(points, axis=-1), 0.0)) / (count.astype(points.dtype) + 1e-3),
+        1e-6,
+        1e6,
+    )
     w2c = jnp.linalg.inv(to_first)[:, :3, :]  # camera 0 -> camera i
     w2c = w2c.at[:, :, 3].divide(scale)
     return ClipTargets(
@@ -140,7 +144,7 @@ def camera_loss(pred: jax.Array, target: jax.Array, delta: float | None = None) 
 
 
 def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+    return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1).astype(x.dtype)
 
 
 def gradient_loss(residual: jax.Array, mask: jax.Array, strides=GRADIENT_STRIDES) -> jax.Array:
@@ -206,8 +210,8 @@ def iterations_camera_loss(iterations: jax.Array, target: jax.Array, delta: floa
     the last counts most, and the early ones learn a coarse pose the later ones refine.
     iterations: [S, n, 9]; target: [S, 9]."""
     n = iterations.shape[1]
-    weights = ITERATION_GAMMA ** (n - 1 - jnp.arange(n))
     per = jax.vmap(lambda p: camera_loss(p, target, delta), in_axes=1)(iterations)  # [n]
+    weights = ITERATION_GAMMA ** (n - 1 - jnp.arange(n)).astype(per.dtype)
     return jnp.sum(weights * per) / n
 
 

@@ -22,6 +22,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from rvggt_jax import shapes
 from rvggt_jax.config import ModelConfig
 from rvggt_jax.data.clips import Clip, Dataset
 from rvggt_jax.params import Params, flatten, unflatten
@@ -147,7 +148,8 @@ def loss_of(params: Params, batch: Batch, cfg: ModelConfig, tc: TrainConfig) -> 
         outputs = forward_clip(params, images.astype(jnp.float32) / 255.0, cfg=cfg, options=options)
         return clip_loss(outputs, targets, tc.camera_delta)
 
-    terms = jax.tree.map(jnp.mean, jax.vmap(one)(batch.images, batch.depth, batch.c2w, batch.intrinsics))
+    with shapes.strict_dtypes():  # the test session's dtype check (optax's update stays outside)
+        terms = jax.tree.map(jnp.mean, jax.vmap(one)(batch.images, batch.depth, batch.c2w, batch.intrinsics))
     return terms.total, terms
 
 
