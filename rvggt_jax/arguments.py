@@ -111,11 +111,7 @@ def add_stream_arguments(
         help=capacity_help
         or (
             "history slots kept on the device"
-            + (
-                f" (default {capacity}; a slot's size follows from the state's shapes: `memory_fit.state_bytes`)"
-                if capacity
-                else " (default: one per frame)"
-            )
+            + (f" (default {capacity}; the run prints a slot's size)" if capacity else " (default: one per frame)")
         ),
     )
     if bounded:

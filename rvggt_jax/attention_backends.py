@@ -6,15 +6,13 @@ read from `BACKEND_TABLE`.
 
 import dataclasses
 
-ANYWHERE = ("cpu", "gpu", "tpu")
-
 
 @dataclasses.dataclass(frozen=True)
 class BackendInfo:
     """name: the --attention value.
     description: one line, as the CLI's help shows it.
-    platforms: where it runs (JAX's platform names).
-    dtypes: the compute dtypes it runs in.
+    platforms: where it runs (JAX's platform names); None: wherever JAX runs.
+    dtypes: the compute dtypes it runs in; None: every one the stream has.
     gradient: "native" (JAX differentiates its own computation) or "reference" (a
       forward-only kernel: the xla form's VJP runs backward, the same function up to
       float summation order).
@@ -23,8 +21,8 @@ class BackendInfo:
 
     name: str
     description: str
-    platforms: tuple[str, ...] = ANYWHERE
-    dtypes: tuple[str, ...] = ("float32", "bfloat16")
+    platforms: tuple[str, ...] | None = None
+    dtypes: tuple[str, ...] | None = None
     gradient: str = "native"
     refusal: str = ""
 

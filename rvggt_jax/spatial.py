@@ -218,7 +218,7 @@ def thin_regions(
     same = jnp.all(cell[:, None, :] == cell[None, :, :], axis=-1) & eligible[:, None] & eligible[None, :]
     count = jnp.sum(same, axis=1)  # region size per eligible slot
     n_elig = jnp.sum(eligible)
-    n_regions = jnp.sum(jnp.where(eligible, 1.0 / jnp.maximum(count, 1).astype(jnp.float32), 0.0))
+    n_regions = jnp.sum(jnp.where(eligible, 1.0 / jnp.maximum(count, 1).astype(float), 0.0))
     n_regions = jnp.round(n_regions)
     ratio = cfg.cap_ratio if cap_ratio is None else cap_ratio
     cap = n_elig.astype(jnp.float32) / jnp.maximum(n_regions, 1.0) * ratio
@@ -244,7 +244,7 @@ def scheduled_compression(
     if not cfg.pose_aware:
         return jnp.zeros_like(live)
     due = (total >= cfg.compression_start) & (total % cfg.compression_interval == 0)
-    due &= jnp.sum(live) >= jnp.floor(jnp.asarray(total, jnp.float32) * cfg.min_kv_ratio).astype(jnp.int32)
+    due &= jnp.sum(live) >= jnp.floor(jnp.asarray(total, float) * cfg.min_kv_ratio).astype(jnp.int32)
     protect_start = jnp.maximum(anchor, total - cfg.protect_recent)
     eligible = live & mem.has_pose & (frame_ids >= anchor) & (frame_ids < protect_start)
     enough = jnp.sum(eligible) >= cfg.min_compressible

@@ -1,5 +1,5 @@
-"""Signals sent to a real `rvggt reconstruct` process at the compile, mid-stream and
-during the export, and SIGKILL mid-stream: the saved state and the exports cover the
+"""Signals sent to a real `rvggt reconstruct` process mid-stream and during the export
+(and, in this process, as the first chunk compiles), and SIGKILL mid-stream: the saved state and the exports cover the
 same frames, run.json says where it stopped, exit 130, no partial or hidden file, and a
 resume plus the rest of the video equals one uninterrupted run."""
 
@@ -141,9 +141,10 @@ def test_sigint_before_the_first_chunk_stops_cleanly(long_images, weights, tmp_p
 
 
 def test_sigint_during_the_first_compile_finishes_the_first_chunk(long_images, weights, tmp_path, monkeypatch):
-    """The signal lands inside the first chunk's call (which compiles it): that chunk is
-    finished and exported, and the stream stops there. Delivered in this process at that
-    call, not after a guessed sleep."""
+    """A signal sent as the first chunk's call starts (the call compiles it, seconds in
+    XLA's C++, where Python handles a signal only once it returns): that chunk is
+    finished and exported, and the stream stops there. Sent from a thread at that call,
+    not after a guessed sleep: wherever it lands in the call, the outcome is the same."""
     from rvggt_jax import driver
 
     real, calls = driver.stream_padded, []
@@ -151,7 +152,7 @@ def test_sigint_during_the_first_compile_finishes_the_first_chunk(long_images, w
     def first_call_interrupted(*args, **kwargs):
         calls.append(1)
         if len(calls) == 1:
-            os.kill(os.getpid(), signal.SIGINT)  # handled at once, in this (the main) thread
+            threading.Thread(target=os.kill, args=(os.getpid(), signal.SIGINT)).start()
         return real(*args, **kwargs)
 
     monkeypatch.setattr(driver, "stream_padded", first_call_interrupted)
@@ -173,28 +174,41 @@ def test_sigint_during_the_export_lets_it_finish(long_images, weights, tmp_path)
     assert not _leftovers(out)
 
 
-def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights, tmp_path):
-    out = tmp_path / "a"
-    proc = _start(_common(long_images, weights, out))
+def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights, tmp_path, monkeypatch, capsys):
+    """The first SIGINT as the second chunk is dispatched, the second while that chunk's
+    frames go to the sinks: the stream aborts there and exports its whole chunks only
+    (the first), no state is saved, and run.json lists exactly what the folder holds.
+    Both are sent at those points in this process: timed from outside, the second could
+    land after the run had finished (the first alone stops it within a chunk)."""
+    from rvggt_jax import driver
+    from rvggt_jax.app import sinks
 
-    interrupt = lambda p: p.send_signal(signal.SIGINT)  # noqa: E731
-    # The second once the first is handled (its line printed): two signals sent together can
-    # arrive as one.
-    code, log = _run_until(proc, "frames/s", interrupt, 240.0, ("finishing the chunk in flight", interrupt))
-    assert code == 130 and "Traceback" not in log, log[-3000:]
-    assert not _leftovers(out)
+    real_call, real_add, calls = driver.stream_padded, sinks.DepthSink.add, []
+
+    def call(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_call(*args, **kwargs)
+
+    def add(self, frame):
+        if frame.number == 2:  # the first frame of the chunk in flight when the first signal came
+            os.kill(os.getpid(), signal.SIGINT)
+        real_add(self, frame)
+
+    monkeypatch.setattr(driver, "stream_padded", call)
+    monkeypatch.setattr(sinks.DepthSink, "add", add)
+    out = tmp_path / "a"
+    code = main(["reconstruct", *map(str, _common(long_images, weights, out)), "--save-state", str(tmp_path / "s.npz")])
+    printed = capsys.readouterr()
+    assert code == 130 and "Traceback" not in printed.err, printed.err[-3000:]
+    assert "aborted: exporting the frames finished so far" in printed.out
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "interrupted" and record["signal"] == "SIGINT", record
-    # run.json lists exactly what the folder holds, however far the export got
+    assert _frames(out) == [0, 1] and record["interrupted_after_frame"] == 1 and len(calls) == 2
+    assert record["state_saved_to"] is None and not (tmp_path / "s.npz").exists()
     held = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
-    assert set(record["written"]) == held, (record, held)
-    if record["frames"]:  # the second signal stopped the stream: its whole chunks were exported
-        frames = _frames(out)
-        assert record["frames"] == len(frames) and record["interrupted_after_frame"] == frames[-1], record
-        assert {"cameras.json", "points.ply", "scene.glb"} <= held and record["state_saved_to"] is None
-        assert len(list((out / "depth").glob("*.png"))) >= len(frames)
-    else:  # it landed in the export (signals reach Python late while it waits on the device): cut there
-        assert record["reason"] == "aborted by a second SIGINT", record
+    assert set(record["written"]) == held and not _leftovers(out), (record, held)
 
 
 def test_a_signal_the_caller_ignores_stays_ignored(long_images, weights, tmp_path):

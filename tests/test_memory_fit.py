@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 
 from rvggt_jax.app import UserError
-from rvggt_jax.app.memory_fit import CHUNK_FLOATS_PER_PIXEL, fit_capacity, fit_chunk, state_bytes
+from rvggt_jax.app.memory_fit import CHUNK_FLOATS_PER_PIXEL, check_chunk, fit_capacity, fit_chunk, state_bytes
 from rvggt_jax.config import DEFAULT_CAPACITY, DEFAULT_CHUNK
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.state import init_state
@@ -23,20 +23,21 @@ def test_state_bytes_are_the_states_own_and_affine_in_its_slots():
 
 
 def test_a_chunk_is_cut_to_the_power_of_two_that_holds_an_exact_input():
-    assert fit_chunk(100, None, HW, None) == (100, "")  # a video or a live source: as asked
-    chunk, note = fit_chunk(100, 3, HW, None)
+    assert fit_chunk(100, None) == (100, "")  # a video or a live source: as asked
+    chunk, note = fit_chunk(100, 3)
     assert chunk == DEFAULT_CHUNK and "would pad the 3 frames" in note  # never below the default chunk
-    assert fit_chunk(100, 2 * DEFAULT_CHUNK + 1, HW, None)[0] == 4 * DEFAULT_CHUNK
-    assert fit_chunk(2, 50, HW, None) == (2, "")  # already shorter: kept, no note
+    assert fit_chunk(100, 2 * DEFAULT_CHUNK + 1)[0] == 4 * DEFAULT_CHUNK
+    assert fit_chunk(2, 50) == (2, "")  # already shorter: kept, no note
 
 
 def test_a_chunk_whose_buffers_exceed_the_limit_is_refused():
     needed = 16 * HW[0] * HW[1] * CHUNK_FLOATS_PER_PIXEL * 4
-    assert fit_chunk(16, None, HW, needed)[0] == 16  # exactly the limit fits
+    check_chunk(16, 16, HW, needed)  # exactly the limit fits
+    check_chunk(16, 16, HW, None)  # the machine's memory unknown: nothing to check
     with pytest.raises(UserError, match="a chunk of 16 frames needs .* use a smaller --chunk"):
-        fit_chunk(16, None, HW, needed - 1)
+        check_chunk(16, 16, HW, needed - 1)
     with pytest.raises(UserError, match=r"cut from --chunk 1000 to fit the input"):
-        fit_chunk(1000, 20, (2000, 2000), 2**20)
+        check_chunk(32, 1000, (2000, 2000), 2**20)
 
 
 def _bytes(fixed: int, per_slot: int):

@@ -34,7 +34,7 @@ def _options(args):
         from rvggt_jax.app.state_io import map_options
 
         return map_options(args.map_file, args.attention)
-    # Without --capacity a new stream's is the most that fits the machine (app.reconstruct
+    # Without --capacity a new stream's is the most that fits the machine (app.resume
     # chooses it at the first frame's size), a resumed or continued one keeps its state's.
     try:
         return stream_options(args, capacity_known=args.capacity is not None)

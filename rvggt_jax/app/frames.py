@@ -110,8 +110,10 @@ class FrameSource(Protocol):
         as they are done, never held back to overlap the next chunk).
       expected_frames: how many frames the sampling should yield (the progress line; a
         video's is its container's estimate), None if unknown.
-      exact_frames: the count, where it is known exactly before any frame is read (an
-        image list), else None: chunks and unbounded streams are fitted to it.
+      exact_frames: the count chunks and unbounded streams are fitted to, where the
+        source offers one known before any frame is read (an image list); None for a
+        video (its container's estimate), a live source (unknown) and an array (the
+        demo's program stays the default chunk's).
       frames_decoded: where a video stopped decoding (None: not a video, or not yet).
       files: an image list's files, in order (None for other kinds): inputs a run must
         never write over.

@@ -30,19 +30,24 @@ def state_bytes(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_d
     return jax.eval_shape(lambda: init_state(cfg, image_hw, capacity, kv_dtype)).nbytes
 
 
-def fit_chunk(asked: int, exact_frames: int | None, image_hw: tuple[int, int], limit: int | None) -> tuple[int, str]:
+def fit_chunk(asked: int, exact_frames: int | None) -> tuple[int, str]:
     """Frames per scan call and a note for the log ("" when none).
 
     `asked` (--chunk), but for an input whose count is exact (`exact_frames`, an image
     list's frames still to stream) at most the power of two from DEFAULT_CHUNK up that
     holds them: a longer chunk pads the list with compute for nothing, and inputs of
-    similar lengths share a program. Refused where its frame buffers alone (the images
-    and their outputs, float32) exceed `limit`."""
-    chunk, note = asked, ""
-    if exact_frames is not None:
-        chunk = min(asked, max(DEFAULT_CHUNK, 1 << max(exact_frames - 1, 0).bit_length()))
-        if chunk < asked:
-            note = f"chunk: {chunk} frames (--chunk {asked} would pad the {exact_frames} frames with steps for nothing)"
+    similar lengths share a program."""
+    if exact_frames is None:
+        return asked, ""
+    chunk = min(asked, max(DEFAULT_CHUNK, 1 << max(exact_frames - 1, 0).bit_length()))
+    if chunk == asked:
+        return chunk, ""
+    return chunk, f"chunk: {chunk} frames (--chunk {asked} would pad the {exact_frames} frames with steps for nothing)"
+
+
+def check_chunk(chunk: int, asked: int, image_hw: tuple[int, int], limit: int | None) -> None:
+    """Refuses a chunk whose frame buffers alone (the images and their outputs, float32)
+    exceed `limit`; `asked`: the --chunk it was cut from."""
     h, w = image_hw
     nbytes = chunk * h * w * CHUNK_FLOATS_PER_PIXEL * 4
     if limit is not None and nbytes > limit:
@@ -51,7 +56,6 @@ def fit_chunk(asked: int, exact_frames: int | None, image_hw: tuple[int, int], l
             f"a chunk of {chunk} frames{cut} needs {size_text(nbytes)} of frame buffers at {w}x{h}, more than the "
             f"{size_text(limit)} here; use a smaller --chunk"
         )
-    return chunk, note
 
 
 def fit_capacity(

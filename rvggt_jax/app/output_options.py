@@ -28,7 +28,7 @@ class OutputOption:
     type, choices: a value's type and its allowed values.
     default_text: how the help writes the default.
     parser_default: the parser's default where it differs from the field's (--chunk's
-      is decided by the input's kind: `commands._check_outputs`).
+      is decided by the input's kind: `commands._options`).
     """
 
     flag: str

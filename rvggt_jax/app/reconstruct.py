@@ -151,13 +151,13 @@ def _stream_and_export(
         saved = not aborted and resume.save_final_state(run, start, last.state, last.frame, held, choice.backend)
         run.source.close()  # before its counts are read: a run stopped early leaves a frame pending
         interrupted = last.interrupted or aborted
-        record.update(run_record.finished_record(run, start, last, choice, loop.options, time.perf_counter() - t_start))
+        seconds = time.perf_counter() - t_start
         record.update(
             {
                 "interrupted": interrupted,
                 "interrupted_after_frame": streamed.numbers[-1] if interrupted else None,
                 "signal": stop.signal_name if stop.signum else None,
-                "state_saved_to": str(run.save_state_to) if saved else None,
+                **run_record.finished_record(run, start, last, choice, loop.options, seconds, saved),
             }
         )
         if recording is not None:  # finished under its name before the record says so

@@ -11,7 +11,7 @@ import itertools
 from collections.abc import Iterable
 
 from rvggt_jax.app import UserError
-from rvggt_jax.app.memory_fit import fit_capacity, fit_chunk, size_text, state_bytes
+from rvggt_jax.app.memory_fit import check_chunk, fit_capacity, fit_chunk, size_text, state_bytes
 from rvggt_jax.app.run_spec import Run
 from rvggt_jax.app.state_io import load_state, save_state
 from rvggt_jax.config import DEFAULT_CHUNK
@@ -154,9 +154,10 @@ def start(run: Run) -> Start:
         )
     _check_unbounded_room(run, saved, capacity)
     exact = run.source.exact_frames
-    chunk, note = fit_chunk(run.settings.chunk, None if exact is None else exact - saved.skip, image_hw, limit)
+    chunk, note = fit_chunk(run.settings.chunk, None if exact is None else exact - saved.skip)
     if note:
         run.log(note)
+    check_chunk(chunk, run.settings.chunk, image_hw, limit)
     return Start(
         state=saved.state,
         skip=saved.skip,

@@ -27,11 +27,13 @@ from rvggt_jax.resources import device_memory, peak_host_rss_mib
 from rvggt_jax.stream import CapacityError
 
 
-def finished_record(run: Run, start: Start, last: Last, choice, options, stream_seconds: float) -> dict:
+def finished_record(
+    run: Run, start: Start, last: Last, choice, options, stream_seconds: float, state_saved: bool
+) -> dict:
     """The fields a finished run adds to the scene files' record: its settings, model,
-    stream, versions, timings, memory, and what it did with a live source or a map.
-    `choice`: the attention backend chosen (`attention_choice`); `options`: the stream's
-    options with that backend."""
+    stream, versions, timings, memory, the saved state, and what it did with a live
+    source or a map (in run.json's order). `choice`: the attention backend chosen
+    (`attention_choice`); `options`: the stream's options with that backend."""
     _, peak_dev = device_memory()
     return {
         "settings": run.settings_record,
@@ -55,6 +57,7 @@ def finished_record(run: Run, start: Start, last: Last, choice, options, stream_
             "host_rss_mib": peak_host_rss_mib(),
             "device_peak_mib": peak_dev / 2**20 if peak_dev is not None else None,
         },
+        "state_saved_to": str(run.save_state_to) if state_saved else None,
         "frames_expected": run.source.expected_frames,
         "frames_decoded": run.source.frames_decoded,
         "live": live_record(run.source, last),

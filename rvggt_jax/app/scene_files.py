@@ -56,15 +56,17 @@ def write_scene(streamed: Streamed, spool: exports.PointSpool, settings, written
     intrinsics = _write_cameras(streamed, settings, written)
     loops = _write_retrieval(streamed, settings, written)
     record = _write_points_and_models(streamed, spool, settings, written)
-    return {
+    return {  # run.json's order, as before the split
         "frames": len(streamed.names),
         "first_frame": streamed.numbers[0],
         "image_size_hw": list(streamed.image_hw),
-        **record,
+        "points": record.pop("points"),
         "points_from": settings.points,
         "intrinsics": intrinsics,
         "intrinsics_given": settings.intrinsics.record() if settings.intrinsics else None,
+        "point_export": record.pop("point_export"),
         "depth_png_scale": exports.DEPTH_PNG_SCALE if settings.depth_maps else None,
+        **record,
         "loops": len(loops) if loops is not None else None,
     }
 

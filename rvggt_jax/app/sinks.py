@@ -1,6 +1,6 @@
 """Where each finished frame goes while the video streams: one interface, a list of sinks.
 
-The stream loop (`app.reconstruct`) turns every finished chunk into `FinishedFrame`s
+The stream loop (`app.stream_loop`) turns every finished chunk into `FinishedFrame`s
 (cameras converted once, for the whole chunk: `chunk_cameras`) and hands each to every
 sink in turn: the point spool, the depth maps, the COLMAP images, the live viewer, the
 Rerun recording. A sink that writes files names them in the run's `Written` manifest,
@@ -19,6 +19,7 @@ from rvggt_jax.app import exports
 from rvggt_jax.app.known_cameras import KnownIntrinsics
 from rvggt_jax.files import atomic_write, make_dirs, npy_bytes
 from rvggt_jax.pose import camera_to_world, extrinsics, intrinsics, intrinsics_after_preprocess, unproject_depth
+from rvggt_jax.stream import FrameOutputs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +93,7 @@ class PointChoice:
 
 
 def kept_points(
-    outputs: dict[str, np.ndarray], j: int, frame, cameras: Cameras, choice: PointChoice
+    outputs: FrameOutputs, j: int, frame, cameras: Cameras, choice: PointChoice
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frame j's kept world points float32 [M, 3], colours uint8 [M, 3] and pixels int32
     [M, 2] (u, v: the column and row each point comes from): the point head's map

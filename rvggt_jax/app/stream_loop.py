@@ -24,6 +24,7 @@ from rvggt_jax.config import StreamOptions
 from rvggt_jax.driver import Chunking, stream_chunks
 from rvggt_jax.resources import device_memory, host_rss_mib
 from rvggt_jax.state import StreamState
+from rvggt_jax.stream import FrameOutputs
 
 
 class Progress:
@@ -194,7 +195,7 @@ class StreamLoop:
         self.last_frame, self.last_state = result.items[-1], result.state
         self.timings["steady_frames_per_s"] = self.steady_frames / self.steady_s if self.steady_s else None
 
-    def _take_frame(self, out: dict, j: int, frame, chunk_cams: sinks.Cameras, first_chunk: bool) -> None:
+    def _take_frame(self, out: FrameOutputs, j: int, frame, chunk_cams: sinks.Cameras, first_chunk: bool) -> None:
         points, colors, pixels = sinks.kept_points(out, j, frame, chunk_cams, self.run_.settings.point_choice)
         finished = sinks.FinishedFrame(
             number=self.start.first_number + frame.index,  # the input's frame 0 follows a map's frames

@@ -46,9 +46,9 @@ def resolve_backend(name: str, platform: str | None = None, dtype: DTypeLike = j
     if name not in BACKENDS:
         raise ValueError(f"attention must be auto or one of {BACKENDS}, got {name!r}")
     info = BY_NAME[name]
-    if platform not in info.platforms:
+    if info.platforms is not None and platform not in info.platforms:
         raise ValueError(info.refusal.format(platform=platform))
-    if jnp.dtype(dtype).name not in info.dtypes:
+    if info.dtypes is not None and jnp.dtype(dtype).name not in info.dtypes:
         raise ValueError(f"attention {name!r} runs in {' or '.join(info.dtypes)} only (use --dtype {info.dtypes[0]})")
     if name == "cpu-flash":
         why_not = cpu_flash.available()

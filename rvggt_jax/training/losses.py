@@ -100,7 +100,7 @@ def normalise_clip(depth: jax.Array, c2w: jax.Array, intrinsics: jax.Array) -> C
     S, H, W = depth.shape
     valid = jnp.isfinite(depth) & (depth > 0)
     z = jnp.where(valid, depth, 0.0)
-    u, v = jnp.meshgrid(jnp.arange(W, dtype=jnp.float32) + 0.5, jnp.arange(H, dtype=jnp.float32) + 0.5)
+    u, v = jnp.meshgrid(jnp.arange(W, dtype=float) + 0.5, jnp.arange(H, dtype=float) + 0.5)
     fx, fy = intrinsics[:, 0, 0, None, None], intrinsics[:, 1, 1, None, None]
     cx, cy = intrinsics[:, 0, 2, None, None], intrinsics[:, 1, 2, None, None]
     cam = jnp.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1)  # [S, H, W, 3]
@@ -211,7 +211,7 @@ def iterations_camera_loss(iterations: jax.Array, target: jax.Array, delta: floa
     iterations: [S, n, 9]; target: [S, 9]."""
     n = iterations.shape[1]
     per = jax.vmap(lambda p: camera_loss(p, target, delta), in_axes=1)(iterations)  # [n]
-    weights = ITERATION_GAMMA ** (n - 1 - jnp.arange(n)).astype(per.dtype)
+    weights = ITERATION_GAMMA ** (n - 1 - jnp.arange(n)).astype(float)
     return jnp.sum(weights * per) / n
 
 
