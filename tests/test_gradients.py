@@ -80,6 +80,7 @@ def clip_gradient(clip_form):
     return clip_form[1]
 
 
+@pytest.mark.slow
 def test_clip_form_equals_the_stream(params, clip_form):
     """Outputs to 1e-5 relative, gradients (of every parameter) to 1e-4."""
     clip, clip_gradient = clip_form
@@ -142,6 +143,7 @@ def test_every_backend_differentiates_like_the_reference(backend):
     assert float(jnp.max(jnp.abs(hk_grad[0]))) == 0.0
 
 
+@pytest.mark.slow
 def test_camera_iterations_refine_a_detached_estimate(params):
     """Training detaches the estimate each camera-head iteration refines (official
     `pred_pose_enc.detach()`): the poses are the same bits, the gradient of the last
@@ -178,6 +180,7 @@ def test_bfloat16_cache_differentiates_through_its_bit_moves(params):
     assert _relative(streamed, clip) < 1e-4
 
 
+@pytest.mark.slow
 def test_int8_cache_refuses_to_differentiate(params):
     """Rounding has no gradient: an int8 cache under jax.grad is one clear error."""
     with pytest.raises(ValueError, match="int8 K/V cache has no gradient"):
@@ -188,6 +191,7 @@ def test_int8_cache_refuses_to_differentiate(params):
         jax.grad(lambda p: _objective(_streamed(p, _frames(), options)))(params)
 
 
+@pytest.mark.slow
 def test_gradient_matches_float64_finite_differences():
     """The network's gradient (every prediction entering a smooth objective), computed in
     float64, against central differences along random directions that move every

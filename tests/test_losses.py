@@ -87,6 +87,7 @@ def _truth_outputs(t: losses.ClipTargets) -> ClipOutputs:
     )
 
 
+@pytest.mark.slow
 def test_clip_loss_is_zero_at_the_truth_with_unit_confidence():
     depth, c2w, k = _clip(seed=5)
     t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
@@ -121,6 +122,7 @@ def test_every_refinement_iteration_is_supervised_the_last_most():
     np.testing.assert_allclose(float(losses.iterations_camera_loss(iterations, target)), expected, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_regression_loss_moves_prediction_and_confidence_the_right_way():
     """The residual's gradient points back to the target; the confidence's optimum is
     alpha / r (high where the error is small), so its gradient has the sign of c - alpha / r."""
@@ -142,6 +144,7 @@ def test_regression_loss_moves_prediction_and_confidence_the_right_way():
     assert float(jnp.max(jnp.abs(g_masked[:, :2]))) == 0.0
 
 
+@pytest.mark.slow
 def test_gradient_and_normal_terms_see_shape_not_offset_or_scale():
     """A constant depth offset has no gradient loss; a bumpy one has. Normals ignore a scale
     of the point map, and a rotated point map has a positive normal loss."""

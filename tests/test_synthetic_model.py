@@ -43,6 +43,7 @@ def test_the_shipped_file_is_the_synthetic_preset_and_small(model):
     assert checkpoint.native_width("synthetic") == 112
 
 
+@pytest.mark.slow
 def test_it_reaches_its_cards_scores_on_two_validation_seeds(model):
     cfg, params = model
     options = validate.stream_options(**CARD["options"])

@@ -55,6 +55,7 @@ def uninterrupted(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_the_loss_falls(uninterrupted):
     totals = [r["total"] for r in _log(uninterrupted)]
     assert len(totals) == TC.steps
@@ -63,6 +64,7 @@ def test_the_loss_falls(uninterrupted):
     assert (uninterrupted / "model.safetensors").exists()
 
 
+@pytest.mark.slow
 def test_a_resumed_run_equals_the_uninterrupted_one_bit_for_bit(uninterrupted, tmp_path):
     first = _train(tmp_path, until=10)
     assert int(first.state.step) == 10
@@ -151,6 +153,7 @@ class _SignalOnFirstStep:
         self.stream.flush()
 
 
+@pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
     """`rvggt train` (in this process: its step is the one the tests above compiled) gets
     SIGTERM after step 1: it saves a checkpoint at step 1, says how to resume and exits
@@ -171,6 +174,7 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
     assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 2 and [r["step"] for r in _log(tmp_path)] == [1, 2]
 
 
+@pytest.mark.slow
 def test_the_training_init_starts_every_block_near_the_identity():
     """`rvggt train` starts from `training.init` (layer scales 0.01, tiny special tokens),
     not the parity tests' init (layer scales 0.5), from which training collapsed to one
