@@ -54,6 +54,9 @@ from rvggt_jax.errors import UserError
 from rvggt_jax.files import atomic_write, npz_bytes
 
 TOLERANCE = 1e-4  # the fixtures README's: max |ours - ref| / max |ref| per output array
+# Our own computations against each other (the same relative measure):
+REORDERED = 1e-5  # one function in another summation order (clip form vs stream, a backend vs xla's gradient)
+GRADIENTS_AGREE = 1e-4  # the gradients of two forms of one loss (the clip form vs the stream)
 
 # Beside it, elementwise: |ours - ref| <= atol + rtol * |ref| for every value (float32 on
 # CPU). The global check normalises by the largest value, so on a wide-range output it

@@ -11,7 +11,7 @@ import pytest
 
 import rvggt_jax
 from rvggt_jax.nn.history_attention import BACKENDS, resolve_backend
-from rvggt_jax.parity import compare_outputs, max_relative_error
+from rvggt_jax.parity import TOLERANCE, compare_outputs, max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS
@@ -88,7 +88,7 @@ def test_backend_matches_the_official_stream_and_ignores_empty_and_padded_slots(
     t = PREFIX.get(backend, len(ref["frames"]))
     failures = compare_outputs(out, {name: ref[name][:t] for name in PREDICTIONS}, PREDICTIONS)
     assert not failures, (backend, failures)
-    assert max_relative_error(state.key_desc[:t], ref["key_descriptors"][:t]) < 1e-4
+    assert max_relative_error(state.key_desc[:t], ref["key_descriptors"][:t]) < TOLERANCE
     record = json.loads((reference_dir / "tiny_stream_retrieve_selection.json").read_text())
     selected = np.asarray(out.selected)
     assert selected.shape == (t, 5) and (selected[0] == -1).all()
@@ -386,4 +386,4 @@ def test_cpu_flash_runs_the_full_models_head_dim_through_the_step():
     scans = jax.jit(lambda p, s, f: {b: _scan_frames(p, s, f, cfg, o)[1] for b, o in options.items()})
     outs = scans(params, init_state(cfg, (28, 42), 3), frames)
     for name in PREDICTIONS:
-        assert max_relative_error(outs["cpu-flash"][name], outs["xla"][name]) < 1e-4, name
+        assert max_relative_error(outs["cpu-flash"][name], outs["xla"][name]) < TOLERANCE, name

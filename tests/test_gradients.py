@@ -15,6 +15,7 @@ from rvggt_jax.nn import history_attention
 from rvggt_jax.nn.block import AttentionInputs
 from rvggt_jax.nn.history_attention import History
 from rvggt_jax.params import init_params
+from rvggt_jax.parity import GRADIENTS_AGREE, REORDERED
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.retrieval import RetrievalConfig
 from rvggt_jax.state import init_state
@@ -87,8 +88,8 @@ def test_clip_form_equals_the_stream(params, clip_form):
     options = _stream_options()
     streamed, stream_gradient = _outputs_and_gradient(lambda p: _streamed(p, _frames(), options))(params)
     for name in PREDICTIONS:
-        assert _relative(getattr(clip, name), getattr(streamed, name)) < 1e-5, name
-    assert _relative(clip_gradient, stream_gradient) < 1e-4
+        assert _relative(getattr(clip, name), getattr(streamed, name)) < REORDERED, name
+    assert _relative(clip_gradient, stream_gradient) < GRADIENTS_AGREE
     moving = [float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(stream_gradient)]
     assert sum(moving) > 0.9 * len(moving)  # the gradient reaches (nearly) every parameter
 
@@ -134,7 +135,7 @@ def test_every_backend_differentiates_like_the_reference(backend):
         return jax.jit(jax.grad(functools.partial(loss, b), argnums=(0, 1, 2, 3, 4)))(*arrays)
 
     for loss in (history_loss, frame_loss):
-        assert _relative(gradient(loss, backend), gradient(loss, "xla")) < 1e-5, loss.__name__
+        assert _relative(gradient(loss, backend), gradient(loss, "xla")) < REORDERED, loss.__name__
     # Cache slots no valid entry selects (3, and the padded entries' 5 and 1) get exactly
     # no gradient; the selected ones (4, 0, 2) of the layer read (1) do.
     hk_grad = gradient(history_loss, backend)[3]
@@ -177,7 +178,7 @@ def test_bfloat16_cache_differentiates_through_its_bit_moves(params):
     streamed = jax.jit(jax.grad(lambda p: _objective(_streamed(p, _frames(), options))))(params)
     clip_options = ClipOptions(kv_dtype="bfloat16")
     clip = jax.jit(jax.grad(lambda p: _objective(forward_clip(p, _frames(), cfg=CFG, options=clip_options))))(params)
-    assert _relative(streamed, clip) < 1e-4
+    assert _relative(streamed, clip) < GRADIENTS_AGREE
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import rvggt_jax
-from rvggt_jax.parity import max_relative_error
+from rvggt_jax.parity import REORDERED, max_relative_error
 from rvggt_jax.retrieval import RetrievalConfig, select_mask
 from rvggt_jax.state import init_state
 from rvggt_jax.stream import PREDICTIONS, _scan, own_copy, resolve_options
@@ -87,7 +87,7 @@ def test_budget_reached_only_after_history_exceeds_it(small_model):
     # Frames 0..3 have at most anchor + top_k = 3 history frames: the same as full (up
     # to summation order: the gather widths differ).
     for k in PREDICTIONS:
-        assert max_relative_error(seg[k][:4], full[k][:4]) < 1e-5, k
+        assert max_relative_error(seg[k][:4], full[k][:4]) < REORDERED, k
         assert not np.allclose(np.asarray(seg[k][4:]), np.asarray(full[k][4:]))
     sel = np.asarray(seg["selected"])
     assert sel.shape == (8, 3)
