@@ -25,6 +25,39 @@ def mjpeg_server():
         yield camera
 
 
+def test_frames_that_arrive_while_the_stream_is_busy_are_dropped_and_counted(monkeypatch):
+    """A camera that sends 5 frames before the stream asks for one: the stream gets the
+    newest, the 4 others are dropped and counted. The camera is a fake capture that ends
+    after them, and the test waits for the reader to finish them: no clock in it."""
+    import numpy as np
+
+    from rvggt_jax.app import frames
+
+    class FiveFrames:
+        def __init__(self, spec):
+            self.sent = 0
+
+        def isOpened(self):  # noqa: N802 - OpenCV's API
+            return True
+
+        def read(self):
+            if self.sent == 5:
+                return False, None  # the source ends
+            self.sent += 1
+            return True, np.full((28, 28, 3), 40 * self.sent, np.uint8)
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(frames.cv2, "VideoCapture", FiveFrames)
+    source = frames.LiveSource("rtsp://camera.test/stream", target_width=28)
+    source._thread.join(timeout=60)  # the reader has read all five and seen the end
+    assert not source._thread.is_alive()
+    got = list(source)
+    assert len(got) == 1 and source.live_counts() == (5, 4)
+    assert np.allclose(got[0].image, 200 / 255, atol=1 / 255)  # the newest frame (the fifth)
+
+
 @pytest.mark.slow
 def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, live_flags, tmp_path, capsys):
     out = tmp_path / "live"
@@ -38,7 +71,6 @@ def test_live_mjpeg_stream_reconstructs_the_newest_frames(mjpeg_server, live_fla
     assert live["received"] - live["dropped"] == record["frames"]  # every frame taken was exported
     assert live["median_latency_s"] is not None and live["median_latency_s"] > 0
     assert "latency" in err and "dropped" in err  # the progress line reports both
-    assert live["dropped"] > 0  # a 30 frames/s camera outruns the first chunk's compile: frames were dropped
     assert mjpeg_server.connections == 1  # the stream is opened once
 
 
