@@ -339,7 +339,8 @@ def _kernel(qkv: AttentionInputs, history: History, layer, dtype, kernel, interp
     k_hist, v_hist, _ = gather_layer(history, layer)  # [H, Dh, N*P], [H, N*P, Dh]
     P, H, Dh = qkv.q.shape
     q = (jnp.swapaxes(qkv.q, 0, 1) * np.float32(1.0 / np.sqrt(Dh))).astype(dtype)  # [H, P, Dh]
-    keys = jnp.concatenate([jnp.swapaxes(qkv.k, 0, 1), jnp.swapaxes(k_hist, 1, 2)], axis=1).astype(dtype)
-    values = jnp.concatenate([jnp.swapaxes(qkv.v, 0, 1), v_hist], axis=1).astype(dtype)
+    # Each part cast before the join: the same values as joining in float32 and casting.
+    keys = jnp.concatenate([jnp.swapaxes(qkv.k, 0, 1).astype(dtype), jnp.swapaxes(k_hist, 1, 2).astype(dtype)], axis=1)
+    values = jnp.concatenate([jnp.swapaxes(qkv.v, 0, 1).astype(dtype), v_hist.astype(dtype)], axis=1)
     length = P * (1 + jnp.sum(history.valid.astype(jnp.int32)))
     return jnp.swapaxes(kernel(q, keys, values, length, interpret=interpret), 0, 1)  # [P, H, Dh]
