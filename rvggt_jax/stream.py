@@ -172,7 +172,6 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
     H, W, _ = image.shape
     if (H, W) != tuple(state.image_hw):
         raise ValueError(f"image {H}x{W} does not match the state's frame size {state.image_hw[0]}x{state.image_hw[1]}")
-    shapes.check(state=state, image=(image, Float[Array, "height width 3"]))
     anchor = options.retrieval.anchor
     before = state
     if options.bounded:
@@ -191,7 +190,7 @@ def _step(params, state, image, cfg, options, is_frame, every_layer: bool):
     scores = relevance(first.query_desc, state.key_desc)  # [C]
     slots, valid = select_history(options.retrieval, scores, state.live, state.frame_ids, state.num_frames)
     history = state.history(slots, valid)
-    shapes.check(state=state, history=history)
+    shapes.check(state=state, history=history, image=(image, Float[Array, "height width 3"]))
     agg = aggregator.finish(params["aggregator"], cfg, first, history, dtype, backend, every_layer)
 
     pose_enc, cam_k, cam_v = camera_head(params["camera_head"], cfg, agg.last_tokens[0], *state.camera_history(slot))

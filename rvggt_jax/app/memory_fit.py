@@ -30,6 +30,12 @@ def state_bytes(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_d
     return jax.eval_shape(lambda: init_state(cfg, image_hw, capacity, kv_dtype)).nbytes
 
 
+def slot_and_fixed(bytes_of: Callable[[int], int]) -> tuple[int, int]:
+    """(bytes a slot, bytes of everything else) of a state whose bytes are `bytes_of(slots)`."""
+    one, two = bytes_of(1), bytes_of(2)
+    return two - one, 2 * one - two
+
+
 def fit_chunk(asked: int, exact_frames: int | None) -> tuple[int, str]:
     """Frames per scan call and a note for the log ("" when none).
 
@@ -82,8 +88,7 @@ def fit_capacity(
     smallest = budget + 1
     if limit is None:
         return DEFAULT_CAPACITY, "default (the machine's memory is unknown)"
-    one, two = bytes_of(1), bytes_of(2)
-    per_slot, fixed = two - one, 2 * one - two
+    per_slot, fixed = slot_and_fixed(bytes_of)
     fits = int((limit / 2 - fixed) // per_slot)
     if fits < smallest:
         raise UserError(

@@ -11,7 +11,7 @@ import itertools
 from collections.abc import Iterable
 
 from rvggt_jax.app import UserError
-from rvggt_jax.app.memory_fit import check_chunk, fit_capacity, fit_chunk, size_text, state_bytes
+from rvggt_jax.app.memory_fit import check_chunk, fit_capacity, fit_chunk, size_text, slot_and_fixed, state_bytes
 from rvggt_jax.app.run_spec import Run
 from rvggt_jax.app.state_io import load_state, save_state
 from rvggt_jax.config import DEFAULT_CHUNK
@@ -147,7 +147,7 @@ def start(run: Run) -> Start:
         bytes_of = lambda slots: state_bytes(run.cfg, image_hw, slots, run.options.kv_dtype)  # noqa: E731
         hw = f"{image_hw[1]}x{image_hw[0]}"
         capacity, how = fit_capacity(run.capacity, run.options.retrieval.budget, bytes_of, limit, hw)
-        slot = bytes_of(2) - bytes_of(1)
+        slot, _ = slot_and_fixed(bytes_of)
         run.log(
             f"stream memory: {capacity} history slots at {hw}, cache in {run.options.kv_dtype}, "
             f"{size_text(bytes_of(capacity))}, {size_text(slot)} a slot ({how}; set with --capacity)"
