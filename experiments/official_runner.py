@@ -10,7 +10,11 @@ nothing of it is vendored. Two modes:
         seeded random weights, saved by `torch.save` as the official `.pth` is
         (--config is not read; the benchmark of the full model through the tool uses it);
   run:  stream the frames through the official `inference()` (optionally with
-        query-driven retrieval) and save per-frame wall times and outputs.
+        query-driven retrieval) and save per-frame wall times and outputs;
+  modules: the official modules one at a time (DINOv2, a frame block, a global block
+        over cached frames, the camera head with and without its cache, both
+        DPT heads) on seeded inputs, with the weights given, saved as one .npz: the
+        per-module parity fixture `tests/data/official_modules.npz`.
 """
 
 import argparse
@@ -95,14 +99,64 @@ def build_model(cfg: dict):  # -> the official torch StreamVGGT module (torch is
     return model.eval()
 
 
+def dump_modules(model, seed: int, out: str) -> None:
+    """Every module's inputs and outputs (float32, batch axis dropped) into `out` (.npz).
+    Inputs are drawn with std 1, like the tokens the network carries, from `seed`."""
+    import torch
+
+    agg = model.aggregator
+    gen = torch.Generator().manual_seed(seed)
+    draw = lambda *shape: torch.randn(*shape, generator=gen)  # noqa: E731
+    h, w = 4, 5
+    ps, ns, c = agg.patch_size, agg.patch_start_idx, agg.camera_token.shape[-1]
+    p_total, heads = ns + h * w, agg.global_blocks[0].attn.num_heads
+    image = torch.rand(1, 3, h * ps, w * ps, generator=gen)
+    pos = agg.position_getter(1, h, w, device=image.device) + 1
+    pos = torch.cat([torch.zeros(1, ns, 2, dtype=pos.dtype), pos], dim=1)
+    tokens = draw(1, p_total, c)
+    past_k, past_v = draw(2, 1, heads, 3, p_total, c // heads).unbind(0)  # 3 cached frames, raw
+    layer_tokens = draw(len(agg.global_blocks), 1, 1, p_total, 2 * c)  # [L, B, S, P, 2C]
+    second = draw(len(agg.global_blocks), 1, 1, p_total, 2 * c)  # a second frame's
+    with torch.no_grad():
+        normed = ((image[None] - agg._resnet_mean) / agg._resnet_std)[0]  # the mean is [1, 1, 3, 1, 1]
+        dino = agg.patch_embed(normed)["x_norm_patchtokens"]
+        frame_block = agg.frame_blocks[0](tokens, pos=pos)
+        global_block, _ = agg.global_blocks[1](tokens, pos=pos, past_key_values=(past_k, past_v), use_cache=True)
+        # The streaming path (use_cache), the one inference runs: a frame's iterations attend
+        # to its earlier iterations and to every iteration of the cached frames.
+        empty = [None] * len(model.camera_head.trunk)
+        first, cache = model.camera_head(list(layer_tokens), past_key_values_camera=empty, use_cache=True)
+        cached, _ = model.camera_head(list(second), past_key_values_camera=cache, use_cache=True)
+        depth, depth_conf = model.depth_head(list(layer_tokens), image[None], ns)
+        points, points_conf = model.point_head(list(layer_tokens), image[None], ns)
+    arrays = dict(
+        image=image[0].permute(1, 2, 0),  # [H, W, 3]
+        tokens=tokens[0],  # [P, C]
+        past_k=past_k[0],  # [H, 3, P, Dh] before k-norm and RoPE, as the official cache holds them
+        past_v=past_v[0],
+        layer_tokens=layer_tokens[:, 0, 0],  # [L, P, 2C]
+        second_layer_tokens=second[:, 0, 0],
+        dino_patch_tokens=dino[0],  # [h*w, C]
+        frame_block=frame_block[0],  # [P, C]
+        global_block=global_block[0],  # [P, C]: global block 1 over the tokens and 3 cached frames
+        camera_poses=torch.stack(first)[:, 0, 0],  # [4, 9] each iteration's, the first frame (empty cache)
+        camera_poses_cached=torch.stack(cached)[:, 0, 0],  # [4, 9] the second frame's, with the first's cache
+        depth=depth[0, 0],  # [H, W, 1]
+        depth_conf=depth_conf[0, 0],  # [H, W]
+        world_points=points[0, 0],  # [H, W, 3]
+        world_points_conf=points_conf[0, 0],
+    )
+    np.savez_compressed(out, **{k: v.numpy().astype(np.float32) for k, v in arrays.items()})
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=("init", "checkpoint", "run"))
+    ap.add_argument("mode", choices=("init", "checkpoint", "run", "modules"))
     ap.add_argument("--checkout", required=True)
     ap.add_argument("--config", default=None, help="our model config JSON (init, run)")
     ap.add_argument("--weights", required=True)
     ap.add_argument("--frames", help="npz with frames [T, 3, H, W] (run)")
-    ap.add_argument("--out", help="npz of outputs and per-frame times (run)")
+    ap.add_argument("--out", help="npz of outputs and per-frame times (run), or of modules (modules)")
     ap.add_argument("--policy", default="segment", choices=("segment", "topk", "full"))
     ap.add_argument("--top-k", type=int, default=47)
     ap.add_argument("--anchor", type=int, default=1)
@@ -136,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     from safetensors.torch import load_file
 
     model.load_state_dict(load_file(args.weights), strict=True)
+    if args.mode == "modules":
+        dump_modules(model, args.seed, args.out)
+        return 0
     if args.policy != "full":
         model.aggregator.enable_query_driven(
             top_k_frames=args.top_k,
