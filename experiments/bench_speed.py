@@ -15,6 +15,9 @@ frame as it does; the ratio of median per-frame latencies over the last fifth of
 frames is reported, plus the max relative output difference as a sanity check. Writes
 results.json and latency.png.
 
+With `--whole-process`, whole processes are timed instead, as a user runs them
+(`experiments/process_speed.py`).
+
 Configs: the presets of `rvggt_jax.presets` (`tiny` = the fixtures' tiny_config.json,
 56x70 frames; `mid`, C 256, 8+8 blocks, 112x154; `full`, StreamVGGT, 392x518) or a JSON path.
 """
@@ -203,12 +206,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--official", default=None, help="path of a RetrieveVGGT checkout (optional)")
     ap.add_argument("--official-python", default=sys.executable, help="a Python with torch for the official code")
     ap.add_argument("--official-length", type=int, default=200)
+    ap.add_argument(
+        "--whole-process",
+        action="store_true",
+        help="time whole processes instead (experiments/process_speed.py): the official runner, "
+        "`experiments.parity stream` and `rvggt reconstruct`, T_long minus T_short of --lengths",
+    )
+    ap.add_argument("--repeats", type=int, default=3, help="--whole-process: timed repeats (median reported)")
     ap.add_argument("--out", default="runs/bench_speed")
     args = ap.parse_args(argv)
     import jax
 
     import rvggt_jax
     from rvggt_jax.arguments import exact_size
+    from rvggt_jax.attention_choice import machine_fingerprint
     from rvggt_jax.presets import default_size, resolve_config
 
     cfg = resolve_config(args.config)
@@ -228,6 +239,7 @@ def main(argv: list[str] | None = None) -> None:
             "cpus": os.cpu_count(),
             "jax": jax.__version__,
             "machine": os.uname().machine,
+            **machine_fingerprint(),  # the CPU's name, its ISA, threads, XLA flags, the kernel build
         },
         "ours": {},
     }
@@ -254,6 +266,14 @@ def main(argv: list[str] | None = None) -> None:
             _, params = rvggt_jax.load(weights, cfg)  # the official random weights, converted
         else:
             params = rvggt_jax.init_params(cfg, jax.random.PRNGKey(0))
+        if args.whole_process:
+            from experiments import process_speed
+            from rvggt_jax.porting.convert import write_converted
+
+            if not args.official:  # the processes read a file: ours, random, in our converted format
+                write_converted(Path(tmp) / "weights.safetensors", cfg, params)
+            process_speed.main(args, cfg, frames, results["meta"], Path(tmp), out)
+            return
         for policy in args.policies:
             runs = {"kept": (args.capacity or t_max, False)}
             if args.bounded_capacity:

@@ -149,6 +149,35 @@ def dump_modules(model, seed: int, out: str) -> None:
     np.savez_compressed(out, **{k: v.numpy().astype(np.float32) for k, v in arrays.items()})
 
 
+def time_parts(model) -> dict:
+    """Seconds spent in each part's modules ({part: [seconds]}, the parts of our
+    `experiments.profile_step`), summed over the run, from forward pre- and post-hooks
+    (the CPU path is synchronous). The rest of a frame (retrieval's scoring and gathers,
+    the KV cache's concatenations, preprocessing) is what the frame's wall time leaves."""
+    agg = model.aggregator
+    parts = {
+        "dino": [agg.patch_embed],
+        "frame_blocks": list(agg.frame_blocks),
+        "global_blocks": list(agg.global_blocks),
+        "camera_head": [model.camera_head],
+        "depth_head": [model.depth_head],
+        "point_head": [model.point_head],
+    }
+    spent = {part: [0.0] for part in parts}
+    for part, modules in parts.items():
+        for module in modules:
+
+            def pre(module, inputs):
+                module._started = time.perf_counter()
+
+            def post(module, inputs, output, total=spent[part]):
+                total[0] += time.perf_counter() - module._started
+
+            module.register_forward_pre_hook(pre)
+            module.register_forward_hook(post)
+    return spent
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("mode", choices=("init", "checkpoint", "run", "modules"))
@@ -162,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--anchor", type=int, default=1)
     ap.add_argument("--threshold", default="mean+0.3std")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--profile", action="store_true", help="run: also save each part's seconds (part_seconds_*)")
     ap.add_argument(
         "--dump-layers",
         action="store_true",
@@ -206,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         model.aggregator.register_forward_hook(
             lambda module, inputs, output: layers.append(np.stack([t[0, -1].numpy() for t in output[0]]))
         )
+    spent = time_parts(model) if args.profile else {}
     stamps = []
     with torch.no_grad():
         t0 = time.perf_counter()
@@ -221,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         depth=np.stack([r["depth"][0].numpy() for r in ress]),
         world_points=np.stack([r["pts3d_in_other_view"][0].numpy() for r in ress]),
         **({"layer_tokens": np.stack(layers)} if args.dump_layers else {}),
+        **{f"part_seconds_{k}": np.float64(v[0]) for k, v in spent.items()},
     )
     return 0
 
