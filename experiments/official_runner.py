@@ -11,6 +11,8 @@ nothing of it is vendored. Two modes:
         (--config is not read; the benchmark of the full model through the tool uses it);
   run:  stream the frames through the official `inference()` (optionally with
         query-driven retrieval) and save per-frame wall times and outputs;
+  steady: per-frame seconds with --history frames already in the caches (without --config:
+        the full-size model with seeded random weights; --weights is then not read);
   modules: the official modules one at a time (DINOv2, a frame block, a global block
         over cached frames, the camera head with and without its cache, both
         DPT heads) on seeded inputs, with the weights given, saved as one .npz: the
@@ -178,12 +180,50 @@ def time_parts(model) -> dict:
     return spent
 
 
+def stream_frames(model, frames, caches=None, on_frame=None, first_index: int = 0):
+    """The official `inference()` loop's per-frame work (aggregator with its KV cache, the
+    camera head with its own, both DPT heads), from `caches` = (aggregator, camera) lists
+    if given; returns the caches after the last frame."""
+    import torch
+
+    agg_cache, cam_cache = caches or ([None] * model.aggregator.depth, [None] * model.camera_head.trunk_depth)
+    with torch.no_grad():
+        for i, frame in enumerate(frames):
+            images = frame[None, None]
+            tokens, start, agg_cache = model.aggregator(
+                images, past_key_values=agg_cache, use_cache=True, past_frame_idx=i
+            )
+            _, cam_cache = model.camera_head(tokens, past_key_values_camera=cam_cache, use_cache=True)
+            model.depth_head(tokens, images=images, patch_start_idx=start)
+            model.point_head(tokens, images=images, patch_start_idx=start)
+            if on_frame is not None:
+                on_frame(i)
+    return agg_cache, cam_cache
+
+
+def steady(model, history: int, frames, out: str) -> None:
+    """Per-frame seconds with `history` frames already cached (the official StreamVGGT
+    path: every cached frame attended). The caches of one real frame are repeated along
+    their frame axis to `history` frames: shapes are what `history` streamed frames leave,
+    without streaming them. Saves frame_seconds, the caches' bytes and the peak RSS."""
+    import resource
+
+    agg_cache, cam_cache = stream_frames(model, frames[:1])
+    agg_cache = [(k.repeat(1, 1, history, 1, 1), v.repeat(1, 1, history, 1, 1)) for k, v in agg_cache]
+    cam_cache = [(k.repeat(1, 1, history, 1, 1), v.repeat(1, 1, history, 1, 1)) for k, v in cam_cache]
+    cache_bytes = sum(t.numel() * t.element_size() for pair in agg_cache + cam_cache for t in pair)
+    stamps = [time.perf_counter()]
+    stream_frames(model, frames[1:], (agg_cache, cam_cache), lambda i: stamps.append(time.perf_counter()), history)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    np.savez(out, frame_seconds=np.diff(stamps), cache_bytes=cache_bytes, peak_rss_mib=peak, history=history)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=("init", "checkpoint", "run", "modules"))
+    ap.add_argument("mode", choices=("init", "checkpoint", "run", "modules", "steady"))
     ap.add_argument("--checkout", required=True)
     ap.add_argument("--config", default=None, help="our model config JSON (init, run)")
-    ap.add_argument("--weights", required=True)
+    ap.add_argument("--weights", help="safetensors of the official keys (all modes but steady without --config)")
     ap.add_argument("--frames", help="npz with frames [T, 3, H, W] (run)")
     ap.add_argument("--out", help="npz of outputs and per-frame times (run), or of modules (modules)")
     ap.add_argument("--policy", default="segment", choices=("segment", "topk", "full"))
@@ -191,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--anchor", type=int, default=1)
     ap.add_argument("--threshold", default="mean+0.3std")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--history", type=int, default=48, help="steady: frames already cached")
     ap.add_argument("--profile", action="store_true", help="run: also save each part's seconds (part_seconds_*)")
     ap.add_argument(
         "--dump-layers",
@@ -206,10 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode == "checkpoint":
         from streamvggt.models.streamvggt import StreamVGGT
 
+        if args.weights is None:
+            ap.error("checkpoint needs --weights (the .pth to write)")
         torch.save(StreamVGGT().state_dict(), args.weights)
         return 0
-    if args.config is None:
-        ap.error(f"{args.mode} needs --config")
+    if args.mode == "steady" and args.config is None:  # the full-size model, seeded random weights
+        from streamvggt.models.streamvggt import StreamVGGT
+
+        model = StreamVGGT().eval()
+        model.track_head = None
+        steady(model, args.history, torch.from_numpy(np.load(args.frames)["frames"]), args.out)
+        return 0
+    if args.config is None or args.weights is None:
+        ap.error(f"{args.mode} needs --config and --weights")
     cfg = json.loads(Path(args.config).read_text())
     model = build_model(cfg)
     if args.mode == "init":
@@ -222,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     model.load_state_dict(load_file(args.weights), strict=True)
     if args.mode == "modules":
         dump_modules(model, args.seed, args.out)
+        return 0
+    if args.mode == "steady":
+        steady(model, args.history, torch.from_numpy(np.load(args.frames)["frames"]), args.out)
         return 0
     if args.policy != "full":
         model.aggregator.enable_query_driven(
