@@ -5,8 +5,8 @@
 
 Streaming the 50-odd frames that fill a budget of 48 costs the 1.2B model an hour a side on
 a 2-core CPU, so both sides start from caches that already hold `--history` frames:
-  - ours: a state whose first `history` slots hold random K/V and key descriptors
-    (`experiments.profile_step.filled_state`'s recipe, built on the device), policy segment
+  - ours: a state whose first `history` slots are live (K/V zeros: the arithmetic costs
+    the same whatever the values; random key descriptors), policy segment
     with budget 1 + (history - 1): every frame selects `history` of the frames it has;
   - official: the official `inference()` loop from the caches of one real frame repeated
     to `history` frames (`official_runner.py steady`): StreamVGGT's path, every cached
@@ -50,20 +50,12 @@ def ours(frames: np.ndarray, history: int, dtype: str, attention: str) -> dict:
     retrieval = RetrievalConfig(policy="segment", top_k=history - 1, anchor=1)
     options = resolve_options(StreamOptions(dtype=dtype, retrieval=retrieval, attention=attention), cfg, hw, capacity)
 
-    @jax.jit
-    def filled(key):
-        state = init_state(cfg, hw, capacity, jnp.dtype(options.kv_dtype))
-        k1, k2, k3 = jax.random.split(key, 3)
-        ids = jnp.where(jnp.arange(capacity) < history, jnp.arange(capacity), state.frame_ids)
-        return state.replace(
-            k=jax.random.normal(k1, state.k.shape, state.k.dtype),
-            v=jax.random.normal(k2, state.v.shape, state.v.dtype),
-            key_desc=jax.random.normal(k3, state.key_desc.shape, state.key_desc.dtype),
-            frame_ids=ids,
-            num_frames=jnp.int32(history),
-        )
-
-    state = filled(jax.random.key(1))
+    # The K/V stay zeros: the arithmetic costs the same whatever the values (random ones
+    # built beside the zeros took 24 GB and the OOM killer's attention with the weights).
+    state = init_state(cfg, hw, capacity, jnp.dtype(options.kv_dtype))
+    ids = jnp.where(jnp.arange(capacity) < history, jnp.arange(capacity), state.frame_ids)
+    desc = jax.random.normal(jax.random.key(1), state.key_desc.shape, state.key_desc.dtype)
+    state = state.replace(key_desc=desc, frame_ids=ids, num_frames=jnp.int32(history))
     state_bytes = sum(a.nbytes for a in jax.tree.leaves(state))
     run = jax.jit(lambda p, s, im: step(p, s, im, cfg=cfg, options=options), donate_argnums=1)
     start = time.perf_counter()
@@ -114,20 +106,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--attention", default="auto")
     ap.add_argument("--out", default="runs/full_side_by_side")
+    ap.add_argument("--ours-only", type=Path, help=argparse.SUPPRESS)  # the child process: ours, to this JSON
     args = ap.parse_args(argv)
     from rvggt_jax.attention_choice import machine_fingerprint
 
     h, w = (int(v) for v in args.size.lower().split("x"))
     frames = np.random.default_rng(0).uniform(0, 1, (args.frames + 2, h, w, 3)).astype(np.float32)
+    if args.ours_only:
+        args.ours_only.write_text(json.dumps(ours(frames[1:], args.history, args.dtype, args.attention)))
+        return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"machine": machine_fingerprint(), "size_hw": [h, w], "history": args.history}
-    if args.official:
-        with tempfile.TemporaryDirectory() as tmp:
+    # Ours first, in a process of its own: its memory is given back before the official
+    # side's (each needs some 17 GB at 392x518 with 48 frames cached).
+    with tempfile.TemporaryDirectory() as tmp:
+        ours_json = Path(tmp) / "ours.json"
+        cmd = [sys.executable, "-m", "experiments.full_side_by_side", "--ours-only", str(ours_json)]
+        cmd += ["--history", str(args.history), "--dtype", args.dtype, "--attention", args.attention]
+        subprocess.run([*cmd, "--frames", str(args.frames), "--size", args.size], check=True, cwd=REPO)
+        result["ours"] = json.loads(ours_json.read_text())
+        print(f"ours: {result['ours']['ms_per_frame']:.0f} ms a frame", flush=True)
+        if args.official:
             result["official"] = official(args, frames, Path(tmp))
-        print(f"official: {result['official']['ms_per_frame']:.0f} ms a frame", flush=True)
-    result["ours"] = ours(frames[1:], args.history, args.dtype, args.attention)
-    print(f"ours: {result['ours']['ms_per_frame']:.0f} ms a frame", flush=True)
+            print(f"official: {result['official']['ms_per_frame']:.0f} ms a frame", flush=True)
     if args.official:
         result["ours_over_official"] = result["ours"]["ms_per_frame"] / result["official"]["ms_per_frame"]
     (out / f"full_side_by_side_{args.dtype}.json").write_text(json.dumps(result, indent=1))

@@ -180,10 +180,12 @@ def time_parts(model) -> dict:
     return spent
 
 
-def stream_frames(model, frames, caches=None, on_frame=None, first_index: int = 0):
+def stream_frames(model, frames, caches=None, on_frame=None, first_index: int = 0, keep: int | None = None):
     """The official `inference()` loop's per-frame work (aggregator with its KV cache, the
     camera head with its own, both DPT heads), from `caches` = (aggregator, camera) lists
-    if given; returns the caches after the last frame."""
+    if given; returns the caches after the last frame. With `keep`, the caches are cut back
+    to their last `keep` frames after each frame (the camera's: 4 iterations a frame), so
+    every frame attends the same number."""
     import torch
 
     agg_cache, cam_cache = caches or ([None] * model.aggregator.depth, [None] * model.camera_head.trunk_depth)
@@ -191,21 +193,26 @@ def stream_frames(model, frames, caches=None, on_frame=None, first_index: int = 
         for i, frame in enumerate(frames):
             images = frame[None, None]
             tokens, start, agg_cache = model.aggregator(
-                images, past_key_values=agg_cache, use_cache=True, past_frame_idx=i
+                images, past_key_values=agg_cache, use_cache=True, past_frame_idx=first_index + i
             )
             _, cam_cache = model.camera_head(tokens, past_key_values_camera=cam_cache, use_cache=True)
             model.depth_head(tokens, images=images, patch_start_idx=start)
             model.point_head(tokens, images=images, patch_start_idx=start)
+            if keep is not None:  # [B, H, frames, N, Dh]; the camera's [B, H, 4 x frames, 1, Dh]
+                # In place: the caller's lists are these, so no older cache stays referenced.
+                agg_cache[:] = [(k[:, :, -keep:], v[:, :, -keep:]) for k, v in agg_cache]
+                cam_cache[:] = [(k[:, :, -4 * keep :], v[:, :, -4 * keep :]) for k, v in cam_cache]
             if on_frame is not None:
                 on_frame(i)
     return agg_cache, cam_cache
 
 
 def steady(model, history: int, frames, out: str) -> None:
-    """Per-frame seconds with `history` frames already cached (the official StreamVGGT
-    path: every cached frame attended). The caches of one real frame are repeated along
-    their frame axis to `history` frames: shapes are what `history` streamed frames leave,
-    without streaming them. Saves frame_seconds, the caches' bytes and the peak RSS."""
+    """Per-frame seconds with `history` frames cached (the official StreamVGGT path: every
+    cached frame attended; the caches cut back to `history` frames after each frame). The
+    caches of one real frame are repeated along their frame axis to `history` frames:
+    shapes are what `history` streamed frames leave, without streaming them. Saves
+    frame_seconds, the caches' bytes and the peak RSS."""
     import resource
 
     agg_cache, cam_cache = stream_frames(model, frames[:1])
@@ -213,7 +220,8 @@ def steady(model, history: int, frames, out: str) -> None:
     cam_cache = [(k.repeat(1, 1, history, 1, 1), v.repeat(1, 1, history, 1, 1)) for k, v in cam_cache]
     cache_bytes = sum(t.numel() * t.element_size() for pair in agg_cache + cam_cache for t in pair)
     stamps = [time.perf_counter()]
-    stream_frames(model, frames[1:], (agg_cache, cam_cache), lambda i: stamps.append(time.perf_counter()), history)
+    stamp = lambda i: stamps.append(time.perf_counter())  # noqa: E731
+    stream_frames(model, frames[1:], (agg_cache, cam_cache), stamp, first_index=history, keep=history)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     np.savez(out, frame_seconds=np.diff(stamps), cache_bytes=cache_bytes, peak_rss_mib=peak, history=history)
 

@@ -1,15 +1,17 @@
 """Speed the way a user runs it: whole processes, ours and the official code side by side.
 
   python -m experiments.bench_speed --whole-process --config mid --size 196x266 \
-      --lengths 50 90 --top-k 47 --official /path/to/RetrieveVGGT \
+      --lengths 50 90 --policies segment --top-k 47 --official /path/to/RetrieveVGGT \
       --official-python /path/to/python-with-torch --out runs/process_speed_mid_196
 
 Each program streams T_short and then T_long frames of the same random video with the same
 weights (the official random init of `experiments/official_runner.py init`, converted for
 ours), in a process of its own; a frame costs (wall(T_long) - wall(T_short)) /
-(T_long - T_short), so start-up, imports, weight loading and compiles cancel. Before the
-timed runs each program runs each length once untimed (the warm-up: the kernel build, `auto`'s timing
-and the compile cache are then on disk, as on a user's second run). Programs:
+(T_long - T_short), so start-up, imports and weight loading cancel, and so does the
+compile where it does not depend on T (the tool's chunks; the parity stream compiles one
+scan per T, about the same program). Before the timed runs each program runs each length
+once untimed (the warm-up: the kernel build and `auto`'s timing are then on disk, as on a
+user's second run; no compile cache is kept, as the tool keeps none). Programs:
   - official: `experiments/official_runner.py run` (the official `inference()`);
   - parity: `python -m experiments.parity stream` (ours, one jitted scan of the frames);
   - reconstruct: `rvggt reconstruct` on a folder of PNGs (ours, everything a user gets:
@@ -23,6 +25,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,15 +37,17 @@ PROGRAMS = ("official", "parity", "reconstruct")
 
 
 def run_process(cmd: list[str]) -> tuple[float, float]:
-    """(wall seconds, peak RSS MiB) of one process; its output is dropped, a failure raises."""
-    start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - start
-    err = proc.stderr.read().decode(errors="replace")
-    proc.stderr.close()
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed:\n{err[-2000:]}")
+    """(wall seconds, peak RSS MiB) of one process; its output is dropped, a failure raises.
+    Its stderr goes to a file, read once it has ended (a pipe read only then would block a
+    child that writes more than the pipe holds)."""
+    with tempfile.TemporaryFile() as err:
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, cwd=REPO)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+        if os.waitstatus_to_exitcode(status) != 0:
+            err.seek(0)
+            raise RuntimeError(f"{' '.join(cmd[:4])} ... failed:\n{err.read().decode(errors='replace')[-2000:]}")
     return wall, usage.ru_maxrss / 1024  # Linux reports KiB
 
 
@@ -118,8 +123,10 @@ def measure(args, folder: Path, programs: list[str]) -> dict:
 
 def main(args, cfg, frames: np.ndarray, meta: dict, folder: Path, out: Path) -> None:
     """bench_speed's --whole-process: `folder` holds config.json and weights.safetensors."""
-    if len(set(args.lengths)) < 2:
-        raise SystemExit("error: --whole-process needs two --lengths (T_short T_long)")
+    if len(set(args.lengths)) != 2:
+        raise SystemExit("error: --whole-process takes two --lengths (T_short T_long)")
+    if len(args.policies) != 1:
+        raise SystemExit("error: --whole-process takes one --policies (e.g. --policies segment)")
     write_inputs(frames, sorted(set(args.lengths)), folder)
     programs = [p for p in PROGRAMS if p != "official" or args.official]
     results = {"meta": {**meta, "mode": "whole-process", "repeats": args.repeats}, "programs": {}}

@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 
 from rvggt_jax import parity
+from rvggt_jax.kernels import cpu_flash
 from rvggt_jax.nn import block as blk
 from rvggt_jax.nn import layers
 from rvggt_jax.nn.aggregator import AGG_LN_EPS
 from rvggt_jax.nn.camera_head import camera_head_iterations
 from rvggt_jax.nn.dino import patch_tokens
 from rvggt_jax.nn.dpt_head import depth_outputs, dpt_head, point_outputs
-from rvggt_jax.nn.history_attention import attend_frame
+from rvggt_jax.nn.history_attention import History, attend_frame, attend_history
 from rvggt_jax.nn.rope import apply_rope, rope_tables, token_positions
 
 MODULES = Path(__file__).parent / "data" / "official_modules.npz"
@@ -62,22 +63,41 @@ def test_frame_block(official, tiny_cfg, tiny_params):
     assert_agrees(blk.attention_output(x, p, attend_frame(qkv), ln_eps=AGG_LN_EPS), official["frame_block"])
 
 
-def test_global_block_over_cached_frames(official, tiny_cfg, tiny_params):
-    """The official cache holds raw keys (before k-norm and RoPE) and normalises and rotates
-    them with the current frame's; ours caches them in final form. Same function."""
-    p = layer(tiny_params["aggregator"]["global_blocks"], 1)
+def _global_block_parts(official, cfg, params):
+    """Global block 1's params, its projections of the tokens, and the History the stream
+    would hold for the three cached frames. The official cache holds raw keys (before
+    k-norm and RoPE) and normalises and rotates them with the frame's own; ours caches
+    them in final form, in the state's layout (keys [L, H, Dh, C, P], values [L, H, C, P, Dh])."""
+    p = layer(params["aggregator"]["global_blocks"], 1)
     x = jnp.asarray(official["tokens"])
-    cos, sin = rope(tiny_cfg)
-    qkv = blk.attention_inputs(x, p, num_heads=tiny_cfg.num_heads, ln_eps=AGG_LN_EPS, rope=(cos, sin))
-    past_k = jnp.asarray(official["past_k"]).transpose(1, 2, 0, 3)  # [F, P, H, Dh]
+    cos, sin = rope(cfg)
+    qkv = blk.attention_inputs(x, p, num_heads=cfg.num_heads, ln_eps=AGG_LN_EPS, rope=(cos, sin))
     final = lambda k: apply_rope(layers.layer_norm(k, p["attn"]["k_norm"], blk.QK_NORM_EPS), cos, sin)  # noqa: E731
-    past_k = jax.vmap(final)(past_k)
-    frames, tokens, heads, dim = past_k.shape
-    keys = past_k.reshape(frames * tokens, heads, dim).transpose(1, 2, 0)  # [H, Dh, K]
-    values = jnp.asarray(official["past_v"]).reshape(heads, frames * tokens, dim)  # [H, K, Dh]
-    cached = [(keys, values, jnp.ones(frames * tokens, bool))]
-    attended = layers.attention(qkv.q, qkv.k, qkv.v, extra=cached)
+    past_k = jax.vmap(final)(jnp.asarray(official["past_k"]).transpose(1, 2, 0, 3))  # [F, P, H, Dh]
+    keys = past_k.transpose(2, 3, 0, 1)[None]  # [1, H, Dh, F, P]
+    values = jnp.asarray(official["past_v"])[None]  # [1, H, F, P, Dh]
+    frames = keys.shape[3]
+    history = History(k=keys, v=values, slots=jnp.arange(frames, dtype=jnp.int32), valid=jnp.ones(frames, bool))
+    return p, x, qkv, history
+
+
+@pytest.mark.parametrize("backend", ["xla", "blocked", "cpu-flash"])
+def test_global_block_over_cached_frames(official, tiny_cfg, tiny_params, backend):
+    """The stream's own path: the cached frames as a `History`, attended by the backend."""
+    if backend == "cpu-flash" and cpu_flash.available():
+        pytest.skip(cpu_flash.available())
+    if backend == "cpu-flash":
+        cpu_flash.prepare()  # the kernel is built outside any trace
+    p, x, qkv, history = _global_block_parts(official, tiny_cfg, tiny_params)
+    attended = attend_history(qkv, history, 0, backend=backend)
     assert_agrees(blk.attention_output(x, p, attended, ln_eps=AGG_LN_EPS), official["global_block"])
+
+
+def test_global_block_without_its_cache_disagrees(official, tiny_cfg, tiny_params):
+    """The check can fail: the same block over its own tokens only misses the fixture."""
+    p, x, qkv, _ = _global_block_parts(official, tiny_cfg, tiny_params)
+    alone = blk.attention_output(x, p, attend_frame(qkv), ln_eps=AGG_LN_EPS)
+    assert parity.max_relative_error(np.asarray(alone), official["global_block"]) > 100 * parity.TOLERANCE
 
 
 def test_camera_head_streaming_cache(official, tiny_cfg, tiny_params):
@@ -93,6 +113,9 @@ def test_camera_head_streaming_cache(official, tiny_cfg, tiny_params):
     token = jnp.asarray(official["second_layer_tokens"][-1, 0])
     poses, _, _ = camera_head_iterations(p, tiny_cfg, token, cached_k, cached_v, jnp.ones(4, bool))
     assert_agrees(poses, official["camera_poses_cached"])
+    # The check can fail: the second frame with its cache masked off misses the fixture.
+    alone, _, _ = camera_head_iterations(p, tiny_cfg, token, cached_k, cached_v, jnp.zeros(4, bool))
+    assert parity.max_relative_error(np.asarray(alone), official["camera_poses_cached"]) > 100 * parity.TOLERANCE
 
 
 @pytest.mark.parametrize("head", ["depth", "point"])
@@ -106,8 +129,7 @@ def test_dpt_head(official, tiny_cfg, tiny_params, head):
 
 
 def test_fixture_moves_every_module(official):
-    """The check can fail: every module's output differs from its input by far more than
-    the tolerance, so an identity or a skipped term would not pass."""
+    """The blocks' outputs differ from their inputs by far more than the tolerance, so an
+    identity would not pass."""
     assert parity.max_relative_error(official["frame_block"], official["tokens"]) > 100 * parity.TOLERANCE
     assert parity.max_relative_error(official["global_block"], official["tokens"]) > 100 * parity.TOLERANCE
-    assert parity.max_relative_error(official["camera_poses_cached"], official["camera_poses"]) > 100 * parity.TOLERANCE
