@@ -260,7 +260,7 @@ def _measuring_lock():
     path = _cache_path().with_name(CHOICE_FILE + ".lock")
     try:
         with unguarded():  # the machine's cache, not a run's output
-            cpu_flash._private_folder(path.parent)
+            cpu_flash.private_folder(path.parent)
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o600)
     except (OSError, cpu_flash.BuildError):  # an unwritable or untrusted cache folder: no lock
         fd = None
@@ -308,7 +308,7 @@ def _write_cache(machine: dict, shape: AttentionShape, entry: dict) -> None:
 
     path = _cache_path()
     try:
-        cpu_flash._private_folder(path.parent)
+        cpu_flash.private_folder(path.parent)
         try:
             data = reading.read_json(path, "the attention cache", max_bytes=16 * 2**20, as_input=False)
             data = data if isinstance(data, dict) else {}

@@ -260,7 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     from rvggt_jax import reading
 
     reading.forget_inputs()  # this command's inputs are what it reads from here on
-    from rvggt_jax.app import InternalError, UserError
+    from rvggt_jax.app import InternalError, UserError, compile_cache
+
+    compile_cache.enable()
     from rvggt_jax.stream import CapacityError
 
     try:

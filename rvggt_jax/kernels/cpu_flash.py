@@ -207,7 +207,7 @@ def plan(march: str | None = None, compiler: str | None = None) -> Build:
     return Build(march=march, command=command, path=root / "kernels" / digest[:16] / "cpu_flash.so", key=digest)
 
 
-def _private_folder(path: Path) -> None:
+def private_folder(path: Path) -> None:
     """Makes `path` (and missing parents) 0700."""
     missing = []
     for p in (path, *path.parents):
@@ -270,7 +270,7 @@ def build(march: str | None = None, compiler: str | None = None) -> Build:
         raise BuildError(f"attention 'cpu-flash': -march={b.march} needs {', '.join(lacking)}, which this CPU lacks")
     root = cache_root().absolute()
     try:
-        _private_folder(b.path.parent)
+        private_folder(b.path.parent)
         check_trusted(b.path.parent, root)
         with _building(b.path.parent):
             if not b.path.exists():
