@@ -10,8 +10,9 @@ ours), in a process of its own; a frame costs (wall(T_long) - wall(T_short)) /
 (T_long - T_short), so start-up, imports and weight loading cancel, and so does the
 compile where it does not depend on T (the tool's chunks; the parity stream compiles one
 scan per T, about the same program). Before the timed runs each program runs each length
-once untimed (the warm-up: the kernel build and `auto`'s timing are then on disk, as on a
-user's second run; no compile cache is kept, as the tool keeps none). Programs:
+once untimed (the warm-up: the kernel build, `auto`'s timing and the tool's compile cache
+are then on disk, as on a user's second run; the parity stream keeps no compile cache).
+Programs:
   - official: `experiments/official_runner.py run` (the official `inference()`);
   - parity: `python -m experiments.parity stream` (ours, one jitted scan of the frames);
   - reconstruct: `rvggt reconstruct` on a folder of PNGs (ours, everything a user gets:
