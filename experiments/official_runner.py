@@ -2,7 +2,7 @@
 
 Invoked by `experiments/bench_speed.py` in its own process (any Python with torch), with
 the path of a checkout of the official RetrieveVGGT repository that the user provides;
-nothing of it is vendored. Two modes:
+nothing of it is vendored. Modes:
 
   init: build the official model at our config with seeded random weights and save its
         state dict as .safetensors (official key names), so both sides share weights;
@@ -14,8 +14,8 @@ nothing of it is vendored. Two modes:
   steady: per-frame seconds with --history frames already in the caches (without --config:
         the full-size model with seeded random weights; --weights is then not read);
   modules: the official modules one at a time (DINOv2, a frame block, a global block
-        over cached frames, the camera head with and without its cache, both
-        DPT heads) on seeded inputs, with the weights given, saved as one .npz: the
+        over cached frames, the camera head with an empty cache and then with the first
+        frame's, both DPT heads) on seeded inputs, with the weights given, saved as one .npz: the
         per-module parity fixture `tests/data/official_modules.npz`.
 """
 

@@ -17,26 +17,27 @@ PROBE = (
 
 
 def _probe(tmp_path, **env):
+    """(the folder enable() chose, JAX's cache folder, its minimum compile time), stderr."""
     base = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "RVGGT_COMPILE_CACHE")}
     base["RVGGT_CACHE_DIR"] = str(tmp_path / "cache")
     out = subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
 
 def test_the_tool_caches_its_programs_in_its_own_folder(tmp_path):
-    folder, configured, min_seconds = _probe(tmp_path)
+    (folder, configured, min_seconds), _ = _probe(tmp_path)
     assert folder == configured == str(tmp_path / "cache" / "jax")
     assert min_seconds == pytest.approx(0.2)
 
 
 def test_a_users_jax_cache_folder_wins(tmp_path):
     mine = str(tmp_path / "mine")
-    folder, configured, _ = _probe(tmp_path, JAX_COMPILATION_CACHE_DIR=mine)
+    (folder, configured, _), _ = _probe(tmp_path, JAX_COMPILATION_CACHE_DIR=mine)
     assert folder == configured == mine
 
 
 def test_off_keeps_nothing_on_disk(tmp_path):
-    folder, configured, _ = _probe(tmp_path, RVGGT_COMPILE_CACHE="off")
+    (folder, configured, _), _ = _probe(tmp_path, RVGGT_COMPILE_CACHE="off")
     assert folder is None and not configured
     assert not (tmp_path / "cache" / "jax").exists()
 
@@ -46,9 +47,7 @@ def test_a_folder_others_may_write_is_not_used(tmp_path):
     refused in one warning line, and nothing is cached."""
     (tmp_path / "cache" / "jax").mkdir(parents=True)
     (tmp_path / "cache" / "jax").chmod(0o777)
-    base = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "RVGGT_COMPILE_CACHE")}
-    base["RVGGT_CACHE_DIR"] = str(tmp_path / "cache")
-    out = subprocess.run([sys.executable, "-c", PROBE], env=base, capture_output=True, text=True, check=True)
-    folder, configured, _ = json.loads(out.stdout.strip().splitlines()[-1])
+    (folder, configured, _), stderr = _probe(tmp_path)
     assert folder is None and not configured
-    assert "compiled programs are not cached" in out.stderr and "writable by others" in out.stderr
+    assert "compiled programs are not cached" in stderr and "the compile cache" in stderr
+    assert "writable by others; refusing to load compiled programs from it" in stderr

@@ -19,7 +19,7 @@ from rvggt_jax.kernels.cpu_flash import BuildError, cache_root, check_trusted, p
 
 OFF_ENV = "RVGGT_COMPILE_CACHE"
 MIN_COMPILE_SECONDS = 0.2  # programs that compile faster are not worth a file each
-PREFIX = "attention 'cpu-flash': "  # the kernel checks' wording, not this cache's
+WHO = ("the compile cache", "compiled programs")  # the trust checks' words for this cache
 
 
 def enable() -> str | None:
@@ -33,10 +33,10 @@ def enable() -> str | None:
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
     root = cache_root().absolute()
     try:
-        private_folder(root / "jax")
-        check_trusted(root / "jax", root)
+        private_folder(root / "jax", WHO)
+        check_trusted(root / "jax", root, WHO)
     except BuildError as e:
-        warnings.warn(f"compiled programs are not cached: {str(e).removeprefix(PREFIX)}", stacklevel=2)
+        warnings.warn(f"{e}; compiled programs are not cached", stacklevel=2)
         return None
     folder = str(root / "jax")
     jax.config.update("jax_compilation_cache_dir", folder)

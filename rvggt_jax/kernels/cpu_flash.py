@@ -207,7 +207,10 @@ def plan(march: str | None = None, compiler: str | None = None) -> Build:
     return Build(march=march, command=command, path=root / "kernels" / digest[:16] / "cpu_flash.so", key=digest)
 
 
-def private_folder(path: Path) -> None:
+KERNEL = ("attention 'cpu-flash'", "a kernel")  # (who refuses, what it would load): the errors' words
+
+
+def private_folder(path: Path, who: tuple[str, str] = KERNEL) -> None:
     """Makes `path` (and missing parents) 0700."""
     missing = []
     for p in (path, *path.parents):
@@ -220,35 +223,37 @@ def private_folder(path: Path) -> None:
         except FileExistsError:
             pass
         except OSError as error:
-            raise BuildError(f"attention 'cpu-flash': cannot make the cache folder {p} ({error.strerror})") from None
+            raise BuildError(f"{who[0]}: cannot make the cache folder {p} ({error.strerror})") from None
 
 
-def check_trusted(path: Path, root: Path) -> None:
+def check_trusted(path: Path, root: Path, who: tuple[str, str] = KERNEL) -> None:
     """Raises BuildError unless `path` lies under `root`, it and every folder from `root`
     down to it are this user's, are no symbolic links and are writable by no one else,
     and no folder above `root` could let another user swap it (each one is this user's
-    or root's, and one others may write has the sticky bit, as /tmp)."""
+    or root's, and one others may write has the sticky bit, as /tmp). `who`: (the one
+    refusing, what it would load from there), for the error's words."""
+    name, loads = who
     uid = os.getuid()
     path, root = Path(os.path.abspath(path)), Path(os.path.abspath(root))
     if root != path and root not in path.parents:
-        raise BuildError(f"attention 'cpu-flash': {path} is outside the cache folder {root}")
+        raise BuildError(f"{name}: {path} is outside the cache folder {root}")
     chain = [path, *[p for p in path.parents if p == root or root in p.parents]]
 
     def status(p):
         try:
             return os.lstat(p)
         except OSError as error:
-            raise BuildError(f"attention 'cpu-flash': cannot check {p} ({error.strerror})") from None
+            raise BuildError(f"{name}: cannot check {p} ({error.strerror})") from None
 
     for p in chain:
         info = status(p)
         if stat.S_ISLNK(info.st_mode):
-            raise BuildError(f"attention 'cpu-flash': {p} is a symbolic link; refusing to load a kernel through it")
+            raise BuildError(f"{name}: {p} is a symbolic link; refusing to load {loads} through it")
         if info.st_uid != uid:
-            raise BuildError(f"attention 'cpu-flash': {p} belongs to another user; refusing to load a kernel from it")
+            raise BuildError(f"{name}: {p} belongs to another user; refusing to load {loads} from it")
         if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
             raise BuildError(
-                f"attention 'cpu-flash': {p} is writable by others; refusing to load a kernel from it "
+                f"{name}: {p} is writable by others; refusing to load {loads} from it "
                 "(set RVGGT_CACHE_DIR to a private folder)"
             )
     for p in root.parents:
@@ -256,7 +261,7 @@ def check_trusted(path: Path, root: Path) -> None:
         shared = info.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not info.st_mode & stat.S_ISVTX
         if info.st_uid not in (0, uid) or shared:
             raise BuildError(
-                f"attention 'cpu-flash': {p}, above the cache folder, could let another user replace it; "
+                f"{name}: {p}, above the cache folder, could let another user replace it; "
                 "set RVGGT_CACHE_DIR to a private folder"
             )
 
