@@ -51,3 +51,13 @@ def test_a_folder_others_may_write_is_not_used(tmp_path):
     assert folder is None and not configured
     assert "compiled programs are not cached" in stderr and "the compile cache" in stderr
     assert "writable by others; refusing to load compiled programs from it" in stderr
+
+
+def test_a_file_where_the_folder_should_be_is_one_warning(tmp_path):
+    """A file (not a folder) at the cache's path: one warning line, nothing cached, instead of
+    JAX's warning at every compile."""
+    (tmp_path / "cache").mkdir(mode=0o700)
+    (tmp_path / "cache" / "jax").write_text("not a folder")
+    (folder, configured, _), stderr = _probe(tmp_path)
+    assert folder is None and not configured
+    assert "is not a folder; compiled programs are not cached" in stderr

@@ -211,7 +211,10 @@ KERNEL = ("attention 'cpu-flash'", "a kernel")  # (who refuses, what it would lo
 
 
 def private_folder(path: Path, who: tuple[str, str] = KERNEL) -> None:
-    """Makes `path` (and missing parents) 0700."""
+    """Makes `path` (and missing parents) 0700; a `path` that is there but no folder (a
+    file, a FIFO) is refused."""
+    if os.path.lexists(path) and not path.is_dir():
+        raise BuildError(f"{who[0]}: {path} is not a folder")
     missing = []
     for p in (path, *path.parents):
         if p.exists():
