@@ -111,6 +111,28 @@ REPO = Path(__file__).resolve().parents[1]
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
 
 
+@pytest.fixture
+def signals_at_their_defaults():
+    """Every signal the tool ends a run on at its default disposition for the test, then
+    given back. A test runner started as a background job of a non-interactive shell
+    (`pytest &`, some CI wrappers) inherits SIGINT and SIGQUIT ignored, and the tool rightly
+    keeps an ignored signal ignored (`nohup`): the in-process signal tests are about a
+    caller that takes them, as the subprocess ones set up in the child (test_interrupts'
+    LAUNCH)."""
+    import signal
+
+    from rvggt_jax.app.interrupts import StopOnInterrupt
+    from rvggt_jax.training.run import STOP_SIGNALS
+
+    taken = sorted(set(StopOnInterrupt.SIGNALS) | set(STOP_SIGNALS))
+    inherited = {s: signal.getsignal(s) for s in taken}
+    for s in taken:
+        signal.signal(s, signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL)
+    yield
+    for s, handler in inherited.items():
+        signal.signal(s, handler)
+
+
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
     if not (REFERENCE / "tiny_config.json").is_file():

@@ -302,6 +302,7 @@ def test_a_batch_over_a_damaged_run_json_fails_that_input_in_one_line(world, cap
 # ---- signals ------------------------------------------------------------------------------
 
 
+@pytest.mark.usefixtures("signals_at_their_defaults")
 @pytest.mark.parametrize("name", ["SIGUSR1", "SIGUSR2", "SIGXCPU", "SIGQUIT"])
 def test_every_ending_signal_ends_the_run_the_same_clean_way(name, world, capsys, monkeypatch):
     """Delivered while frame 1's outputs are written: the chunk in flight finishes, the
@@ -327,6 +328,7 @@ def test_every_ending_signal_ends_the_run_the_same_clean_way(name, world, capsys
     assert signal.getsignal(signum) in (signal.SIG_DFL, signal.default_int_handler)  # given back
 
 
+@pytest.mark.usefixtures("signals_at_their_defaults")
 def test_a_second_signal_during_the_export_leaves_written_exact(world, capsys, monkeypatch):
     """Two SIGTERMs between the COLMAP model's files: the export stops where it is, and
     run.json lists exactly the files the folder holds (each recorded as it is committed)."""

@@ -140,6 +140,7 @@ def test_sigint_before_the_first_chunk_stops_cleanly(long_images, weights, tmp_p
         assert not (out / "cameras.json").exists()
 
 
+@pytest.mark.usefixtures("signals_at_their_defaults")
 def test_sigint_during_the_first_compile_finishes_the_first_chunk(long_images, weights, tmp_path, monkeypatch):
     """A signal sent as the first chunk's call starts (the call compiles it, seconds in
     XLA's C++, where Python handles a signal only once it returns): that chunk is
@@ -174,6 +175,7 @@ def test_sigint_during_the_export_lets_it_finish(long_images, weights, tmp_path)
     assert not _leftovers(out)
 
 
+@pytest.mark.usefixtures("signals_at_their_defaults")
 def test_two_sigints_abort_at_once_leaving_no_partial_file(long_images, weights, tmp_path, monkeypatch, capsys):
     """The first SIGINT as the second chunk is dispatched, the second while that chunk's
     frames go to the sinks: the stream aborts there and exports its whole chunks only
@@ -248,6 +250,7 @@ def test_sigkill_leaves_no_hidden_file_and_a_rerun_goes_through(long_images, wei
     assert "depth/000000_gt.png" not in json.loads((out / "run.json").read_text())["written"]
 
 
+@pytest.mark.usefixtures("signals_at_their_defaults")
 def test_a_second_signal_mid_stream_exports_the_whole_chunks_and_says_so(long_images, weights, tmp_path, monkeypatch):
     """Two signals delivered while frame 5's outputs are written (in this process, so they
     land there: a process of its own gets them wherever Python next runs): the stream

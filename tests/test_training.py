@@ -154,6 +154,7 @@ class _SignalOnFirstStep:
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("signals_at_their_defaults")
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
     """`rvggt train` (in this process: its step is the one the tests above compiled) gets
     SIGTERM after step 1: it saves a checkpoint at step 1, says how to resume and exits
