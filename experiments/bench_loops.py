@@ -15,8 +15,9 @@ every run against the exact ground truth:
     at least one earlier-lap frame within 10 % of the spread and 30 degrees of their own
     camera (what retrieval is for; the window can never score there).
 Memory: unbounded (capacity = the sequence, nothing evicted) and bounded (--bounded-capacity
-slots, the spatial memory makes room). Writes results.json, table.md and two PNG plots
-(error against length per policy; state memory against length).
+slots, the spatial memory makes room). Writes results.json, table.md and five PNG plots
+(ATE unbounded and bounded, and depth AbsRel, against length per policy; state memory and ms
+a frame against length).
 """
 
 import argparse
@@ -113,35 +114,53 @@ def run_one(params, cfg, seq, options: StreamOptions, capacity: int, frames_per_
     return row
 
 
-def plot(rows: list[dict], key: str, path: Path, title: str, budget: int, bounded: bool = False) -> None:
-    """key against length, one line per policy at `budget` (full at its own); the bounded
-    runs as lines of their own when `bounded`."""
-    h, w, m = 420, 640, 60
+def plot(rows: list[dict], key: str, path: Path, title: str, budget: int, memory: str = "unbounded") -> None:
+    """key against length, one line per policy at `budget` (full at its own), for the runs
+    of `memory`: "unbounded", "bounded" or "both" (the bounded ones as lines of their own)."""
+    h, w, m, legend = 440, 820, 64, 190
     img = np.full((h, w, 3), 255, np.uint8)
     series = {}
     for r in rows:
-        if (bounded or not r["bounded"]) and (r["budget"] == budget or r["policy"] == "full"):
-            name = r["policy"] + (" bounded" if r["bounded"] else "")
+        kept = memory == "both" or (memory == "bounded") == r["bounded"] or r["policy"] == "full"
+        if kept and (r["budget"] == budget or r["policy"] == "full"):
+            name = r["policy"] + (" bounded" if r["bounded"] and memory == "both" else "")
             series.setdefault(name, []).append((r["length"], r[key]))
-    xs = [x for v in series.values() for x, _ in v]
+    xs = sorted({x for v in series.values() for x, _ in v})
     ys = [y for v in series.values() for _, y in v]
     if not xs:
         return
-    x0, x1, y1 = min(xs), max(xs), max(ys) * 1.1 or 1.0
+    pad = 0.05 * (max(ys) - min(ys) or max(ys) or 1.0)
+    y0, y1 = max(0.0, min(ys) - pad), max(ys) + pad
+    right = w - legend
 
     def at(x, y):
-        return int(m + (x - x0) / max(x1 - x0, 1) * (w - 2 * m)), int(h - m - y / y1 * (h - 2 * m))
+        return int(m + (x - xs[0]) / max(xs[-1] - xs[0], 1) * (right - m)), int(
+            h - m - (y - y0) / (y1 - y0) * (h - 2 * m)
+        )
 
-    cv2.rectangle(img, (m, m), (w - m, h - m), (160, 160, 160), 1)
+    font, grey = cv2.FONT_HERSHEY_SIMPLEX, (150, 150, 150)
+    cv2.rectangle(img, (m, m), (right, h - m), grey, 1)
+    for x in xs:  # a tick and label at each length run
+        px = at(x, y0)[0]
+        cv2.line(img, (px, h - m), (px, h - m + 5), grey, 1)
+        cv2.putText(img, str(x), (px - 14, h - m + 20), font, 0.42, (0, 0, 0), 1)
+    for k in range(5):
+        y = y0 + k * (y1 - y0) / 4
+        py = at(xs[0], y)[1]
+        cv2.line(img, (m - 5, py), (m, py), grey, 1)
+        cv2.putText(img, f"{y:.3g}", (4, py + 4), font, 0.4, (0, 0, 0), 1)
     palette = [(0, 0, 0), (200, 60, 0), (0, 140, 0), (0, 0, 200), (150, 0, 150), (0, 150, 150), (120, 120, 0)]
+    palette += [(90, 90, 220), (60, 180, 60), (220, 120, 60), (0, 90, 160), (160, 160, 0), (100, 0, 60)]
     for i, (policy, pts) in enumerate(sorted(series.items())):
-        pts = sorted(pts)
         colour = palette[i % len(palette)]
-        cv2.polylines(img, [np.array([at(x, y) for x, y in pts], np.int32)], False, colour, 2, cv2.LINE_AA)
-        cv2.putText(img, policy, (w - m - 120, m + 18 * (i + 1)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(img, title, (m, m - 20), font, 0.55, (0, 0, 0), 1)
-    cv2.putText(img, f"frames {x0}..{x1}; y 0..{y1:.3g}", (m, h - 20), font, 0.45, (0, 0, 0), 1)
+        line = np.array([at(x, y) for x, y in sorted(pts)], np.int32)
+        cv2.polylines(img, [line], False, colour, 2, cv2.LINE_AA)
+        for px, py in line:
+            cv2.circle(img, (int(px), int(py)), 3, colour, -1, cv2.LINE_AA)
+        cv2.line(img, (right + 12, m + 18 * i + 6), (right + 32, m + 18 * i + 6), colour, 2)
+        cv2.putText(img, policy, (right + 38, m + 18 * i + 10), font, 0.45, colour, 1)
+    cv2.putText(img, title, (m, m - 22), font, 0.55, (0, 0, 0), 1)
+    cv2.putText(img, "frames", (right - 50, h - 12), font, 0.45, (0, 0, 0), 1)
     atomic_write(path, cv2.imencode(".png", img)[1].tobytes())
 
 
@@ -169,7 +188,17 @@ def main(argv=None) -> None:
     ap.add_argument("--laps", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=910_001)
     ap.add_argument("--out", default="runs/loops")
+    ap.add_argument(
+        "--from",
+        dest="results",
+        nargs="+",
+        type=Path,
+        help="stream nothing: the table and plots of the rows of these results.json files, "
+        "all of one model (lengths run apart, one table)",
+    )
     args = ap.parse_args(argv)
+    if args.results:
+        return report(_rows_of(args.results), Path(args.out), args.budgets[0])
     cfg, params = rvggt_jax.load(checkpoint.resolve(args.weights))
     size = next((hw for c, hw in PRESETS.values() if c == cfg), (cfg.img_size * 3 // 4 // 14 * 14, cfg.img_size))
     rows = []
@@ -181,7 +210,7 @@ def main(argv=None) -> None:
         cells = [(p, b, False) for p in args.policies if p != "full" for b in budgets]
         cells += [("full", length, False)] if "full" in args.policies else []
         if args.bounded_capacity:
-            cells += [(p, b, True) for p in args.policies if p != "full" for b in args.budgets]
+            cells += [(p, b, True) for p in args.policies if p != "full" for b in budgets]
         for policy, budget, bounded in cells:
             retrieval = RetrievalConfig(policy=policy, top_k=max(1, budget - 1))
             options = StreamOptions(retrieval=retrieval, bounded=bounded)
@@ -192,11 +221,33 @@ def main(argv=None) -> None:
             print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
             record = {"weights": args.weights, "machine": machine(), "rows": rows}
             atomic_write(out / "results.json", json.dumps(record))
+    report(rows, out, args.budgets[0])
+
+
+def _rows_of(paths: list[Path]) -> list[dict]:
+    """The rows of several results.json files, ordered by length; one model's only."""
+    records = [json.loads(p.read_text()) for p in paths]
+    if len({r["weights"] for r in records}) != 1:
+        raise SystemExit("error: --from files of different models: " + ", ".join(str(p) for p in paths))
+    return sorted((row for r in records for row in r["rows"]), key=lambda row: row["length"])
+
+
+def report(rows: list[dict], out: Path, budget: int) -> None:
+    """table.md and the three plots of `rows` in `out`; the table printed."""
+    out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "table.md", table(rows) + "\n")
-    budget = args.budgets[0]
-    plot(rows, "ate", out / "ate_vs_length.png", f"Sim(3) ATE / spread, budget {budget}", budget)
+    plot(rows, "ate", out / "ate_vs_length.png", f"Sim(3) ATE / spread, budget {budget}, unbounded", budget)
+    plot(
+        rows,
+        "ate",
+        out / "ate_bounded_vs_length.png",
+        f"Sim(3) ATE / spread, budget {budget}, 64 slots",
+        budget,
+        "bounded",
+    )
     plot(rows, "abs_rel", out / "absrel_vs_length.png", f"depth AbsRel, budget {budget}", budget)
-    plot(rows, "state_mib", out / "memory_vs_length.png", f"state MiB, budget {budget}", budget, bounded=True)
+    plot(rows, "state_mib", out / "memory_vs_length.png", f"state MiB, budget {budget}", budget, "both")
+    plot(rows, "ms_per_frame", out / "ms_vs_length.png", f"ms a frame, budget {budget}", budget, "both")
     print(table(rows))
 
 
