@@ -121,14 +121,9 @@ def test_backend_names_are_checked_not_replaced():
     with pytest.raises(ValueError, match="measurement"):
         resolve_backend("auto", "cpu")
     assert [resolve_backend(b, "cpu") for b in RUN_HERE] == list(RUN_HERE)
+    # Each backend off its platforms, and cudnn in float32: test_backends, message by message.
     assert resolve_backend("cudnn", "gpu", "bfloat16") == "cudnn"
-    with pytest.raises(ValueError, match="needs an NVIDIA GPU"):
-        resolve_backend("cudnn", "cpu", "bfloat16")
-    with pytest.raises(ValueError, match="bfloat16 only"):
-        resolve_backend("cudnn", "gpu", "float32")
     assert resolve_backend("pallas", "gpu") == "pallas" and resolve_backend("splash", "tpu") == "splash"
-    with pytest.raises(ValueError, match="pallas-interpret"):
-        resolve_backend("pallas", "cpu")
     with pytest.raises(ValueError, match="splash-interpret"):
         resolve_backend("splash", "gpu")
     with pytest.raises(ValueError, match="attention"):
@@ -352,11 +347,6 @@ def test_cpu_flash_says_why_it_cannot_build(tmp_path, monkeypatch):
     assert len(runs) == ran, runs[ran:]  # remembered: no compiler ran again
     with pytest.raises(ValueError, match="failed to compile"):
         resolve_backend("cpu-flash", "cpu")
-
-
-def test_cpu_flash_is_refused_off_the_cpu():
-    with pytest.raises(ValueError, match="CPU kernel"):
-        resolve_backend("cpu-flash", "gpu")
 
 
 @pytest.mark.slow

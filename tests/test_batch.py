@@ -90,7 +90,7 @@ def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path
             pass
         time.sleep(0.05)
     os.kill(p.pid, signal.SIGKILL)
-    p.wait(timeout=30)
+    assert p.wait(timeout=30) == -signal.SIGKILL  # killed, not finished
     for folder in out.iterdir():
         assert not [f.name for f in folder.rglob("*") if f.name.endswith(TEMPORARY_SUFFIX)], folder
         record = json.loads((folder / "run.json").read_text()) if (folder / "run.json").exists() else {}
@@ -99,6 +99,12 @@ def test_a_killed_process_leaves_only_complete_outputs(inputs, weights, tmp_path
                 assert (folder / rel).is_file() and (folder / rel).stat().st_size > 0, rel
     first = json.loads((out / good[0].name / "run.json").read_text())
     assert first["status"] == "done"
+
+    def done(clip):
+        record = out / clip.name / "run.json"
+        return record.exists() and json.loads(record.read_text()).get("status") == "done"
+
+    assert not all(done(clip) for clip in good[1:])  # the kill landed mid-batch
 
 
 def test_output_folders_are_named_after_the_inputs_without_a_videos_extension(tmp_path):

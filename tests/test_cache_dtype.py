@@ -111,7 +111,9 @@ def test_a_compact_cache_keeps_the_selections_and_its_error_bound(cache_dtype, f
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["xla", "blocked", "cpu-flash", "dpa", "pallas-interpret", "splash-interpret"])
+# cpu-flash over int8: test_attention's `test_cpu_flash_matches_the_reference` (against "xla",
+# both marches, vmapped) and tests/cpu_flash_check.cc (every head dim and cache dtype).
+@pytest.mark.parametrize("backend", ["xla", "blocked", "dpa", "pallas-interpret", "splash-interpret"])
 def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     """One global layer's history attention over an int8 cache (codes and scales) equals the
     same backend over the float32 cache those codes stand for, for every valid count;
@@ -135,10 +137,6 @@ def test_every_backend_reads_an_int8_cache_as_its_dequantised_values(backend):
     ks, vs = ks.at[:, :, 1].set(1e3), vs.at[:, :, 1].set(1e3)
     slots = jnp.asarray([3, 0, 4], jnp.int32)
     attend = jax.jit(lambda qkv, history: ha.attend_history(qkv, history, 1, backend=backend))
-    if backend == "cpu-flash":
-        from rvggt_jax.kernels import cpu_flash
-
-        cpu_flash.prepare()  # built outside the trace, as the stream's options are resolved
     for count in range(N + 1):
         common = dict(slots=slots.at[count:].set(1), valid=jnp.arange(N) < count)
         got = attend(qkv, ha.History(k=k8, v=v8, k_scale=ks, v_scale=vs, **common))

@@ -72,7 +72,7 @@ def test_reconstruct_image_folder_writes_every_export(images, weights, tmp_path)
     assert drawn and sorted(scene.geometry) == [*drawn, "points"]
     run = json.loads((out / "run.json").read_text())
     assert run["frames"] == 8 and run["timings"]["total_s"] > 0
-    assert not list(out.glob("**/*.part")) and not list(out.glob(".*spool"))
+    assert not list(out.glob("**/*.part"))  # (the spools are nameless temporary files: never in --out)
 
 
 @pytest.mark.slow
@@ -111,40 +111,6 @@ def test_glob_and_mixed_sizes_warn(tmp_path, weights, capsys):
     err = capsys.readouterr().err
     assert code == 0, err
     assert "warning" in err and "resizing" in err
-
-
-@pytest.mark.slow
-def test_resume_gives_the_same_results_as_one_run(images, weights, tmp_path):
-    common = weights  # the canonical run: 8 frames in 6 slots, so the run after the resume evicts
-    assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "one")]) == 0
-    state = tmp_path / "state.npz"
-    assert (
-        main(
-            [
-                "reconstruct",
-                str(images),
-                *common,
-                "--out",
-                str(tmp_path / "a"),
-                "--max-frames",
-                "5",
-                "--save-state",
-                str(state),
-            ]
-        )
-        == 0
-    )
-    assert main(["reconstruct", str(images), *common, "--out", str(tmp_path / "b"), "--resume", str(state)]) == 0
-    one = json.loads((tmp_path / "one/cameras.json").read_text())["frames"]
-    b = json.loads((tmp_path / "b/cameras.json").read_text())["frames"]
-    assert [c["frame"] for c in b] == [5, 6, 7]
-    np.testing.assert_allclose([c["pose_enc"] for c in b], [c["pose_enc"] for c in one[5:]], rtol=1e-5, atol=1e-5)
-    d1 = cv2.imread(str(tmp_path / "one/depth/000006.png"), cv2.IMREAD_UNCHANGED).astype(int)
-    d2 = cv2.imread(str(tmp_path / "b/depth/000006.png"), cv2.IMREAD_UNCHANGED).astype(int)
-    assert np.abs(d1 - d2).max() <= 1
-    r1 = json.loads((tmp_path / "one/retrieval.json").read_text())["frames"][7]
-    r2 = json.loads((tmp_path / "b/retrieval.json").read_text())["frames"][2]
-    assert r1["selected"] == r2["selected"]
 
 
 # Bad input (one line, exit 2, nothing touched): tests/test_hostile_inputs.py, case by case.

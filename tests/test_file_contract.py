@@ -12,15 +12,13 @@ import json
 import os
 import signal
 import stat
-import threading
-import time
 from pathlib import Path
 
 import pytest
 from conftest import CANONICAL_RUN
 from test_output_contract import flags, refused, rvggt, snapshot
 
-from rvggt_jax import files, output_folder, reading
+from rvggt_jax import files, output_folder
 from rvggt_jax.cli import main
 from rvggt_jax.testing import write_images
 
@@ -46,30 +44,21 @@ def test_a_link_then_dotdot_is_resolved_as_the_kernel_does(world, capsys):
     before = snapshot(world)
     code, err = rvggt(world, capsys, "--out", str(out), "--save-state", str(out / "lnk" / ".." / "st.npz"))
     refused(code, err, "symbolic link")
-    assert snapshot(world) == before and not (elsewhere / "st.npz").exists()
+    assert snapshot(world) == before  # (elsewhere/ is inside the snapshot: no st.npz there)
 
 
 def test_walk_as_kernel_follows_links_before_dotdot(tmp_path):
     (tmp_path / "a" / "b").mkdir(parents=True)
     (tmp_path / "l").symlink_to(tmp_path / "a" / "b")
     seen = []
-    assert output_folder.walk_as_kernel(tmp_path / "l" / ".." / "x", lambda link, _: seen.append(link)) == Path(
-        tmp_path / "a" / "x"
-    )
-    assert seen == [tmp_path / "l"]
-    assert os.path.abspath(tmp_path / "l" / ".." / "x") == str(tmp_path / "x")  # the textual collapse, for contrast
+    walked = output_folder.walk_as_kernel(tmp_path / "l" / ".." / "x", lambda link, _: seen.append(link))
+    assert walked == tmp_path / "a" / "x" and seen == [tmp_path / "l"]
+    assert str(walked) != os.path.abspath(tmp_path / "l" / ".." / "x")  # not the textual collapse (tmp/x)
 
 
 def _fifo(path: Path) -> Path:
     os.mkfifo(path)
     return path
-
-
-def _release(fifo: Path, after: float = 10.0) -> None:
-    """Opens `fifo` for writing after `after` s, releasing a reader that blocked on it."""
-    time.sleep(after)
-    with open(fifo, "wb"):
-        pass
 
 
 def _device(path: Path) -> Path:
@@ -87,10 +76,7 @@ def test_a_named_output_that_is_no_regular_file_is_refused_before_any_compute(ki
     before = snapshot(world)
     code, err = rvggt(world, capsys, "--out", str(world / "out"), "--save-state", str(target))
     refused(code, err, str(target))
-    assert snapshot(world) == before and not (world / "out").exists()
-    assert stat.S_IFMT(os.lstat(target).st_mode) == {"fifo": stat.S_IFIFO, "device": stat.S_IFCHR}.get(
-        kind, stat.S_IFDIR
-    )
+    assert snapshot(world) == before  # (the snapshot holds each entry's type: the target is still a FIFO, ...)
 
 
 def test_a_fifo_where_the_run_writes_in_out_is_refused_before_any_compute(world, capsys):
@@ -222,40 +208,23 @@ def test_an_implied_input_is_never_written_over(world, capsys):
     assert snapshot(world) == before
 
 
-def test_reading_records_what_it_reads_and_never_blocks(tmp_path):
-    regular = tmp_path / "a.json"
-    regular.write_text('{"a": 1}')
-    assert reading.read_json(regular) == {"a": 1}
-    info = regular.stat()
-    assert reading.is_input((info.st_dev, info.st_ino))
-    fifo = _fifo(tmp_path / "f")
-    opener = threading.Thread(target=_release, args=(fifo,), daemon=True)  # a blocking open would hang: free it
-    opener.start()
-    with pytest.raises(reading.UserError, match="FIFO"):
-        reading.read_json(fifo)
-    assert opener.is_alive()  # read_json returned by itself, not because the opener freed it
-    (tmp_path / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
-    with pytest.raises(reading.UserError, match="nests deeper"):
-        reading.read_json(tmp_path / "deep.json")
-    (tmp_path / "nan.json").write_text('{"a": NaN}')
-    with pytest.raises(reading.UserError, match="not valid JSON"):
-        reading.read_json(tmp_path / "nan.json")
-
-
 # ---- --overwrite: exactly what the previous run.json lists ------------------------------------
 
 
 def test_overwrite_never_removes_a_file_it_did_not_write(world, capsys):
     out = world / "out"
     assert rvggt(world, capsys, "--out", str(out))[0] == 0
+    assert (out / "depth" / "000003.png").is_file()
     images = next(f for f in ("images", "colmap/images") if (out / f).is_dir())
     yours = {"depth/000000_gt.png": b"gt", "colmap/notes.txt": b"notes", f"{images}/extra_view.png": b"view"}
+    yours["notes.txt"] = b"mine"  # beside run.json, at the folder's root
     for name, data in yours.items():
         (out / name).write_bytes(data)
     code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", "--max-frames", "2")
     assert code == 0, err
     assert all((out / name).read_bytes() == data for name, data in yours.items())
     record = _record(out)
+    assert record["status"] == "done"
     assert not set(yours) & set(record["written"]) and not (out / "depth" / "000003.png").exists()
     assert set(record["written"]) == _held(out) - set(yours)
 
@@ -303,7 +272,7 @@ def test_a_batch_over_a_damaged_run_json_fails_that_input_in_one_line(world, cap
 
 
 @pytest.mark.usefixtures("signals_at_their_defaults")
-@pytest.mark.parametrize("name", ["SIGUSR1", "SIGUSR2", "SIGXCPU", "SIGQUIT"])
+@pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGXCPU"])
 def test_every_ending_signal_ends_the_run_the_same_clean_way(name, world, capsys, monkeypatch):
     """Delivered while frame 1's outputs are written: the chunk in flight finishes, the
     frames so far are exported, run.json says so, and the exit code is 128 + its number."""

@@ -392,17 +392,10 @@ def test_paths_with_glob_characters_are_taken_as_they_are(tmp_path, images, weig
     assert main(["reconstruct", str(folder), *weights, "--out", str(tmp_path / "o"), "--max-frames", "2"]) == 0
 
 
-def test_overwrite_removes_only_what_rvggt_wrote(tmp_path, images, weights):
-    out = tmp_path / "o"
-    common = ["reconstruct", str(images), *weights, "--out", str(out), "--max-frames", "2"]
-    assert main(common) == 0
-    record = json.loads((out / "run.json").read_text())
-    assert "depth/000000.png" in record["written"] and "images/img_000.png" in record["written"]
-    (out / "notes.txt").write_text("mine")
-    (out / "depth" / "mine.txt").write_text("mine too")
-    assert main([*common, "--overwrite"]) == 0
-    assert (out / "notes.txt").read_text() == "mine" and (out / "depth" / "mine.txt").read_text() == "mine too"
-    # A folder holding a depth/ that no run of ours wrote is refused, and left alone.
+def test_overwrite_refuses_a_folder_no_run_wrote(tmp_path, images, weights):
+    """A folder holding a depth/ that no run of ours wrote (a dataset's ground truth) is
+    refused under --overwrite, and left alone. (What --overwrite removes in a folder a run
+    did write: test_file_contract's `test_overwrite_never_removes_a_file_it_did_not_write`.)"""
     other = tmp_path / "ds"
     (other / "depth").mkdir(parents=True)
     (other / "depth" / "gt.png").write_bytes(b"x")

@@ -98,12 +98,12 @@ def whole_run(long_images, weights, tmp_path_factory):
     return whole
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
-def test_a_signal_mid_stream_saves_what_it_exports_and_resumes_exactly(
-    signum, long_images, weights, whole_run, tmp_path
-):
-    """Ctrl-C, SIGTERM (SLURM, `timeout`, `docker stop`, systemd) and SIGHUP alike: the
-    chunk in flight finishes, everything finished is exported, exit 128 + the signal."""
+def test_a_signal_mid_stream_saves_what_it_exports_and_resumes_exactly(long_images, weights, whole_run, tmp_path):
+    """Ctrl-C sent to a running process: the chunk in flight finishes, everything finished
+    is exported, exit 128 + the signal, and a resume gives the rest exactly. Every other
+    ending signal takes the same handler; each is checked in process
+    (test_file_contract's `test_every_ending_signal_ends_the_run_the_same_clean_way`)."""
+    signum = signal.SIGINT
     out, state = tmp_path / "a", tmp_path / "s.npz"
     proc = _start([*_common(long_images, weights, out), "--save-state", state])
     code, log = _run_until(proc, "frames/s", lambda p: p.send_signal(signum))

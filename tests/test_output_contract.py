@@ -125,17 +125,6 @@ def test_a_refused_overwrite_keeps_the_previous_outputs_bit_for_bit(bad, world, 
     assert snapshot(world) == before
 
 
-def test_an_overwrite_removes_the_previous_run_only_once_it_works(world, capsys):
-    out = world / "out"
-    assert rvggt(world, capsys, "--out", str(out))[0] == 0
-    assert (out / "depth" / "000003.png").is_file()
-    code, err = rvggt(world, capsys, "--out", str(out), "--overwrite", "--max-frames", "2")
-    assert code == 0, err
-    record = json.loads((out / "run.json").read_text())
-    assert record["status"] == "done" and not (out / "depth" / "000003.png").exists()
-    assert all((out / w).exists() for w in record["written"])
-
-
 # ---- no write through a symlink, nothing outside --out --------------------------------
 
 

@@ -4,6 +4,7 @@ import importlib
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,7 +18,11 @@ def rvggt(images, weights, out, *flags) -> int:
 
 @pytest.mark.slow
 def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_path, capsys):
+    """Resumed twice (3 frames, then 2 more, then the rest): the state's capacity and the
+    frame numbers carry over, and the last part equals one uninterrupted run (8 frames in 6
+    slots, so the run after the resumes evicts)."""
     s1, s2 = tmp_path / "s1.npz", tmp_path / "s2.npz"
+    assert rvggt(images, weights, tmp_path / "one") == 0
     assert rvggt(images, weights, tmp_path / "a", "--capacity", 6, "--max-frames", 3, "--save-state", s1) == 0
     # Another --capacity on resume is an error, not silently ignored.
     assert rvggt(images, weights, tmp_path / "x", "--capacity", 8, "--resume", s1) == 2
@@ -31,6 +36,13 @@ def test_resume_keeps_the_state_capacity_and_timestamps(images, weights, tmp_pat
     stamps = [line.split()[0] for line in (tmp_path / "c/trajectory.txt").read_text().splitlines()[1:]]
     assert stamps == ["5", "6", "7"]  # TUM timestamps are the frame numbers, as in cameras.json
     assert json.loads((tmp_path / "c/run.json").read_text())["stream"]["capacity"] == 6
+    one = json.loads((tmp_path / "one/cameras.json").read_text())["frames"]
+    np.testing.assert_allclose([c["pose_enc"] for c in cams], [c["pose_enc"] for c in one[5:]], rtol=1e-5, atol=1e-5)
+    depth = lambda o: cv2.imread(str(tmp_path / o / "depth" / "000006.png"), cv2.IMREAD_UNCHANGED).astype(int)  # noqa: E731
+    assert np.abs(depth("one") - depth("c")).max() <= 1
+    r1 = json.loads((tmp_path / "one/retrieval.json").read_text())["frames"][7]
+    r2 = json.loads((tmp_path / "c/retrieval.json").read_text())["frames"][2]
+    assert r1["selected"] == r2["selected"]
 
 
 @pytest.mark.slow
@@ -105,6 +117,7 @@ def test_spool_sample_is_uniform_without_replacement(tmp_path):
     assert 0.3 < np.mean(xyz[:, 0] < 5000) < 0.7  # both halves of the video are represented
     assert len(spool.sample(0)[0]) == 10_000
     spool.close()
+    assert spool._file.closed and spool._depths.closed  # nameless temporaries: closing frees them
     assert not list(tmp_path.iterdir())
 
 

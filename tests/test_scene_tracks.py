@@ -358,6 +358,7 @@ def test_spool_cap_and_abort_keep_points_sources_and_depths_together(tmp_path):
     spool.add(np.zeros((2, 3), np.float32), np.zeros((2, 3), np.uint8))  # no source known
     assert (spool.sample_records(0)["frame"][-2:] == exports.NO_FRAME).all()
     spool.close()
+    assert spool._file.closed and spool._depths.closed  # nameless temporaries: closing frees them
     assert not list(tmp_path.iterdir())
 
 

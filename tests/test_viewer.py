@@ -165,7 +165,7 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
                         first = shot
                         break
                     previous = count
-                assert first is not None, "the viewer never drew the whole scene"
+                assert first is not None, "the viewer never drew the whole scene"  # (> 2000 pixels, settled)
                 # The frame slider is the first slider of the panel: focus its thumb and
                 # press Home (frame 0), as a keyboard user would.
                 focused = await page.js(
@@ -197,7 +197,6 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
         cv2.imwrite(str(tmp_path / "viewer.png"), first)
         cv2.imwrite(str(tmp_path / "viewer_frame0.png"), second)
         drawn, after = _scene_pixels(first), _scene_pixels(second)
-        assert drawn.sum() > 2000  # the cloud (and cameras) are on the canvas
         assert drawn.mean() > 0.05, drawn.mean()  # the starting view is framed on the cloud, not a speck
         ys, xs = np.nonzero(drawn)
         assert ys.std() > 10 and xs.std() > 10  # spread over the canvas, not a single blob of UI
