@@ -126,6 +126,32 @@ def test_clips_share_view_with_their_first_frame():
     np.testing.assert_allclose(clips.turn_from_first(clip.c2w).max(), min(turns))
 
 
+def test_revisit_clips_take_a_later_lap_of_the_same_view():
+    """A clip cut as retrieval feeds a frame, on a loop walked three times: frames in time
+    order, all within max_turn of the first, spread over the walk (gaps a run of
+    neighbours never has, a lap or more); where no first frame has enough such frames,
+    None (the usual cut then)."""
+    import types
+
+    scene = scenes.make_scene(5)
+    walk = scenes.camera_path(scene, 48, 5, "loop", 3.0)  # 16 frames a lap
+    seq = types.SimpleNamespace(images=np.zeros((48, 2, 2, 3), np.uint8), depth=np.zeros((48, 2, 2)),
+                                c2w=walk, intrinsics=np.zeros((48, 3, 3)))  # fmt: skip
+    gaps = []
+    for i in range(20):
+        idx = clips.revisit_clip(walk, 6, np.random.default_rng(i), 45.0)
+        assert idx is not None and len(idx) == 6 and (np.diff(idx) > 0).all()
+        assert clips.turn_from_first(walk[idx]).max() <= 45.0
+        gaps.append(idx[-1] - idx[0])
+    assert max(gaps) >= 16  # a lap or more between a clip's first and last frame
+    cut = clips.ClipCut(max_stride=2, max_turn=45.0, revisits=1.0)
+    clip = clips.cut_clip(seq, 6, np.random.default_rng(3), cut)
+    rng = np.random.default_rng(3)
+    rng.uniform()  # the draw that chose a revisit clip
+    np.testing.assert_array_equal(clip.c2w, walk[clips.revisit_clip(walk, 6, rng, 45.0)])
+    assert clips.revisit_clip(walk, 40, np.random.default_rng(0), 10.0) is None  # nothing fits: the usual cut
+
+
 def test_the_evaluation_layouts_feed_the_trainer(tmp_path):
     """A 7-Scenes folder, read by the evaluation loader, becomes training clips whose depth
     and poses agree by reprojection (the loaders' pixel convention converted)."""

@@ -45,6 +45,13 @@ def add_train_parser(sub) -> None:
         default=DEFAULT_MAX_TURN,
         help=f"no clip frame is turned more than this many degrees from its first (default {DEFAULT_MAX_TURN:g})",
     )
+    t.add_argument(
+        "--revisits",
+        type=float,
+        default=0.0,
+        help="the share of clips cut as retrieval feeds a frame: frames from anywhere earlier in the "
+        "walk that see what the first sees, not neighbours (default 0)",
+    )
     t.add_argument("--seed", type=int, default=0, help="initialisation and data seed (default 0)")
     t.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (default 200)")
     t.add_argument("--log-every", type=int, default=10, help="steps between log lines (default 10)")
@@ -101,9 +108,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     if not 0 < args.max_turn <= 180:
         raise UserError("--max-turn must be in (0, 180] degrees")
-    dataset = SceneDataset(
-        args.seed, args.frames, size, cut=ClipCut(max_stride=args.max_stride, max_turn=args.max_turn)
-    )
+    if not 0 <= args.revisits <= 1:
+        raise UserError("--revisits must be a share in [0, 1]")
+    cut = ClipCut(max_stride=args.max_stride, max_turn=args.max_turn, revisits=args.revisits)
+    dataset = SceneDataset(args.seed, args.frames, size, cut=cut)
     data_meta = {
         "kind": "procedural rooms",
         "seed": args.seed,
@@ -112,6 +120,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "max_stride": args.max_stride,
         "max_turn": args.max_turn,
         "interleave": dataset.interleave,
+        **({"revisits": args.revisits} if args.revisits else {}),  # absent: a run from before the flag resumes
     }
     try:
         result = train(

@@ -69,11 +69,16 @@ class ClipCut:
       max_stride: a clip takes every 1st to max_stride-th frame of its sequence.
       shuffled: the probability that the frames after the first are shuffled.
       max_turn: degrees no clip frame is turned from its first.
+      revisits: the probability that a clip is cut as retrieval hands a streamed frame its
+        history (`revisit_clip`): frames from anywhere earlier in the walk that see what
+        the first saw, not a run of neighbours. 0 (the default) draws nothing for it, so
+        a run without it cuts the clips it always cut.
     """
 
     max_stride: int = 4
     shuffled: float = 0.2
     max_turn: float = MAX_TURN
+    revisits: float = 0.0
 
 
 def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, cut: ClipCut = ClipCut()) -> Clip:
@@ -85,6 +90,10 @@ def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, cut: C
     slowest, stride 1). Poses are relative to frame 0, so a frame that sees none of what
     frame 0 saw has a pose the images cannot tell: on walks turning 150 degrees a clip
     the camera loss learned only the mean pose."""
+    if cut.revisits and rng.uniform() < cut.revisits:
+        idx = revisit_clip(seq.c2w, frames, rng, cut.max_turn)
+        if idx is not None:
+            return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
     total = len(seq.images)
     longest = max(1, min(cut.max_stride, (total - 1) // max(frames - 1, 1)))
     for _ in range(16):
@@ -100,6 +109,27 @@ def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, cut: C
     if rng.uniform() < cut.shuffled:
         idx = np.concatenate([idx[:1], rng.permutation(idx[1:])])
     return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
+
+
+def revisit_clip(c2w: np.ndarray, frames: int, rng: np.random.Generator, max_turn: float) -> np.ndarray | None:
+    """int [frames] ascending frame indices of a walk with cameras c2w [N, 4, 4], or None
+    where no first frame has `frames - 1` later ones within `max_turn` degrees of it.
+
+    A streamed frame's history under retrieval is the anchor and frames picked for what
+    they see, wherever they are in time: on a walk that loops, the same place a lap
+    earlier. A clip of such frames (a first frame, then `frames - 1` of the later frames
+    that look where it looks, drawn at random from the whole rest of the walk, in time
+    order) trains the model on the gaps retrieval makes, which runs of neighbours never
+    show it."""
+    rotations = c2w[:, :3, :3]
+    turn = rotation_angle_deg(np.einsum("aji,bjk->abik", rotations, rotations))  # [N, N] degrees
+    later = np.triu(turn <= max_turn, k=1)  # later[i, j]: j > i looks within max_turn of i
+    firsts = np.flatnonzero(later.sum(axis=1) >= frames - 1)
+    if not len(firsts):
+        return None
+    first = int(rng.choice(firsts))
+    rest = rng.choice(np.flatnonzero(later[first]), frames - 1, replace=False)
+    return np.concatenate([[first], np.sort(rest)]).astype(np.int64)
 
 
 def jitter(images: np.ndarray, rng: np.random.Generator, strength: float = 0.3) -> np.ndarray:
