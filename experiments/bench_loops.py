@@ -226,14 +226,19 @@ def main(argv=None) -> None:
 
 def _rows_of(paths: list[Path]) -> list[dict]:
     """The rows of several results.json files, ordered by length; one model's only."""
-    records = [json.loads(p.read_text()) for p in paths]
-    if len({r["weights"] for r in records}) != 1:
+    try:
+        records = [json.loads(p.read_text()) for p in paths]
+        weights = {r["weights"] for r in records}
+        rows = [row for r in records for row in r["rows"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"error: --from: not a bench_loops results.json ({type(e).__name__}: {e})") from None
+    if len(weights) != 1:
         raise SystemExit("error: --from files of different models: " + ", ".join(str(p) for p in paths))
-    return sorted((row for r in records for row in r["rows"]), key=lambda row: row["length"])
+    return sorted(rows, key=lambda row: row["length"])
 
 
 def report(rows: list[dict], out: Path, budget: int) -> None:
-    """table.md and the three plots of `rows` in `out`; the table printed."""
+    """table.md and the five plots of `rows` in `out`; the table printed."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "table.md", table(rows) + "\n")
     plot(rows, "ate", out / "ate_vs_length.png", f"Sim(3) ATE / spread, budget {budget}, unbounded", budget)

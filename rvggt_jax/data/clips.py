@@ -83,32 +83,39 @@ class ClipCut:
 
 def cut_clip(seq: scenes.Sequence, frames: int, rng: np.random.Generator, cut: ClipCut = ClipCut()) -> Clip:
     """`frames` frames of seq at a random stride from a random start (shuffled after the
-    first with probability `cut.shuffled`), with one colour jitter for the whole clip.
+    first with probability `cut.shuffled`), or with probability `cut.revisits` a revisit
+    clip (`revisit_clip`), with one colour jitter for the whole clip.
 
     Every frame shares view with frame 0: no camera is turned more than `cut.max_turn`
     degrees from it (a few strides and starts are drawn until one fits; else the
     slowest, stride 1). Poses are relative to frame 0, so a frame that sees none of what
     frame 0 saw has a pose the images cannot tell: on walks turning 150 degrees a clip
     the camera loss learned only the mean pose."""
-    if cut.revisits and rng.uniform() < cut.revisits:
-        idx = revisit_clip(seq.c2w, frames, rng, cut.max_turn)
-        if idx is not None:
-            return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
-    total = len(seq.images)
+    idx = revisit_clip(seq.c2w, frames, rng, cut.max_turn) if cut.revisits and rng.uniform() < cut.revisits else None
+    if idx is None:  # a run of neighbours (also where no revisit clip fits)
+        idx = _neighbour_run(seq.c2w, frames, rng, cut)
+    return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
+
+
+def _neighbour_run(c2w: np.ndarray, frames: int, rng: np.random.Generator, cut: ClipCut) -> np.ndarray:
+    """int [frames] indices into a walk with cameras c2w [N, 4, 4]: a strided run within
+    `cut.max_turn` of its first frame (`cut_clip`'s docstring), shuffled after the first
+    with probability `cut.shuffled`."""
+    total = len(c2w)
     longest = max(1, min(cut.max_stride, (total - 1) // max(frames - 1, 1)))
     for _ in range(16):
         stride = int(rng.integers(1, longest + 1))
         start = int(rng.integers(0, total - stride * (frames - 1)))
         idx = start + stride * np.arange(frames)
-        if turn_from_first(seq.c2w[idx]).max() <= cut.max_turn:
+        if turn_from_first(c2w[idx]).max() <= cut.max_turn:
             break
     else:  # no draw fits: the least turning run of stride 1
         starts = np.arange(total - frames + 1)
-        start = int(starts[np.argmin([turn_from_first(seq.c2w[s : s + frames]).max() for s in starts])])
+        start = int(starts[np.argmin([turn_from_first(c2w[s : s + frames]).max() for s in starts])])
         idx = start + np.arange(frames)
     if rng.uniform() < cut.shuffled:
         idx = np.concatenate([idx[:1], rng.permutation(idx[1:])])
-    return Clip(jitter(seq.images[idx], rng), seq.depth[idx], seq.c2w[idx], seq.intrinsics[idx])
+    return idx
 
 
 def revisit_clip(c2w: np.ndarray, frames: int, rng: np.random.Generator, max_turn: float) -> np.ndarray | None:
