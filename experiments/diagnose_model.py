@@ -16,6 +16,21 @@ clip form, frame-causal):
   patch_token_variation  the same for the patch tokens (random init: about 0.2).
 A model that learned geometry scores below both mean-map baselines with spread ratios
 near 1; one that learned the average room scores about the mean maps with ratios near 0.
+
+With `--pose-clips N` (`pose_reading`), whether its camera head reads the motion between
+frames, on N training-style clips (runs of neighbours, `--pose-frames` frames, within
+`--pose-max-turn` degrees) of rooms no run trains on:
+  corr_*                 correlation over the frames after the first of its pose encoding
+                         with the truth's, per component (yaw_q = the quaternion's y,
+                         the turn about the vertical; tx, tz); 0 is a head that ignores
+                         the motion;
+  error_{model,identity} mean |error| of its translation + quaternion against a head that
+                         says "no motion" for every frame;
+  probe_corr_*           held-out correlation of a ridge regression from the last layer's
+                         camera token to the truth (fitted on three quarters of the rooms,
+                         scored on the others):
+                         whether the aggregator's token holds the motion at all, whatever
+                         the head does with it.
 """
 
 import argparse
@@ -90,13 +105,65 @@ def diagnose(weights: str, frames: int, seeds: tuple[int, ...] = validate.VALIDA
     }
 
 
+POSE_COMPONENTS = {"tx": 0, "tz": 2, "yaw_q": 4}  # indices into the 9-d pose encoding
+
+
+def _ridge_held_out_corr(x: np.ndarray, y: np.ndarray, held_out: np.ndarray) -> float:
+    """Best held-out correlation over a few ridge strengths: x [N, D] features, y [N]
+    targets; rows where held_out (bool [N]) is False fit the regression, the others score it."""
+    fit = ~held_out
+    x = (x - x[fit].mean(0)) / (x[fit].std(0) + 1e-6)
+    best = -1.0
+    for lam in (1.0, 10.0, 100.0, 1000.0):
+        a = x[fit]
+        w = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ (y[fit] - y[fit].mean()))
+        best = max(best, float(np.corrcoef(x[held_out] @ w, y[held_out])[0, 1]))
+    return best
+
+
+def pose_reading(weights: str, clips: int, frames: int = 2, max_turn: float = 45.0, seed: int = 5151) -> dict:
+    """Does the camera head, and the token it reads, follow the motion between frames?
+    (The module docstring's `--pose-clips` measures; seed picks rooms no run trains on.)"""
+    from rvggt_jax.data.clips import ClipCut, SceneDataset
+    from rvggt_jax.training.losses import normalise_clip
+
+    cfg, params = rvggt_jax.load(weights)
+    ds = SceneDataset(seed, frames, SIZE, cut=ClipCut(max_stride=3, max_turn=max_turn, shuffled=0.0))
+    forward = jax.jit(lambda p, x: clip_form.forward_clip(p, x, cfg=cfg))
+    tokens_of = jax.jit(lambda p, x: clip_form.clip_tokens(p, x, cfg=cfg)[1])
+    pred, true, token, room = [], [], [], []
+    for i in range(clips):
+        c = ds.clip(i)
+        x = jnp.asarray(c.images, jnp.float32) / 255.0
+        pred.append(np.asarray(forward(params, x).pose_enc[1:]))  # frame 0's is the reference
+        targets = normalise_clip(jnp.asarray(c.depth), jnp.asarray(c.c2w), jnp.asarray(c.intrinsics))
+        true.append(np.asarray(targets.pose_enc[1:]))
+        token.append(np.asarray(tokens_of(params, x))[1:, 0])
+        room.append(np.full(frames - 1, ds.sequence_of(i)))
+    P, T, X = np.concatenate(pred), np.concatenate(true), np.concatenate(token)  # [N, 9], [N, 9], [N, 2C]
+    identity = np.zeros_like(T)
+    identity[:, 6] = 1.0  # quaternion xyzw of no turn
+    err = lambda p: float(np.abs(p[:, :7] - T[:, :7]).mean())  # noqa: E731
+    out = {"weights": weights, "pose_frames_scored": len(T)}
+    out |= {f"corr_{n}": float(np.corrcoef(P[:, j], T[:, j])[0, 1]) for n, j in POSE_COMPONENTS.items()}
+    out |= {"error_model": err(P), "error_identity": err(identity)}
+    held_out = np.concatenate(room) % 4 == 3  # a quarter of the rooms: no room on both sides
+    out |= {f"probe_corr_{n}": _ridge_held_out_corr(X, T[:, j], held_out) for n, j in POSE_COMPONENTS.items()}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", action="append", required=True, help="a model (repeatable)")
     ap.add_argument("--frames", type=int, default=8, help="frames per clip (default 8)")
+    ap.add_argument("--pose-clips", type=int, default=0, help="also `pose_reading` on this many clips (0: skip)")
+    ap.add_argument("--pose-frames", type=int, default=2, help="frames per pose clip (default 2)")
+    ap.add_argument("--pose-max-turn", type=float, default=45.0, help="degrees a pose clip may turn (default 45)")
     ap.add_argument("--out", type=Path, help="write the results here as JSON")
     args = ap.parse_args()
     results = [diagnose(w, args.frames) for w in args.weights]
+    if args.pose_clips:
+        results += [pose_reading(w, args.pose_clips, args.pose_frames, args.pose_max_turn) for w in args.weights]
     for r in results:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
     if args.out:

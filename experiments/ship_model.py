@@ -160,6 +160,8 @@ def card(stages: list[dict], scores: dict, diagnosis: dict, size_mb: float) -> s
         f"  {last.get('max_turn', 180):g} degrees within a clip: longer histories, faster turns and real images are",
         "  outside its training.",
         "- Its pose is the weak part: see the ATE above against a still camera's (about 1.0 of the spread).",
+        "  Its camera head does not follow the motion between frames (correlation with the true turn",
+        "  about 0; `python -m experiments.diagnose_model --weights synthetic --pose-clips 600`).",
         "- The wall times were taken with other work (tests, benchmarks) sharing the 2 cores.",
         "",
     ]

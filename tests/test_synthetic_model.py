@@ -92,3 +92,18 @@ def test_it_reads_its_input_rather_than_drawing_the_average_room():
     assert validate.reads_its_input(d), d  # beats its mean map by 5 %; spreads over a quarter of the truth's
     for key in ("depth_abs_rel", "mean_map_abs_rel", "depth_spread_ratio", "translation_spread_ratio"):
         assert abs(d[key] - CARD["diagnosis"][key]) <= 0.01, (key, d[key], CARD["diagnosis"][key])
+
+
+def test_the_token_probe_finds_a_linear_signal_and_no_signal_in_noise():
+    """`pose_reading`'s probe says "the token holds no turn" (BENCHMARKS.md, "Why its pose is
+    poor"); that verdict is only worth something if the probe finds a turn that is there.
+    Features of 256 dims over rooms: a target that is a noisy linear read of them scores
+    near 1 on the held-out rooms, one independent of them near 0."""
+    from experiments.diagnose_model import _ridge_held_out_corr
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(1600, 256))
+    held_out = np.arange(1600) % 4 == 3
+    signal = x @ rng.normal(size=256) + rng.normal(scale=2.0, size=1600)
+    assert _ridge_held_out_corr(x, signal, held_out) > 0.9
+    assert abs(_ridge_held_out_corr(x, rng.normal(size=1600), held_out)) < 0.15
