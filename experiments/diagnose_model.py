@@ -42,7 +42,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import rvggt_jax
+from rvggt_jax.arguments import exact_size
 from rvggt_jax.data import scenes
+from rvggt_jax.errors import UserError
 from rvggt_jax.files import atomic_write
 from rvggt_jax.presets import PRESETS
 from rvggt_jax.training import clip as clip_form
@@ -121,25 +123,32 @@ def _ridge_held_out_corr(x: np.ndarray, y: np.ndarray, held_out: np.ndarray) -> 
     return best
 
 
-def pose_reading(weights: str, clips: int, frames: int = 2, max_turn: float = 45.0, seed: int = 5151) -> dict:
-    """Does the camera head, and the token it reads, follow the motion between frames?
-    (The module docstring's `--pose-clips` measures; seed picks rooms no run trains on.)"""
+def pose_clips(count: int, frames: int = 2, max_turn: float = 45.0, size: tuple[int, int] = SIZE, seed: int = 5151):
+    """`count` training-style clips (runs of neighbours, unshuffled) of `frames` frames of
+    `size` (H, W) within `max_turn` degrees, from rooms no run trains on (seed), each with
+    the index of its room: [(Clip, room)]. Rendered once, scored for every model."""
     from rvggt_jax.data.clips import ClipCut, SceneDataset
+
+    ds = SceneDataset(seed, frames, size, cut=ClipCut(max_stride=3, max_turn=max_turn, shuffled=0.0))
+    return [(ds.clip(i), ds.sequence_of(i)) for i in range(count)]
+
+
+def pose_reading(weights: str, clips) -> dict:
+    """Does the camera head, and the token it reads, follow the motion between frames?
+    (The module docstring's `--pose-clips` measures, on `pose_clips`' clips.)"""
     from rvggt_jax.training.losses import normalise_clip
 
     cfg, params = rvggt_jax.load(weights)
-    ds = SceneDataset(seed, frames, SIZE, cut=ClipCut(max_stride=3, max_turn=max_turn, shuffled=0.0))
     forward = jax.jit(lambda p, x: clip_form.forward_clip(p, x, cfg=cfg))
     tokens_of = jax.jit(lambda p, x: clip_form.clip_tokens(p, x, cfg=cfg)[1])
     pred, true, token, room = [], [], [], []
-    for i in range(clips):
-        c = ds.clip(i)
+    for c, r in clips:
         x = jnp.asarray(c.images, jnp.float32) / 255.0
         pred.append(np.asarray(forward(params, x).pose_enc[1:]))  # frame 0's is the reference
         targets = normalise_clip(jnp.asarray(c.depth), jnp.asarray(c.c2w), jnp.asarray(c.intrinsics))
         true.append(np.asarray(targets.pose_enc[1:]))
         token.append(np.asarray(tokens_of(params, x))[1:, 0])
-        room.append(np.full(frames - 1, ds.sequence_of(i)))
+        room.append(np.full(len(x) - 1, r))
     P, T, X = np.concatenate(pred), np.concatenate(true), np.concatenate(token)  # [N, 9], [N, 9], [N, 2C]
     identity = np.zeros_like(T)
     identity[:, 6] = 1.0  # quaternion xyzw of no turn
@@ -152,6 +161,14 @@ def pose_reading(weights: str, clips: int, frames: int = 2, max_turn: float = 45
     return out
 
 
+def _size(text: str) -> tuple[int, int]:
+    """argparse's reading of HxW: a bad value is argparse's one-line usage error."""
+    try:
+        return exact_size(text)
+    except UserError as e:
+        raise argparse.ArgumentTypeError(str(e).replace("--size", "--pose-size")) from None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", action="append", required=True, help="a model (repeatable)")
@@ -159,11 +176,13 @@ def main() -> None:
     ap.add_argument("--pose-clips", type=int, default=0, help="also `pose_reading` on this many clips (0: skip)")
     ap.add_argument("--pose-frames", type=int, default=2, help="frames per pose clip (default 2)")
     ap.add_argument("--pose-max-turn", type=float, default=45.0, help="degrees a pose clip may turn (default 45)")
+    ap.add_argument("--pose-size", type=_size, default=SIZE, help="HxW of the pose frames (default: the preset's)")
     ap.add_argument("--out", type=Path, help="write the results here as JSON")
     args = ap.parse_args()
     results = [diagnose(w, args.frames) for w in args.weights]
     if args.pose_clips:
-        results += [pose_reading(w, args.pose_clips, args.pose_frames, args.pose_max_turn) for w in args.weights]
+        clips = pose_clips(args.pose_clips, args.pose_frames, args.pose_max_turn, args.pose_size)
+        results += [pose_reading(w, clips) for w in args.weights]
     for r in results:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
     if args.out:

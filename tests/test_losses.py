@@ -96,6 +96,23 @@ def test_clip_loss_is_zero_at_the_truth_with_unit_confidence():
         assert abs(float(getattr(terms, name))) < 1e-5, (name, float(getattr(terms, name)))
 
 
+def test_clip_loss_weights_each_term_by_its_weight():
+    """`rvggt train --loss-weights C,D,P`: the total is C camera + D depth + P points, and
+    the default is VGGT's 5, 1, 1, on outputs away from the truth (every term non-zero)."""
+    depth, c2w, k = _clip(seed=5)
+    t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    truth = _truth_outputs(t)
+    off = jax.tree.map(lambda a: a * 1.1 + 0.05, truth)  # confidences 1.15: still valid
+    default = losses.clip_loss(off, t)
+    assert min(float(default.camera), float(default.depth), float(default.points)) > 1e-3
+    assert losses.LOSS_WEIGHTS == (5.0, 1.0, 1.0)
+    for weights in [(1.0, 0.0, 0.0), (0.0, 2.0, 0.0), (0.5, 0.25, 3.0), losses.LOSS_WEIGHTS]:
+        terms = losses.clip_loss(off, t, weights=weights)
+        expected = sum(w * float(getattr(default, n)) for w, n in zip(weights, ("camera", "depth", "points")))
+        np.testing.assert_allclose(float(terms.total), expected, rtol=1e-6)
+    np.testing.assert_allclose(float(default.total), float(losses.clip_loss(off, t, weights=(5, 1, 1)).total))
+
+
 @pytest.mark.parametrize("delta", [None, 0.1])
 def test_camera_loss_gradient_points_to_the_truth(delta):
     target = jnp.asarray(np.random.default_rng(6).normal(size=(4, 9)), jnp.float32)

@@ -81,6 +81,27 @@ def test_a_resumed_run_equals_the_uninterrupted_one_bit_for_bit(uninterrupted, t
         _train(tmp_path, dataclasses.replace(TC, lr=1e-3))
 
 
+def test_a_checkpoint_from_before_an_option_resumes_under_its_default():
+    """A run saved before `loss_weights` existed trained with the default: its saved config
+    (without the field) matches the same command's now, and one with other weights does not."""
+    saved = json.loads(json.dumps(dataclasses.asdict(TC)))
+    del saved["loss_weights"]
+    now = json.loads(json.dumps(dataclasses.asdict(TC)))
+    assert run._with_defaults(saved) == now
+    other = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(TC, loss_weights=(5.0, 0.0, 0.0)))))
+    assert run._with_defaults(saved) != other
+
+
+@pytest.mark.parametrize("weights", ["1,2", "1,x,1", "0,0,0", "-1,1,1", "inf,1,1", "nan,1,1"])
+def test_bad_loss_weights_are_one_line_errors(weights, tmp_path, capsys):
+    from rvggt_jax.cli import main
+
+    assert main(["train", "--out", str(tmp_path / "o"), "--config", "small", f"--loss-weights={weights}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--loss-weights" in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
 def test_frozen_parameters_do_not_move():
     """The optimiser gives leaves matching --freeze patterns exactly zero updates (and no
     weight decay), every other leaf a non-zero one; a pattern matching nothing is refused."""

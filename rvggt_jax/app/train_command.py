@@ -5,6 +5,7 @@ import sys
 
 from rvggt_jax.config import DEFAULT_MAX_TURN
 from rvggt_jax.errors import UserError
+from rvggt_jax.training.losses import LOSS_WEIGHTS
 
 
 def add_train_parser(sub) -> None:
@@ -35,6 +36,12 @@ def add_train_parser(sub) -> None:
     t.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="matmul dtype")
     t.add_argument("--remat", action="store_true", help="recompute layers in the backward pass (less memory)")
     t.add_argument("--camera-huber", type=float, default=None, help="Huber width of the camera loss (default L1)")
+    t.add_argument(
+        "--loss-weights",
+        default=",".join(f"{w:g}" for w in LOSS_WEIGHTS),
+        help="the camera, depth and point losses' weights, CAMERA,DEPTH,POINTS "
+        f"(default {','.join(f'{w:g}' for w in LOSS_WEIGHTS)}: VGGT's)",
+    )
     t.add_argument("--freeze", action="append", default=[], help="freeze parameters matching this glob (repeatable)")
     t.add_argument(
         "--max-stride", type=int, default=4, help="a clip takes every 1st to n-th frame of its walk (default 4)"
@@ -58,6 +65,17 @@ def add_train_parser(sub) -> None:
     t.add_argument("--export-dtype", choices=("float32", "float16"), default="float32", help="model.safetensors dtype")
     processes.add_process_arguments(t)
     t.set_defaults(run=cmd_train)
+
+
+def _loss_weights(text: str) -> tuple[float, float, float]:
+    """'C,D,P' -> three finite weights >= 0, not all 0."""
+    try:
+        weights = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        weights = ()
+    if len(weights) != 3 or not all(0 <= w < float("inf") for w in weights) or not any(weights):
+        raise UserError(f"--loss-weights must be CAMERA,DEPTH,POINTS: three numbers >= 0, not all 0; got {text!r}")
+    return weights
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -103,6 +121,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         remat=args.remat,
         camera_delta=args.camera_huber,
+        loss_weights=_loss_weights(args.loss_weights),
         freeze=tuple(args.freeze),
         seed=args.seed,
     )

@@ -201,7 +201,7 @@ class LossTerms:
     points: jax.Array
 
 
-LOSS_WEIGHTS = {"camera": 5.0, "depth": 1.0, "points": 1.0}  # the brief's recipe (VGGT config)
+LOSS_WEIGHTS = (5.0, 1.0, 1.0)  # camera, depth, points: the brief's recipe (VGGT config)
 
 
 def iterations_camera_loss(iterations: jax.Array, target: jax.Array, delta: float | None = None) -> jax.Array:
@@ -215,10 +215,15 @@ def iterations_camera_loss(iterations: jax.Array, target: jax.Array, delta: floa
     return jnp.sum(weights * per) / n
 
 
-def clip_loss(outputs: ClipOutputs, targets: ClipTargets, camera_delta: float | None = None) -> LossTerms:
-    """The weighted sum of the camera loss (over the head's iterations) and the depth and
-    point losses (each with its confidence, regression and gradient / normal terms) for
-    one clip."""
+def clip_loss(
+    outputs: ClipOutputs,
+    targets: ClipTargets,
+    camera_delta: float | None = None,
+    weights: tuple[float, float, float] = LOSS_WEIGHTS,
+) -> LossTerms:
+    """The sum of the camera loss (over the head's iterations) and the depth and point
+    losses (each with its confidence, regression and gradient / normal terms) for one
+    clip, weighted by `weights` (camera, depth, points)."""
     mask = targets.valid
     cam = iterations_camera_loss(outputs.pose_iterations, targets.pose_enc, camera_delta)
     d_pred, d_true = outputs.depth, targets.depth[..., None]
@@ -227,7 +232,8 @@ def clip_loss(outputs: ClipOutputs, targets: ClipTargets, camera_delta: float | 
     )
     p_pred, p_true = outputs.world_points, targets.world_points
     points = regression_loss(p_pred, outputs.world_points_conf, p_true, mask) + normal_loss(p_pred, p_true, mask)
-    total = LOSS_WEIGHTS["camera"] * cam + LOSS_WEIGHTS["depth"] * depth + LOSS_WEIGHTS["points"] * points
+    w_camera, w_depth, w_points = weights
+    total = w_camera * cam + w_depth * depth + w_points * points
     return LossTerms(total=total, camera=cam, depth=depth, points=points)
 
 

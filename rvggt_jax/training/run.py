@@ -103,7 +103,8 @@ def train(
     fresh = init_state(tc, params)
     if ckpt.exists():
         state, saved = checkpoints.load(ckpt, fresh)
-        if saved.get("model") != meta["model"] or saved.get("train") != json.loads(json.dumps(meta["train"])):
+        same_train = _with_defaults(saved.get("train")) == json.loads(json.dumps(meta["train"]))
+        if saved.get("model") != meta["model"] or not same_train:
             raise UserError(f"{ckpt} was saved by a run of another model or training config; use another --out")
         _truncate_log(out / "log.jsonl", int(state.step))
     else:
@@ -142,6 +143,15 @@ def train(
     if int(state.step) >= tc.steps or stop.signum is None:
         export_weights(out / "model.safetensors", cfg, jax.device_get(state.params), export_dtype, meta)
     return RunResult(state, start, stop.signum)
+
+
+def _with_defaults(saved_train: dict | None) -> dict | None:
+    """A checkpoint's training config (JSON) with the fields added since it was saved set to
+    their defaults, which is what that run trained with: a run from before a new option
+    resumes under the same command."""
+    if saved_train is None:
+        return None
+    return {**json.loads(json.dumps(dataclasses.asdict(TrainConfig()))), **saved_train}
 
 
 def _truncate_log(path: Path, step: int) -> None:

@@ -27,7 +27,7 @@ from rvggt_jax.config import ModelConfig
 from rvggt_jax.data.clips import Clip, Dataset
 from rvggt_jax.params import Params, flatten, unflatten
 from rvggt_jax.training.clip import ClipOptions, forward_clip
-from rvggt_jax.training.losses import LossTerms, clip_loss, normalise_clip
+from rvggt_jax.training.losses import LOSS_WEIGHTS, LossTerms, clip_loss, normalise_clip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +45,7 @@ class TrainConfig:
       dtype: matmul dtype of the forward ("float32" or "bfloat16"; weights stay float32).
       remat: recompute each layer in the backward pass (`jax.checkpoint`).
       camera_delta: Huber width of the camera loss (None: L1, VGGT's).
+      loss_weights: the camera, depth and point losses' weights in the total.
       freeze: glob patterns of parameter names ("camera_head/*") that do not train.
       seed: initialisation and data seed.
     """
@@ -60,6 +61,7 @@ class TrainConfig:
     dtype: str = "float32"
     remat: bool = False
     camera_delta: float | None = None
+    loss_weights: tuple[float, float, float] = LOSS_WEIGHTS
     freeze: tuple[str, ...] = ()
     seed: int = 0
 
@@ -146,7 +148,7 @@ def loss_of(params: Params, batch: Batch, cfg: ModelConfig, tc: TrainConfig) -> 
     def one(images, depth, c2w, k):
         targets = normalise_clip(depth, c2w, k)
         outputs = forward_clip(params, images.astype(jnp.float32) / 255.0, cfg=cfg, options=options)
-        return clip_loss(outputs, targets, tc.camera_delta)
+        return clip_loss(outputs, targets, tc.camera_delta, tc.loss_weights)
 
     with shapes.strict_dtypes():  # the test session's dtype check (optax's update stays outside)
         terms = jax.tree.map(jnp.mean, jax.vmap(one)(batch.images, batch.depth, batch.c2w, batch.intrinsics))
