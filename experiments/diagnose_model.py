@@ -26,6 +26,10 @@ frames, on N training-style clips (runs of neighbours, `--pose-frames` frames, w
                          the motion;
   error_{model,identity} mean |error| of its translation + quaternion against a head that
                          says "no motion" for every frame;
+  corr_yaw_points        correlation with the true yaw of the yaw its point map implies
+                         (a Sim(3) fit of its depth, unprojected, onto its world points):
+                         whether the point head reads the motion where the camera head
+                         does not;
   probe_corr_*           held-out correlation of a ridge regression from the last layer's
                          camera token to the truth (fitted on three quarters of the rooms,
                          scored on the others):
@@ -123,6 +127,25 @@ def _ridge_held_out_corr(x: np.ndarray, y: np.ndarray, held_out: np.ndarray) -> 
     return best
 
 
+def _points_rotation(depth, world_points, k: np.ndarray) -> np.ndarray:
+    """float64 [3, 3]: the rotation of the Sim(3) fit of a frame's depth [H, W], unprojected
+    through K [3, 3], onto its world points [H, W, 3] (frame 0's camera): the turn from
+    this frame's camera to frame 0's that its point map implies."""
+    from rvggt_jax.eval.pose_metrics import umeyama_sim3
+
+    d = np.asarray(depth, np.float64)
+    h, w = d.shape
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    cam = np.stack([(u - k[0, 2]) / k[0, 0] * d, (v - k[1, 2]) / k[1, 1] * d, d], -1)
+    rot, _, _ = umeyama_sim3(cam.reshape(-1, 3), np.asarray(world_points, np.float64).reshape(-1, 3))
+    return rot
+
+
+def _yaw_deg(rot: np.ndarray) -> float:
+    """The turn about the camera's vertical axis (degrees) of a camera-to-camera rotation [3, 3]."""
+    return float(np.degrees(np.arctan2(rot[0, 2], rot[2, 2])))
+
+
 def pose_clips(count: int, frames: int = 2, max_turn: float = 45.0, size: tuple[int, int] = SIZE, seed: int = 5151):
     """`count` training-style clips (runs of neighbours, unshuffled) of `frames` frames of
     `size` (H, W) within `max_turn` degrees, from rooms no run trains on (seed), each with
@@ -141,10 +164,14 @@ def pose_reading(weights: str, clips) -> dict:
     cfg, params = rvggt_jax.load(weights)
     forward = jax.jit(lambda p, x: clip_form.forward_clip(p, x, cfg=cfg))
     tokens_of = jax.jit(lambda p, x: clip_form.clip_tokens(p, x, cfg=cfg)[1])
-    pred, true, token, room = [], [], [], []
+    pred, true, token, room, yaw_points, yaw_true = [], [], [], [], [], []
     for c, r in clips:
         x = jnp.asarray(c.images, jnp.float32) / 255.0
-        pred.append(np.asarray(forward(params, x).pose_enc[1:]))  # frame 0's is the reference
+        out = forward(params, x)
+        pred.append(np.asarray(out.pose_enc[1:]))  # frame 0's is the reference
+        for i in range(1, len(x)):
+            yaw_points.append(_yaw_deg(_points_rotation(out.depth[i, ..., 0], out.world_points[i], c.intrinsics[i])))
+            yaw_true.append(_yaw_deg((np.linalg.inv(c.c2w[0]) @ c.c2w[i])[:3, :3]))
         targets = normalise_clip(jnp.asarray(c.depth), jnp.asarray(c.c2w), jnp.asarray(c.intrinsics))
         true.append(np.asarray(targets.pose_enc[1:]))
         token.append(np.asarray(tokens_of(params, x))[1:, 0])
@@ -156,6 +183,7 @@ def pose_reading(weights: str, clips) -> dict:
     out = {"weights": weights, "pose_frames_scored": len(T)}
     out |= {f"corr_{n}": float(np.corrcoef(P[:, j], T[:, j])[0, 1]) for n, j in POSE_COMPONENTS.items()}
     out |= {"error_model": err(P), "error_identity": err(identity)}
+    out["corr_yaw_points"] = float(np.corrcoef(yaw_points, yaw_true)[0, 1])
     held_out = np.concatenate(room) % 4 == 3  # a quarter of the rooms: no room on both sides
     out |= {f"probe_corr_{n}": _ridge_held_out_corr(X, T[:, j], held_out) for n, j in POSE_COMPONENTS.items()}
     return out

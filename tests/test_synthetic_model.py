@@ -107,3 +107,21 @@ def test_the_token_probe_finds_a_linear_signal_and_no_signal_in_noise():
     signal = x @ rng.normal(size=256) + rng.normal(scale=2.0, size=1600)
     assert _ridge_held_out_corr(x, signal, held_out) > 0.9
     assert abs(_ridge_held_out_corr(x, rng.normal(size=1600), held_out)) < 0.15
+
+
+def test_the_point_map_yaw_is_the_turn_a_true_point_map_implies():
+    """`pose_reading`'s corr_yaw_points reads the turn a point map implies: on a point map
+    made from a depth map and a known camera (20 degrees of yaw, a shift, a scale), the
+    fit gives that rotation back and `_yaw_deg` its 20 degrees."""
+    from experiments.diagnose_model import _points_rotation, _yaw_deg
+
+    h, w = 12, 16
+    k = np.array([[14.0, 0, w / 2], [0, 14.0, h / 2], [0, 0, 1]])
+    depth = 2.0 + np.add.outer(np.linspace(0, 1, h), np.linspace(0, 0.5, w))  # a tilted plane
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    cam = np.stack([(u - k[0, 2]) / k[0, 0] * depth, (v - k[1, 2]) / k[1, 1] * depth, depth], -1)
+    a = np.radians(20.0)
+    rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    world = 0.7 * cam @ rot.T + np.array([0.3, -0.1, 0.5])
+    np.testing.assert_allclose(_points_rotation(depth, world, k), rot, atol=1e-9)
+    assert abs(_yaw_deg(rot) - 20.0) < 1e-9
