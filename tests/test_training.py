@@ -76,20 +76,28 @@ def test_a_resumed_run_equals_the_uninterrupted_one_bit_for_bit(uninterrupted, t
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     drop = lambda rows: [{k: v for k, v in r.items() if k != "s_per_step"} for r in rows]  # noqa: E731
     assert drop(_log(tmp_path)) == drop(_log(uninterrupted))
-    # Another training config in the same folder is refused, not silently mixed.
-    with pytest.raises(UserError, match="another model or training config"):
+    # Another training config or other data in the same folder is refused, not silently mixed.
+    with pytest.raises(UserError, match="another model, training config or data"):
         _train(tmp_path, dataclasses.replace(TC, lr=1e-3))
+    params = init_params(CFG, jax.random.key(TC.seed))
+    with pytest.raises(UserError, match="another model, training config or data"):
+        run.train(tmp_path, CFG, TC, _dataset(), params, {"test": True, "frames": 2}, run.RunPlan())
 
 
 def test_a_checkpoint_from_before_an_option_resumes_under_its_default():
-    """A run saved before `loss_weights` existed trained with the default: its saved config
-    (without the field) matches the same command's now, and one with other weights does not."""
-    saved = json.loads(json.dumps(dataclasses.asdict(TC)))
-    del saved["loss_weights"]
-    now = json.loads(json.dumps(dataclasses.asdict(TC)))
-    assert run._with_defaults(saved) == now
-    other = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(TC, loss_weights=(5.0, 0.0, 0.0)))))
-    assert run._with_defaults(saved) != other
+    """A run saved before `loss_weights` (training config) or `interleave` / `revisits`
+    (data record) were recorded trained with their defaults: its record, without them,
+    is the same command's now; a record that differs in any of them, or in the clips'
+    frames, is another run."""
+    data = {"kind": "procedural rooms", "seed": 0, "frames": 8, "size": [84, 112], "max_stride": 3, "max_turn": 90.0}
+    now = {"model": CFG.to_dict(), "train": dataclasses.asdict(TC), "data": {**data, "interleave": 16, "revisits": 0.0}}
+    saved = json.loads(json.dumps(now))
+    del saved["train"]["loss_weights"], saved["data"]["interleave"], saved["data"]["revisits"]
+    assert run._same_run(saved, now)
+    other_weights = {**now, "train": dataclasses.asdict(dataclasses.replace(TC, loss_weights=(5.0, 0.0, 0.0)))}
+    assert not run._same_run(saved, other_weights)
+    for change in ({"revisits": 0.5}, {"interleave": 1}, {"frames": 12}):
+        assert not run._same_run(saved, {**now, "data": {**now["data"], **change}}), change
 
 
 @pytest.mark.parametrize("weights", ["1,2", "1,x,1", "0,0,0", "-1,1,1", "inf,1,1", "nan,1,1"])

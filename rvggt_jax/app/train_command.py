@@ -36,11 +36,11 @@ def add_train_parser(sub) -> None:
     t.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="matmul dtype")
     t.add_argument("--remat", action="store_true", help="recompute layers in the backward pass (less memory)")
     t.add_argument("--camera-huber", type=float, default=None, help="Huber width of the camera loss (default L1)")
+    default_weights = ",".join(f"{w:g}" for w in LOSS_WEIGHTS)
     t.add_argument(
         "--loss-weights",
-        default=",".join(f"{w:g}" for w in LOSS_WEIGHTS),
-        help="the camera, depth and point losses' weights, CAMERA,DEPTH,POINTS "
-        f"(default {','.join(f'{w:g}' for w in LOSS_WEIGHTS)}: VGGT's)",
+        default=default_weights,
+        help=f"the camera, depth and point losses' weights, CAMERA,DEPTH,POINTS (default {default_weights}: VGGT's)",
     )
     t.add_argument("--freeze", action="append", default=[], help="freeze parameters matching this glob (repeatable)")
     t.add_argument(
@@ -94,6 +94,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     for flag in ("steps", "batch", "frames", "checkpoint_every", "log_every", "max_stride"):
         if getattr(args, flag) < 1:
             raise UserError(f"--{flag.replace('_', '-')} must be at least 1")
+    loss_weights = _loss_weights(args.loss_weights)
     if args.frames < 2:
         raise UserError("--frames must be at least 2 (a clip's cameras are relative to its first)")
     try:
@@ -121,7 +122,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         remat=args.remat,
         camera_delta=args.camera_huber,
-        loss_weights=_loss_weights(args.loss_weights),
+        loss_weights=loss_weights,
         freeze=tuple(args.freeze),
         seed=args.seed,
     )
@@ -139,7 +140,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "max_stride": args.max_stride,
         "max_turn": args.max_turn,
         "interleave": dataset.interleave,
-        **({"revisits": args.revisits} if args.revisits else {}),  # absent: a run from before the flag resumes
+        "revisits": args.revisits,
     }
     try:
         result = train(

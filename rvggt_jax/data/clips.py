@@ -158,6 +158,11 @@ def jitter(images: np.ndarray, rng: np.random.Generator, strength: float = 0.3) 
     return out
 
 
+# Keys a run's data record (`rvggt train`'s checkpoint) gained after runs were saved
+# without them, and the value such a run had: a resume fills them in before comparing.
+RECORD_DEFAULTS = {"interleave": 16, "revisits": 0.0}
+
+
 class SceneDataset:
     """Clips from procedural rooms: sequence i is a room and a walk of `sequence_length`
     frames (seed `seed * 1_000_003 + i`), cut into `per_sequence` clips.

@@ -22,7 +22,7 @@ import numpy as np
 
 from rvggt_jax import files, reading
 from rvggt_jax.config import ModelConfig
-from rvggt_jax.data.clips import Dataset
+from rvggt_jax.data.clips import RECORD_DEFAULTS, Dataset
 from rvggt_jax.errors import UserError
 from rvggt_jax.training import checkpoints
 from rvggt_jax.training.trainer import TrainConfig, Trainer, TrainState, init_state, schedule
@@ -92,7 +92,7 @@ def train(
 ) -> RunResult:
     """Trains in `out` (resuming its checkpoint when there is one) up to step
     `plan.until`. `params` start a new run (ignored when resuming); `data_meta` describes
-    the dataset in the checkpoint and the export (a resume must match it)."""
+    the dataset in the checkpoint and the export (a resume must match it: `_same_run`)."""
     until, checkpoint_every, log_every = plan.until, plan.checkpoint_every, plan.log_every
     progress, export_dtype = plan.progress, plan.export_dtype
     out = Path(out)
@@ -103,9 +103,8 @@ def train(
     fresh = init_state(tc, params)
     if ckpt.exists():
         state, saved = checkpoints.load(ckpt, fresh)
-        same_train = _with_defaults(saved.get("train")) == json.loads(json.dumps(meta["train"]))
-        if saved.get("model") != meta["model"] or not same_train:
-            raise UserError(f"{ckpt} was saved by a run of another model or training config; use another --out")
+        if not _same_run(saved, meta):
+            raise UserError(f"{ckpt} was saved by a run of another model, training config or data; use another --out")
         _truncate_log(out / "log.jsonl", int(state.step))
     else:
         state = fresh
@@ -145,13 +144,23 @@ def train(
     return RunResult(state, start, stop.signum)
 
 
-def _with_defaults(saved_train: dict | None) -> dict | None:
-    """A checkpoint's training config (JSON) with the fields added since it was saved set to
-    their defaults, which is what that run trained with: a run from before a new option
-    resumes under the same command."""
-    if saved_train is None:
-        return None
-    return {**json.loads(json.dumps(dataclasses.asdict(TrainConfig()))), **saved_train}
+def _same_run(saved: dict, meta: dict) -> bool:
+    """Whether a checkpoint's record (`saved`) is this command's (`meta`): the same model,
+    training config and data. A field or key added since the checkpoint was saved counts
+    at its default, the value that run had (TrainConfig's, `clips.RECORD_DEFAULTS`), so a
+    run from before a new option resumes under the same command."""
+    meta = json.loads(json.dumps(meta))  # tuples as lists, as the checkpoint stores them
+    train_defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig())))
+    return (
+        saved.get("model") == meta["model"]
+        and _with_defaults(saved.get("train"), train_defaults) == meta["train"]
+        and _with_defaults(saved.get("data"), RECORD_DEFAULTS) == _with_defaults(meta["data"], RECORD_DEFAULTS)
+    )
+
+
+def _with_defaults(record: dict | None, defaults: dict) -> dict | None:
+    """record with the keys it lacks taken from defaults (None stays None: no record)."""
+    return None if record is None else {**defaults, **record}
 
 
 def _truncate_log(path: Path, step: int) -> None:
