@@ -98,6 +98,8 @@ def test_a_checkpoint_from_before_an_option_resumes_under_its_default():
     assert not run._same_run(saved, other_weights)
     for change in ({"revisits": 0.5}, {"interleave": 1}, {"frames": 12}):
         assert not run._same_run(saved, {**now, "data": {**now["data"], **change}}), change
+    for damaged in ([], {**saved, "data": "x"}, {**saved, "train": None}):  # another run, not a crash
+        assert not run._same_run(damaged, now)
 
 
 @pytest.mark.parametrize("weights", ["1,2", "1,x,1", "0,0,0", "-1,1,1", "inf,1,1", "nan,1,1"])

@@ -149,6 +149,8 @@ def _same_run(saved: dict, meta: dict) -> bool:
     training config and data. A field or key added since the checkpoint was saved counts
     at its default, the value that run had (TrainConfig's, `clips.RECORD_DEFAULTS`), so a
     run from before a new option resumes under the same command."""
+    if not isinstance(saved, dict):  # a damaged record is another run's, never a crash
+        return False
     meta = json.loads(json.dumps(meta))  # tuples as lists, as the checkpoint stores them
     train_defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig())))
     return (
@@ -158,9 +160,10 @@ def _same_run(saved: dict, meta: dict) -> bool:
     )
 
 
-def _with_defaults(record: dict | None, defaults: dict) -> dict | None:
-    """record with the keys it lacks taken from defaults (None stays None: no record)."""
-    return None if record is None else {**defaults, **record}
+def _with_defaults(record, defaults: dict):
+    """record with the keys it lacks taken from defaults; anything but a dict (no record,
+    a damaged one) as it is, which then matches no command's."""
+    return {**defaults, **record} if isinstance(record, dict) else record
 
 
 def _truncate_log(path: Path, step: int) -> None:
