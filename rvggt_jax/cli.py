@@ -3,6 +3,7 @@ error line and an exit code for every way a command fails); the commands themsel
 `rvggt_jax.app.commands`."""
 
 import argparse
+import os
 import sys
 import warnings
 
@@ -299,6 +300,13 @@ def run() -> None:
 
     code = main()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    rerun_log = sys.modules.get("rvggt_jax.app.rerun_log")
+    if rerun_log is not None and rerun_log.undelivered():
+        # A viewer that never read the recording: the SDK would wait for it at the
+        # interpreter's exit without end. Every file is written; end without that teardown.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     sys.exit(code)
 
 

@@ -324,31 +324,34 @@ def test_a_long_live_run_keeps_the_viewer_within_its_point_budget():
         scene.close()
 
 
-def test_a_peer_that_takes_the_rerun_connection_but_never_reads_cannot_hold_the_run(
-    images, weights, tmp_path, capsys, monkeypatch
-):
-    """Something that accepts TCP on the address but is no Rerun viewer: the run finishes,
-    its end waits a bounded time for the recording, and says the viewer did not take it."""
+@pytest.mark.slow
+def test_a_peer_that_takes_the_rerun_connection_but_never_reads_cannot_hold_the_run(images, weights, tmp_path):
+    """Something that accepts TCP on the address but is no Rerun viewer: the `rvggt`
+    process finishes the run, waits a bounded time for the recording, says the viewer did
+    not take it, and exits 0 (the SDK alone would wait for that peer at exit without end)."""
     import socket
+    import subprocess
+    import sys
     import threading
 
-    from rvggt_jax.app import rerun_log
-
     pytest.importorskip("rerun", reason="the rerun extra is not installed (pip install '.[rerun]')")
-    monkeypatch.setattr(rerun_log, "CLOSE_SECONDS", 1.0)
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
     server.listen()
     held = []
     threading.Thread(target=lambda: held.append(server.accept()), daemon=True).start()
+    address = f"rerun+http://127.0.0.1:{server.getsockname()[1]}/proxy"
+    args = ["reconstruct", str(images), *weights, "--out", str(tmp_path / "o"), "--max-frames", "2", "--rerun", address]
+    # `rvggt` itself (cli.run, the console script), its wait for the viewer cut to 1 s
+    script = "import sys; from rvggt_jax import cli; from rvggt_jax.app import rerun_log; "
+    script += "rerun_log.CLOSE_SECONDS = 1.0; sys.argv[1:] = sys.argv[2:]; cli.run()"
     try:
-        address = f"rerun+http://127.0.0.1:{server.getsockname()[1]}/proxy"
-        args = ["reconstruct", str(images), *weights, "--out", str(tmp_path / "o"), "--max-frames", "2"]
-        assert main([*args, "--rerun", address]) == 0
-        assert "warning: --rerun: the viewer did not take the whole recording" in capsys.readouterr().err
-        assert json.loads((tmp_path / "o" / "run.json").read_text())["status"] == "done"
+        done = subprocess.run([sys.executable, "-c", script, "-", *args], capture_output=True, text=True, timeout=600)
     finally:
         server.close()
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "warning: --rerun: the viewer did not take the whole recording" in done.stderr
+    assert json.loads((tmp_path / "o" / "run.json").read_text())["status"] == "done"
 
 
 @pytest.mark.slow

@@ -20,6 +20,17 @@ from rvggt_jax.files import checked, commit, new_temporary
 
 CLOSE_SECONDS = 10.0  # how long the end of a run waits for a viewer to take the rest of the recording
 VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+# Recordings a viewer did not take in CLOSE_SECONDS. Dropping one blocks in the SDK until
+# the peer reads (its gRPC client waits without end), whether the garbage collector drops
+# it mid-way through a later run or the interpreter's exit does: they are kept for the
+# process's life, and `rvggt` exits without the interpreter's teardown once a run left
+# one (`cli.run`).
+_UNDELIVERED: list = []
+
+
+def undelivered() -> int:
+    """How many recordings of this process a viewer did not take."""
+    return len(_UNDELIVERED)
 
 
 def is_viewer_address(spec) -> bool:
@@ -111,6 +122,7 @@ class RerunLog:
         worker.start()
         worker.join(seconds + 2)
         if worker.is_alive() or failed:
+            _UNDELIVERED.append(self.rec)
             why = f" ({failed[0]})" if failed else f" in {seconds:.0f} s"
             print(f"warning: --rerun: the viewer did not take the whole recording{why}", file=sys.stderr)
 
