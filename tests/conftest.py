@@ -4,10 +4,28 @@ fail (CI always has it)."""
 
 import gc
 import os
+import subprocess
+import sys
 from pathlib import Path
 
-import jax
-import pytest
+# XLA:CPU's fastest-compiling code generation for the suite (set before JAX starts its
+# backend; the processes tests start inherit it): the legacy elemental emitters at LLVM
+# -O0 compile the suite's programs about 3x faster (a training step's gradient: 20.8 s
+# against 6.0 s on 2 Zen 3 cores), and compiling is most of a cold run's time. The
+# numerics are the same program's to float rounding; parity holds within the fixtures'
+# tolerances and bit-exactness between runs is between programs compiled alike.
+# RVGGT_TEST_XLA_DEFAULTS=1 runs the suite at XLA's defaults, as users run the tool.
+# A test marked `xla_defaults` claims bits that hold between two different programs at
+# XLA's default code generation (where users run): it runs in a child pytest at those
+# defaults (`pytest_pyfunc_call` below).
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+INHERITED_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
+FAST_COMPILE = os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1"
+if FAST_COMPILE and TEST_XLA_FLAGS not in INHERITED_XLA_FLAGS:
+    os.environ["XLA_FLAGS"] = f"{INHERITED_XLA_FLAGS} {TEST_XLA_FLAGS}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_platforms", "cpu")
 # Compiled programs are cached on disk (in this checkout, so a fresh clone starts cold),
@@ -108,6 +126,23 @@ def pytest_xdist_make_scheduler(config, log):
 
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A test marked `xla_defaults`, under the suite's fast-compiling flags, runs in a child
+    pytest at XLA's defaults instead, and fails with the child's report."""
+    if not FAST_COMPILE or pyfuncitem.get_closest_marker("xla_defaults") is None:
+        return None
+    env = {**os.environ, "RVGGT_TEST_XLA_DEFAULTS": "1", "XLA_FLAGS": INHERITED_XLA_FLAGS}
+    command = [sys.executable, "-m", "pytest", pyfuncitem.nodeid, "-p", "no:cacheprovider", "-o", "addopts=-q"]
+    child = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
+    if child.returncode != 0:
+        report = f"{child.stdout[-6000:]}{child.stderr[-2000:]}"
+        pytest.fail(f"at XLA's default flags (a child pytest):\n{report}", pytrace=False)
+    return True
+
+
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
 
 
@@ -179,6 +214,13 @@ def images(tmp_path_factory):
 # persistent cache, in the CLI processes tests start) and attention "auto"'s measured
 # shape class; a test that needs other values names them after these (the last wins).
 CANONICAL_RUN = ["--top-k", "2", "--capacity", "6", "--chunk", "2"]
+
+
+def host_devices_env(count: int) -> dict[str, str]:
+    """This process's environment for a child that sees `count` CPU devices (the suite's
+    XLA flags kept)."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}"
+    return {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
 
 
 def without_flag(flags: list[str], name: str) -> list[str]:

@@ -116,6 +116,7 @@ def test_map_flags_are_checked_in_one_line(walks, weights, tmp_path, capsys):
         assert code == 2 and "other weights" in err and err.count("\n") == 1, (command[0], err)
 
 
+@pytest.mark.xla_defaults
 @pytest.mark.slow
 def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, reference_dir):
     """`rvggt localize A B`: B's first frame gets exactly what the continuation `B --map A`
@@ -142,6 +143,7 @@ def test_localize_reads_the_map_and_never_changes_it(walks, weights, tmp_path, r
     assert record["loops"] is None and not (tmp_path / "loc" / "loops.json").exists()
 
 
+@pytest.mark.xla_defaults
 @pytest.mark.slow
 def test_a_map_frame_localised_as_of_its_number_gets_its_streamed_outputs(reference_dir, tiny_cfg, tiny_params):
     """The rule: frame t localised with `as_of_frames[t] = t` sees the map as frame t saw

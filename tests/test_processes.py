@@ -4,12 +4,12 @@ and `stream_batch` over a two-host mesh gives every stream what it gives alone."
 
 import functools
 import json
-import os
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import host_devices_env
 from process_runs import Run, free_port, process_flags
 
 from rvggt_jax.eval import synthetic
@@ -120,7 +120,7 @@ def test_stream_batch_over_two_hosts_equals_each_stream_alone(small_model, tmp_p
     keys = ("pose_enc", "depth", "world_points_conf", "selected")
     np.savez(tmp_path / "alone.npz", **{k: np.stack([np.asarray(a[k]) for a in alone]) for k in keys})
     np.savez(tmp_path / "params.npz", **{k: np.asarray(v) for k, v in flatten(params).items()})
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = host_devices_env(2)
     coordinator = f"127.0.0.1:{free_port()}"
     argv = [["-c", HOST, coordinator, str(i), tmp_path / "alone.npz", tmp_path / "params.npz"] for i in range(2)]
     logs = _run_together(argv, tmp_path, env=env)

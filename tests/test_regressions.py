@@ -197,6 +197,7 @@ def test_points_from_depth_unproject_with_the_given_intrinsics(images, weights, 
     assert not (tmp_path / "bad").exists()  # refused before anything was made
 
 
+@pytest.mark.xla_defaults
 @pytest.mark.slow
 @pytest.mark.parametrize("repeated", [(3, 1, 1, 0), (2, 2, 2, 2)])
 def test_dpt_heads_read_a_repeated_layer_at_every_index(repeated):

@@ -13,6 +13,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import host_devices_env
 
 from rvggt_jax.data.clips import SceneDataset
 from rvggt_jax.errors import UserError
@@ -147,7 +148,7 @@ def test_two_devices_give_the_single_device_run(tmp_path):
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import jax, test_training as t; "
         f"assert jax.device_count() == 2; t._train({str(tmp_path / 'two')!r}, until={until}, init=t.init_params)"
     )
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    env = host_devices_env(2)
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-2000:]
     one, two = _log(tmp_path / "one"), _log(tmp_path / "two")
