@@ -19,9 +19,10 @@ from pathlib import Path
 # XLA's default code generation (where users run): it runs in a child pytest at those
 # defaults (`pytest_pyfunc_call` below).
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
-INHERITED_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
+# (xdist's workers inherit the controller's environment, which already has them appended)
+INHERITED_XLA_FLAGS = " ".join(os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").split())
 FAST_COMPILE = os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1"
-if FAST_COMPILE and TEST_XLA_FLAGS not in INHERITED_XLA_FLAGS:
+if FAST_COMPILE:
     os.environ["XLA_FLAGS"] = f"{INHERITED_XLA_FLAGS} {TEST_XLA_FLAGS}".strip()
 
 import jax  # noqa: E402
