@@ -72,39 +72,40 @@ def _release_compiled_programs():
         gc.collect()
 
 
-# Seconds each module took in a fresh-clone CI run on 2 cores (tests/*.py; a module not
-# listed counts one second a test; BENCHMARKS.md, "The test suite's time"). Only the
+# Seconds each module took in a cold run on 2 cores at the suite's fast-compiling flags
+# (tests/*.py; a module not listed counts one second a test; BENCHMARKS.md, "The test
+# suite's time"). Only the
 # workers' schedule reads them: the longest modules start first, so the workers finish
 # together (xdist's own order is by test count, which started the one-test
 # full-architecture and two-test multi-process modules last, one worker idle while the
 # other ran them for a minute).
 MODULE_SECONDS = {
-    "test_gradients.py": 150,
-    "test_training.py": 120,
-    "test_attention.py": 115,
-    "test_cpu_flash_builds.py": 74,
-    "test_interrupts.py": 74,
-    "test_processes.py": 73,
-    "test_full_architecture.py": 46,
-    "test_parity_stream.py": 39,
-    "test_retrieval.py": 38,
-    "test_live.py": 37,
-    "test_synthetic_model.py": 60,
-    "test_losses.py": 20,
-    "test_metrics.py": 37,
-    "test_cache_dtype.py": 36,
-    "test_batch.py": 30,
-    "test_regressions.py": 26,
-    "test_maps.py": 24,
-    "test_eval_harness.py": 22,
-    "test_cli.py": 19,
-    "test_output_contract.py": 16,
-    "test_multi_device.py": 14,
-    "test_invariants.py": 13,
-    "test_bounded.py": 13,
-    "test_viewer.py": 12,
-    "test_driver.py": 10,
-    "test_accelerator_export.py": 9,
+    "test_gradients.py": 176,
+    "test_training.py": 139,
+    "test_cpu_flash_builds.py": 77,
+    "test_attention.py": 76,
+    "test_synthetic_model.py": 67,
+    "test_full_architecture.py": 53,
+    "test_processes.py": 51,
+    "test_interrupts.py": 45,
+    "test_viewer.py": 41,
+    "test_retrieval.py": 35,
+    "test_live.py": 32,
+    "test_losses.py": 29,
+    "test_cache_dtype.py": 27,
+    "test_metrics.py": 25,
+    "test_file_contract.py": 25,
+    "test_parity_stream.py": 24,
+    "test_output_contract.py": 21,
+    "test_maps.py": 20,
+    "test_batch.py": 19,
+    "test_accelerator_export.py": 16,
+    "test_regressions.py": 15,
+    "test_cli.py": 14,
+    "test_multi_device.py": 13,
+    "test_eval_harness.py": 13,
+    "test_scene_tracks.py": 10,
+    "test_module_parity.py": 10,
 }
 
 
