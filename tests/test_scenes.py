@@ -97,6 +97,31 @@ def test_consecutive_clips_come_from_different_rooms():
     assert not np.array_equal(a.depth[0], b.depth[0])  # two rooms
 
 
+def test_an_idle_render_worker_ends_and_frees_its_dataset(monkeypatch):
+    """The prefetch worker ends once nothing is queued for RENDER_IDLE_SECONDS, so a
+    dataset no one holds is collected with its rendered rooms (a worker blocked on its
+    queue forever kept every dataset a process made); the next prefetch starts another
+    and its clips are the same."""
+    import gc
+    import weakref
+
+    monkeypatch.setattr(clips, "RENDER_IDLE_SECONDS", 0.05)
+    ds = clips.SceneDataset(seed=2, frames=3, size=SIZE, sequence_length=8, per_sequence=3, interleave=4)
+    ds.prefetch(0)
+    first = ds.clip(0).images
+    worker = ds._worker
+    worker.join(timeout=30)
+    assert not worker.is_alive() and ds._worker is None
+    ds.prefetch(1)  # a new worker
+    assert ds._worker is not None and ds._worker is not worker
+    np.testing.assert_array_equal(ds.clip(0).images, first)
+    ds._worker.join(timeout=30)
+    held = weakref.ref(ds)
+    del ds
+    gc.collect()
+    assert held() is None
+
+
 def test_clips_share_view_with_their_first_frame():
     """No clip frame turns more than MAX_TURN (or --max-turn) from frame 0, even cut from a fast walk
     (3 laps in 48 frames, 22 degrees a frame); a walk where no run fits gives its least

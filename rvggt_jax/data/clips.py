@@ -163,6 +163,10 @@ def jitter(images: np.ndarray, rng: np.random.Generator, strength: float = 0.3) 
 RECORD_DEFAULTS = {"interleave": 16, "revisits": 0.0}
 
 
+# Seconds the render worker waits for work before it ends (`SceneDataset._serve`).
+RENDER_IDLE_SECONDS = 5.0
+
+
 class SceneDataset:
     """Clips from procedural rooms: sequence i is a room and a walk of `sequence_length`
     frames (seed `seed * 1_000_003 + i`), cut into `per_sequence` clips.
@@ -209,9 +213,18 @@ class SceneDataset:
 
     def _serve(self) -> None:
         """The render worker: a daemon thread, so a process that ends (a finished or
-        interrupted run) never waits for the renders still queued."""
+        interrupted run) never waits for the renders still queued. It ends once nothing
+        is queued for RENDER_IDLE_SECONDS (the next prefetch starts another), so a
+        dataset no one uses any more is not kept alive, with its rendered rooms, by it."""
         while True:
-            i, future = self._queue.get()
+            try:
+                i, future = self._queue.get(timeout=RENDER_IDLE_SECONDS)
+            except queue.Empty:
+                with self._lock:  # prefetch queues under this lock: nothing can slip in
+                    if self._queue.empty():
+                        self._worker = None
+                        return
+                continue
             if future.set_running_or_notify_cancel():
                 try:
                     future.set_result(self._render(i))
@@ -256,7 +269,7 @@ class SceneDataset:
                 if self._worker is None:
                     self._worker = threading.Thread(target=self._serve, name="render", daemon=True)
                     self._worker.start()
-            self._queue.put((i, future))
+                self._queue.put((i, future))
 
     def clip(self, index: int) -> Clip:
         seq = self._sequence(self.sequence_of(index))
