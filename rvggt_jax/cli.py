@@ -298,15 +298,25 @@ def run() -> None:
     print a traceback from an exit handler."""
     import signal
 
-    code = main()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    rerun_log = sys.modules.get("rvggt_jax.app.rerun_log")
-    if rerun_log is not None and rerun_log.undelivered():
-        # A viewer that never read the recording: the SDK would wait for it at the
-        # interpreter's exit without end. Every file is written; end without that teardown.
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+    code = 1  # if main raises (a bug of ours: its traceback is printed)
+    try:
+        code = main()
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        rerun_log = sys.modules.get("rvggt_jax.app.rerun_log")
+        if rerun_log is not None and rerun_log.undelivered():
+            # A viewer that never read the recording: the SDK would wait for it at the
+            # interpreter's exit without end. Every file is written; end without that teardown.
+            if sys.exc_info()[1] is not None:
+                import traceback
+
+                traceback.print_exc()
+            for stream in (sys.stdout, sys.stderr):
+                try:
+                    stream.flush()
+                except (OSError, ValueError):  # a closed or broken pipe: nothing more to say
+                    pass
+            os._exit(code)
     sys.exit(code)
 
 

@@ -19,8 +19,13 @@ from pathlib import Path
 # XLA's default code generation (where users run): it runs in a child pytest at those
 # defaults (`pytest_pyfunc_call` below).
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+# XLA_FLAGS without these flags, whatever their values: the defaults' children run at
 # (xdist's workers inherit the controller's environment, which already has them appended)
-INHERITED_XLA_FLAGS = " ".join(os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").split())
+INHERITED_XLA_FLAGS = " ".join(
+    flag
+    for flag in os.environ.get("XLA_FLAGS", "").split()
+    if flag.split("=")[0] not in {f.split("=")[0] for f in TEST_XLA_FLAGS.split()}
+)
 FAST_COMPILE = os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1"
 if FAST_COMPILE:
     os.environ["XLA_FLAGS"] = f"{INHERITED_XLA_FLAGS} {TEST_XLA_FLAGS}".strip()
@@ -130,18 +135,39 @@ def pytest_xdist_make_scheduler(config, log):
 REPO = Path(__file__).resolve().parents[1]
 
 
+# Seconds a child pytest of an `xla_defaults` test may take (a hung child fails the test).
+CHILD_TIMEOUT_S = 1200
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_pyfunc_call(pyfuncitem):
     """A test marked `xla_defaults`, under the suite's fast-compiling flags, runs in a child
-    pytest at XLA's defaults instead, and fails with the child's report."""
+    pytest at XLA's defaults instead: it fails with the child's report, and skips where
+    the child skipped. (Its fixtures were made in this process too, and go unused.) The
+    child gets a temporary folder of its own and none of this run's pytest settings."""
     if not FAST_COMPILE or pyfuncitem.get_closest_marker("xla_defaults") is None:
         return None
-    env = {**os.environ, "RVGGT_TEST_XLA_DEFAULTS": "1", "XLA_FLAGS": INHERITED_XLA_FLAGS}
-    command = [sys.executable, "-m", "pytest", pyfuncitem.nodeid, "-p", "no:cacheprovider", "-o", "addopts=-q"]
-    child = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
-    if child.returncode != 0:
+    import tempfile
+    import xml.etree.ElementTree as ElementTree
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS" and not k.startswith("PYTEST_XDIST")}
+    env.pop("PYTEST_CURRENT_TEST", None)
+    env.update(RVGGT_TEST_XLA_DEFAULTS="1", XLA_FLAGS=INHERITED_XLA_FLAGS)
+    with tempfile.TemporaryDirectory(prefix="xla-defaults-") as folder:
+        report_file = Path(folder) / "report.xml"
+        command = [sys.executable, "-m", "pytest", pyfuncitem.nodeid, "-p", "no:cacheprovider", "-o", "addopts=-q"]
+        command += [f"--basetemp={folder}/tmp", f"--junitxml={report_file}"]
+        try:
+            child = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"at XLA's default flags: the child pytest ran past {CHILD_TIMEOUT_S} s", pytrace=False)
+        cases = ElementTree.parse(report_file).getroot().iter("testcase") if report_file.is_file() else []
+        outcomes = [c.tag for case in cases for c in case]
+    if child.returncode != 0 or "failure" in outcomes or "error" in outcomes:
         report = f"{child.stdout[-6000:]}{child.stderr[-2000:]}"
         pytest.fail(f"at XLA's default flags (a child pytest):\n{report}", pytrace=False)
+    if "skipped" in outcomes:
+        pytest.skip(f"skipped at XLA's default flags (a child pytest): {child.stdout.strip().splitlines()[-1]}")
     return True
 
 
@@ -221,8 +247,10 @@ CANONICAL_RUN = ["--top-k", "2", "--capacity", "6", "--chunk", "2"]
 def host_devices_env(count: int) -> dict[str, str]:
     """This process's environment for a child that sees `count` CPU devices (the suite's
     XLA flags kept)."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}"
-    return {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
+    flag = "--xla_force_host_platform_device_count"
+    kept = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(flag)]
+    flags = " ".join([*kept, f"{flag}={count}"])
+    return {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
 
 
 def without_flag(flags: list[str], name: str) -> list[str]:

@@ -10,8 +10,7 @@ from conftest import FAST_COMPILE, TEST_XLA_FLAGS
 
 def test_the_suite_compiles_with_its_fast_flags_unless_told_not_to():
     flags = os.environ.get("XLA_FLAGS", "")
-    assert (TEST_XLA_FLAGS in flags) == FAST_COMPILE, flags
-    assert FAST_COMPILE == (os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1")
+    assert (TEST_XLA_FLAGS in flags) == (os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1"), flags
 
 
 @pytest.mark.xla_defaults
