@@ -10,8 +10,9 @@ from pathlib import Path
 
 # XLA:CPU's fastest-compiling code generation for the suite (set before JAX starts its
 # backend; the processes tests start inherit it): the legacy elemental emitters at LLVM
-# -O0 compile the suite's programs about 3x faster (a training step's gradient: 20.8 s
-# against 6.0 s on 2 Zen 3 cores), and compiling is most of a cold run's time. The
+# -O0 compile the suite's programs about 3x faster (the "small" preset's clip-form
+# gradient: 20.8 s against 6.0 s on 2 Zen 3 cores), and compiling is most of a cold run's
+# time. The
 # numerics are the same program's to float rounding; parity holds within the fixtures'
 # tolerances and bit-exactness between runs is between programs compiled alike.
 # RVGGT_TEST_XLA_DEFAULTS=1 runs the suite at XLA's defaults, as users run the tool.
@@ -19,12 +20,12 @@ from pathlib import Path
 # XLA's default code generation (where users run): it runs in a child pytest at those
 # defaults (`pytest_pyfunc_call` below).
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
-# XLA_FLAGS without these flags, whatever their values: the defaults' children run at
-# (xdist's workers inherit the controller's environment, which already has them appended)
+# The caller's XLA_FLAGS less these flags, whatever their values (xdist's workers inherit
+# the controller's environment, which has them appended already): what the
+# `xla_defaults` children run under.
+_TEST_FLAG_NAMES = {flag.split("=")[0] for flag in TEST_XLA_FLAGS.split()}
 INHERITED_XLA_FLAGS = " ".join(
-    flag
-    for flag in os.environ.get("XLA_FLAGS", "").split()
-    if flag.split("=")[0] not in {f.split("=")[0] for f in TEST_XLA_FLAGS.split()}
+    flag for flag in os.environ.get("XLA_FLAGS", "").split() if flag.split("=")[0] not in _TEST_FLAG_NAMES
 )
 FAST_COMPILE = os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1"
 if FAST_COMPILE:
@@ -79,11 +80,10 @@ def _release_compiled_programs():
 
 # Seconds each module took in a cold run on 2 cores at the suite's fast-compiling flags
 # (tests/*.py; a module not listed counts one second a test; BENCHMARKS.md, "The test
-# suite's time"). Only the
-# workers' schedule reads them: the longest modules start first, so the workers finish
-# together (xdist's own order is by test count, which started the one-test
-# full-architecture and two-test multi-process modules last, one worker idle while the
-# other ran them for a minute).
+# suite's time"). Only the workers' schedule reads them: the longest modules start first,
+# so the workers finish together (xdist's own order is by test count, which started the
+# one-test full-architecture and two-test multi-process modules last, one worker idle
+# while the other ran them for a minute).
 MODULE_SECONDS = {
     "test_gradients.py": 176,
     "test_training.py": 139,
