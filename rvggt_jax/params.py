@@ -197,7 +197,9 @@ def init_params(cfg: ModelConfig, key: jax.Array, dtype: jnp.dtype = jnp.float32
             v = normal(k, shape) / xp.asarray(np.sqrt(float(fan_in)), dtype)
         else:  # tokens and embeddings
             v = normal(k, shape) * xp.asarray(0.5, dtype)
-        out[name] = jnp.asarray(v)
+        # A NumPy leaf goes to the device as a transfer: `jnp.asarray` of a host array
+        # compiles a program per distinct shape (jax 0.10), dozens for a model.
+        out[name] = v if xp is jnp else jax.device_put(v)
     return unflatten(out)
 
 

@@ -4,32 +4,13 @@ fail (CI always has it)."""
 
 import gc
 import os
-import subprocess
-import sys
 from pathlib import Path
 
-# XLA:CPU's fastest-compiling code generation for the suite (set before JAX starts its
-# backend; the processes tests start inherit it): the legacy elemental emitters at LLVM
-# -O0 compile the suite's programs about 3x faster (the "small" preset's clip-form
-# gradient: 20.8 s against 6.0 s on 2 Zen 3 cores), and compiling is most of a cold run's
-# time. The
-# numerics are the same program's to float rounding; parity holds within the fixtures'
-# tolerances and bit-exactness between runs is between programs compiled alike.
-# RVGGT_TEST_XLA_DEFAULTS=1 runs the suite at XLA's defaults, as users run the tool.
-# A test marked `xla_defaults` claims bits that hold between two different programs at
-# XLA's default code generation (where users run): it runs in a child pytest at those
-# defaults (`pytest_pyfunc_call` below).
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
-# The caller's XLA_FLAGS less these flags, whatever their values (xdist's workers inherit
-# the controller's environment, which has them appended already): what the
-# `xla_defaults` children run under.
-_TEST_FLAG_NAMES = {flag.split("=")[0] for flag in TEST_XLA_FLAGS.split()}
-INHERITED_XLA_FLAGS = " ".join(
-    flag for flag in os.environ.get("XLA_FLAGS", "").split() if flag.split("=")[0] not in _TEST_FLAG_NAMES
-)
-FAST_COMPILE = os.environ.get("RVGGT_TEST_XLA_DEFAULTS") != "1"
-if FAST_COMPILE:
-    os.environ["XLA_FLAGS"] = f"{INHERITED_XLA_FLAGS} {TEST_XLA_FLAGS}".strip()
+# The suite's fast-compiling XLA flags, set before JAX starts (tests/suite_flags.py), and
+# its hook that runs `xla_defaults` tests in a child pytest at XLA's defaults.
+from suite_flags import apply_test_flags, host_devices_env, pytest_pyfunc_call  # noqa: F401
+
+apply_test_flags()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -135,42 +116,6 @@ def pytest_xdist_make_scheduler(config, log):
 REPO = Path(__file__).resolve().parents[1]
 
 
-# Seconds a child pytest of an `xla_defaults` test may take (a hung child fails the test).
-CHILD_TIMEOUT_S = 1200
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_pyfunc_call(pyfuncitem):
-    """A test marked `xla_defaults`, under the suite's fast-compiling flags, runs in a child
-    pytest at XLA's defaults instead: it fails with the child's report, and skips where
-    the child skipped. (Its fixtures were made in this process too, and go unused.) The
-    child gets a temporary folder of its own and none of this run's pytest settings."""
-    if not FAST_COMPILE or pyfuncitem.get_closest_marker("xla_defaults") is None:
-        return None
-    import tempfile
-    import xml.etree.ElementTree as ElementTree
-
-    env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS" and not k.startswith("PYTEST_XDIST")}
-    env.pop("PYTEST_CURRENT_TEST", None)
-    env.update(RVGGT_TEST_XLA_DEFAULTS="1", XLA_FLAGS=INHERITED_XLA_FLAGS)
-    with tempfile.TemporaryDirectory(prefix="xla-defaults-") as folder:
-        report_file = Path(folder) / "report.xml"
-        command = [sys.executable, "-m", "pytest", pyfuncitem.nodeid, "-p", "no:cacheprovider", "-o", "addopts=-q"]
-        command += [f"--basetemp={folder}/tmp", f"--junitxml={report_file}"]
-        try:
-            child = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"at XLA's default flags: the child pytest ran past {CHILD_TIMEOUT_S} s", pytrace=False)
-        cases = ElementTree.parse(report_file).getroot().iter("testcase") if report_file.is_file() else []
-        outcomes = [c.tag for case in cases for c in case]
-    if child.returncode != 0 or "failure" in outcomes or "error" in outcomes:
-        report = f"{child.stdout[-6000:]}{child.stderr[-2000:]}"
-        pytest.fail(f"at XLA's default flags (a child pytest):\n{report}", pytrace=False)
-    if "skipped" in outcomes:
-        pytest.skip(f"skipped at XLA's default flags (a child pytest): {child.stdout.strip().splitlines()[-1]}")
-    return True
-
-
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
 
 
@@ -242,15 +187,6 @@ def images(tmp_path_factory):
 # persistent cache, in the CLI processes tests start) and attention "auto"'s measured
 # shape class; a test that needs other values names them after these (the last wins).
 CANONICAL_RUN = ["--top-k", "2", "--capacity", "6", "--chunk", "2"]
-
-
-def host_devices_env(count: int) -> dict[str, str]:
-    """This process's environment for a child that sees `count` CPU devices (the suite's
-    XLA flags kept)."""
-    flag = "--xla_force_host_platform_device_count"
-    kept = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(flag)]
-    flags = " ".join([*kept, f"{flag}={count}"])
-    return {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
 
 
 def without_flag(flags: list[str], name: str) -> list[str]:

@@ -51,8 +51,10 @@ def _objective(out):
 
 
 def _relative(a, b):
-    a, b = jax.tree.leaves(a), jax.tree.leaves(b)
-    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(a, b)) / max(float(jnp.max(jnp.abs(y))) for y in b)
+    """max |a - b| over every leaf, relative to max |b| (in NumPy: eager jnp ops on each
+    leaf's shape would compile a program apiece)."""
+    a, b = ([np.asarray(x, np.float64) for x in jax.tree.leaves(t)] for t in (a, b))
+    return max(float(np.max(np.abs(x - y))) for x, y in zip(a, b)) / max(float(np.max(np.abs(y))) for y in b)
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +92,7 @@ def test_clip_form_equals_the_stream(params, clip_form):
     for name in PREDICTIONS:
         assert _relative(getattr(clip, name), getattr(streamed, name)) < REORDERED, name
     assert _relative(clip_gradient, stream_gradient) < GRADIENTS_AGREE
-    moving = [float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(stream_gradient)]
+    moving = [bool(np.any(np.asarray(g) != 0)) for g in jax.tree.leaves(stream_gradient)]
     assert sum(moving) > 0.9 * len(moving)  # the gradient reaches (nearly) every parameter
 
 
@@ -158,11 +160,12 @@ def test_camera_iterations_refine_a_detached_estimate(params):
     v = jnp.zeros((CFG.cam_trunk_depth, CFG.cam_heads, 4, CFG.cam_head_dim))
     mask = jnp.zeros(4, bool)
 
+    @functools.partial(jax.jit, static_argnums=1)
     def poses_of(head, detach):
         return camera_head_iterations(head, CFG, token, k, v, mask, detach)[0]
 
     assert bool(jnp.all(poses_of(p, True) == poses_of(p, False)))
-    true, detached = (jax.grad(lambda h, d=d: jnp.sum(poses_of(h, d)[-1]))(p) for d in (False, True))
+    true, detached = (jax.jit(jax.grad(lambda h, d=d: jnp.sum(poses_of(h, d)[-1])))(p) for d in (False, True))
     # The last pose is the detached estimate plus the last delta, whose bias enters once:
     # exactly 1 for T and the quaternion. Undetached, every iteration's delta adds its
     # bias (4) and the estimates' embeddings add more.
@@ -206,12 +209,17 @@ def test_gradient_matches_float64_finite_differences():
         value, grad = value_and_grad(params)
         assert value.dtype == jnp.float64
         loss = lambda p: value_and_grad(p)[0]  # noqa: E731
-        for seed in range(2):
+
+        @jax.jit  # the tree-wide steps as one program each (eagerly, a compile per leaf shape)
+        def direction(seed):
             keys = iter(jax.random.split(jax.random.key(seed + 10), len(jax.tree.leaves(params))))
-            v = jax.tree.map(lambda a, k=keys: jax.random.normal(next(k), a.shape, jnp.float64), params)
-            analytic = float(sum(jnp.vdot(g, d) for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(v))))
+            return jax.tree.map(lambda a: jax.random.normal(next(keys), a.shape, jnp.float64), params)
+
+        along = jax.jit(lambda p, d, e: jax.tree.map(lambda a, b: a + e * b, p, d))
+        for seed in range(2):
+            v = direction(seed)
+            analytic = float(sum(np.vdot(g, d) for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(v))))
             eps = 1e-7  # ReLU kinks (DPT heads) spoil wider steps: 1e-5 is off by 0.6 %, 1e-7 by 1e-9
-            plus = loss(jax.tree.map(lambda a, d, e=eps: a + e * d, params, v))
-            minus = loss(jax.tree.map(lambda a, d, e=eps: a - e * d, params, v))
+            plus, minus = loss(along(params, v, eps)), loss(along(params, v, -eps))
             numeric = float((plus - minus) / (2 * eps))
             assert abs(numeric - analytic) <= 1e-6 * abs(analytic), (numeric, analytic)

@@ -14,11 +14,25 @@ from rvggt_jax.training.clip import ClipOutputs
 
 HW = (12, 16)
 
+# The functions under test, jitted as the trainer runs them: called eagerly, each jnp op
+# in them compiles a program of its own for every shape (most of this module's time).
+quaternion_xyzw = jax.jit(losses.quaternion_xyzw)
+pose_encoding = jax.jit(losses.pose_encoding, static_argnums=2)
+normalise_clip = jax.jit(losses.normalise_clip)
+camera_loss = jax.jit(losses.camera_loss, static_argnums=2)
+iterations_camera_loss = jax.jit(losses.iterations_camera_loss, static_argnums=2)
+regression_loss = jax.jit(losses.regression_loss)
+gradient_loss = jax.jit(losses.gradient_loss)
+normal_loss = jax.jit(losses.normal_loss)
+clip_loss = jax.jit(losses.clip_loss, static_argnames="camera_delta")  # the weights traced: ints stay ints
+quat_to_mat, extrinsics = jax.jit(pose.quat_to_mat), jax.jit(pose.extrinsics)
+intrinsics = jax.jit(pose.intrinsics, static_argnums=1)
+
 
 def _random_rotations(n, seed=0):
     q = np.random.default_rng(seed).normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.asarray(pose.quat_to_mat(jnp.asarray(q)))
+    return np.asarray(quat_to_mat(jnp.asarray(q)))
 
 
 def _clip(seed=0, frames=3):
@@ -33,10 +47,10 @@ def test_quaternion_round_trips_through_quat_to_mat():
     rots = np.concatenate(
         [_random_rotations(64), np.stack([np.diag(d) for d in ([1, -1, -1], [-1, 1, -1], [-1, -1, 1])])]
     )
-    q = losses.quaternion_xyzw(jnp.asarray(rots, jnp.float32))
+    q = quaternion_xyzw(jnp.asarray(rots, jnp.float32))
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-6)
     assert bool(jnp.all(q[:, 3] >= 0))
-    np.testing.assert_allclose(pose.quat_to_mat(q), rots, atol=1e-5)
+    np.testing.assert_allclose(quat_to_mat(q), rots, atol=1e-5)
 
 
 def test_pose_encoding_round_trips_through_extrinsics_and_intrinsics():
@@ -44,23 +58,23 @@ def test_pose_encoding_round_trips_through_extrinsics_and_intrinsics():
     t = np.random.default_rng(2).normal(size=(5, 3))
     w2c = np.concatenate([rots, t[..., None]], -1).astype(np.float32)
     k = np.stack([scenes.intrinsics(HW, np.deg2rad(fov)) for fov in (40, 55, 60, 75, 90)]).astype(np.float32)
-    enc = losses.pose_encoding(jnp.asarray(w2c), jnp.asarray(k), HW)
-    np.testing.assert_allclose(pose.extrinsics(enc), w2c, atol=1e-5)
-    np.testing.assert_allclose(pose.intrinsics(enc, HW), k, rtol=1e-5)
+    enc = pose_encoding(jnp.asarray(w2c), jnp.asarray(k), HW)
+    np.testing.assert_allclose(extrinsics(enc), w2c, atol=1e-5)
+    np.testing.assert_allclose(intrinsics(enc, HW), k, rtol=1e-5)
 
 
 def test_normalise_clip_forgets_the_world_frame_and_scale():
     """A rigid motion of the whole world and a rescale of it give the same targets; the
     scale comes out multiplied by the rescale; frame 0 is the identity camera."""
     depth, c2w, k = _clip()
-    base = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    base = normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
     motion = np.eye(4)
     motion[:3, :3] = _random_rotations(1, seed=3)[0]
     motion[:3, 3] = [3.0, -1.0, 7.0]
     s = 2.5
     scaled = c2w.copy()
     scaled[:, :3, 3] *= s
-    moved = losses.normalise_clip(jnp.asarray(depth * s), jnp.asarray(motion @ scaled), jnp.asarray(k))
+    moved = normalise_clip(jnp.asarray(depth * s), jnp.asarray(motion @ scaled), jnp.asarray(k))
     for name in ("pose_enc", "depth", "world_points"):
         np.testing.assert_allclose(getattr(moved, name), getattr(base, name), atol=2e-5, err_msg=name)
     np.testing.assert_allclose(moved.scale, base.scale * s, rtol=1e-5)
@@ -73,8 +87,8 @@ def test_normalise_clip_forgets_the_world_frame_and_scale():
 def test_normalised_points_agree_with_the_normalised_cameras():
     """Frame i's points, taken back into camera i by its normalised w2c, have its depth."""
     depth, c2w, k = _clip(seed=4)
-    t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
-    w2c = np.asarray(pose.extrinsics(t.pose_enc))
+    t = normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    w2c = np.asarray(extrinsics(t.pose_enc))
     cam = np.einsum("sij,shwj->shwi", w2c[:, :, :3], np.asarray(t.world_points)) + w2c[:, None, None, :, 3]
     valid = np.asarray(t.valid)
     np.testing.assert_allclose(cam[..., 2][valid], np.asarray(t.depth)[valid], rtol=1e-4, atol=1e-5)
@@ -90,8 +104,8 @@ def _truth_outputs(t: losses.ClipTargets) -> ClipOutputs:
 @pytest.mark.slow
 def test_clip_loss_is_zero_at_the_truth_with_unit_confidence():
     depth, c2w, k = _clip(seed=5)
-    t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
-    terms = losses.clip_loss(_truth_outputs(t), t)
+    t = normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    terms = clip_loss(_truth_outputs(t), t)
     for name in ("total", "camera", "depth", "points"):
         assert abs(float(getattr(terms, name))) < 1e-5, (name, float(getattr(terms, name)))
 
@@ -100,28 +114,28 @@ def test_clip_loss_weights_each_term_by_its_weight():
     """`rvggt train --loss-weights C,D,P`: the total is C camera + D depth + P points, and
     the default is VGGT's 5, 1, 1, on outputs away from the truth (every term non-zero)."""
     depth, c2w, k = _clip(seed=5)
-    t = losses.normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
+    t = normalise_clip(jnp.asarray(depth), jnp.asarray(c2w), jnp.asarray(k))
     truth = _truth_outputs(t)
     off = jax.tree.map(lambda a: a * 1.1 + 0.05, truth)  # confidences 1.15: still valid
-    default = losses.clip_loss(off, t)
+    default = clip_loss(off, t)
     assert min(float(default.camera), float(default.depth), float(default.points)) > 1e-3
     assert losses.LOSS_WEIGHTS == (5.0, 1.0, 1.0)
     for weights in [(1.0, 0.0, 0.0), (0.0, 2.0, 0.0), (0.5, 0.25, 3.0), losses.LOSS_WEIGHTS]:
-        terms = losses.clip_loss(off, t, weights=weights)
+        terms = clip_loss(off, t, weights=weights)
         expected = sum(w * float(getattr(default, n)) for w, n in zip(weights, ("camera", "depth", "points")))
         np.testing.assert_allclose(float(terms.total), expected, rtol=1e-6)
-    np.testing.assert_allclose(float(default.total), float(losses.clip_loss(off, t, weights=(5, 1, 1)).total))
+    np.testing.assert_allclose(float(default.total), float(clip_loss(off, t, weights=(5, 1, 1)).total))
 
 
 @pytest.mark.parametrize("delta", [None, 0.1])
 def test_camera_loss_gradient_points_to_the_truth(delta):
     target = jnp.asarray(np.random.default_rng(6).normal(size=(4, 9)), jnp.float32)
     offset = jnp.asarray(np.random.default_rng(7).normal(size=(4, 9)), jnp.float32)
-    assert float(losses.camera_loss(target, target, delta)) == 0.0
-    grad = jax.grad(losses.camera_loss)(target + offset, target, delta)
+    assert float(camera_loss(target, target, delta)) == 0.0
+    grad = jax.grad(camera_loss)(target + offset, target, delta)
     assert bool(jnp.all(jnp.sign(grad) == jnp.sign(offset)))
     # Rotation and translation count 1, the field of view 0.5 (VGGT's weights).
-    g = np.abs(np.asarray(jax.grad(losses.camera_loss)(target + 1.0, target, None)))
+    g = np.abs(np.asarray(jax.grad(camera_loss)(target + 1.0, target, None)))
     np.testing.assert_allclose(g[:, :3], 1 / 12)
     np.testing.assert_allclose(g[:, 7:], 0.5 / 8)
 
@@ -134,9 +148,9 @@ def test_every_refinement_iteration_is_supervised_the_last_most():
     shift = np.zeros((4, 9), np.float32)
     shift[:, :3] = offsets[:, None]
     iterations = target[:, None] + shift  # [S, 4, 9]
-    assert float(losses.iterations_camera_loss(jnp.repeat(target[:, None], 4, 1), target)) == 0.0
+    assert float(iterations_camera_loss(jnp.repeat(target[:, None], 4, 1), target)) == 0.0
     expected = sum(0.6 ** (3 - k) * offsets[k] for k in range(4)) / 4
-    np.testing.assert_allclose(float(losses.iterations_camera_loss(iterations, target)), expected, rtol=1e-6)
+    np.testing.assert_allclose(float(iterations_camera_loss(iterations, target)), expected, rtol=1e-6)
 
 
 @pytest.mark.slow
@@ -148,16 +162,16 @@ def test_regression_loss_moves_prediction_and_confidence_the_right_way():
     offset = jnp.asarray(rng.normal(size=(2, 4, 5, 3)), jnp.float32)
     mask = jnp.ones((2, 4, 5), bool)
     conf = jnp.ones((2, 4, 5))
-    assert abs(float(losses.regression_loss(target, conf, target, mask))) < 1e-6
-    g_pred = jax.grad(losses.regression_loss)(target + offset, conf, target, mask)
+    assert abs(float(regression_loss(target, conf, target, mask))) < 1e-6
+    g_pred = jax.grad(regression_loss)(target + offset, conf, target, mask)
     assert float(jnp.sum(g_pred * offset)) > 0  # a step against the gradient shrinks the offset
     r = jnp.linalg.norm(offset, axis=-1)
     for c in (0.5 * losses.CONF_ALPHA / r, 2.0 * losses.CONF_ALPHA / r):
-        g_conf = jax.grad(losses.regression_loss, argnums=1)(target + offset, c, target, mask)
+        g_conf = jax.grad(regression_loss, argnums=1)(target + offset, c, target, mask)
         assert bool(jnp.all(jnp.sign(g_conf) == jnp.sign(c - losses.CONF_ALPHA / r)))
     # Masked pixels do not count.
     half = mask.at[:, :2].set(False)
-    g_masked = jax.grad(losses.regression_loss)(target + offset, conf, target, half)
+    g_masked = jax.grad(regression_loss)(target + offset, conf, target, half)
     assert float(jnp.max(jnp.abs(g_masked[:, :2]))) == 0.0
 
 
@@ -167,13 +181,13 @@ def test_gradient_and_normal_terms_see_shape_not_offset_or_scale():
     of the point map, and a rotated point map has a positive normal loss."""
     mask = jnp.ones((1, 16, 16), bool)
     flat = jnp.full((1, 16, 16, 1), 0.3)
-    assert float(losses.gradient_loss(flat, mask)) == 0.0
+    assert float(gradient_loss(flat, mask)) == 0.0
     bumpy = flat + 0.1 * jnp.sin(jnp.arange(16.0))[None, :, None, None]
-    assert float(losses.gradient_loss(bumpy, mask)) > 0.01
+    assert float(gradient_loss(bumpy, mask)) > 0.01
     depth, c2w, k = _clip(seed=9, frames=1)
-    t = losses.normalise_clip(jnp.asarray(depth[:, :16, :16]), jnp.asarray(c2w), jnp.asarray(k))
+    t = normalise_clip(jnp.asarray(depth[:, :16, :16]), jnp.asarray(c2w), jnp.asarray(k))
     p, m = t.world_points, t.valid
-    assert float(losses.normal_loss(p, p, m)) < 1e-6
-    assert float(losses.normal_loss(3.0 * p, p, m)) < 1e-5
+    assert float(normal_loss(p, p, m)) < 1e-6
+    assert float(normal_loss(3.0 * p, p, m)) < 1e-5
     rot = jnp.asarray(_random_rotations(1, seed=10)[0], jnp.float32)
-    assert float(losses.normal_loss(p @ rot.T, p, m)) > 0.05
+    assert float(normal_loss(p @ rot.T, p, m)) > 0.05

@@ -52,15 +52,26 @@ def rope(cfg):
 
 
 def test_dino_patch_tokens(official, tiny_cfg, tiny_params):
-    ours = patch_tokens(tiny_params["aggregator"]["patch_embed"], tiny_cfg, jnp.asarray(official["image"]))
+    ours = jax.jit(lambda p, im: patch_tokens(p, tiny_cfg, im))(
+        tiny_params["aggregator"]["patch_embed"], official["image"]
+    )
     assert_agrees(ours, official["dino_patch_tokens"])
 
 
 def test_frame_block(official, tiny_cfg, tiny_params):
-    p = layer(tiny_params["aggregator"]["frame_blocks"], 0)
-    x = jnp.asarray(official["tokens"])
-    qkv = blk.attention_inputs(x, p, num_heads=tiny_cfg.num_heads, ln_eps=AGG_LN_EPS, rope=rope(tiny_cfg))
-    assert_agrees(blk.attention_output(x, p, attend_frame(qkv), ln_eps=AGG_LN_EPS), official["frame_block"])
+    @jax.jit
+    def frame_block(p, x):
+        qkv = blk.attention_inputs(x, p, num_heads=tiny_cfg.num_heads, ln_eps=AGG_LN_EPS, rope=rope(tiny_cfg))
+        return blk.attention_output(x, p, attend_frame(qkv), ln_eps=AGG_LN_EPS)
+
+    assert_agrees(
+        frame_block(layer(tiny_params["aggregator"]["frame_blocks"], 0), official["tokens"]), official["frame_block"]
+    )
+
+
+def _global_block_inputs(official):
+    """The fixture's arrays a global block reads (the arguments of a jitted block)."""
+    return {name: official[name] for name in ("tokens", "past_k", "past_v")}
 
 
 def _global_block_parts(official, cfg, params):
@@ -88,15 +99,24 @@ def test_global_block_over_cached_frames(official, tiny_cfg, tiny_params, backen
         pytest.skip(cpu_flash.available())
     if backend == "cpu-flash":
         cpu_flash.prepare()  # the kernel is built outside any trace
-    p, x, qkv, history = _global_block_parts(official, tiny_cfg, tiny_params)
-    attended = attend_history(qkv, history, 0, backend=backend)
-    assert_agrees(blk.attention_output(x, p, attended, ln_eps=AGG_LN_EPS), official["global_block"])
+
+    @jax.jit
+    def global_block(params, official):
+        p, x, qkv, history = _global_block_parts(official, tiny_cfg, params)
+        return blk.attention_output(x, p, attend_history(qkv, history, 0, backend=backend), ln_eps=AGG_LN_EPS)
+
+    assert_agrees(global_block(tiny_params, _global_block_inputs(official)), official["global_block"])
 
 
 def test_global_block_without_its_cache_disagrees(official, tiny_cfg, tiny_params):
     """The check can fail: the same block over its own tokens only misses the fixture."""
-    p, x, qkv, _ = _global_block_parts(official, tiny_cfg, tiny_params)
-    alone = blk.attention_output(x, p, attend_frame(qkv), ln_eps=AGG_LN_EPS)
+
+    @jax.jit
+    def block_alone(params, official):
+        p, x, qkv, _ = _global_block_parts(official, tiny_cfg, params)
+        return blk.attention_output(x, p, attend_frame(qkv), ln_eps=AGG_LN_EPS)
+
+    alone = block_alone(tiny_params, _global_block_inputs(official))
     assert parity.max_relative_error(np.asarray(alone), official["global_block"]) > 100 * parity.TOLERANCE
 
 
@@ -104,25 +124,27 @@ def test_camera_head_streaming_cache(official, tiny_cfg, tiny_params):
     """Frame 1 with an empty cache, then frame 2 with frame 1's four iterations cached:
     every refinement iteration's estimate."""
     p = tiny_params["camera_head"]
+    iterations = jax.jit(lambda *args: camera_head_iterations(p, tiny_cfg, *args))  # token, k, v, mask
     depth, heads, dim = tiny_cfg.cam_trunk_depth, tiny_cfg.cam_heads, tiny_cfg.cam_head_dim
     empty_k, empty_v = jnp.zeros((depth, heads, dim, 4)), jnp.zeros((depth, heads, 4, dim))
     token = jnp.asarray(official["layer_tokens"][-1, 0])
-    poses, new_k, new_v = camera_head_iterations(p, tiny_cfg, token, empty_k, empty_v, jnp.zeros(4, bool))
+    poses, new_k, new_v = iterations(token, empty_k, empty_v, jnp.zeros(4, bool))
     assert_agrees(poses, official["camera_poses"])
     cached_k, cached_v = new_k.transpose(0, 2, 3, 1), new_v.transpose(0, 2, 1, 3)  # [Lc, Hc, Dc, 4], [Lc, Hc, 4, Dc]
     token = jnp.asarray(official["second_layer_tokens"][-1, 0])
-    poses, _, _ = camera_head_iterations(p, tiny_cfg, token, cached_k, cached_v, jnp.ones(4, bool))
+    poses, _, _ = iterations(token, cached_k, cached_v, jnp.ones(4, bool))
     assert_agrees(poses, official["camera_poses_cached"])
     # The check can fail: the second frame with its cache masked off misses the fixture.
-    alone, _, _ = camera_head_iterations(p, tiny_cfg, token, cached_k, cached_v, jnp.zeros(4, bool))
+    alone, _, _ = iterations(token, cached_k, cached_v, jnp.zeros(4, bool))
     assert parity.max_relative_error(np.asarray(alone), official["camera_poses_cached"]) > 100 * parity.TOLERANCE
 
 
 @pytest.mark.parametrize("head", ["depth", "point"])
 def test_dpt_head(official, tiny_cfg, tiny_params, head):
-    tokens = jnp.asarray(official["layer_tokens"][np.asarray(tiny_cfg.dpt_layers)])
-    raw = dpt_head(tiny_params[f"{head}_head"], tiny_cfg, tokens, official["image"].shape[:2])
-    value, conf = (depth_outputs if head == "depth" else point_outputs)(raw)
+    tokens = official["layer_tokens"][np.asarray(tiny_cfg.dpt_layers)]
+    outputs = depth_outputs if head == "depth" else point_outputs
+    head_of = jax.jit(lambda p, t: outputs(dpt_head(p, tiny_cfg, t, official["image"].shape[:2])))
+    value, conf = head_of(tiny_params[f"{head}_head"], tokens)
     name = "depth" if head == "depth" else "world_points"
     assert_agrees(value, official[name])
     assert_agrees(conf, official[f"{name}_conf"])

@@ -222,9 +222,13 @@ def test_the_training_init_starts_every_block_near_the_identity():
     images = jax.random.uniform(jax.random.key(1), (3, *size, 3))
     ns, c = cfg.num_special_tokens, cfg.embed_dim
 
-    def departure(params):
+    @jax.jit
+    def tokens(params):
         dino = jax.vmap(lambda im: patch_tokens(params["aggregator"]["patch_embed"], cfg, im))(images)
-        last = clip_tokens(params, images, cfg=cfg)[1][:, ns:]  # [S, P, 2C]
+        return dino, clip_tokens(params, images, cfg=cfg)[1][:, ns:]  # [S, P, C], [S, P, 2C]
+
+    def departure(params):
+        dino, last = tokens(params)
         size_of = lambda a: np.linalg.norm(np.asarray(a), axis=-1).mean()  # noqa: E731
         return max(size_of(last[..., :c] - dino) / size_of(dino), size_of(last[..., c:] - dino) / size_of(dino))
 

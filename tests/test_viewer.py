@@ -127,10 +127,13 @@ def test_viewer_shows_the_cloud_and_the_frame_slider_changes_it(browser, tmp_pat
     from rvggt_jax.cli import main
 
     demo = tmp_path / "demo"
-    assert main(["demo", "--out", str(demo)]) == 0  # in this process: `rvggt view` is the real process here
+    # In this process (`rvggt view` is the real process here), 12 frames. The viewer draws
+    # 20,000 of their points, its budget spread over the frames: software WebGL takes
+    # seconds a redraw of the whole cloud (some 57,000 points) on 2 loaded cores.
+    assert main(["demo", "--out", str(demo), "--frames", "12"]) == 0
     port = _free_port()
     viewer = subprocess.Popen(
-        [sys.executable, "-m", "rvggt_jax.cli", "view", str(demo), "--port", str(port)],
+        [sys.executable, "-m", "rvggt_jax.cli", "view", str(demo), "--port", str(port), "--max-points", "20000"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

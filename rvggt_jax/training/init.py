@@ -20,7 +20,6 @@ the identity and a block's contribution grows only as it helps:
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from rvggt_jax.config import ModelConfig
@@ -64,5 +63,5 @@ def training_params(cfg: ModelConfig, key: jax.Array) -> Params:
             v = np.zeros(shape)  # VGGT's: zeros
         else:  # camera_token, register_token, DINO's cls_token and register_tokens
             v = rng.standard_normal(shape) * TOKEN_STD
-        out[name] = jnp.asarray(v, jnp.float32)
+        out[name] = jax.device_put(v.astype(np.float32))  # a transfer: jnp.asarray compiles one per shape
     return unflatten(out)

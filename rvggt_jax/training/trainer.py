@@ -118,7 +118,8 @@ def optimiser(tc: TrainConfig, params: Params) -> optax.GradientTransformation:
 
 
 def init_state(tc: TrainConfig, params: Params) -> TrainState:
-    return TrainState(jnp.int32(0), params, optimiser(tc, params).init(params))
+    # The optimiser's init as one program: eagerly, its zeros compile one per leaf shape.
+    return TrainState(jnp.int32(0), params, jax.jit(optimiser(tc, params).init)(params))
 
 
 @flax.struct.dataclass
