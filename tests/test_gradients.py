@@ -201,7 +201,8 @@ def test_gradient_matches_float64_finite_differences():
     float64, against central differences along random directions that move every
     parameter. (The losses' own kinks, |r| at zero, are tested apart: tests/test_losses.py.)"""
     with jax.enable_x64(True), float64_network():
-        params = jax.tree.map(lambda a: a.astype(jnp.float64), init_params(CFG, jax.random.key(0)))
+        # Parameters, directions and steps stay NumPy arrays (no compile per leaf shape).
+        params = jax.tree.map(lambda a: np.asarray(a, np.float64), init_params(CFG, jax.random.key(0)))
         frames = _frames(jnp.float64)
         options = ClipOptions(dtype="float64", kv_dtype="float64")
         objective = lambda p: _objective(forward_clip(p, frames, cfg=CFG, options=options))  # noqa: E731
@@ -210,16 +211,12 @@ def test_gradient_matches_float64_finite_differences():
         assert value.dtype == jnp.float64
         loss = lambda p: value_and_grad(p)[0]  # noqa: E731
 
-        @jax.jit  # the tree-wide steps as one program each (eagerly, a compile per leaf shape)
-        def direction(seed):
-            keys = iter(jax.random.split(jax.random.key(seed + 10), len(jax.tree.leaves(params))))
-            return jax.tree.map(lambda a: jax.random.normal(next(keys), a.shape, jnp.float64), params)
-
-        along = jax.jit(lambda p, d, e: jax.tree.map(lambda a, b: a + e * b, p, d))
         for seed in range(2):
-            v = direction(seed)
+            rng = np.random.default_rng(seed + 10)
+            v = jax.tree.map(lambda a, r=rng: r.standard_normal(a.shape), params)
             analytic = float(sum(np.vdot(g, d) for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(v))))
             eps = 1e-7  # ReLU kinks (DPT heads) spoil wider steps: 1e-5 is off by 0.6 %, 1e-7 by 1e-9
-            plus, minus = loss(along(params, v, eps)), loss(along(params, v, -eps))
+            plus = loss(jax.tree.map(lambda a, d, e=eps: a + e * d, params, v))
+            minus = loss(jax.tree.map(lambda a, d, e=eps: a - e * d, params, v))
             numeric = float((plus - minus) / (2 * eps))
             assert abs(numeric - analytic) <= 1e-6 * abs(analytic), (numeric, analytic)
