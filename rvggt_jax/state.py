@@ -9,6 +9,7 @@ undoes a padding frame.
 """
 
 import dataclasses
+import functools
 
 import flax.struct
 import jax
@@ -152,6 +153,12 @@ def init_state(
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     cfg.check_image_size(*image_hw)
+    return _empty_state(cfg, (int(image_hw[0]), int(image_hw[1])), int(capacity), kv_dtype)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _empty_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_dtype: DTypeLike) -> StreamState:
+    """`init_state`'s arrays as one program: eagerly, each zeros would compile one of its own."""
     layout = KVLayout(cfg.depth, cfg.num_heads, cfg.head_dim, capacity, cfg.tokens_per_frame(*image_hw))
     k, v = layout.empty(kv_dtype)
     k_scale, v_scale = layout.empty_scales(kv_dtype)
@@ -169,7 +176,7 @@ def init_state(
         memory=init_memory(capacity),
         k_scale=k_scale,
         v_scale=v_scale,
-        image_hw=(int(image_hw[0]), int(image_hw[1])),
+        image_hw=image_hw,
     )
 
 
