@@ -10,6 +10,7 @@ undoes a padding frame.
 
 import dataclasses
 import functools
+import operator
 
 import flax.struct
 import jax
@@ -153,23 +154,29 @@ def init_state(
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     cfg.check_image_size(*image_hw)
-    return _empty_state(cfg, (int(image_hw[0]), int(image_hw[1])), int(capacity), kv_dtype)
+    image_hw = (operator.index(image_hw[0]), operator.index(image_hw[1]))
+    layout = KVLayout(cfg.depth, cfg.num_heads, cfg.head_dim, operator.index(capacity), cfg.tokens_per_frame(*image_hw))
+    camera = (cfg.cam_trunk_depth, cfg.cam_heads, cfg.cam_head_dim)
+    return _empty_state(layout, camera, image_hw, kv_dtype)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _empty_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, kv_dtype: DTypeLike) -> StreamState:
-    """`init_state`'s arrays as one program: eagerly, each zeros would compile one of its own."""
-    layout = KVLayout(cfg.depth, cfg.num_heads, cfg.head_dim, capacity, cfg.tokens_per_frame(*image_hw))
+def _empty_state(
+    layout: KVLayout, camera: tuple[int, int, int], image_hw: tuple[int, int], kv_dtype: DTypeLike
+) -> StreamState:
+    """`init_state`'s arrays as one program (eagerly, each zeros would compile one of its
+    own); `camera` is the camera head's (trunk depth, heads, head dim)."""
+    capacity, num_heads, head_dim = layout.slots, layout.heads, layout.head_dim
     k, v = layout.empty(kv_dtype)
     k_scale, v_scale = layout.empty_scales(kv_dtype)
-    hc, dc, it = cfg.cam_heads, cfg.cam_head_dim, CAMERA_ITERATIONS
+    (trunk, hc, dc), it = camera, CAMERA_ITERATIONS
     return StreamState(
         k=k,
         v=v,
         frame_ids=jnp.full((capacity,), FREE, jnp.int32),
-        key_desc=jnp.zeros((capacity, cfg.num_heads, cfg.head_dim), jnp.float32),
-        cam_k=jnp.zeros((cfg.cam_trunk_depth, hc, dc, capacity, it), jnp.float32),
-        cam_v=jnp.zeros((cfg.cam_trunk_depth, hc, capacity, it, dc), jnp.float32),
+        key_desc=jnp.zeros((capacity, num_heads, head_dim), jnp.float32),
+        cam_k=jnp.zeros((trunk, hc, dc, capacity, it), jnp.float32),
+        cam_v=jnp.zeros((trunk, hc, capacity, it, dc), jnp.float32),
         num_frames=jnp.zeros((), jnp.int32),
         overflowed=jnp.zeros((), bool),
         tombstoned=jnp.zeros((capacity,), bool),

@@ -76,11 +76,15 @@ def _child_env() -> dict[str, str]:
 def _run_at_defaults(items: list[pytest.Item]) -> None:
     """Runs `items` (one module's) in one child pytest at XLA's defaults and records each
     one's outcome; an item the child's report does not name fails with its output."""
-    rootpath = items[0].config.rootpath
+    config = items[0].config
+    rootpath = config.rootpath
     with tempfile.TemporaryDirectory(prefix="xla-defaults-") as folder:
         report_file = Path(folder) / "report.xml"
         command = [sys.executable, "-m", "pytest", *(item.nodeid for item in items)]
-        command += ["-p", "no:cacheprovider", "-o", "addopts=-q", f"--basetemp={folder}/tmp"]
+        # The parent's rootdir and ini file, so the report names tests as the parent does;
+        # xfail marks are run as plain tests here and judged by the parent's own marks.
+        command += [f"--rootdir={rootpath}", *(["-c", str(config.inipath)] if config.inipath else [])]
+        command += ["-p", "no:cacheprovider", "-o", "addopts=-q", f"--basetemp={folder}/tmp", "--runxfail"]
         command += [f"--junitxml={report_file}", "-o", "junit_logging=all"]
         try:
             child = subprocess.run(
@@ -90,19 +94,22 @@ def _run_at_defaults(items: list[pytest.Item]) -> None:
         except subprocess.TimeoutExpired:
             child, output = None, f"the child pytest ran past {CHILD_TIMEOUT_S} s"
         cases = ElementTree.parse(report_file).getroot().iter("testcase") if report_file.is_file() else []
-        reported = {(case.get("classname"), case.get("name")): case for case in cases}
+        reported: dict[tuple[str, str], list] = {}  # a teardown error adds a second entry
+        for case in cases:
+            reported.setdefault((case.get("classname"), case.get("name")), []).append(case)
     for item in items:
-        case = reported.get(_junit_key(item))
-        if case is None:
+        if _junit_key(item) not in reported:
             _OUTCOMES[item.nodeid] = ("failed", f"not in the child's report:\n{output}")
             continue
-        kinds = {element.tag: element for element in case}
-        bad = kinds.get("failure", kinds.get("error"))
-        if bad is not None:
-            words = f"{bad.get('message', '')}\n{bad.text or ''}"
-            _OUTCOMES[item.nodeid] = ("failed", f"{words}\n{(kinds.get('system-out', bad).text or '')[-3000:]}")
-        elif "skipped" in kinds:
-            _OUTCOMES[item.nodeid] = ("skipped", kinds["skipped"].get("message", ""))
+        elements = [element for case in reported[_junit_key(item)] for element in case]
+        bad = [e for e in elements if e.tag in ("failure", "error")]
+        skipped = [e for e in elements if e.tag == "skipped"]
+        if bad:
+            words = "\n".join(f"{e.get('message', '')}\n{e.text or ''}" for e in bad)
+            printed = "".join(e.text or "" for e in elements if e.tag == "system-out")[-3000:]
+            _OUTCOMES[item.nodeid] = ("failed", f"{words}\n{printed}")
+        elif skipped:
+            _OUTCOMES[item.nodeid] = ("skipped", skipped[0].get("message", ""))
         else:
             _OUTCOMES[item.nodeid] = ("passed", "")
 
@@ -111,17 +118,24 @@ def _run_at_defaults(items: list[pytest.Item]) -> None:
 def pytest_pyfunc_call(pyfuncitem):
     """A test marked `xla_defaults`, under the suite's fast flags, takes its outcome from a
     child pytest at XLA's defaults: it fails with the child's report and skips where the
-    child skipped. The first such test of a module runs all of the module's in one child.
-    (Its fixtures were made in this process too, and go unused.)"""
+    child skipped (its xfail marks judge the child's result here). The first such test of a
+    module runs all of the module's in one child. (Its fixtures were made in this process
+    too, and go unused.)"""
     if not FAST_COMPILE or pyfuncitem.get_closest_marker("xla_defaults") is None:
         return None
     if pyfuncitem.nodeid not in _OUTCOMES:
-        module = pyfuncitem.path
-        batch = [
-            item
-            for item in pyfuncitem.session.items
-            if item.path == module and item.get_closest_marker("xla_defaults") and item.nodeid not in _OUTCOMES
-        ]
+        batch = [pyfuncitem]
+        # A module's tests all run in this process only without xdist or under its
+        # `--dist loadfile` (the suite's default); other modes split a module, and a
+        # batch there would run in every worker that has one of its tests.
+        if pyfuncitem.config.getoption("dist", "no") in ("no", "loadfile"):
+            batch = [
+                item
+                for item in pyfuncitem.session.items
+                if item.path == pyfuncitem.path
+                and item.get_closest_marker("xla_defaults")
+                and item.nodeid not in _OUTCOMES
+            ]
         _run_at_defaults(batch if pyfuncitem in batch else [pyfuncitem])
     outcome, words = _OUTCOMES.pop(pyfuncitem.nodeid)
     if outcome == "failed":

@@ -54,6 +54,7 @@ def _relative(a, b):
     """max |a - b| over every leaf, relative to max |b| (in NumPy: eager jnp ops on each
     leaf's shape would compile a program apiece)."""
     a, b = ([np.asarray(x, np.float64) for x in jax.tree.leaves(t)] for t in (a, b))
+    assert len(a) == len(b) and all(np.isfinite(x).all() for x in a + b)  # a NaN would slip past max
     return max(float(np.max(np.abs(x - y))) for x, y in zip(a, b)) / max(float(np.max(np.abs(y))) for y in b)
 
 

@@ -51,13 +51,19 @@ def test_fails():
 @pytest.mark.xla_defaults
 def test_skips():
     pytest.skip("nothing to see in the child")
+
+@pytest.mark.xla_defaults
+@pytest.mark.xfail(strict=True, reason="said to fail")
+def test_strict_xfail_that_passes():
+    pass
 """
 
 
 def test_a_modules_xla_defaults_tests_run_in_one_child_and_report_each_outcome(tmp_path):
     """The hook itself, on a throwaway project: the marked tests of a module run in one
     child process at the defaults (a pass, a failure with the child's words, a skip with
-    its reason), the unmarked one in the parent."""
+    its reason, a strict xfail that passes judged by the parent's mark), the unmarked one
+    in the parent."""
     import subprocess
     import sys
     import xml.etree.ElementTree as ElementTree
@@ -74,7 +80,7 @@ def test_a_modules_xla_defaults_tests_run_in_one_child_and_report_each_outcome(t
     command = [sys.executable, "-m", "pytest", str(project), "-p", "no:cacheprovider", "-o", "addopts=-q"]
     command += [f"--rootdir={project}", f"--junitxml={report}", f"--basetemp={tmp_path / 'base'}"]
     done = subprocess.run(command, cwd=project, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 1, done.stdout[-3000:]  # one failure
+    assert done.returncode == 1, done.stdout[-3000:]  # failures
     outcomes = {}
     for case in ElementTree.parse(report).getroot().iter("testcase"):
         kinds = {element.tag: element for element in case}
@@ -84,7 +90,8 @@ def test_a_modules_xla_defaults_tests_run_in_one_child_and_report_each_outcome(t
         if case.get("name") == "test_skips":
             assert "nothing to see in the child" in kinds["skipped"].get("message", "")
     expected = {"test_unmarked": "passed", "test_passes[1]": "passed", "test_passes[2]": "passed"}
-    assert outcomes == {**expected, "test_fails": "failure", "test_skips": "skipped"}
+    failed = {"test_fails": "failure", "test_strict_xfail_that_passes": "failure"}  # a strict xfail that passes fails
+    assert outcomes == {**expected, **failed, "test_skips": "skipped"}
     recorded = {f.name: f.read_text().split() for f in pids.iterdir()}
     parent, defaults = recorded["unmarked"], recorded["passes1"]
     assert parent[1] == "None" and defaults[1] == "1"  # the parent at the fast flags, the child at the defaults

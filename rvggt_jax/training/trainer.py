@@ -118,8 +118,15 @@ def optimiser(tc: TrainConfig, params: Params) -> optax.GradientTransformation:
 
 
 def init_state(tc: TrainConfig, params: Params) -> TrainState:
-    # The optimiser's init as one program: eagerly, its zeros compile one per leaf shape.
-    return TrainState(jnp.int32(0), params, jax.jit(optimiser(tc, params).init)(params))
+    optimiser(tc, params)  # its errors (a --freeze pattern matching nothing) raised here, untraced
+    return TrainState(jnp.int32(0), params, _optimiser_init(tc, params))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _optimiser_init(tc: TrainConfig, params: Params) -> optax.OptState:
+    """The optimiser's state as one program (eagerly, its zeros compile one per leaf shape),
+    compiled once per config and parameter shapes."""
+    return optimiser(tc, params).init(params)
 
 
 @flax.struct.dataclass
