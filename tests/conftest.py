@@ -114,8 +114,6 @@ def pytest_xdist_make_scheduler(config, log):
 
 
 REPO = Path(__file__).resolve().parents[1]
-
-
 REFERENCE = Path(os.environ.get("RVGGT_REFERENCE", REPO.parent / "shared" / "fixtures" / "reference"))
 
 

@@ -92,16 +92,17 @@ def _run_at_defaults(items: list[pytest.Item]) -> None:
             )
             output = f"{child.stdout[-6000:]}{child.stderr[-2000:]}"
         except subprocess.TimeoutExpired:
-            child, output = None, f"the child pytest ran past {CHILD_TIMEOUT_S} s"
+            output = f"the child pytest ran past {CHILD_TIMEOUT_S} s"
         cases = ElementTree.parse(report_file).getroot().iter("testcase") if report_file.is_file() else []
         reported: dict[tuple[str, str], list] = {}  # a teardown error adds a second entry
         for case in cases:
             reported.setdefault((case.get("classname"), case.get("name")), []).append(case)
     for item in items:
-        if _junit_key(item) not in reported:
+        entries = reported.get(_junit_key(item))
+        if entries is None:
             _OUTCOMES[item.nodeid] = ("failed", f"not in the child's report:\n{output}")
             continue
-        elements = [element for case in reported[_junit_key(item)] for element in case]
+        elements = [element for case in entries for element in case]
         bad = [e for e in elements if e.tag in ("failure", "error")]
         skipped = [e for e in elements if e.tag == "skipped"]
         if bad:

@@ -1,4 +1,4 @@
-"""The suite's own compile settings (tests/conftest.py): tests compile at XLA:CPU's
+"""The suite's own compile settings (tests/suite_flags.py): tests compile at XLA:CPU's
 fastest-compiling flags, and a test marked `xla_defaults` runs where users run, at
 XLA's defaults, in a child pytest."""
 

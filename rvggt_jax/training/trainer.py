@@ -118,7 +118,6 @@ def optimiser(tc: TrainConfig, params: Params) -> optax.GradientTransformation:
 
 
 def init_state(tc: TrainConfig, params: Params) -> TrainState:
-    optimiser(tc, params)  # its errors (a --freeze pattern matching nothing) raised here, untraced
     return TrainState(jnp.int32(0), params, _optimiser_init(tc, params))
 
 
