@@ -17,10 +17,14 @@
 // one source for AVX-512, AVX2 or NEON), chosen by measurement (BENCHMARKS.md, "per
 // ISA"); -D RVGGT_LANES / RVGGT_LOGIT_ROWS / RVGGT_LOGIT_VECS / RVGGT_VALUE_ACC override
 // them. A block must fit the registers: a 64-byte vector built for AVX2 is two
-// registers, and the AVX-512 blocks then spilled on every step (7x slower).
+// registers, and the AVX-512 blocks then spilled on every step (7x slower). It should
+// also fill them: two FMA pipes of 4 cycles' latency need 8 independent sums in flight,
+// and each broadcast or load beside an FMA costs issue slots, so 12 accumulators on AVX2
+// (6 rows) ran its history attention 1.5-1.6x faster than 8 (4 rows; BENCHMARKS.md).
 //   AVX-512: 16 lanes, 32 registers: logits 8 rows x 2 vectors, 16 value accumulators.
-//   AVX2:     8 lanes, 16 registers: logits 4 rows x 2 vectors,  8 value accumulators.
+//   AVX2:     8 lanes, 16 registers: logits 6 rows x 2 vectors, 12 value accumulators.
 //   NEON:     4 lanes, 32 registers: as AVX-512's blocks (checked under qemu, not timed).
+//   Other:    4 lanes, 16 registers (SSE2): logits 4 rows x 2 vectors, 8 value accumulators.
 // The arithmetic of each output does not depend on the blocks, only on the lanes (the
 // softmax sums add W partial sums), so every AVX-512 build gives the same bits.
 
@@ -46,24 +50,28 @@
 #define RVGGT_DEFAULT_LOGIT_ROWS 8
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 16
+#define RVGGT_REGISTERS 32
 #elif defined(__AVX2__)
 #define RVGGT_ISA "avx2"
 #define RVGGT_DEFAULT_LANES 8
-#define RVGGT_DEFAULT_LOGIT_ROWS 4
+#define RVGGT_DEFAULT_LOGIT_ROWS 6
 #define RVGGT_DEFAULT_LOGIT_VECS 2
-#define RVGGT_DEFAULT_VALUE_ACC 8
+#define RVGGT_DEFAULT_VALUE_ACC 12
+#define RVGGT_REGISTERS 16
 #elif defined(__ARM_NEON) || defined(__aarch64__)
 #define RVGGT_ISA "neon"
 #define RVGGT_DEFAULT_LANES 4
 #define RVGGT_DEFAULT_LOGIT_ROWS 8
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 16
+#define RVGGT_REGISTERS 32
 #else  // SSE2 and anything else: 4 lanes, 16 registers
 #define RVGGT_ISA "generic"
 #define RVGGT_DEFAULT_LANES 4
 #define RVGGT_DEFAULT_LOGIT_ROWS 4
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 8
+#define RVGGT_REGISTERS 16
 #endif
 #ifndef RVGGT_LANES
 #define RVGGT_LANES RVGGT_DEFAULT_LANES
@@ -81,13 +89,14 @@
 namespace rvggt_flash {
 
 constexpr int W = RVGGT_LANES;         // lanes of one vector
-constexpr int TQ = 64;                 // queries per tile: one tile's logits [TQ, TK] stay in L1
-constexpr int TK = 128;                // keys per chunk
-constexpr int RQ = 8;                  // query rows are processed in multiples of RQ
 constexpr int LR = RVGGT_LOGIT_ROWS;   // logits register block: LR query rows ...
+constexpr int RQ = LR;                 // query rows are processed in multiples of RQ
+constexpr int TQ = 64 / RQ * RQ;       // queries per tile: one tile's logits [TQ, TK] stay near L1
+constexpr int TK = 128;                // keys per chunk
 constexpr int LV = RVGGT_LOGIT_VECS;   // ... x LV vectors of keys
 constexpr int KB = LV * W;             // keys per logits block: chunks are computed in multiples of KB
-constexpr int VA = RVGGT_VALUE_ACC;    // vector accumulators of the values block
+constexpr int VA = RVGGT_VALUE_ACC;    // vector accumulators of the values block (at most)
+constexpr int kRegisters = RVGGT_REGISTERS;  // the ISA's vector registers
 constexpr int kMaxHeadDim = 128;
 static_assert(W == 4 || W == 8 || W == 16, "lanes must be 4, 8 or 16");
 static_assert(RQ % LR == 0 && TK % KB == 0, "logit blocks must tile RQ rows and TK keys");
@@ -363,26 +372,32 @@ inline void chunk_softmax(Scratch& sc, int64_t t0, int64_t rows, int64_t cols, i
   }
 }
 
-// The values block for DV vectors a row: VC vectors of columns (the largest divisor of
-// DV that fits the VA accumulators) times VR rows (a power of two dividing RQ, at most
-// VA / VC).
-constexpr int value_cols(int dv) {
-  int best = 1;
-  for (int c = 1; c <= dv; ++c)
-    if (dv % c == 0 && c <= VA) best = c;
+// The values block for DV vectors a row: VR rows (dividing RQ) x VC vectors of columns
+// (dividing DV) with the most accumulators VA allows and the registers hold (VR * VC
+// sums, VC value vectors and a broadcast weight), then the fewest loads per FMA
+// (VR + VC), then the most columns. (On AVX2 at Dh 64 that is 6 x 2, where a whole row
+// of 1 x 8 needed a load per FMA.)
+struct ValueBlock {
+  int rows, cols;
+};
+constexpr ValueBlock value_block(int dv) {
+  ValueBlock best{1, 1};
+  for (int r = 1; r <= RQ; ++r) {
+    for (int c = 1; c <= dv; ++c) {
+      if (RQ % r || dv % c || r * c > VA || r * c + c + 1 > kRegisters) continue;
+      const int n = r * c, best_n = best.rows * best.cols, loads = r + c, best_loads = best.rows + best.cols;
+      if (n > best_n || (n == best_n && (loads < best_loads || (loads == best_loads && c > best.cols))))
+        best = ValueBlock{r, c};
+    }
+  }
   return best;
-}
-constexpr int value_rows(int dv) {
-  int rows = 1;
-  while (rows * 2 <= RQ && rows * 2 * value_cols(dv) <= VA) rows *= 2;
-  return rows;
 }
 
 // acc[t0 : t0 + rows] += s[:rows, :len] . values[:len].
 template <int DV>
 void chunk_values(Scratch& sc, const Chunk& ch, int64_t t0, int64_t rows) {
   constexpr int DP = DV * W;
-  constexpr int VC = value_cols(DV), VR = value_rows(DV);
+  constexpr int VC = value_block(DV).cols, VR = value_block(DV).rows;
   static_assert(RQ % VR == 0 && DV % VC == 0, "value blocks must tile the rows and columns");
   float* out = sc.acc + t0 * DP;
   for (int64_t i = 0; i < rows; i += VR) {
