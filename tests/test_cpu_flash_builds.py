@@ -119,8 +119,8 @@ def test_every_head_dims_4_lane_code_compiles():
 @pytest.mark.slow
 @needs_gxx
 def test_kernel_under_address_and_undefined_behaviour_sanitizers(check_binaries):
-    """Built with two value accumulators, so every head dim runs the value block's column
-    loop too (the default blocks cover whole rows up to Dh 128 at 16 lanes)."""
+    """Built with two value accumulators, so every head dim over 16 runs the value block's
+    column loop more than once (AVX-512's default blocks cover whole rows up to Dh 64)."""
     run_check(check_binaries, "sanitized", mode="quick")
 
 
