@@ -325,8 +325,16 @@ def preview_png_bytes(
     u = (f * cam[front, 0] / z[front] + w / 2).astype(int)
     v = (f * cam[front, 1] / z[front] + h / 2).astype(int)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    order = np.argsort(-z[front][inside])  # far first, near overwrite
-    img[v[inside][order], u[inside][order]] = rgb[front][inside][order][:, ::-1]
+    pixel, depth, colour = (v * w + u)[inside], z[front][inside], rgb[front][inside]
+    # Each pixel written once, with its nearest point (the first of equals): NumPy leaves an
+    # assignment to a repeated index undefined, so no far-first overwrite is relied on.
+    nearest_depth = np.full(h * w, np.inf)
+    np.minimum.at(nearest_depth, pixel, depth)
+    nearest = np.full(h * w, len(pixel))
+    front_most = np.flatnonzero(depth == nearest_depth[pixel])
+    np.minimum.at(nearest, pixel[front_most], front_most)
+    drawn = np.flatnonzero(nearest < len(pixel))
+    img.reshape(-1, 3)[drawn] = colour[nearest[drawn]][:, ::-1]
     centres = c2w[:, :3, 3] - eye
     for c in centres[np.isfinite(centres).all(1) & (centres[:, 2] > 1e-6)]:
         cv2.circle(img, (int(f * c[0] / c[2] + w / 2), int(f * c[1] / c[2] + h / 2)), 3, (40, 40, 220), -1)
