@@ -58,7 +58,7 @@ def _builds() -> dict[str, tuple[str, list[str]]]:
             builds[isa] = ("g++", ["-O3", march])
         march = "-march=haswell" if HASWELL <= cpu_flash.cpu_features() else "-march=native"
         sanitize = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
-        builds["sanitized"] = ("g++", ["-O1", "-g", march, "-DRVGGT_VALUE_ACC=2", *sanitize])
+        builds["sanitized"] = ("g++", ["-O1", "-g", march, "-DRVGGT_VALUE_ACC=3", *sanitize])
     if shutil.which("clang++"):
         builds["clang"] = ("clang++", ["-O3", "-march=native"])
     if shutil.which("aarch64-linux-gnu-g++") and shutil.which("qemu-aarch64"):
@@ -119,8 +119,9 @@ def test_every_head_dims_4_lane_code_compiles():
 @pytest.mark.slow
 @needs_gxx
 def test_kernel_under_address_and_undefined_behaviour_sanitizers(check_binaries):
-    """Built with two value accumulators, so every head dim over 16 runs the value block's
-    column loop more than once (AVX-512's default blocks cover whole rows up to Dh 64)."""
+    """Built with three value accumulators: on AVX2 (6-row units) value blocks of 3 rows x
+    1 vector, so every head dim over 8 runs the value block's column loop more than once
+    and every block spans rows (the default blocks at Dh 16-128 are 6 x 2)."""
     run_check(check_binaries, "sanitized", mode="quick")
 
 

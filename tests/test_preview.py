@@ -1,5 +1,5 @@
 """preview.png: the points drawn from behind the cloud with a z-buffer, each pixel showing
-its nearest point whatever order the points come in."""
+its nearest point (the first of equal depths) whatever order the points come in."""
 
 import cv2
 import numpy as np
@@ -8,7 +8,7 @@ from rvggt_jax.app.exports import preview_png_bytes
 
 
 def _draw(xyz, rgb):
-    c2w = np.eye(4)[None].repeat(1, 0)
+    c2w = np.eye(4)[None]  # one camera, at the origin: behind the eye, so no dot
     png = preview_png_bytes(np.asarray(xyz, np.float64), np.asarray(rgb, np.uint8), c2w, np.eye(3)[None], (4, 4))
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]  # RGB
 
@@ -25,3 +25,15 @@ def test_each_pixel_shows_its_nearest_point_in_either_order():
         u = int(0.9 * w * 0.5 / 2.0 + w / 2)
         assert img[h // 2, u].tolist() == green
         assert (img == 255).all(-1).sum() == h * w - 2  # the rest is the white background
+
+
+
+def test_equal_depths_draw_the_first_point():
+    # Three points at one place (extent 0, taken as 1: the eye 2 behind them, on their
+    # axis): the first of the equal depths wins, in either order.
+    here, red, blue = [0.0, 0.0, 2.0], [255, 0, 0], [0, 0, 255]
+    for rgb in ([red, blue, blue], [blue, red, red]):
+        img = _draw([here] * 3, rgb)
+        h, w = img.shape[:2]
+        assert img[h // 2, w // 2].tolist() == rgb[0]
+        assert (img == 255).all(-1).sum() == h * w - 1

@@ -16,17 +16,22 @@
 // Vector width and register blocks are set by the build target (GCC vector extensions:
 // one source for AVX-512, AVX2 or NEON), chosen by measurement (BENCHMARKS.md, "per
 // ISA"); -D RVGGT_LANES / RVGGT_LOGIT_ROWS / RVGGT_LOGIT_VECS / RVGGT_VALUE_ACC override
-// them. A block must fit the registers: a 64-byte vector built for AVX2 is two
-// registers, and the AVX-512 blocks then spilled on every step (7x slower). It should
-// also fill them: two FMA pipes of 4 cycles' latency need 8 independent sums in flight,
-// and each broadcast or load beside an FMA costs issue slots, so 12 accumulators on AVX2
-// (6 rows) ran its history attention 1.5-1.6x faster than 8 (4 rows; BENCHMARKS.md).
-//   AVX-512: 16 lanes, 32 registers: logits 8 rows x 2 vectors, 16 value accumulators.
-//   AVX2:     8 lanes, 16 registers: logits 6 rows x 2 vectors, 12 value accumulators.
+// them (RVGGT_REGISTERS too). A block must fit the registers: a 64-byte vector built
+// for AVX2 is two registers, and the AVX-512 blocks then spilled on every step (7x
+// slower). It should also fill them: two FMA pipes of 4 cycles' latency need 8
+// independent sums in flight, and each broadcast or load beside an FMA costs issue
+// slots, so 12 accumulators on AVX2 (6 rows) ran its history attention 1.3-1.65x faster
+// than 8 (4 rows; BENCHMARKS.md, "12 accumulators on AVX2").
+//   AVX-512: 16 lanes, 32 registers: logits 8 rows x 2 vectors, up to 16 value accumulators.
+//   AVX2:     8 lanes, 16 registers: logits 6 rows x 2 vectors, up to 12 value accumulators.
 //   NEON:     4 lanes, 32 registers: as AVX-512's blocks (checked under qemu, not timed).
-//   Other:    4 lanes, 16 registers (SSE2): logits 4 rows x 2 vectors, 8 value accumulators.
-// The arithmetic of each output does not depend on the blocks, only on the lanes (the
-// softmax sums add W partial sums), so every AVX-512 build gives the same bits.
+//   Other:    4 lanes, 16 registers (SSE2): logits 4 rows x 2 vectors, up to 8 value accumulators.
+// In the source the arithmetic of each output does not depend on the blocks, only on the
+// lanes (the softmax sums add W partial sums) and the key chunks: the default builds of
+// one ISA give the same bits whatever their blocks. (What the compiler emits can differ:
+// GCC's znver3 tuning turns a loop with a single accumulator chain into a multiply and an
+// add instead of an FMA, so a one-row or one-accumulator override, or an -O1 build,
+// rounds differently; -ffp-contract=off makes every build agree.)
 
 #ifndef RVGGT_CPU_FLASH_KERNEL_H_
 #define RVGGT_CPU_FLASH_KERNEL_H_
@@ -50,28 +55,31 @@
 #define RVGGT_DEFAULT_LOGIT_ROWS 8
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 16
-#define RVGGT_REGISTERS 32
+#define RVGGT_DEFAULT_REGISTERS 32
 #elif defined(__AVX2__)
 #define RVGGT_ISA "avx2"
 #define RVGGT_DEFAULT_LANES 8
 #define RVGGT_DEFAULT_LOGIT_ROWS 6
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 12
-#define RVGGT_REGISTERS 16
+#define RVGGT_DEFAULT_REGISTERS 16
 #elif defined(__ARM_NEON) || defined(__aarch64__)
 #define RVGGT_ISA "neon"
 #define RVGGT_DEFAULT_LANES 4
 #define RVGGT_DEFAULT_LOGIT_ROWS 8
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 16
-#define RVGGT_REGISTERS 32
+#define RVGGT_DEFAULT_REGISTERS 32
 #else  // SSE2 and anything else: 4 lanes, 16 registers
 #define RVGGT_ISA "generic"
 #define RVGGT_DEFAULT_LANES 4
 #define RVGGT_DEFAULT_LOGIT_ROWS 4
 #define RVGGT_DEFAULT_LOGIT_VECS 2
 #define RVGGT_DEFAULT_VALUE_ACC 8
-#define RVGGT_REGISTERS 16
+#define RVGGT_DEFAULT_REGISTERS 16
+#endif
+#ifndef RVGGT_REGISTERS
+#define RVGGT_REGISTERS RVGGT_DEFAULT_REGISTERS
 #endif
 #ifndef RVGGT_LANES
 #define RVGGT_LANES RVGGT_DEFAULT_LANES
@@ -90,16 +98,23 @@ namespace rvggt_flash {
 
 constexpr int W = RVGGT_LANES;         // lanes of one vector
 constexpr int LR = RVGGT_LOGIT_ROWS;   // logits register block: LR query rows ...
-constexpr int RQ = LR;                 // query rows are processed in multiples of RQ
+constexpr int LV = RVGGT_LOGIT_VECS;   // ... x LV vectors of keys
+// Query rows are processed in multiples of RQ: 8 where the logit rows divide it (room
+// for value blocks of up to 8 rows), else the logit rows themselves (6 on AVX2: a
+// 271-token frame then pads to 276 rows, not 288).
+constexpr int RQ = 8 % LR == 0 ? 8 : LR;
 constexpr int TQ = 64 / RQ * RQ;       // queries per tile: one tile's logits [TQ, TK] stay near L1
 constexpr int TK = 128;                // keys per chunk
-constexpr int LV = RVGGT_LOGIT_VECS;   // ... x LV vectors of keys
 constexpr int KB = LV * W;             // keys per logits block: chunks are computed in multiples of KB
 constexpr int VA = RVGGT_VALUE_ACC;    // vector accumulators of the values block (at most)
-constexpr int kRegisters = RVGGT_REGISTERS;  // the ISA's vector registers
+// Vectors the registers hold: RVGGT_REGISTERS of the ISA's width (a wider vector than the
+// registers, e.g. 16 lanes built for AVX2, takes several).
+constexpr int kRegisterBytes = RVGGT_DEFAULT_LANES * 4;
+constexpr int kRegisters = RVGGT_REGISTERS * kRegisterBytes / (4 * W > kRegisterBytes ? 4 * W : kRegisterBytes);
 constexpr int kMaxHeadDim = 128;
 static_assert(W == 4 || W == 8 || W == 16, "lanes must be 4, 8 or 16");
-static_assert(RQ % LR == 0 && TK % KB == 0, "logit blocks must tile RQ rows and TK keys");
+static_assert(LR >= 1 && LR <= 64 && TQ % RQ == 0 && RQ % LR == 0, "logit rows must tile the query tile");
+static_assert(TK % KB == 0, "logit blocks must tile TK keys");
 static_assert(VA >= 1, "at least one value accumulator");
 
 // Which head dims have code: every one up to kMaxHeadDim (one instantiation per vector
