@@ -119,9 +119,9 @@ def test_every_head_dims_4_lane_code_compiles():
 @pytest.mark.slow
 @needs_gxx
 def test_kernel_under_address_and_undefined_behaviour_sanitizers(check_binaries):
-    """Built with three value accumulators: on AVX2 (6-row units) value blocks of 3 rows x
-    1 vector, so every head dim over 8 runs the value block's column loop more than once
-    and every block spans rows (the default blocks at Dh 16-128 are 6 x 2)."""
+    """Built with three value accumulators, so on AVX2 (6-row units) the quick head dims'
+    value blocks differ from the defaults (6 x 2 from Dh 16 up): 3 rows x 1 vector at Dh 8
+    and 64 (at 64 the column loop runs 8 times), 1 x 3 at Dh 24."""
     run_check(check_binaries, "sanitized", mode="quick")
 
 

@@ -27,7 +27,6 @@ def test_each_pixel_shows_its_nearest_point_in_either_order():
         assert (img == 255).all(-1).sum() == h * w - 2  # the rest is the white background
 
 
-
 def test_equal_depths_draw_the_first_point():
     # Three points at one place (extent 0, taken as 1: the eye 2 behind them, on their
     # axis): the first of the equal depths wins, in either order.
